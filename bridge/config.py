@@ -1,0 +1,265 @@
+"""The daemon's TOML configuration: dataclasses, and a loader that validates before anything moves.
+
+Every error names the file and the key (`rig.toml: [daemon] stale_state_s: must be >= 0.005, got 0`).
+Validation is driven by the dataclasses themselves: field types, and `metadata={"min", "max", "unit",
+"doc", "choices"}` on numeric fields, so a new option is validated by declaring it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from drivers.dialect import JOINT_SLOTS
+
+
+class ConfigError(ValueError):
+    """A configuration file or value is invalid. The message names the file and the key."""
+
+
+def _f(default, *, unit: str = "", min=None, max=None, doc: str = "", choices=None):  # noqa: A002
+    return field(default=default, metadata={"unit": unit, "min": min, "max": max, "doc": doc,
+                                            "choices": choices})
+
+
+@dataclass(frozen=True)
+class LinksConfig:
+    arm: str = _f("", doc="URL of the motor-controller link (the transducer board may share it)")
+    transducer: str = _f("", doc="URL of a separate transducer-board link; empty: same as arm")
+    operator: str = _f("", doc="URL on which operator tools send COMMAND_LONG arm/disarm, e.g. "
+                              "udp://127.0.0.1:14560?listen=1; empty: none")
+
+
+@dataclass(frozen=True)
+class DaemonConfig:
+    stale_state_s: float = _f(0.05, unit="s", min=0.005, max=1.0,
+                              doc="joint state older than this while ACTIVE -> FAULT")
+    stale_transducer_s: float = _f(0.1, unit="s", min=0.005, max=2.0,
+                                   doc="transducer sample older than this while ACTIVE -> FAULT")
+    heartbeat_timeout_s: float = _f(3.0, unit="s", min=0.5, max=30.0,
+                                    doc="a peer whose HEARTBEAT is older than this is lost")
+    arm_neutral_hold_s: float = _f(0.3, unit="s", min=0.0, max=10.0,
+                                   doc="transducer inputs must rest at neutral this long before arming")
+    neutral_tolerance: float = _f(0.08, min=0.0, max=0.5,
+                                  doc="|u| below this (normalised units) counts as neutral for arming")
+    enable_timeout_s: float = _f(0.5, unit="s", min=0.05, max=5.0,
+                                 doc="the controller must report ENABLED within this after arming")
+    late_deadline_s: float = _f(0.001, unit="s", min=1e-5, max=1.0,
+                                doc="a tick whose receive->send latency exceeds this is late")
+    position_tolerance_rad: float = _f(0.02, unit="rad", min=0.0, max=0.5,
+                                       doc="measured position beyond a limit by more than this -> FAULT")
+    sources: tuple = _f(("button", "command", "cli"),
+                        doc="arm-request sources accepted: button, command (COMMAND_LONG), cli")
+    stats_period_s: float = _f(1.0, unit="s", min=0.1, max=60.0, doc="period of /link/stats records")
+    tf_rate_hz: float = _f(50.0, unit="Hz", min=0.0, max=1000.0, doc="rate of the /tf 3D pose topic")
+
+
+@dataclass(frozen=True)
+class RecordingConfig:
+    enabled: bool = _f(True, doc="record to MCAP")
+    dir: str = _f("logs", doc="folder for recordings (relative to the working directory)")
+    rotate_bytes: int = _f(512 * 1024 * 1024, unit="bytes", min=1024 * 1024, max=2**50,
+                           doc="start a new part when a file reaches this size")
+    rotate_seconds: float = _f(3600.0, unit="s", min=1.0, max=7 * 86400.0,
+                               doc="start a new part after this long")
+    queue_size: int = _f(65536, min=256, max=2**24, doc="recorder queue length (items)")
+    min_free_bytes: int = _f(64 * 1024 * 1024, unit="bytes", min=0, max=2**50,
+                             doc="stop recording (and stop the arm) below this much free disk")
+
+
+@dataclass(frozen=True)
+class SigningConfig:
+    key_file: str = _f("", doc="path of the 32-byte MAVLink 2 signing key (mode 0600); empty: off")
+    allow_unsigned: tuple = _f(("HEARTBEAT",), doc="message names accepted unsigned while signing is on")
+
+
+@dataclass(frozen=True)
+class EncoderConfig:
+    counts_per_rev: int = _f(4096, unit="counts/rev", min=1, max=2**31 - 1, doc="encoder counts per revolution")
+    gear_ratio: float = _f(100.0, min=1e-3, max=1e5, doc="motor revolutions per joint revolution")
+    sign: int = _f(1, choices=(1, -1), doc="+1 or -1")
+    zero_offset: int = _f(0, unit="counts", min=-(2**31), max=2**31 - 1, doc="counts at the joint's zero")
+
+
+def _encoders_default() -> dict:
+    return {name: EncoderConfig() for name in JOINT_SLOTS}
+
+
+@dataclass(frozen=True)
+class Config:
+    links: LinksConfig = field(default_factory=LinksConfig)
+    daemon: DaemonConfig = field(default_factory=DaemonConfig)
+    recording: RecordingConfig = field(default_factory=RecordingConfig)
+    signing: SigningConfig = field(default_factory=SigningConfig)
+    encoders: dict = field(default_factory=_encoders_default)  # slot name -> EncoderConfig
+    synergy: Any = None  # bridge.synergy.SynergyConfig
+    source: str = ""     # the file it came from ("" for defaults)
+    text: str = ""       # the file's text, recorded in every recording
+
+
+def load_config(path: str | Path | None) -> Config:
+    """Read and validate a TOML config file; None gives the built-in defaults (the simulator's)."""
+    if path is None:
+        return from_mapping({}, source="<defaults>", text="")
+    p = Path(path)
+    try:
+        raw = p.read_bytes()
+    except FileNotFoundError as err:
+        raise ConfigError(f"{p}: config file not found") from err
+    except OSError as err:
+        raise ConfigError(f"{p}: cannot read config file: {err.strerror}") from err
+    try:
+        text = raw.decode("utf-8")
+        data = tomllib.loads(text)
+    except UnicodeDecodeError as err:
+        raise ConfigError(f"{p}: not UTF-8 text ({err.reason} at byte {err.start})") from err
+    except tomllib.TOMLDecodeError as err:
+        raise ConfigError(f"{p}: invalid TOML: {err}") from err
+    return from_mapping(data, source=str(p), text=text)
+
+
+def from_mapping(data: dict, source: str = "<config>", text: str = "") -> Config:
+    from bridge.synergy import SynergyConfig  # the synergy level owns its own option set
+
+    if not isinstance(data, dict):
+        raise ConfigError(f"{source}: the top level must be a table")
+    known = {"links", "daemon", "recording", "signing", "encoders", "synergy"}
+    _reject_unknown(data, known, source, "")
+    links = build(LinksConfig, data.get("links", {}), source, "links")
+    daemon = build(DaemonConfig, data.get("daemon", {}), source, "daemon")
+    for s in daemon.sources:
+        if s not in ("button", "command", "cli"):
+            raise ConfigError(f"{source}: [daemon] sources: unknown source {s!r} "
+                              "(choose from 'button', 'command', 'cli')")
+    recording = build(RecordingConfig, data.get("recording", {}), source, "recording")
+    signing = build(SigningConfig, data.get("signing", {}), source, "signing")
+    enc_data = data.get("encoders", {})
+    if not isinstance(enc_data, dict):
+        raise ConfigError(f"{source}: [encoders] must be a table of joint tables")
+    _reject_unknown(enc_data, set(JOINT_SLOTS), source, "encoders")
+    encoders = {name: build(EncoderConfig, enc_data.get(name, {}), source, f"encoders.{name}")
+                for name in JOINT_SLOTS}
+    synergy = build(SynergyConfig, data.get("synergy", {}), source, "synergy",
+                    default=SynergyConfig.default())
+    return Config(links=links, daemon=daemon, recording=recording, signing=signing,
+                  encoders=encoders, synergy=synergy, source=source, text=text)
+
+
+def _reject_unknown(data: dict, known: set, source: str, section: str) -> None:
+    for key in data:
+        if key not in known:
+            where = f"[{section}] " if section else ""
+            raise ConfigError(f"{source}: {where}unknown key {key!r} (known: {', '.join(sorted(known))})")
+
+
+def build(cls, data: Any, source: str, section: str, default: Any = None):
+    """Build dataclass `cls` from a TOML table, validating every key against the field declarations.
+
+    `default` (an instance) supplies values for missing keys; otherwise the fields' own defaults do.
+    """
+    if not isinstance(data, dict):
+        raise ConfigError(f"{source}: [{section}] must be a table, got {type(data).__name__}")
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    _reject_unknown(data, set(fields), source, section)
+    hints = typing.get_type_hints(cls)
+    kwargs = {}
+    for name, f in fields.items():
+        key = f"[{section}] {name}"
+        base = getattr(default, name) if default is not None else _field_default(f)
+        if name not in data:
+            if base is dataclasses.MISSING:
+                raise ConfigError(f"{source}: {key}: missing value")
+            kwargs[name] = base
+            continue
+        kwargs[name] = _convert(hints[name], data[name], f, base, source, f"{section}.{name}", key)
+    try:
+        return cls(**kwargs)
+    except (TypeError, ValueError) as err:
+        raise ConfigError(f"{source}: [{section}]: {err}") from err
+
+
+def _field_default(f):
+    if f.default is not dataclasses.MISSING:
+        return f.default
+    if f.default_factory is not dataclasses.MISSING:
+        return f.default_factory()
+    return dataclasses.MISSING
+
+
+def _convert(hint, value, f, base, source, dotted, key):
+    meta = f.metadata or {}
+    origin = typing.get_origin(hint)
+    if dataclasses.is_dataclass(hint) and isinstance(hint, type):
+        return build(hint, value, source, dotted, default=base if base is not dataclasses.MISSING else None)
+    if dataclasses.is_dataclass(base) and not isinstance(base, type):
+        return build(type(base), value, source, dotted, default=base)
+    if origin in (typing.Union, types.UnionType):
+        args = [a for a in typing.get_args(hint) if a is not type(None)]
+        if len(args) == 1:
+            return _convert(args[0], value, f, base, source, dotted, key)
+    if hint is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"{source}: {key}: expected true or false, got {value!r}")
+        return value
+    if hint is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{source}: {key}: expected an integer, got {value!r}")
+        _check_range(value, meta, source, key)
+        return value
+    if hint is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"{source}: {key}: expected a number, got {value!r}")
+        value = float(value)
+        if not math.isfinite(value):
+            raise ConfigError(f"{source}: {key}: must be finite, got {value!r}")
+        _check_range(value, meta, source, key)
+        return value
+    if hint is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{source}: {key}: expected a string, got {value!r}")
+        _check_choices(value, meta, source, key)
+        return value
+    if hint is tuple or origin is tuple or hint is list or origin is list:
+        if not isinstance(value, list):
+            raise ConfigError(f"{source}: {key}: expected an array, got {value!r}")
+        args = typing.get_args(hint)
+        if base is not dataclasses.MISSING and base is not None and isinstance(base, tuple) \
+                and args and args[-1] is not Ellipsis and len(args) != len(value):
+            raise ConfigError(f"{source}: {key}: expected {len(args)} values, got {len(value)}")
+        elem = args[0] if args else None
+        out = []
+        for i, v in enumerate(value):
+            if elem in (float, int):
+                if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(float(v)):
+                    raise ConfigError(f"{source}: {key}[{i}]: expected a finite number, got {v!r}")
+                v = float(v) if elem is float else v
+                _check_range(v, meta, source, f"{key}[{i}]")
+            out.append(v)
+        return tuple(out) if (hint is tuple or origin is tuple) else out
+    if hasattr(hint, "__members__"):  # an Enum: accept its member name
+        if not isinstance(value, str) or value.upper() not in hint.__members__:
+            raise ConfigError(f"{source}: {key}: expected one of {', '.join(hint.__members__)}, got {value!r}")
+        return hint.__members__[value.upper()]
+    return value
+
+
+def _check_range(value, meta, source, key):
+    lo, hi = meta.get("min"), meta.get("max")
+    unit = f" {meta['unit']}" if meta.get("unit") else ""
+    if lo is not None and value < lo:
+        raise ConfigError(f"{source}: {key}: must be >= {lo}{unit}, got {value}")
+    if hi is not None and value > hi:
+        raise ConfigError(f"{source}: {key}: must be <= {hi}{unit}, got {value}")
+    _check_choices(value, meta, source, key)
+
+
+def _check_choices(value, meta, source, key):
+    choices = meta.get("choices")
+    if choices is not None and value not in choices:
+        raise ConfigError(f"{source}: {key}: must be one of {', '.join(map(repr, choices))}, got {value!r}")
