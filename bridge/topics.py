@@ -1,0 +1,320 @@
+"""The recording's topic contract: topic names, the JSON Schema of every typed topic, JSON-safe values.
+
+`logs/README.md` is the human-readable form of this module; keep the two in step. Every typed topic is
+message_encoding "json" with a schema of encoding "jsonschema". Raw MAVLink frames go to
+`/mavlink/rx/<link>` and `/mavlink/tx/<link>` (message_encoding "mavlink", no schema).
+
+Numbers that may be non-finite in the daemon (NaN, ±inf) are written as JSON null, so every float field's
+schema type is ``["number", "null"]``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+import json
+import math
+from typing import Any
+
+# ---- topic names -----------------------------------------------------------------------------------
+MAVLINK_RX_PREFIX = "/mavlink/rx/"
+MAVLINK_TX_PREFIX = "/mavlink/tx/"
+MAVLINK_ENCODING = "mavlink"
+
+JOINT_STATE = "/arm/joint_state"
+SETPOINT = "/arm/setpoint"
+PATIENT_SIGNALS = "/patient/signals"
+SYNERGY_STATUS = "/synergy/status"
+BRIDGE_STATE = "/bridge/state"
+BRIDGE_TIMING = "/bridge/timing"
+LINK_STATS = "/link/stats"
+TF = "/tf"
+
+MESSAGE_ENCODING = "json"
+SCHEMA_ENCODING = "jsonschema"
+
+#: Metadata record names and the attachment name the daemon passes to the recorder.
+METADATA_ARMBRIDGE = "armbridge"
+METADATA_GEOMETRY = "geometry"
+ATTACHMENT_CONFIG = "config.toml"
+ATTACHMENT_CONFIG_MEDIA_TYPE = "application/toml"
+
+SELECTORS = ["STOP", "TANGENTIAL", "TRANSLATORY", "FIXED_HAND"]
+BRIDGE_STATES = ["DISCONNECTED", "DISARMED", "ACTIVE", "FAULT"]
+TF_FRAMES = ["world", "s1", "s2", "s3", "elbow", "wrist", "hand"]
+
+
+def raw_topic(link: str, direction: str) -> str:
+    """The raw-frame topic of one link and direction ("rx" or "tx")."""
+    if direction == "rx":
+        return MAVLINK_RX_PREFIX + link
+    if direction == "tx":
+        return MAVLINK_TX_PREFIX + link
+    raise ValueError(f"direction must be 'rx' or 'tx', not {direction!r}")
+
+
+# ---- schema building blocks ------------------------------------------------------------------------
+def _num(description: str) -> dict:
+    return {"type": ["number", "null"], "description": description}
+
+
+def _int(description: str) -> dict:
+    return {"type": "integer", "description": description}
+
+
+def _nums(n: int, description: str) -> dict:
+    return {"type": "array", "items": {"type": ["number", "null"]}, "minItems": n, "maxItems": n,
+            "description": description}
+
+
+def _ints(n: int, description: str) -> dict:
+    return {"type": "array", "items": {"type": "integer"}, "minItems": n, "maxItems": n,
+            "description": description}
+
+
+def _str(description: str, enum_values: list[str] | None = None) -> dict:
+    d: dict[str, Any] = {"type": "string", "description": description}
+    if enum_values is not None:
+        d["enum"] = list(enum_values)
+    return d
+
+
+def _bool(description: str) -> dict:
+    return {"type": "boolean", "description": description}
+
+
+def _obj(title: str, description: str, properties: dict[str, dict]) -> dict:
+    return {
+        "$schema": "https://json-schema.org/draft/2020-12/schema",
+        "title": title,
+        "description": description,
+        "type": "object",
+        "properties": properties,
+        "required": list(properties),
+    }
+
+
+_Q5 = "(gamma_s, beta_s, alpha_s, gamma_e, gamma_w)"
+
+JOINT_STATE_SCHEMA = _obj("armbridge.JointState", "Calibrated joint state from ARM_JOINT_STATE, one per frame", {
+    "seq": _int("ARM_JOINT_STATE sequence number"),
+    "t_device_ns": _int("motor controller clock, ns"),
+    "position": _nums(5, f"joint angles q {_Q5}, rad"),
+    "velocity": _nums(5, f"joint velocities q-dot {_Q5}, rad/s"),
+    "s4_position": _num("S4 joint angle, rad"),
+    "s4_velocity": _num("S4 joint velocity, rad/s"),
+    "flags": _ints(6, "per-slot joint flags in slot order S1,S2,S3,E,W,S4"),
+    "setpoint_seq": _int("sequence of the last ARM_SETPOINT the controller applied"),
+})
+
+SETPOINT_SCHEMA = _obj("armbridge.Setpoint", "Joint velocity set-points sent in ARM_SETPOINT", {
+    "seq": _int("ARM_SETPOINT sequence number"),
+    "state_seq": _int("seq of the joint state this set-point answers"),
+    "velocity": _nums(6, "joint velocity set-points in slot order S1,S2,S3,E,W,S4, rad/s"),
+    "zero": _bool("true when zeros were sent because the bridge is not ACTIVE or is faulted"),
+})
+
+PATIENT_SIGNALS_SCHEMA = _obj("armbridge.PatientSignals", "Transducer board signals, raw and calibrated", {
+    "seq": _int("ARM_TRANSDUCER sequence number"),
+    "t_device_ns": _int("transducer board clock, ns"),
+    "raw": _ints(4, "ADC counts of channels 0..3 (u1, u2, u3, spare)"),
+    "u": _nums(3, "normalised signals (u1 intensity, u2 phi, u3 theta), dimensionless in [-1, 1]"),
+    "v_w": _num("commanded wrist speed v_W, m/s"),
+    "phi": _num("direction angle phi in the horizontal plane, rad"),
+    "theta": _num("elevation angle theta (positive points down), rad"),
+    "buttons": _int("button bits: bit 0 arm request, bit 1 stop"),
+    "selector": _str("movement-type selector", SELECTORS),
+    "valid": _bool("false when the sample was rejected"),
+    "reason": _str("why the sample is invalid, empty when valid"),
+})
+
+_MEMORY = {
+    "type": "object", "description": "memory elements of the switching network (null when unset)",
+    "properties": {
+        "phi": _num("remembered phi, rad"),
+        "theta": _num("remembered theta, rad"),
+        "alpha_s": _num("remembered alpha_s, rad"),
+        "gamma_w": _num("remembered gamma_w, rad"),
+    },
+    "required": ["phi", "theta", "alpha_s", "gamma_w"],
+}
+_REFERENCES = {
+    "type": "object", "description": "reference angles held by the synergy level (null when none)",
+    "properties": {
+        "alpha_s": _num("alpha_s reference, rad"),
+        "gamma_w": _num("gamma_w reference, rad"),
+    },
+    "required": ["alpha_s", "gamma_w"],
+}
+
+SYNERGY_STATUS_SCHEMA = _obj("armbridge.SynergyStatus", "The artificial synergy level's output, one per tick", {
+    "mode": _str("movement type", ["TANGENTIAL", "TRANSLATORY", "FIXED_HAND", "STOP"]),
+    "memory": _MEMORY,
+    "references": _REFERENCES,
+    "wrist_velocity": _nums(3, "commanded wrist velocity (x, y, z) after scaling, m/s"),
+    "scale": _num("scale factor applied to the velocities, in [0, 1]"),
+    "limit": _str("constraint that set the scale: none, joint_velocity, joint_acceleration, joint_position, "
+                  "workspace_edge, alpha_undefined, wrist_range, signal_invalid, ..."),
+    "reason": _str("human-readable detail of the limit, may be empty"),
+})
+
+BRIDGE_STATE_SCHEMA = _obj("armbridge.BridgeState", "Bridge state machine transitions (only on change)", {
+    "state": _str("new state", BRIDGE_STATES),
+    "previous": _str("previous state"),
+    "event": _str("what happened", ["transition", "fault", "arm_refused"]),
+    "reason": _str("why"),
+})
+
+BRIDGE_TIMING_SCHEMA = _obj("armbridge.BridgeTiming", "Receive-to-send latency of one control tick", {
+    "state_seq": _int("seq of the joint state that started the tick"),
+    "rx_ns": _int("host receive time of the joint state, ns"),
+    "tx_ns": _int("host send time of the set-point, ns"),
+    "latency_ns": _int("tx_ns - rx_ns, ns"),
+    "late": _bool("latency above the configured deadline (default 1 ms)"),
+})
+
+LINK_STATS_SCHEMA = _obj("armbridge.LinkStats", "Link counters, 1 Hz per link (counters are cumulative)", {
+    "link": _str("link name"),
+    "up": _bool("a peer HEARTBEAT was heard recently"),
+    "bytes_in": _int("bytes received"),
+    "bytes_out": _int("bytes sent"),
+    "frames_in": _int("MAVLink frames received"),
+    "frames_out": _int("MAVLink frames sent"),
+    "crc_errors": _int("frames rejected for a bad CRC"),
+    "seq_gaps": _int("frames missing according to the sequence numbers"),
+    "signature_rejects": _int("frames rejected by MAVLink 2 signing"),
+    "reconnects": _int("times the link was re-opened"),
+    "dropped_by_recorder": _int("recorder queue overflows (items not recorded)"),
+})
+
+# The foxglove JSON schema, verbatim in substance (foxglove/schemas, jsonschema/FrameTransforms.json), so
+# Foxglove's 3D panel shows the arm without a converter.
+FRAME_TRANSFORMS_SCHEMA = {
+    "title": "foxglove.FrameTransforms",
+    "description": "An array of FrameTransform messages",
+    "type": "object",
+    "properties": {
+        "transforms": {
+            "type": "array",
+            "items": {
+                "title": "foxglove.FrameTransform",
+                "description": "A transform between two reference frames in 3D space",
+                "type": "object",
+                "properties": {
+                    "timestamp": {
+                        "type": "object", "title": "time",
+                        "properties": {
+                            "sec": {"type": "integer", "minimum": 0},
+                            "nsec": {"type": "integer", "minimum": 0, "maximum": 999999999},
+                        },
+                        "description": "Timestamp of transform",
+                    },
+                    "parent_frame_id": {"type": "string", "description": "Name of the parent frame"},
+                    "child_frame_id": {"type": "string", "description": "Name of the child frame"},
+                    "translation": {
+                        "title": "foxglove.Vector3", "description": "Translation component of the transform",
+                        "type": "object",
+                        "properties": {
+                            "x": {"type": "number", "description": "x coordinate length"},
+                            "y": {"type": "number", "description": "y coordinate length"},
+                            "z": {"type": "number", "description": "z coordinate length"},
+                        },
+                    },
+                    "rotation": {
+                        "title": "foxglove.Quaternion", "description": "Rotation component of the transform",
+                        "type": "object",
+                        "properties": {
+                            "x": {"type": "number", "description": "x value"},
+                            "y": {"type": "number", "description": "y value"},
+                            "z": {"type": "number", "description": "z value"},
+                            "w": {"type": "number", "description": "w value"},
+                        },
+                    },
+                },
+            },
+            "description": "Array of transforms",
+        }
+    },
+    "required": ["transforms"],
+}
+
+
+@dataclasses.dataclass(frozen=True)
+class TopicSchema:
+    """One typed topic's MCAP schema: name, the JSON Schema document and its encoded bytes."""
+
+    name: str
+    schema: dict
+    data: bytes
+    message_encoding: str = MESSAGE_ENCODING
+    encoding: str = SCHEMA_ENCODING
+
+
+def _entry(schema: dict) -> TopicSchema:
+    return TopicSchema(name=schema["title"], schema=schema,
+                       data=json.dumps(schema, indent=1, sort_keys=False).encode())
+
+
+#: topic -> its schema. The recorder refuses to write a topic that is not in here.
+SCHEMAS: dict[str, TopicSchema] = {
+    JOINT_STATE: _entry(JOINT_STATE_SCHEMA),
+    SETPOINT: _entry(SETPOINT_SCHEMA),
+    PATIENT_SIGNALS: _entry(PATIENT_SIGNALS_SCHEMA),
+    SYNERGY_STATUS: _entry(SYNERGY_STATUS_SCHEMA),
+    BRIDGE_STATE: _entry(BRIDGE_STATE_SCHEMA),
+    BRIDGE_TIMING: _entry(BRIDGE_TIMING_SCHEMA),
+    LINK_STATS: _entry(LINK_STATS_SCHEMA),
+    TF: _entry(FRAME_TRANSFORMS_SCHEMA),
+}
+
+
+# ---- JSON-safe values ------------------------------------------------------------------------------
+def json_safe(value: Any) -> Any:
+    """`value` as plain JSON types: non-finite floats -> None, tuples/arrays -> lists, enums -> name,
+    dataclasses -> dicts, numpy scalars -> Python numbers, bytes -> latin-1 text is NOT guessed (TypeError)."""
+    if value is None or isinstance(value, (bool, str)):
+        return value
+    if isinstance(value, int):
+        return int(value)
+    if isinstance(value, float):
+        return float(value) if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {str(k): json_safe(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [json_safe(v) for v in value]
+    if isinstance(value, enum.Enum):
+        return value.name
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        return json_safe(dataclasses.asdict(value))
+    tolist = getattr(value, "tolist", None)  # numpy arrays and scalars, without importing numpy
+    if callable(tolist):
+        return json_safe(tolist())
+    raise TypeError(f"cannot record a value of type {type(value).__name__} as JSON")
+
+
+def _default(value: Any) -> Any:
+    # Fast path helper: numpy values and enums; non-finite numbers inside make dumps raise ValueError,
+    # which sends the whole message through json_safe.
+    if isinstance(value, enum.Enum):
+        return value.name
+    tolist = getattr(value, "tolist", None)
+    if callable(tolist):
+        return tolist()
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        return dataclasses.asdict(value)
+    raise TypeError(f"cannot record a value of type {type(value).__name__} as JSON")
+
+
+def encode(message: dict) -> bytes:
+    """A typed topic's message as compact JSON bytes; NaN and ±inf become null, never the NaN token."""
+    try:
+        text = json.dumps(message, separators=(",", ":"), allow_nan=False, default=_default)
+    except ValueError:  # a non-finite number somewhere: the slow, careful path
+        text = json.dumps(json_safe(message), separators=(",", ":"), allow_nan=False)
+    return text.encode()
+
+
+def seconds_nanos(t_ns: int) -> dict[str, int]:
+    """A foxglove time {"sec", "nsec"} from integer ns."""
+    sec, nsec = divmod(int(t_ns), 1_000_000_000)
+    return {"sec": sec, "nsec": nsec}
