@@ -1,0 +1,250 @@
+"""MAVLink 2 signing for armbridge links: the key file, the signing policy, and a verified codec.
+
+A link signs every frame it sends and checks every frame it receives once it has a `SigningConfig`.
+The secret key (32 bytes) lives in a file only its owner may read: `load_key()` refuses a file whose
+mode grants group or others any access, naming the file and its mode. `armbridge keygen PATH` writes
+a fresh random key with mode 0600.
+
+Which message types may arrive unsigned is a set of names (`allow_unsigned`, default {"HEARTBEAT"});
+ARM_SETPOINT is never accepted unsigned while signing is on, whatever that set says.
+
+Why a subclass of the generated codec: pymavlink's `MAVLink.check_signature` records a stream's
+timestamp *before* it verifies the signature, so one forged frame carrying a far-future timestamp and a
+wrong signature makes every later genuine frame of that stream look like a replay (a lock-out attack).
+`ArmlinkMAVLink.check_signature` verifies the signature first and only then advances the timestamp. It
+also refuses a frame whose signature failed even when its type may arrive unsigned (pymavlink would fall
+back to "allowed unsigned" and accept a forged HEARTBEAT), and it re-synchronises the parser after a bad
+frame (see `parse_char`) so a stray start byte in line noise cannot swallow the valid frames after it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import hmac
+import logging
+import os
+import stat
+import struct
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from drivers import armlink
+
+logger = logging.getLogger(__name__)
+
+KEY_LEN = 32
+#: MAVLink signing timestamps count 10 µs units since 2015-01-01 00:00:00 UTC.
+_SIGNING_EPOCH_S = 1420070400
+DEFAULT_ALLOW_UNSIGNED = frozenset({"HEARTBEAT"})
+#: Never accepted unsigned while signing is on: a forged set-point moves the arm.
+NEVER_UNSIGNED = frozenset({"ARM_SETPOINT"})
+
+# Kinds of rejected input, attached as `_kind` to the MAVLink_bad_data the codec returns.
+KIND_NOISE = "noise"          # bytes before any start marker
+KIND_FRAME = "frame"          # bad CRC, bad length, bad flags: not a frame after all
+KIND_UNKNOWN = "unknown"      # a message id the dialect does not know (its CRC cannot be checked)
+KIND_SIGNATURE = "signature"  # signed, but the signature is wrong or the timestamp is a replay
+KIND_UNSIGNED = "unsigned"    # unsigned, and this message type must be signed
+
+
+class SigningError(Exception):
+    """A key file or signing setting is unusable (the link wraps it in LinkInitializationError)."""
+
+
+def signing_timestamp_now() -> int:
+    """The current time as a MAVLink signing timestamp (10 µs units since 2015-01-01 UTC)."""
+    return max(0, (time.time_ns() // 10_000) - _SIGNING_EPOCH_S * 100_000)
+
+
+def load_key(path: str | os.PathLike) -> bytes:
+    """Read a 32-byte secret key (raw, or 64 hex digits) from a file only its owner can read."""
+    p = Path(path)
+    try:
+        st = p.stat()
+    except OSError as err:
+        raise SigningError(f"signing key file {p}: cannot stat: {err.strerror or err}") from err
+    if not stat.S_ISREG(st.st_mode):
+        raise SigningError(f"signing key file {p}: not a regular file")
+    mode = stat.S_IMODE(st.st_mode)
+    if mode & 0o077:
+        raise SigningError(
+            f"signing key file {p} has mode {mode:04o}: it must not be readable by group or others "
+            f"(run: chmod 600 {p})")
+    try:
+        data = p.read_bytes()
+    except OSError as err:
+        raise SigningError(f"signing key file {p}: cannot read: {err.strerror or err}") from err
+    if len(data) == KEY_LEN:
+        return data
+    text = data.strip()
+    if len(text) == 2 * KEY_LEN:
+        try:
+            return bytes.fromhex(text.decode("ascii"))
+        except (UnicodeDecodeError, ValueError):
+            pass
+    raise SigningError(f"signing key file {p}: expected {KEY_LEN} raw bytes or {2 * KEY_LEN} hex digits, "
+                       f"got {len(data)} bytes")
+
+
+def write_key(path: str | os.PathLike, key: bytes | None = None, overwrite: bool = False) -> bytes:
+    """Write a (fresh random) 32-byte key to `path` with mode 0600; never widens an existing file."""
+    key = os.urandom(KEY_LEN) if key is None else key
+    if len(key) != KEY_LEN:
+        raise SigningError(f"a signing key is {KEY_LEN} bytes, got {len(key)}")
+    flags = os.O_WRONLY | os.O_CREAT | (os.O_TRUNC if overwrite else os.O_EXCL)
+    fd = os.open(path, flags, 0o600)
+    try:
+        os.fchmod(fd, 0o600)  # the umask or an existing file may have left wider bits
+        os.write(fd, key)
+    finally:
+        os.close(fd)
+    return key
+
+
+def _message_id(name: str) -> int:
+    try:
+        return getattr(armlink, f"MAVLINK_MSG_ID_{name.upper()}")
+    except AttributeError as err:
+        raise SigningError(f"unknown message type {name!r} in allow_unsigned") from err
+
+
+@dataclass(frozen=True)
+class SigningConfig:
+    """How a link signs and checks frames.
+
+    key: the 32-byte secret. link_id: this link's signing stream id (0..255). allow_unsigned: message
+    type names accepted without a signature (ARM_SETPOINT is refused regardless). sign_outgoing: sign what
+    this link sends.
+    """
+
+    key: bytes
+    link_id: int = 0
+    allow_unsigned: frozenset[str] = field(default=DEFAULT_ALLOW_UNSIGNED)
+    sign_outgoing: bool = True
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.key, (bytes, bytearray)) or len(self.key) != KEY_LEN:
+            raise SigningError(f"a signing key is {KEY_LEN} bytes")
+        if not 0 <= int(self.link_id) <= 255:
+            raise SigningError(f"link_id must be 0..255, got {self.link_id}")
+        names = frozenset(n.upper() for n in self.allow_unsigned)
+        forbidden = names & NEVER_UNSIGNED
+        if forbidden:
+            raise SigningError(f"{', '.join(sorted(forbidden))} may never arrive unsigned while signing is on")
+        for n in names:
+            _message_id(n)
+        object.__setattr__(self, "allow_unsigned", names)
+
+    @classmethod
+    def from_key_file(cls, path: str | os.PathLike, **kwargs) -> "SigningConfig":
+        return cls(key=load_key(path), **kwargs)
+
+    @property
+    def allow_unsigned_ids(self) -> frozenset[int]:
+        return frozenset(_message_id(n) for n in self.allow_unsigned)
+
+
+class ArmlinkMAVLink(armlink.MAVLink):
+    """The generated codec with signature-first verification and frame re-synchronisation.
+
+    Always parses robustly: bad input comes back from `parse_buffer` as MAVLink_bad_data items carrying
+    `_kind` (one of the KIND_* names) instead of raising.
+    """
+
+    def __init__(self, file=None, srcSystem: int = 0, srcComponent: int = 0) -> None:
+        super().__init__(file, srcSystem, srcComponent)
+        self.robust_parsing = True
+        self._allowed_unsigned: frozenset[int] = frozenset()
+        self._last_signature_failed = False
+
+    def configure_signing(self, config: SigningConfig | None) -> None:
+        s = self.signing
+        if config is None:
+            s.secret_key, s.sign_outgoing, s.allow_unsigned_callback = None, False, None
+            return
+        s.secret_key = bytes(config.key)
+        s.link_id = int(config.link_id)
+        s.sign_outgoing = config.sign_outgoing
+        s.timestamp = signing_timestamp_now()
+        s.stream_timestamps = {}
+        self._allowed_unsigned = config.allow_unsigned_ids - {armlink.MAVLINK_MSG_ID_ARM_SETPOINT}
+        s.allow_unsigned_callback = ArmlinkMAVLink._allow_unsigned
+
+    @staticmethod
+    def _allow_unsigned(mav: "ArmlinkMAVLink", msg_id: int) -> bool:
+        # pymavlink also asks this after a *failed* signature; a frame that claims a signature and
+        # fails it is a forgery whatever its type.
+        failed, mav._last_signature_failed = mav._last_signature_failed, False
+        return not failed and msg_id in mav._allowed_unsigned
+
+    def check_signature(self, msgbuf: bytearray, srcSystem: int, srcComponent: int) -> bool:
+        """Verify the signature, then the timestamp; only a verified frame advances the stream."""
+        assert self.signing.secret_key is not None
+        self._last_signature_failed = True
+        expected = hashlib.sha256(self.signing.secret_key + bytes(msgbuf[:-6])).digest()[:6]
+        if not hmac.compare_digest(expected, bytes(msgbuf[-6:])):
+            return False
+        tlow, thigh = struct.unpack("<IH", msgbuf[-12:-6])
+        timestamp = tlow + (thigh << 32)
+        stream_key = (msgbuf[-13], srcSystem, srcComponent)
+        last = self.signing.stream_timestamps.get(stream_key)
+        if last is not None:
+            if timestamp <= last:
+                return False  # replay, or an old frame
+        elif timestamp + 6000 * 1000 < self.signing.timestamp:
+            return False  # a new stream more than a minute in the past
+        self.signing.stream_timestamps[stream_key] = timestamp
+        self.signing.timestamp = max(self.signing.timestamp, timestamp)
+        self._last_signature_failed = False
+        return True
+
+    def parse_char(self, c):
+        m = super().parse_char(c)
+        if m is None:
+            return None
+        if isinstance(m, armlink.MAVLink_bad_data):
+            reason = str(m.reason)
+            if reason == "Bad prefix":
+                m._kind = KIND_NOISE
+                return m
+            if reason.startswith("Invalid signature"):
+                signed = len(m.data) > 2 and bool(m.data[0] == armlink.PROTOCOL_MARKER_V2
+                                                  and m.data[2] & armlink.MAVLINK_IFLAG_SIGNED)
+                m._kind = KIND_SIGNATURE if signed else KIND_UNSIGNED
+                self._last_signature_failed = False
+                return m
+            m._kind = KIND_FRAME
+        elif isinstance(m, armlink.MAVLink_unknown):
+            d = m.data
+            msg_id = d[7] | d[8] << 8 | d[9] << 16 if len(d) >= 10 and d[0] == armlink.PROTOCOL_MARKER_V2 else -1
+            m = armlink.MAVLink_bad_data(d, f"unknown message id {msg_id}")
+            m._kind = KIND_UNKNOWN
+        else:
+            return m
+        # Not a frame after all: the start byte was noise. Rescan from the byte after it, so a valid
+        # frame that the bogus length swallowed is still found.
+        self.buf = bytearray(m.data[1:]) + self.buf[self.buf_index:]
+        self.buf_index = 0
+        self.expected_length = armlink.HEADER_LEN_V1 + 2
+        return m
+
+
+def cli(argv: list[str], prog: str) -> int:
+    """`armbridge keygen [PATH]`: write a random 32-byte signing key with mode 0600."""
+    ap = argparse.ArgumentParser(prog=prog, description="Write a random 32-byte MAVLink 2 signing key "
+                                 "(raw bytes, mode 0600). Give the same file to every component of the rig.")
+    ap.add_argument("path", nargs="?", default="armbridge.key", help="key file to create (default: %(default)s)")
+    ap.add_argument("--force", action="store_true", help="overwrite an existing file")
+    args = ap.parse_args(argv)
+    try:
+        write_key(args.path, overwrite=args.force)
+    except FileExistsError:
+        print(f"{prog}: {args.path} exists (use --force to overwrite)")
+        return 1
+    except (OSError, SigningError) as err:
+        print(f"{prog}: cannot write {args.path}: {err}")
+        return 1
+    print(f"wrote a {KEY_LEN}-byte signing key to {args.path} (mode 0600)")
+    return 0

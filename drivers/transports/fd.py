@@ -1,0 +1,70 @@
+"""File-descriptor link: an already open descriptor, e.g. the master side of a PTY pair.
+
+URL grammar:
+
+    fd://N            (N: an open, readable and writable file descriptor; the link takes ownership)
+
+Used by `armbridge selftest`, the tests and the benchmark to put a link on the master end of a PTY
+whose slave end another link opens by path. The link closes the descriptor on close(). It cannot be
+reopened: EIO or EOF (the other end closed) is a final link-down event.
+"""
+
+from __future__ import annotations
+
+import os
+import select
+
+from drivers.link import Link, LinkInitializationError, _TransportLost
+
+WRITE_TIMEOUT_S = 0.5
+
+
+class FdLink(Link):
+    reconnectable = False
+
+    def __init__(self, url: str, **kwargs) -> None:
+        super().__init__(url, **kwargs)
+        try:
+            self._owned_fd: int | None = int(self._parsed.netloc)
+        except ValueError as err:
+            raise LinkInitializationError(f"link URL {url!r}: expected fd://N") from err
+        self._fd: int | None = None
+
+    def _open_transport(self) -> None:
+        if self._owned_fd is None:
+            raise LinkInitializationError(f"{self.name}: descriptor already closed; an fd link cannot reopen")
+        os.fstat(self._owned_fd)  # OSError (EBADF) if it is not open
+        os.set_blocking(self._owned_fd, False)
+        self._fd = self._owned_fd
+
+    def _close_transport(self) -> None:
+        fd, self._fd, self._owned_fd = self._fd if self._fd is not None else self._owned_fd, None, None
+        if fd is not None:
+            try:
+                os.close(fd)
+            except OSError:
+                pass
+
+    def _fileno(self) -> int | None:
+        return self._fd
+
+    def _read(self) -> bytes:
+        try:
+            data = os.read(self._fd, 4096)
+        except BlockingIOError:
+            return b""
+        if not data:
+            raise _TransportLost("EOF")
+        return data
+
+    def _write(self, data: bytes) -> bool:
+        view = memoryview(data)
+        while view:
+            try:
+                n = os.write(self._fd, view)
+            except BlockingIOError:
+                if not select.select([], [self._fd], [], WRITE_TIMEOUT_S)[1]:
+                    raise OSError("write timed out")
+                continue
+            view = view[n:]
+        return True

@@ -1,0 +1,90 @@
+"""UDP link: datagrams to a fixed address, or a bound socket that answers whoever spoke last.
+
+URL grammar:
+
+    udp://HOST:PORT              send to HOST:PORT from an ephemeral local port; replies come back on it
+    udp://HOST:PORT?listen=1     bind HOST:PORT (PORT 0 picks a free one: see `link.address`) and send
+                                 to the address of the last datagram received (nothing is sent, and
+                                 frames are counted as tx_dropped, until someone has spoken)
+
+    udp://127.0.0.1:14550
+    udp://0.0.0.0:14550?listen=1
+
+UDP has no connection, so this link never goes down; `is_up()` (a peer's HEARTBEAT is recent) is what
+tells whether anyone is there. Frames may be split or joined across datagrams: the decoder is a stream.
+"""
+
+from __future__ import annotations
+
+import logging
+import socket
+
+from drivers.link import Link, LinkInitializationError, host_port
+
+logger = logging.getLogger(__name__)
+
+
+class UdpLink(Link):
+    url_options = {"listen"}
+
+    def __init__(self, url: str, **kwargs) -> None:
+        super().__init__(url, **kwargs)
+        self.host, self.port = host_port(url, self._parsed.netloc)
+        self.listen = self._parsed.flag("listen")
+        self._sock: socket.socket | None = None
+        self._remote: tuple | None = None
+        self.address: tuple | None = None  # the local (host, port) once open
+
+    def _open_transport(self) -> None:
+        try:
+            infos = socket.getaddrinfo(self.host, self.port, type=socket.SOCK_DGRAM)
+        except socket.gaierror as err:
+            raise LinkInitializationError(f"{self.name}: cannot resolve {self.host!r}: {err}") from err
+        family, _, _, _, addr = infos[0]
+        sock = socket.socket(family, socket.SOCK_DGRAM)
+        try:
+            if self.listen:
+                sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+                sock.bind(addr)
+                self._remote = None
+            else:
+                sock.bind(("::" if family == socket.AF_INET6 else "0.0.0.0", 0))
+                self._remote = addr
+            sock.setblocking(False)
+        except OSError as err:
+            sock.close()
+            raise LinkInitializationError(f"{self.name}: cannot bind: {err.strerror or err}") from err
+        self._sock = sock
+        self.address = sock.getsockname()[:2]
+
+    def _close_transport(self) -> None:
+        sock, self._sock = self._sock, None
+        if sock is not None:
+            sock.close()
+
+    def _fileno(self) -> int | None:
+        return self._sock.fileno() if self._sock is not None else None
+
+    def _read(self) -> bytes:
+        try:
+            data, addr = self._sock.recvfrom(65535)
+        except BlockingIOError:
+            return b""
+        except OSError as err:  # e.g. ICMP errors surfacing; UDP has no connection to lose
+            self._ratelog(logging.WARNING, "udp-rx", "%s: receive error: %s", self.name, err)
+            return b""
+        if self.listen and addr != self._remote:
+            logger.info("%s: replying to %s", self.name, addr)
+            self._remote = addr
+            self._next_heartbeat = 0.0  # introduce ourselves to the new peer at once
+        return data
+
+    def _write(self, data: bytes) -> bool:
+        if self._remote is None:
+            return False
+        try:
+            self._sock.sendto(data, self._remote)
+        except OSError as err:
+            self._ratelog(logging.WARNING, "udp-tx", "%s: send error: %s", self.name, err)
+            return False
+        return True
