@@ -1,0 +1,532 @@
+"""Reading a recorded session: MCAP file(s) -> columnar numpy arrays per topic.
+
+    session = load_session("logs/20261213T201500Z.mcap")            # or a list of rotated parts
+    js = session.topics["/arm/joint_state"]
+    js["log_time_ns"], js["publish_time_ns"]   # int64 ns
+    js["position"]                            # float64 (n, 5), rad
+    session.geometry.a, session.geometry.l   # m
+    session.errors                           # what could not be read (truncated / corrupt parts)
+    for t_ns, link, direction, raw in session.iter_raw(): ...   # raw MAVLink frames in log order
+
+Why a private record scanner rather than mcap's reader: a one-hour 1 kHz session holds ~30 M records;
+mcap's StreamReader builds a dataclass per record (several µs each), this scanner walks the records with
+struct and gathers the message headers with numpy, then decodes each JSON topic with one `json.loads`
+over the joined messages. It reads forward only (never the summary or the index), so a truncated or
+corrupt file yields everything before the damage plus a `ReadError` saying where and what; a missing
+file or one that is not MCAP at all raises `RecordingError` naming the path.
+
+Column rules: a JSON number field becomes int64 (all integers) or float64 (null -> NaN); bool -> bool;
+string -> numpy unicode; a list of numbers -> a 2-D array (n, k); a nested object is flattened with dots
+("memory.phi"); anything else (lists of objects, e.g. /tf) stays a numpy object array of Python values.
+"""
+
+from __future__ import annotations
+
+import fnmatch
+import json
+import logging
+import struct
+import sys
+import zlib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Iterable, Iterator, Sequence
+
+import numpy as np
+
+log = logging.getLogger(__name__)
+
+MAGIC = b"\x89MCAP0\r\n"
+# MCAP opcodes (https://mcap.dev/spec)
+OP_HEADER, OP_FOOTER, OP_SCHEMA, OP_CHANNEL, OP_MESSAGE, OP_CHUNK = 0x01, 0x02, 0x03, 0x04, 0x05, 0x06
+OP_METADATA, OP_ATTACHMENT, OP_DATA_END = 0x0C, 0x09, 0x0F
+_KNOWN_OPS = set(range(0x01, 0x10))
+_MSG_HEADER = 22  # channel_id u16, sequence u32, log_time u64, publish_time u64
+
+_u16 = struct.Struct("<H").unpack_from
+_u32 = struct.Struct("<I").unpack_from
+_u64 = struct.Struct("<Q").unpack_from
+
+
+class RecordingError(Exception):
+    """A recording cannot be read at all (missing, not MCAP, unreadable). `path` names the file."""
+
+    def __init__(self, path: str | Path, message: str):
+        super().__init__(f"{path}: {message}")
+        self.path = str(path)
+        self.message = message
+
+
+@dataclass(frozen=True)
+class ReadError:
+    """Damage found while reading: the file, the byte offset of the record, what was wrong."""
+
+    path: str
+    offset: int
+    message: str
+
+    def __str__(self) -> str:
+        return f"{self.path}: at byte {self.offset}: {self.message}"
+
+
+@dataclass
+class Geometry:
+    """Arm geometry from the "geometry" metadata record: a, l in m; limits per joint name, rad."""
+
+    a: float | None = None
+    l: float | None = None
+    limits: dict = field(default_factory=dict)
+
+
+@dataclass
+class RawChannel:
+    """One raw MAVLink channel: frames as bytes with their times (int64 ns)."""
+
+    topic: str
+    link: str
+    direction: str  # "rx" | "tx"
+    log_time_ns: np.ndarray
+    data: list
+
+
+@dataclass
+class Session:
+    """A loaded session. `topics[topic]` maps column name -> numpy array (all the same length)."""
+
+    paths: list
+    topics: dict = field(default_factory=dict)
+    raw: dict = field(default_factory=dict)  # topic -> RawChannel
+    metadata: dict = field(default_factory=dict)  # record name -> {key: str}
+    attachments: dict = field(default_factory=dict)  # name -> bytes
+    channels: dict = field(default_factory=dict)  # topic -> {"message_encoding", "schema_name", "schema"}
+    errors: list = field(default_factory=list)  # ReadError
+    profile: str = ""
+    library: str = ""
+
+    @property
+    def geometry(self) -> Geometry:
+        g = self.metadata.get("geometry", {})
+        try:
+            a = float(g["a"]) if "a" in g else None
+            l = float(g["l"]) if "l" in g else None
+            limits = json.loads(g["limits"]) if g.get("limits") else {}
+        except (ValueError, TypeError) as err:
+            log.warning("bad geometry metadata %r: %s", g, err)
+            return Geometry()
+        return Geometry(a=a, l=l, limits=limits)
+
+    @property
+    def version(self) -> str | None:
+        return self.metadata.get("armbridge", {}).get("version")
+
+    @property
+    def config_toml(self) -> str | None:
+        text = self.metadata.get("armbridge", {}).get("config_toml")
+        if text is None and "config.toml" in self.attachments:
+            text = self.attachments["config.toml"].decode("utf-8", "replace")
+        return text
+
+    def count(self, topic: str) -> int:
+        cols = self.topics.get(topic)
+        if cols is not None:
+            return len(cols["log_time_ns"])
+        if topic in self.raw:
+            return len(self.raw[topic].log_time_ns)
+        return 0
+
+    @property
+    def time_range_ns(self) -> tuple[int, int] | None:
+        """(first, last) log_time over every loaded message, or None if nothing was read."""
+        lo, hi = [], []
+        for cols in self.topics.values():
+            t = cols["log_time_ns"]
+            if len(t):
+                lo.append(t.min()), hi.append(t.max())
+        for rc in self.raw.values():
+            if len(rc.log_time_ns):
+                lo.append(rc.log_time_ns.min()), hi.append(rc.log_time_ns.max())
+        return (int(min(lo)), int(max(hi))) if lo else None
+
+    def iter_raw(self, links: Iterable[str] | None = None) -> Iterator[tuple[int, str, str, bytes]]:
+        """Raw frames of every loaded /mavlink channel merged in log-time order (stable: file order on ties):
+        (log_time_ns, link, direction, frame bytes). For replay."""
+        chans = [rc for rc in self.raw.values() if links is None or rc.link in set(links)]
+        if not chans:
+            return
+        t = np.concatenate([rc.log_time_ns for rc in chans])
+        which = np.concatenate([np.full(len(rc.log_time_ns), i) for i, rc in enumerate(chans)])
+        idx = np.concatenate([np.arange(len(rc.log_time_ns)) for rc in chans])
+        order = np.argsort(t, kind="stable")
+        for o in order:
+            rc = chans[which[o]]
+            yield int(t[o]), rc.link, rc.direction, rc.data[idx[o]]
+
+
+# ----------------------------------------------------------------------------------------------------
+# Record scanning
+
+
+class _Acc:
+    """Per-channel accumulation across buffers (chunks)."""
+
+    __slots__ = ("log", "pub", "data")
+
+    def __init__(self):
+        self.log: list = []
+        self.pub: list = []
+        self.data: list = []
+
+
+def _str(buf, pos: int) -> tuple[str, int]:
+    n = _u32(buf, pos)[0]
+    end = pos + 4 + n
+    if end > len(buf):
+        raise ValueError("string runs past the record")
+    return bytes(buf[pos + 4:end]).decode("utf-8"), end
+
+
+def _map(buf, pos: int) -> tuple[dict, int]:
+    n = _u32(buf, pos)[0]
+    end = pos + 4 + n
+    pos += 4
+    out = {}
+    while pos < end:
+        k, pos = _str(buf, pos)
+        v, pos = _str(buf, pos)
+        out[k] = v
+    return out, end
+
+
+class _Scanner:
+    def __init__(self, path: str, wanted, errors: list):
+        self.path = path
+        self.wanted = wanted  # callable(topic) -> bool
+        self.errors = errors
+        self.schemas: dict[int, tuple[str, str, bytes]] = {}
+        self.channels: dict[int, tuple[str, str, int]] = {}  # id -> (topic, encoding, schema id)
+        self.acc: dict[int, _Acc] = {}
+        self.metadata: dict[str, dict] = {}
+        self.attachments: dict[str, bytes] = {}
+        self.header = ("", "")
+        self.ended = False
+        self.unknown_channel = 0
+        self.progress = None  # callable(bytes done)
+
+    def err(self, offset: int, message: str) -> None:
+        e = ReadError(self.path, offset, message)
+        log.warning("%s", e)
+        self.errors.append(e)
+
+    def scan(self, buf, pos: int, end: int, base: int, top: bool) -> None:
+        """Walk records of buf[pos:end]; `base` is the file offset of buf[0] for error messages."""
+        msg_off: list[int] = []
+        msg_end: list[int] = []
+        ap_off, ap_end = msg_off.append, msg_end.append
+        next_progress = pos + (1 << 24)
+        while pos < end:
+            if pos + 9 > end:
+                self.err(base + pos, f"truncated record header ({end - pos} of 9 bytes)")
+                break
+            op = buf[pos]
+            nxt = pos + 9 + _u64(buf, pos + 1)[0]
+            if op == OP_MESSAGE:
+                if nxt > end or nxt < pos + 9 + _MSG_HEADER:
+                    self.err(base + pos, "truncated message record" if nxt > end else "message record too short")
+                    break
+                ap_off(pos + 9)
+                ap_end(nxt)
+                pos = nxt
+                continue
+            if op not in _KNOWN_OPS and op < 0x80:
+                self.err(base + pos, f"invalid opcode 0x{op:02x} (corrupt data)")
+                break
+            if nxt > end:
+                self.err(base + pos, f"truncated record (opcode 0x{op:02x}, needs {nxt - end} more bytes)")
+                break
+            try:
+                self._record(op, buf, pos + 9, nxt, base, top, msg_off, msg_end)
+            except (ValueError, struct.error, UnicodeDecodeError) as err:
+                self.err(base + pos, f"malformed record (opcode 0x{op:02x}): {err}")
+            pos = nxt
+            if self.ended:
+                break
+            if top and self.progress is not None and pos >= next_progress:
+                self.progress(pos)
+                next_progress = pos + (1 << 24)
+        self._gather(buf, msg_off, msg_end, base)
+
+    def _record(self, op, buf, body, nxt, base, top, msg_off, msg_end) -> None:
+        if op == OP_CHUNK:
+            # Flush messages seen so far so channel records inside the chunk keep their order.
+            self._gather(buf, msg_off, msg_end, base)
+            msg_off.clear(), msg_end.clear()
+            self._chunk(buf, body, nxt, base)
+        elif op == OP_SCHEMA:
+            sid = _u16(buf, body)[0]
+            name, p = _str(buf, body + 2)
+            enc, p = _str(buf, p)
+            n = _u32(buf, p)[0]
+            self.schemas[sid] = (name, enc, bytes(buf[p + 4:p + 4 + n]))
+        elif op == OP_CHANNEL:
+            self._gather(buf, msg_off, msg_end, base)
+            msg_off.clear(), msg_end.clear()
+            cid, sid = struct.unpack_from("<HH", buf, body)
+            topic, p = _str(buf, body + 4)
+            enc, p = _str(buf, p)
+            self.channels[cid] = (topic, enc, sid)
+        elif op == OP_METADATA:
+            name, p = _str(buf, body)
+            self.metadata[name], _ = _map(buf, p)
+        elif op == OP_ATTACHMENT:
+            p = body + 16
+            name, p = _str(buf, p)
+            _media, p = _str(buf, p)
+            n = _u64(buf, p)[0]
+            self.attachments[name] = bytes(buf[p + 8:p + 8 + n])
+        elif op == OP_HEADER:
+            profile, p = _str(buf, body)
+            library, _ = _str(buf, p)
+            self.header = (profile, library)
+        elif op in (OP_DATA_END, OP_FOOTER) and top:
+            self.ended = True
+
+    def _chunk(self, buf, body, nxt, base) -> None:
+        _start, _end, usize, ucrc = struct.unpack_from("<QQQI", buf, body)
+        comp, p = _str(buf, body + 28)
+        n = _u64(buf, p)[0]
+        data = buf[p + 8:p + 8 + n]
+        if p + 8 + n > nxt:
+            raise ValueError("chunk records run past the chunk")
+        try:
+            if comp == "":
+                inner = bytes(data)
+            elif comp == "zstd":
+                import zstandard
+                inner = zstandard.ZstdDecompressor().decompress(bytes(data), max_output_size=usize)
+            elif comp == "lz4":
+                import lz4.frame
+                inner = lz4.frame.decompress(bytes(data))
+            else:
+                raise ValueError(f"unknown chunk compression {comp!r}")
+        except Exception as err:  # zstd/lz4 raise their own types; the chunk is lost either way
+            self.err(base + body - 9, f"chunk cannot be decompressed ({comp}): {err}; its messages are skipped")
+            return
+        if len(inner) != usize:
+            self.err(base + body - 9, f"chunk decompressed to {len(inner)} bytes, expected {usize}; skipped")
+            return
+        if ucrc and zlib.crc32(inner) != ucrc:
+            self.err(base + body - 9, "chunk CRC mismatch (corrupt data); its messages are skipped")
+            return
+        self.scan(inner, 0, len(inner), base + body - 9, top=False)
+
+    def _gather(self, buf, msg_off: list, msg_end: list, base: int) -> None:
+        """Vectorised header decode of the message records found in one buffer."""
+        if not msg_off:
+            return
+        off = np.asarray(msg_off, dtype=np.int64)
+        arr = np.frombuffer(buf, dtype=np.uint8)
+        cid = arr[off].astype(np.uint16) | (arr[off + 1].astype(np.uint16) << 8)
+        hdr = arr[off[:, None] + np.arange(6, 22)]  # log_time, publish_time as 16 bytes per message
+        times = np.ascontiguousarray(hdr).view("<u8").reshape(-1, 2).astype(np.int64)
+        for c in np.unique(cid):
+            c = int(c)
+            info = self.channels.get(c)
+            sel = np.nonzero(cid == c)[0]
+            if info is None:
+                self.unknown_channel += len(sel)
+                continue
+            if not self.wanted(info[0]):
+                continue
+            acc = self.acc.get(c)
+            if acc is None:
+                acc = self.acc[c] = _Acc()
+            acc.log.append(times[sel, 0])
+            acc.pub.append(times[sel, 1])
+            acc.data.extend([buf[o + _MSG_HEADER:e] for o, e in zip(off[sel].tolist(),
+                                                                   np.asarray(msg_end)[sel].tolist())])
+
+
+# ----------------------------------------------------------------------------------------------------
+# JSON -> columns
+
+
+def _decode_json(datas: list, topic: str, path: str, errors: list) -> tuple[list, np.ndarray]:
+    """Decode all messages at once; on failure decode one by one and drop (and report) the bad ones."""
+    if not datas:
+        return [], np.ones(0, dtype=bool)
+    try:
+        return json.loads(b"[" + b",".join(datas) + b"]"), np.ones(len(datas), dtype=bool)
+    except ValueError:
+        pass
+    out, ok = [], np.ones(len(datas), dtype=bool)
+    bad = 0
+    for i, d in enumerate(datas):
+        try:
+            obj = json.loads(d)
+            if not isinstance(obj, dict):
+                raise ValueError("not a JSON object")
+            out.append(obj)
+        except ValueError:
+            ok[i] = False
+            bad += 1
+    errors.append(ReadError(path, -1, f"{topic}: {bad} message(s) are not valid JSON objects; skipped"))
+    log.warning("%s", errors[-1])
+    return out, ok
+
+
+def _column(values: list) -> np.ndarray:
+    first = next((v for v in values if v is not None), None)
+    if first is None:
+        return np.full(len(values), np.nan)
+    try:
+        if isinstance(first, bool):
+            if all(isinstance(v, bool) for v in values):
+                return np.array(values, dtype=bool)
+        elif isinstance(first, (int, float)):
+            arr = np.array(values)
+            if arr.dtype.kind in "if":
+                return arr if arr.dtype.kind == "f" else arr.astype(np.int64)
+            return np.array(values, dtype=np.float64)  # nulls -> NaN
+        elif isinstance(first, str):
+            if all(isinstance(v, str) for v in values):
+                return np.array(values, dtype=str)
+        elif isinstance(first, list) and all(isinstance(x, (int, float)) or x is None for x in first):
+            arr = np.array(values)
+            if arr.ndim == 2 and arr.dtype.kind in "if":
+                return arr if arr.dtype.kind == "f" else arr.astype(np.int64)
+            arr = np.array(values, dtype=np.float64)
+            if arr.ndim == 2:
+                return arr
+    except (ValueError, TypeError, OverflowError):
+        pass
+    out = np.empty(len(values), dtype=object)
+    out[:] = values
+    return out
+
+
+def _columns(msgs: list, prefix: str = "") -> dict[str, np.ndarray]:
+    keys: dict[str, None] = {}
+    for m in msgs[:1] + msgs[-1:]:
+        keys.update(dict.fromkeys(m))
+    if len(msgs) > 2 and any(m.keys() != msgs[0].keys() for m in msgs[1:]):
+        for m in msgs:
+            keys.update(dict.fromkeys(m))
+    out: dict[str, np.ndarray] = {}
+    for k in keys:
+        vals = [m.get(k) for m in msgs]
+        first = next((v for v in vals if v is not None), None)
+        if isinstance(first, dict):
+            sub = _columns([v if isinstance(v, dict) else {} for v in vals], prefix + k + ".")
+            out.update(sub)
+        else:
+            out[prefix + k] = _column(vals)
+    return out
+
+
+# ----------------------------------------------------------------------------------------------------
+
+
+def _topic_filter(topics: Sequence[str] | None):
+    if topics is None:
+        return lambda t: True
+    pats = list(topics)
+    return lambda t: any(fnmatch.fnmatchcase(t, p) for p in pats)
+
+
+def _open(path: Path):
+    if not path.exists():
+        raise RecordingError(path, "no such file")
+    if not path.is_file():
+        raise RecordingError(path, "not a regular file")
+    try:
+        data = path.read_bytes()
+    except OSError as err:
+        raise RecordingError(path, f"cannot read: {err.strerror or err}") from err
+    if len(data) < len(MAGIC) or data[:len(MAGIC)] != MAGIC:
+        what = "empty file" if not data else "does not start with the MCAP magic"
+        raise RecordingError(path, f"not an MCAP file ({what})")
+    return data
+
+
+def load_session(path_or_paths, topics: Sequence[str] | None = None, progress: bool = False) -> Session:
+    """Load one session from an MCAP file or its rotated parts (concatenated in the order given).
+
+    `topics`: topic names or fnmatch patterns to load (default all, raw /mavlink/* included).
+    `progress`: write a progress line to stderr while scanning large files.
+    Raises RecordingError for a missing / non-MCAP file; damage inside a file becomes `session.errors`.
+    """
+    paths = [Path(path_or_paths)] if isinstance(path_or_paths, (str, Path)) else [Path(p) for p in path_or_paths]
+    if not paths:
+        raise RecordingError("", "no recording given")
+    wanted = _topic_filter(topics)
+    session = Session(paths=[str(p) for p in paths])
+    per_topic: dict[str, list] = {}  # topic -> [(log arrays, pub arrays, datas, path)]
+    for path in paths:
+        data = _open(path)
+        sc = _Scanner(str(path), wanted, session.errors)
+        if progress and len(data) > (1 << 25):
+            sc.progress = _Progress(str(path), len(data))
+        sc.scan(data, len(MAGIC), len(data), 0, top=True)
+        if sc.progress is not None:
+            sc.progress.done()
+        if not sc.ended and not any(e.path == str(path) for e in session.errors):
+            session.errors.append(ReadError(str(path), len(data), "file ends before the data-end record "
+                                            "(truncated or still being written)"))
+        if sc.unknown_channel:
+            session.errors.append(ReadError(str(path), -1, f"{sc.unknown_channel} message(s) on unknown channels"))
+        if not session.library:
+            session.profile, session.library = sc.header
+        for name, md in sc.metadata.items():
+            session.metadata.setdefault(name, md)
+        for name, att in sc.attachments.items():
+            session.attachments.setdefault(name, att)
+        for cid, acc in sc.acc.items():
+            topic, enc, sid = sc.channels[cid]
+            schema = sc.schemas.get(sid)
+            session.channels.setdefault(topic, {"message_encoding": enc,
+                                                "schema_name": schema[0] if schema else "",
+                                                "schema": schema[2] if schema else b""})
+            per_topic.setdefault(topic, []).append((acc, str(path)))
+        # Wanted channels with no messages still appear (empty columns) so readers can rely on them.
+        for cid, (topic, enc, sid) in sc.channels.items():
+            if wanted(topic) and topic not in session.channels:
+                schema = sc.schemas.get(sid)
+                session.channels[topic] = {"message_encoding": enc, "schema_name": schema[0] if schema else "",
+                                           "schema": schema[2] if schema else b""}
+    for topic, info in session.channels.items():
+        parts = per_topic.get(topic, [])
+        logt = np.concatenate([x for acc, _ in parts for x in acc.log]) if parts else np.zeros(0, np.int64)
+        pubt = np.concatenate([x for acc, _ in parts for x in acc.pub]) if parts else np.zeros(0, np.int64)
+        datas = [d for acc, _ in parts for d in acc.data]
+        if info["message_encoding"] == "mavlink" or topic.startswith("/mavlink/"):
+            bits = topic.strip("/").split("/")
+            direction = bits[1] if len(bits) > 2 else ""
+            link = "/".join(bits[2:]) if len(bits) > 2 else topic
+            session.raw[topic] = RawChannel(topic, link, direction, logt, datas)
+            continue
+        if info["message_encoding"] != "json":
+            session.errors.append(ReadError(parts[0][1] if parts else "", -1,
+                                            f"{topic}: message encoding {info['message_encoding']!r} not decoded"))
+            continue
+        path = parts[0][1] if parts else ""
+        msgs, ok = _decode_json(datas, topic, path, session.errors)
+        cols = {"log_time_ns": logt[ok], "publish_time_ns": pubt[ok]}
+        cols.update(_columns(msgs) if msgs else {})
+        session.topics[topic] = cols
+    return session
+
+
+class _Progress:
+    """A small stderr progress line (tqdm is not a dependency)."""
+
+    def __init__(self, name: str, total: int):
+        self.name, self.total = name, total
+
+    def __call__(self, done: int) -> None:
+        pct = 100.0 * done / self.total
+        sys.stderr.write(f"\r{self.name}: reading {pct:5.1f}% ({done >> 20} of {self.total >> 20} MiB)")
+        sys.stderr.flush()
+
+    def done(self) -> None:
+        sys.stderr.write(f"\r{self.name}: read {self.total >> 20} MiB" + " " * 20 + "\n")
+        sys.stderr.flush()
