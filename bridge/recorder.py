@@ -64,8 +64,10 @@ LIBRARY = f"armbridge {__version__}"
 PROFILE = ""
 MiB = 1024 * 1024
 
-#: All writes to recording files go through this; tests replace it to inject ENOSPC.
+#: All writes to recording files, and free-space checks, go through these; tests replace them to inject
+#: ENOSPC or a nearly full disk.
 _write_fd = os.write
+_statvfs = os.statvfs
 
 
 class RecorderError(Exception):
@@ -217,7 +219,10 @@ class _McapFile:
                 written += n
         except OSError:
             try:
+                # Truncating does not move the file position: seek back too, or the next write would
+                # leave a hole of zeros where the torn record was.
                 os.ftruncate(self._fd, self.offset)
+                os.lseek(self._fd, self.offset, os.SEEK_SET)
             except OSError as trunc_err:  # the file may now end in a torn record; recover handles it
                 log.error("cannot truncate %s back to %d after a failed write: %s", self.path, self.offset, trunc_err)
             raise
@@ -522,6 +527,10 @@ class Recorder:
             while q and n < 2048:
                 self._handle(q.popleft())
                 n += 1
+                if self._file.chunk_size >= cfg.chunk_bytes:
+                    self._flush_chunk()
+                    if cfg.rotate_bytes is not None and self._file.offset >= cfg.rotate_bytes:
+                        self._rotate_now()
             f = self._file
             now = time.monotonic()
             if f.chunk_messages and (now - f.chunk_opened >= cfg.chunk_seconds or f.chunk_size >= cfg.chunk_bytes):
@@ -592,7 +601,7 @@ class Recorder:
 
     def _check_space(self) -> None:
         try:
-            st = os.statvfs(self.config.out_dir)
+            st = _statvfs(self.config.out_dir)
         except OSError as err:
             raise RecorderError(f"cannot check free space of {self.config.out_dir}: {err}") from err
         free = st.f_bavail * st.f_frsize

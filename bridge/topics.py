@@ -54,17 +54,29 @@ def raw_topic(link: str, direction: str) -> str:
 
 
 # ---- schema building blocks ------------------------------------------------------------------------
+_UNITS = ("rad/s", "rad", "m/s", "m", "ns")
+
+
+def _with_unit(d: dict) -> dict:
+    # A description ending in ", <unit>" also gets a machine-readable "unit" keyword.
+    for unit in _UNITS:
+        if d["description"].endswith(", " + unit):
+            d["unit"] = unit
+            break
+    return d
+
+
 def _num(description: str) -> dict:
-    return {"type": ["number", "null"], "description": description}
+    return _with_unit({"type": ["number", "null"], "description": description})
 
 
 def _int(description: str) -> dict:
-    return {"type": "integer", "description": description}
+    return _with_unit({"type": "integer", "description": description})
 
 
 def _nums(n: int, description: str) -> dict:
-    return {"type": "array", "items": {"type": ["number", "null"]}, "minItems": n, "maxItems": n,
-            "description": description}
+    return _with_unit({"type": "array", "items": {"type": ["number", "null"]}, "minItems": n, "maxItems": n,
+                       "description": description})
 
 
 def _ints(n: int, description: str) -> dict:
@@ -167,8 +179,8 @@ BRIDGE_STATE_SCHEMA = _obj("armbridge.BridgeState", "Bridge state machine transi
 
 BRIDGE_TIMING_SCHEMA = _obj("armbridge.BridgeTiming", "Receive-to-send latency of one control tick", {
     "state_seq": _int("seq of the joint state that started the tick"),
-    "rx_ns": _int("host receive time of the joint state, ns"),
-    "tx_ns": _int("host send time of the set-point, ns"),
+    "rx_ns": _int("host receive time of the joint state (time.time_ns()), ns"),
+    "tx_ns": _int("host send time of the set-point (time.time_ns()), ns"),
     "latency_ns": _int("tx_ns - rx_ns, ns"),
     "late": _bool("latency above the configured deadline (default 1 ms)"),
 })
