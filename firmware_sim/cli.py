@@ -1,0 +1,142 @@
+"""`armbridge sim`: run the loopback firmware simulator until SIGINT/SIGTERM.
+
+Prints exactly one line `device: <path>` (or `device: udp://127.0.0.1:PORT`, `device: tcp://...`) on
+stdout, flushed, once the link is ready; logs go to stderr. Exit 0 on SIGINT/SIGTERM, 2 on bad options.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import sys
+
+from firmware_sim.params import ParamError
+from firmware_sim.scenarios import ScenarioError, scenario_names
+from firmware_sim.simulator import DEFAULT_POSE, SimConfig, Simulator
+from firmware_sim.transport import TransportError
+
+
+def _name_value(text: str) -> tuple[str, float]:
+    name, sep, value = text.partition("=")
+    if not sep or not name:
+        raise argparse.ArgumentTypeError(f"expected NAME=VALUE, got {text!r}")
+    try:
+        return name.strip(), float(value)
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(f"{name}: not a number: {value!r}") from err
+
+
+def _t_d(text: str) -> tuple[float, float]:
+    t, sep, d = text.partition(":")
+    try:
+        return float(t), float(d) if sep else 1.0
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(f"expected T[:D] in seconds, got {text!r}") from err
+
+
+def _n_at_t(text: str) -> tuple[int, float]:
+    n, sep, t = text.partition("@")
+    try:
+        return int(n), float(t) if sep else 0.0
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(f"expected N[@T] (bytes, seconds), got {text!r}") from err
+
+
+def _pose(text: str) -> tuple[float, ...]:
+    try:
+        q = tuple(float(x) for x in text.split(","))
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(f"expected 5 comma-separated angles in rad, got {text!r}") from err
+    if len(q) != 5:
+        raise argparse.ArgumentTypeError(f"expected 5 angles (gamma_s,beta_s,alpha_s,gamma_e,gamma_w), got {len(q)}")
+    return q
+
+
+def build_parser(prog: str) -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog=prog, description="Loopback firmware simulator: motor controller "
+                                 "(sysid 1, compid 1) and transducer board (compid 158) over one paced link.")
+    link = ap.add_mutually_exclusive_group()
+    link.add_argument("--pty", action="store_true", help="a PTY pair (default)")
+    link.add_argument("--udp", type=int, metavar="PORT", help="listen on udp 127.0.0.1:PORT (0 = any free)")
+    link.add_argument("--tcp", type=int, metavar="PORT", help="listen on tcp 127.0.0.1:PORT (0 = any free)")
+    ap.add_argument("--link-path", metavar="PATH", help="pty: stable symlink to the slave, re-created on reconnect")
+    ap.add_argument("--baud", type=int, default=921600, help="emulated UART rate, 8N1 (0 = unpaced; default 921600)")
+    ap.add_argument("--rate", type=float, default=500.0, metavar="HZ", help="joint-state rate (default 500)")
+    ap.add_argument("--transducer-rate", type=float, metavar="HZ", help="transducer rate (default: the state rate)")
+    ap.add_argument("--regulator-rate", type=float, default=1000.0, metavar="HZ", help="internal rate, 1000..2000")
+    ap.add_argument("--lockstep", action="store_true", help="advance one period per set-point received")
+    ap.add_argument("--lockstep-timeout", type=float, default=0.2, metavar="S",
+                    help="lockstep: advance anyway after this much wall time without a set-point")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--scenario", default="demo", metavar="NAME|FILE",
+                    help=f"built-in ({', '.join(scenario_names())}) or a CSV/JSON file (default demo)")
+    ap.add_argument("--pose", type=_pose, default=DEFAULT_POSE, metavar="GS,BS,AS,GE,GW",
+                    help="initial pose, rad (default %s)" % ",".join(str(x) for x in DEFAULT_POSE))
+    ap.add_argument("--s4-actuated", action="store_true", help="S4 is its own regulated joint (default coupled)")
+    ap.add_argument("--noise", type=float, default=0.003, help="transducer white noise, normalised units")
+    ap.add_argument("--tremor-amp", type=float, help="tremor amplitude, normalised units (default: scenario's)")
+    ap.add_argument("--tremor-hz", type=float, help="tremor frequency, Hz")
+    ap.add_argument("--param", type=_name_value, action="append", default=[], metavar="NAME=VALUE",
+                    help="set any parameter (repeatable), e.g. --param KP_S1=40")
+    f = ap.add_argument_group("fault injection (also FLT_* parameters at run time)")
+    f.add_argument("--drop", type=float, default=0.0, metavar="P", help="fraction of outgoing frames dropped")
+    f.add_argument("--corrupt", type=float, default=0.0, metavar="P", help="fraction of frames with a corrupted byte")
+    f.add_argument("--latency-ms", type=float, default=0.0, help="added outgoing latency")
+    f.add_argument("--disconnect", type=_t_d, metavar="T[:D]", help="link disappears at T s for D s")
+    f.add_argument("--enc-stuck", type=int, default=-1, metavar="SLOT")
+    f.add_argument("--enc-jump", type=int, default=-1, metavar="SLOT")
+    f.add_argument("--stall", type=int, default=-1, metavar="SLOT")
+    f.add_argument("--firmware-fault", action="store_true")
+    f.add_argument("--garbage", type=_n_at_t, metavar="N[@T]", help="burst of N garbage bytes at T s")
+    ap.add_argument("-v", "--verbose", action="count", default=0)
+    return ap
+
+
+def config_from_args(args: argparse.Namespace) -> SimConfig:
+    kind, port = ("udp", args.udp) if args.udp is not None else (("tcp", args.tcp) if args.tcp is not None else ("pty", 0))
+    disc_t, disc_d = args.disconnect if args.disconnect else (-1.0, 1.0)
+    g_n, g_t = args.garbage if args.garbage else (0, -1.0)
+    return SimConfig(
+        transport=kind, link_path=args.link_path, port=port, baud=args.baud, rate_hz=args.rate,
+        transducer_rate_hz=args.transducer_rate, regulator_hz=args.regulator_rate, lockstep=args.lockstep,
+        lockstep_timeout_s=args.lockstep_timeout, seed=args.seed, scenario=args.scenario,
+        initial_pose=args.pose, s4_actuated=args.s4_actuated, noise_std=args.noise,
+        tremor_amp=args.tremor_amp, tremor_hz=args.tremor_hz, drop_rate=args.drop, corrupt_rate=args.corrupt,
+        latency_ms=args.latency_ms, disconnect_at_s=disc_t, disconnect_for_s=disc_d, enc_stuck=args.enc_stuck,
+        enc_jump=args.enc_jump, stall_joint=args.stall, firmware_fault=args.firmware_fault,
+        garbage_bytes=g_n, garbage_at_s=g_t, params=dict(args.param),
+    )
+
+
+def cli(argv: list[str], prog: str = "armbridge sim") -> int:
+    ap = build_parser(prog)
+    args = ap.parse_args(argv)
+    logging.basicConfig(level=logging.WARNING - 10 * min(args.verbose, 2), stream=sys.stderr,
+                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    if args.link_path and (args.udp is not None or args.tcp is not None):
+        ap.error("--link-path only applies to --pty")
+    try:
+        sim = Simulator(config_from_args(args))
+        device = sim.open()
+    except (ParamError, ScenarioError, TransportError, ValueError) as err:
+        print(f"{prog}: {err}", file=sys.stderr)
+        return 2
+
+    def _stop(signum, _frame):
+        sim.request_stop()
+
+    old = {s: signal.signal(s, _stop) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        print(f"device: {device}", flush=True)
+        sim.run()
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+        sim.stop()
+        counts = sim.fault_counts
+        logging.getLogger(__name__).info("stopped at t=%.3f s; stats %s; faults %s", sim.time_s,
+                                         dict(sim.stats), counts)
+    if sim.error is not None:
+        return 1
+    return 0

@@ -1,0 +1,334 @@
+"""The motor-controller firmware: set-points, watchdog, enable/disable/e-stop, status, PARAM protocol.
+
+One `MotorController` owns the regulators, the plant and the encoders. The simulator hands it every
+decoded message (`handle`) and advances it one stream period at a time (`advance`); it returns the
+messages to send. Time is integer microseconds of device time. No I/O here.
+
+State machine (ARM_CONTROLLER_STATE): DISABLED --enable--> ENABLED; any --e-stop--> ESTOP (latched);
+a firmware fault --> FAULT (latched); disable from any state clears the latches (then enable again).
+Outside ENABLED the torque is off and the holding brakes hold every joint (velocity 0).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+
+from drivers import armlink as al
+from firmware_sim.faults import JUMP_COUNTS, JUMP_PERIOD_FRAMES, FaultInjector
+from firmware_sim.params import SLOTS, ParamError, ParamTable
+from firmware_sim.plant import N_JOINTS, S4, Encoders, Plant, PlantParams, gravity_torques
+from firmware_sim.regulator import PIRegulator
+
+log = logging.getLogger(__name__)
+
+SYSID = 1
+COMPID = 1  # MAV_COMP_ID_AUTOPILOT1
+
+#: A joint counts as stalled when commanded faster than this but moving slower than STALL_V for STALL_S.
+STALL_REF = 0.05    # rad/s
+STALL_V = 0.005     # rad/s
+STALL_S = 0.2       # s
+PARAMS_PER_PERIOD = 2  # PARAM_VALUE frames trickled per stream period while answering a list request
+
+F = al  # enum constants live on the codec module
+DISABLED, ENABLED, ESTOP, FAULT = (al.ARM_CONTROLLER_STATE_DISABLED, al.ARM_CONTROLLER_STATE_ENABLED,
+                                   al.ARM_CONTROLLER_STATE_ESTOP, al.ARM_CONTROLLER_STATE_FAULT)
+
+
+def _for_me(target_system: int, target_component: int) -> bool:
+    return target_system in (0, SYSID) and target_component in (0, COMPID)
+
+
+class MotorController:
+    def __init__(self, params: ParamTable, faults: FaultInjector, q0: list[float], *,
+                 s4_actuated: bool = False, counts_per_rev: int = 4096, gear_ratio: float = 100.0,
+                 plant_params: PlantParams | None = None):
+        self.params = params
+        self.faults = faults
+        self.s4_actuated = s4_actuated
+        pp = plant_params or PlantParams()
+        pp.s4_actuated = s4_actuated
+        self.plant = Plant(pp, q0, self._slot_params("PMIN"), self._slot_params("PMAX"))
+        self.encoders = Encoders(counts_per_rev, gear_ratio)
+        self.regs = [PIRegulator(params[f"KP_{s}"], params[f"KI_{s}"], params[f"TMAX_{s}"]) for s in SLOTS]
+        self.state = DISABLED
+        self.fault_flags = 0
+        self.rejected_setpoints = 0
+        self.watchdog_trips = 0
+        self.setpoint = [0.0] * N_JOINTS      # last valid set-point, rad/s
+        self.v_ref = [0.0] * N_JOINTS         # regulator reference, rad/s (ramps under the watchdog)
+        self.setpoint_seq = 0
+        self.setpoint_time_usec = 0
+        self.last_setpoint_us: int | None = None
+        self.watchdog = False
+        self.joint_flags = [0] * N_JOINTS
+        self.state_seq = 0
+        self._stall_s = [0.0] * N_JOINTS
+        self._stuck_counts: list[int | None] = [None] * N_JOINTS
+        self._prev_reported: list[int] | None = None
+        self._param_queue: list[int] = []
+        self._sat = [False] * N_JOINTS
+        self.mav = al.MAVLink(None, SYSID, COMPID)  # only for the *_encode helpers
+
+    # -- helpers -------------------------------------------------------------------------------------
+    def _slot_params(self, prefix: str) -> list[float]:
+        return [self.params[f"{prefix}_{s}"] for s in SLOTS]
+
+    def _n_active(self) -> int:
+        return N_JOINTS if self.s4_actuated else N_JOINTS - 1
+
+    def _sync_params(self) -> None:
+        for i, s in enumerate(SLOTS):
+            r = self.regs[i]
+            r.kp, r.ki, r.tmax = self.params[f"KP_{s}"], self.params[f"KI_{s}"], self.params[f"TMAX_{s}"]
+        self.plant.pmin = self._slot_params("PMIN")
+        self.plant.pmax = self._slot_params("PMAX")
+
+    def _ack(self, command: int, result: int, msg) -> object:
+        return al.MAVLink_command_ack_message(command, result, 0, 0, msg.get_srcSystem(), msg.get_srcComponent())
+
+    def _enable(self, now_us: int) -> None:
+        self.state = ENABLED
+        grav = gravity_torques(self.plant.q, self.plant.p)
+        for i, r in enumerate(self.regs):
+            r.reset(preload_torque=grav[i])  # brake release without a sag: start at the holding torque
+        self.v_ref = [0.0] * N_JOINTS
+        self.setpoint = [0.0] * N_JOINTS
+        self.last_setpoint_us = now_us
+        self.watchdog = False
+        log.info("enabled")
+
+    def _torque_off(self, state: int, fault_bit: int) -> None:
+        self.state = state
+        self.fault_flags |= fault_bit
+        self.v_ref = [0.0] * N_JOINTS
+        self.watchdog = False
+
+    # -- messages ------------------------------------------------------------------------------------
+    def handle(self, msg, now_us: int) -> list:
+        """Apply one decoded message from the host; returns replies (COMMAND_ACK, PARAM_VALUE)."""
+        t = msg.get_type()
+        if t == "ARM_SETPOINT":
+            if _for_me(msg.target_system, msg.target_component):
+                self._setpoint(msg, now_us)
+            return []
+        if t == "COMMAND_LONG":
+            if not _for_me(msg.target_system, msg.target_component):
+                return []
+            return [self._command(msg, now_us)]
+        if t == "PARAM_REQUEST_LIST":
+            if _for_me(msg.target_system, msg.target_component):
+                self._param_queue = list(range(len(self.params)))
+            return []
+        if t == "PARAM_REQUEST_READ":
+            if not _for_me(msg.target_system, msg.target_component):
+                return []
+            name = msg.param_id
+            if msg.param_index >= 0:
+                if msg.param_index >= len(self.params):
+                    log.warning("PARAM_REQUEST_READ: index %d out of range", msg.param_index)
+                    return []
+                name = self.params.name_at(msg.param_index)
+            if name not in self.params.names():
+                log.warning("PARAM_REQUEST_READ: unknown parameter %r", name)
+                return []
+            return [self._param_value(name)]
+        if t == "PARAM_SET":
+            if not _for_me(msg.target_system, msg.target_component):
+                return []
+            name = msg.param_id
+            try:
+                self.params.set(name, msg.param_value)
+                log.info("PARAM_SET %s = %g", name, self.params[name])
+            except ParamError as err:
+                log.warning("PARAM_SET rejected: %s", err)
+                if name not in self.params.names():
+                    return []
+            self._sync_params()
+            return [self._param_value(name)]
+        return []
+
+    def _param_value(self, name: str):
+        return al.MAVLink_param_value_message(name.encode(), self.params[name], al.MAV_PARAM_TYPE_REAL32,
+                                              len(self.params), self.params.index(name))
+
+    def _setpoint(self, msg, now_us: int) -> None:
+        v = list(msg.velocity)
+        vmax = self._slot_params("VMAX")
+        n = self._n_active()
+        bad = [i for i in range(N_JOINTS) if not math.isfinite(v[i]) or (i < n and abs(v[i]) > vmax[i])]
+        if bad:
+            self.rejected_setpoints += 1
+            self.fault_flags |= al.ARM_FAULT_SETPOINT_REJECTED
+            log.warning("set-point seq %d rejected (slots %s: %s); %d rejected so far", msg.seq,
+                        [SLOTS[i] for i in bad], [v[i] for i in bad], self.rejected_setpoints)
+            return
+        if not self.s4_actuated:
+            v[S4] = 0.0  # coupled mechanically: nothing to drive
+        self.fault_flags &= ~(al.ARM_FAULT_SETPOINT_REJECTED | al.ARM_FAULT_WATCHDOG)
+        self.setpoint = v
+        self.setpoint_seq = msg.seq
+        self.setpoint_time_usec = msg.time_usec
+        self.last_setpoint_us = now_us
+        if self.watchdog:
+            log.info("watchdog cleared by set-point seq %d", msg.seq)
+        self.watchdog = False
+        if self.state == ENABLED:
+            self.v_ref = list(v)
+
+    def _command(self, msg, now_us: int):
+        c = msg.command
+        if c == al.MAV_CMD_COMPONENT_ARM_DISARM:
+            if msg.param1 == 1.0:
+                if self.state in (ESTOP, FAULT) or self.faults.firmware:
+                    log.warning("enable denied in state %d (disable first)", self.state)
+                    return self._ack(c, al.MAV_RESULT_DENIED, msg)
+                if self.state != ENABLED:
+                    self._enable(now_us)
+                return self._ack(c, al.MAV_RESULT_ACCEPTED, msg)
+            if msg.param1 == 0.0:
+                self.state = DISABLED
+                self.fault_flags = 0
+                self.v_ref = [0.0] * N_JOINTS
+                self.watchdog = False
+                log.info("disabled (latched faults cleared)")
+                return self._ack(c, al.MAV_RESULT_ACCEPTED, msg)
+            return self._ack(c, al.MAV_RESULT_DENIED, msg)
+        if c == al.MAV_CMD_ARM_ESTOP:
+            self._torque_off(ESTOP, al.ARM_FAULT_ESTOP)
+            log.warning("E-STOP latched")
+            return self._ack(c, al.MAV_RESULT_ACCEPTED, msg)
+        return self._ack(c, al.MAV_RESULT_UNSUPPORTED, msg)
+
+    # -- time ----------------------------------------------------------------------------------------
+    def advance(self, now_us: int, period_s: float, n_sub: int) -> None:
+        """Run the regulators and the plant for one stream period ending at now_us."""
+        f = self.faults
+        if f.firmware and self.state != FAULT:
+            self._torque_off(FAULT, al.ARM_FAULT_FIRMWARE)
+            f.count("firmware_faults")
+            log.error("firmware fault: torque off")
+        enabled = self.state == ENABLED
+        n = self._n_active()
+        if enabled and self.last_setpoint_us is not None:
+            timeout_us = self.params["WD_TIMEOUT_MS"] * 1000.0
+            if not self.watchdog and now_us - self.last_setpoint_us > timeout_us:
+                self.watchdog = True
+                self.watchdog_trips += 1
+                self.fault_flags |= al.ARM_FAULT_WATCHDOG
+                log.warning("set-point watchdog expired (%d trips)", self.watchdog_trips)
+        dt = period_s / n_sub
+        stall = f.stall
+        if stall >= 0:
+            f.count("stall_periods")
+        plant, regs, q, qd = self.plant, self.regs, self.plant.q, self.plant.qd
+        sat = [False] * N_JOINTS
+        amax = self._slot_params("AMAX") if self.watchdog else None
+        tau = [0.0] * N_JOINTS
+        for _ in range(n_sub):
+            if enabled:
+                if amax is not None:
+                    for i in range(n):
+                        r, step = self.v_ref[i], amax[i] * dt
+                        self.v_ref[i] = 0.0 if abs(r) <= step else r - math.copysign(step, r)
+                for i in range(n):
+                    blocked = -1 if plant.at_low[i] else (1 if plant.at_high[i] else 0)
+                    tau[i] = regs[i].update(self.v_ref[i], qd[i], dt, blocked)
+                    sat[i] = sat[i] or regs[i].saturated
+            plant.step(dt, tau, brake=not enabled, stalled=stall)
+        self._sat = sat
+        # Stall detection: commanded to move, output not moving, not on a hard stop.
+        for i in range(n):
+            if (enabled and abs(self.v_ref[i]) > STALL_REF and abs(qd[i]) < STALL_V
+                    and not plant.at_low[i] and not plant.at_high[i]):
+                self._stall_s[i] += period_s
+            else:
+                self._stall_s[i] = 0.0
+        if any(s >= STALL_S for s in self._stall_s):
+            self.fault_flags |= al.ARM_FAULT_STALL
+
+    def joint_state(self, now_us: int, period_s: float):
+        """Sample the encoders (with encoder faults applied) and build ARM_JOINT_STATE."""
+        f = self.faults
+        counts, vel = self.encoders.sample(self.plant.q, period_s)
+        stuck, jump = f.enc_stuck, f.enc_jump
+        for i in range(N_JOINTS):
+            if i == stuck:
+                if self._stuck_counts[i] is None:
+                    self._stuck_counts[i] = self._prev_reported[i] if self._prev_reported else counts[i]
+                counts[i] = self._stuck_counts[i]
+                vel[i] = 0.0
+                f.count("enc_stuck_frames")
+            else:
+                self._stuck_counts[i] = None
+        if jump >= 0:
+            phase = (self.state_seq // JUMP_PERIOD_FRAMES) % 2
+            counts[jump] += JUMP_COUNTS * phase
+            f.count("enc_jump_frames")
+            if self.state_seq % JUMP_PERIOD_FRAMES == 0:
+                f.count("enc_jump_events")
+        # Plausibility: a change bigger than twice the speed limit allows is an encoder fault.
+        prev = self._prev_reported
+        self._prev_reported = counts
+        k = self.encoders.counts_per_rad
+        vmax = self._slot_params("VMAX")
+        enc_bad = [False] * N_JOINTS
+        if prev is not None:
+            for i in range(N_JOINTS):
+                if abs(counts[i] - prev[i]) > 2.0 * vmax[i] * period_s * k + 2:
+                    enc_bad[i] = True
+        if any(enc_bad):
+            self.fault_flags |= al.ARM_FAULT_ENCODER
+        enabled = self.state == ENABLED
+        flags = [0] * N_JOINTS
+        n = self._n_active()
+        p = self.plant
+        for i in range(N_JOINTS):
+            b = 0
+            if enabled and i < n:
+                b |= al.ARM_JOINT_FLAGS_ENABLED
+            if p.at_low[i]:
+                b |= al.ARM_JOINT_FLAGS_LIMIT_LOW
+            if p.at_high[i]:
+                b |= al.ARM_JOINT_FLAGS_LIMIT_HIGH
+            if self._sat[i]:
+                b |= al.ARM_JOINT_FLAGS_TORQUE_SATURATED
+            if self._stall_s[i] >= STALL_S:
+                b |= al.ARM_JOINT_FLAGS_STALLED
+            if enc_bad[i]:
+                b |= al.ARM_JOINT_FLAGS_ENCODER_FAULT
+            if self.watchdog and i < n:
+                b |= al.ARM_JOINT_FLAGS_WATCHDOG
+            flags[i] = b
+        self.joint_flags = flags
+        msg = al.MAVLink_arm_joint_state_message(now_us, self.setpoint_time_usec, counts,
+                                                 [float(v) for v in vel], self.state_seq & 0xFFFFFFFF,
+                                                 self.setpoint_seq, flags)
+        self.state_seq += 1
+        return msg
+
+    def status(self, now_us: int):
+        return al.MAVLink_arm_controller_status_message(now_us, self.fault_flags, self.rejected_setpoints,
+                                                        self.watchdog_trips, self.state, self.joint_flags)
+
+    def status_key(self) -> tuple:
+        return (self.state, self.fault_flags)
+
+    def heartbeat(self):
+        base = al.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+        if self.state == ENABLED:
+            base |= al.MAV_MODE_FLAG_SAFETY_ARMED
+            status = al.MAV_STATE_ACTIVE
+        elif self.state in (ESTOP, FAULT):
+            status = al.MAV_STATE_CRITICAL
+        else:
+            status = al.MAV_STATE_STANDBY
+        return al.MAVLink_heartbeat_message(al.MAV_TYPE_GENERIC, al.MAV_AUTOPILOT_INVALID, base,
+                                            self.state, status, 3)
+
+    def pending_params(self) -> list:
+        out = []
+        for _ in range(min(PARAMS_PER_PERIOD, len(self._param_queue))):
+            out.append(self._param_value(self.params.name_at(self._param_queue.pop(0))))
+        return out

@@ -1,0 +1,87 @@
+"""Fault injection: link faults (drop, corrupt, latency, disconnect, garbage) and device faults
+(encoder stuck or jumping, a stalled joint, a firmware fault), switched by parameters.
+
+The switches live in the parameter table (FLT_*), so a ground station can flip them with PARAM_SET
+while the simulator runs; SimConfig/CLI flags only set their initial values. Random decisions use their
+own numpy Generator seeded from the simulator seed and are drawn once per streamed frame, so a lockstep
+run with faults is as reproducible as one without. Every injection is counted (`counts`) and logged.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections import Counter
+
+import numpy as np
+
+from firmware_sim.params import ParamTable
+
+log = logging.getLogger(__name__)
+
+#: Offset (encoder counts) an encoder "jump" adds, toggled every JUMP_PERIOD_FRAMES state frames.
+JUMP_COUNTS = 20000
+JUMP_PERIOD_FRAMES = 25
+
+
+class FaultInjector:
+    def __init__(self, params: ParamTable, seed: int):
+        self.params = params
+        self.rng = np.random.Generator(np.random.PCG64([int(seed) & 0xFFFFFFFF, 0xFA17]))
+        self.counts: Counter[str] = Counter()
+        self._last_logged: dict[str, tuple] = {}
+
+    # -- device faults (read by the controller) -------------------------------------------------------
+    def _slot(self, name: str) -> int:
+        v = int(round(self.params[name]))
+        return v if 0 <= v <= 5 else -1
+
+    @property
+    def enc_stuck(self) -> int:
+        return self._slot("FLT_ENC_STUCK")
+
+    @property
+    def enc_jump(self) -> int:
+        return self._slot("FLT_ENC_JUMP")
+
+    @property
+    def stall(self) -> int:
+        return self._slot("FLT_STALL")
+
+    @property
+    def firmware(self) -> bool:
+        return self.params["FLT_FW"] >= 0.5
+
+    def count(self, what: str, n: int = 1) -> None:
+        if self.counts[what] == 0:
+            log.warning("fault injected: %s", what)
+        self.counts[what] += n
+
+    # -- link faults (applied by the simulator to each outgoing frame) --------------------------------
+    def outgoing(self, frame: bytes) -> bytes | None:
+        """Drop (None) or corrupt one frame per FLT_DROP / FLT_CORRUPT. Draws are made for every frame."""
+        drop_p, corrupt_p = self.params["FLT_DROP"], self.params["FLT_CORRUPT"]
+        if drop_p <= 0.0 and corrupt_p <= 0.0:
+            return frame
+        r_drop, r_corrupt, r_pos, r_mask = self.rng.random(4)
+        if r_drop < drop_p:
+            self.count("dropped_frames")
+            return None
+        if r_corrupt < corrupt_p:
+            buf = bytearray(frame)
+            i = int(r_pos * len(buf))
+            buf[i] ^= 1 + int(r_mask * 255)  # a non-zero mask: the byte really changes
+            self.count("corrupted_frames")
+            return bytes(buf)
+        return frame
+
+    @property
+    def latency_s(self) -> float:
+        return self.params["FLT_LATENCY_MS"] * 1e-3
+
+    def garbage(self, n: int) -> bytes:
+        """n random bytes (no 0xFD start markers, so the burst cannot fake a frame start)."""
+        data = self.rng.integers(0, 256, size=n, dtype=np.uint8)
+        data[data == 0xFD] = 0x55
+        self.count("garbage_bytes", n)
+        self.count("garbage_bursts")
+        return data.tobytes()

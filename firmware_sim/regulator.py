@@ -1,0 +1,44 @@
+"""Per-joint PI velocity regulator with anti-windup by clamping and torque saturation. Pure computation.
+
+Clamping (conditional integration): the integrator stops integrating while the output is saturated and
+the error would push it further into saturation, and while the joint sits on a hard stop and the error
+pushes into the stop. So a step that needs more than the torque limit does not wind the integrator up,
+and the response does not overshoot once the output leaves saturation.
+"""
+
+from __future__ import annotations
+
+
+class PIRegulator:
+    """One joint: tau = clamp(kp * e + ki * integral(e), -tmax, tmax), e = v_ref - v (rad/s -> N*m)."""
+
+    __slots__ = ("kp", "ki", "tmax", "integ", "saturated")
+
+    def __init__(self, kp: float, ki: float, tmax: float):
+        self.kp, self.ki, self.tmax = kp, ki, tmax
+        self.integ = 0.0
+        self.saturated = False
+
+    def reset(self, preload_torque: float = 0.0) -> None:
+        """Zero the state; `preload_torque` starts the integral term there (gravity hold at brake release)."""
+        self.integ = preload_torque / self.ki if self.ki > 0 else 0.0
+        self.saturated = False
+
+    def update(self, v_ref: float, v: float, dt: float, blocked_dir: int = 0) -> float:
+        """One step; `blocked_dir` is -1/+1 when a hard stop blocks motion that way, else 0."""
+        e = v_ref - v
+        kp, ki, tmax = self.kp, self.ki, self.tmax
+        trial = self.integ + e * dt
+        u = kp * e + ki * trial
+        pushes_stop = (blocked_dir > 0 and e > 0) or (blocked_dir < 0 and e < 0)
+        if not ((u > tmax and e > 0) or (u < -tmax and e < 0) or pushes_stop):
+            self.integ = trial
+        u = kp * e + ki * self.integ
+        if u > tmax:
+            self.saturated = True
+            return tmax
+        if u < -tmax:
+            self.saturated = True
+            return -tmax
+        self.saturated = False
+        return u

@@ -1,0 +1,494 @@
+"""The simulator: motor controller + transducer board behind one paced link, real-time or lockstep.
+
+Outgoing path of every frame: pack (per-component MAVLink sequence) -> link faults (drop, corrupt; only
+once streaming) -> added latency (a delay line) -> bounded transmit queue -> token bucket at the line
+rate -> transport. When the output exceeds the line rate the queue fills up (at most `tx_queue_s` of line
+time) and then NEW frames are dropped and counted in `stats["tx_overflow_frames"]`; a frame already
+queued is never cut. Input is read at most at the line rate too (the rest stays in the OS buffer).
+
+Streaming gate: until the host has sent one valid frame (any message with a good CRC) only HEARTBEAT
+goes out, at 1 Hz; pyserial flushes its input on open, so anything earlier would be lost. The gate
+closes again on a new PTY (reconnect), a new TCP client or a new UDP peer.
+
+Real-time mode: device time follows the monotonic clock; one stream period at a time, the regulator and
+plant run REG_HZ/STREAM_HZ internal steps. If the loop falls behind by more than 0.2 s it re-anchors
+(counted in stats["overruns"]) instead of racing to catch up.
+
+Lockstep mode: device time (integer us) advances one stream period per ARM_SETPOINT received, or after
+`lockstep_timeout_s` of wall time without one (so a dead host still sees the watchdog). It stays at 0
+until the host is first heard, then the first state frame goes out at t = 0. Output pacing, latency,
+heartbeats, status and the scenario all run on device time, input is not paced (the host's own pace is
+what drives time), so the same seed and the same host give bit-identical output. While the link is
+disconnected (fault), lockstep time advances at the wall-clock pace.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import select
+import threading
+import time
+from collections import Counter, deque
+from dataclasses import dataclass, field
+
+from drivers import armlink as al
+from firmware_sim import controller as ctl
+from firmware_sim import transducer as trd
+from firmware_sim.controller import MotorController
+from firmware_sim.faults import FaultInjector
+from firmware_sim.params import ParamTable
+from firmware_sim.scenarios import Scenario, get_scenario
+from firmware_sim.transducer import TransducerBoard
+from firmware_sim.transport import TokenBucket, Transport, make_transport
+
+log = logging.getLogger(__name__)
+
+#: Default initial pose q = (gamma_s, beta_s, alpha_s, gamma_e, gamma_w), rad: arm bent (gamma_e = 1.6,
+#: far from the straight-arm singularity gamma_e = 0), wrist a little below the shoulder, hand in the
+#: arm plane, away from every joint limit.
+DEFAULT_POSE = (0.0, 0.3, 0.0, 1.6, 0.0)
+
+
+@dataclass
+class SimConfig:
+    """Everything the simulator needs; the fault fields only set the FLT_* parameters' initial values."""
+
+    transport: str = "pty"                 # pty | udp | tcp
+    link_path: str | None = None           # pty: stable symlink to the slave, re-created on reconnect
+    port: int = 0                          # udp/tcp: 0 = ephemeral
+    baud: int = 921600                     # 8N1 line rate; 0 = unpaced
+    rate_hz: float = 500.0                 # ARM_JOINT_STATE rate (STREAM_HZ)
+    transducer_rate_hz: float | None = None  # ARM_TRANSDUCER rate (TRANS_HZ); None = the state rate
+    regulator_hz: float = 1000.0           # internal regulator/plant rate (REG_HZ), 1000..2000
+    watchdog_ms: float = 50.0
+    lockstep: bool = False
+    lockstep_timeout_s: float = 0.2
+    seed: int = 0
+    scenario: str | Scenario = "demo"      # built-in name, CSV/JSON path, or a Scenario
+    initial_pose: tuple[float, ...] = DEFAULT_POSE
+    s4_actuated: bool = False
+    counts_per_rev: int = 4096
+    gear_ratio: float = 100.0
+    noise_std: float = 0.003               # white noise on u (normalised units)
+    tremor_amp: float | None = None        # normalised units; None = the scenario's
+    tremor_hz: float | None = None
+    tx_queue_s: float = 0.05               # transmit queue bound, seconds of line time
+    # fault switches (initial values of FLT_*)
+    drop_rate: float = 0.0
+    corrupt_rate: float = 0.0
+    latency_ms: float = 0.0
+    disconnect_at_s: float = -1.0
+    disconnect_for_s: float = 1.0
+    enc_stuck: int = -1
+    enc_jump: int = -1
+    stall_joint: int = -1
+    firmware_fault: bool = False
+    garbage_bytes: int = 0
+    garbage_at_s: float = -1.0             # one-shot burst of garbage_bytes at this device time (s)
+    params: dict[str, float] = field(default_factory=dict)  # any parameter by name, applied last
+
+    def param_overrides(self) -> dict[str, float]:
+        p = {
+            "STREAM_HZ": self.rate_hz, "REG_HZ": self.regulator_hz, "WD_TIMEOUT_MS": self.watchdog_ms,
+            "TRANS_HZ": self.transducer_rate_hz or 0.0,
+            "FLT_DROP": self.drop_rate, "FLT_CORRUPT": self.corrupt_rate, "FLT_LATENCY_MS": self.latency_ms,
+            "FLT_DISC_T": self.disconnect_at_s, "FLT_DISC_D": self.disconnect_for_s,
+            "FLT_ENC_STUCK": self.enc_stuck, "FLT_ENC_JUMP": self.enc_jump, "FLT_STALL": self.stall_joint,
+            "FLT_FW": 1.0 if self.firmware_fault else 0.0,
+        }
+        p.update(self.params)
+        return p
+
+
+class Simulator:
+    def __init__(self, config: SimConfig | None = None):
+        self.config = cfg = config or SimConfig()
+        if len(cfg.initial_pose) != 5 or not all(math.isfinite(x) for x in cfg.initial_pose):
+            raise ValueError(f"initial_pose must be 5 finite angles (rad), got {cfg.initial_pose!r}")
+        self.params = ParamTable(cfg.param_overrides())
+        self.faults = FaultInjector(self.params, cfg.seed)
+        self.scenario = cfg.scenario if isinstance(cfg.scenario, Scenario) else get_scenario(cfg.scenario)
+        self.controller = MotorController(self.params, self.faults, list(cfg.initial_pose),
+                                          s4_actuated=cfg.s4_actuated, counts_per_rev=cfg.counts_per_rev,
+                                          gear_ratio=cfg.gear_ratio)
+        self.board = TransducerBoard(self.scenario, cfg.seed, cfg.noise_std, cfg.tremor_amp, cfg.tremor_hz)
+        self.transport: Transport = make_transport(cfg.transport, cfg.link_path, cfg.port)
+        self._mav_ctl = al.MAVLink(None, ctl.SYSID, ctl.COMPID)
+        self._mav_trd = al.MAVLink(None, trd.SYSID, trd.COMPID)
+        self._parser = al.MAVLink(None, 1, 0)
+        self._parser.robust_parsing = True
+        self.stats: Counter[str] = Counter()
+        burst = max(512.0, cfg.baud / 10.0 * 0.005)
+        self._out = TokenBucket(cfg.baud, burst)
+        self._in = TokenBucket(cfg.baud, burst)
+        self._txq: deque[bytearray] = deque()
+        self._txq_bytes = 0
+        self._txq_cap = max(1024, int(cfg.baud / 10.0 * cfg.tx_queue_s)) if cfg.baud > 0 else 1 << 22
+        self._delay: deque[tuple[float, bytes]] = deque()
+        self._t_us = 0
+        self._gate = False
+        self._gate_gen = -1
+        self._scenario_t0_us: int | None = None
+        self._next_hb = 0.0
+        self._next_status_us = 0
+        self._status_key = None
+        self._tick_index = 0
+        self._up = False
+        self._reconnect_at: float | None = None
+        self._garbage_at = cfg.garbage_at_s if cfg.garbage_bytes > 0 else -1.0
+        self._wall0 = 0.0
+        self._stop = threading.Event()
+        self._ready = threading.Event()
+        self._thread: threading.Thread | None = None
+        self.error: BaseException | None = None
+        self.on_state = None  # optional callback(msg) for each ARM_JOINT_STATE generated (tests, bench)
+
+    # -- public ---------------------------------------------------------------------------------------
+    @property
+    def device_path(self) -> str:
+        return self.transport.device
+
+    @property
+    def fault_counts(self) -> dict[str, int]:
+        return dict(self.faults.counts)
+
+    @property
+    def time_s(self) -> float:
+        """Device time, s."""
+        return self._t_us / 1e6
+
+    def open(self) -> str:
+        """Open the transport; returns the device (PTY path, symlink, or udp://, tcp:// address)."""
+        self.transport.open()
+        self._up = True
+        self._wall0 = time.monotonic()
+        return self.device_path
+
+    def start(self) -> str:
+        """Open and run the loop in a background thread; returns the device path."""
+        if not self._up:
+            self.open()
+        self._thread = threading.Thread(target=self._run_guarded, name="firmware-sim", daemon=True)
+        self._thread.start()
+        return self.device_path
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=5.0)
+            self._thread = None
+        if self._up:
+            self.transport.close()
+            self._up = False
+
+    def __enter__(self) -> Simulator:
+        self.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
+    def run(self) -> None:
+        """Run the loop in the calling thread until stop() (the CLI's main loop)."""
+        if not self._up:
+            self.open()
+        if self.config.lockstep:
+            self._run_lockstep()
+        else:
+            self._run_realtime()
+
+    def request_stop(self) -> None:
+        self._stop.set()
+
+    # -- loop pieces ----------------------------------------------------------------------------------
+    def _run_guarded(self) -> None:
+        try:
+            self.run()
+        except BaseException as err:  # keep it visible to the test/CLI instead of dying silently
+            self.error = err
+            log.exception("simulator loop died")
+
+    def _now(self) -> float:
+        """The clock pacing, latency and timed faults run on: device time in lockstep, else wall time."""
+        if self.config.lockstep:
+            return self._t_us / 1e6
+        return time.monotonic() - self._wall0
+
+    def _period(self) -> tuple[int, float, int]:
+        hz = self.params["STREAM_HZ"]
+        period_us = max(1, int(round(1e6 / hz)))
+        period_s = period_us / 1e6
+        n_sub = max(1, int(round(self.params["REG_HZ"] * period_s)))
+        return period_us, period_s, n_sub
+
+    def _send(self, mav, msg, faults: bool = True) -> None:
+        frame = msg.pack(mav)
+        mav.seq = (mav.seq + 1) % 256
+        self.stats["frames_generated"] += 1
+        if faults and self._gate:
+            frame = self.faults.outgoing(frame)
+            if frame is None:
+                return
+        lat = self.faults.latency_s
+        if lat > 0.0 and self._gate:
+            self._delay.append((self._now() + lat, frame))
+            self.faults.count("delayed_frames")
+        else:
+            self._enqueue(frame)
+
+    def _enqueue(self, frame: bytes) -> None:
+        if self._txq_bytes + len(frame) > self._txq_cap:
+            self.stats["tx_overflow_frames"] += 1
+            if self.stats["tx_overflow_frames"] in (1, 100, 10000):
+                log.warning("transmit queue full (line rate exceeded): %d frames dropped",
+                            self.stats["tx_overflow_frames"])
+            return
+        self._txq.append(bytearray(frame))
+        self._txq_bytes += len(frame)
+
+    def _flush(self, now: float) -> float:
+        """Write what the line allows; returns seconds until the next frame can go (inf if none)."""
+        while self._delay and self._delay[0][0] <= now:
+            self._enqueue(self._delay.popleft()[1])
+        if not self._up:
+            return math.inf
+        out, txq = self._out, self._txq
+        while txq:
+            head = txq[0]
+            n = len(head)
+            if out.available(now) < n:
+                return out.wait_for(n, now)
+            w = self.transport.write(bytes(head))
+            if w <= 0:
+                return 0.002  # OS buffer full (host not reading): retry soon
+            out.take(w)
+            self.stats["tx_bytes"] += w
+            self._txq_bytes -= w
+            if w < n:
+                del head[:w]
+                return 0.0005
+            txq.popleft()
+            self.stats["tx_frames"] += 1
+        if self._delay:
+            return max(0.0, self._delay[0][0] - now)
+        return math.inf
+
+    def _read(self, now: float, paced: bool) -> list:
+        if not self._up:
+            return []
+        n = 4096
+        if paced and not self._in.unpaced:
+            n = min(n, self._in.available(now))
+            if n <= 0:
+                return []
+        data = self.transport.read(n)
+        if not data:
+            self._check_gen()
+            return []
+        if paced:
+            self._in.take(len(data))
+        self.stats["rx_bytes"] += len(data)
+        self._check_gen()
+        msgs = self._parser.parse_buffer(data) or []
+        good = []
+        for m in msgs:
+            if m.get_type() == "BAD_DATA":
+                self.stats["rx_bad"] += 1
+                continue
+            self.stats["rx_frames"] += 1
+            good.append(m)
+        if good and not self._gate:
+            self._open_gate()
+        return good
+
+    def _check_gen(self) -> None:
+        gen = self.transport.peer_generation
+        if gen != self._gate_gen:
+            self._gate_gen = gen
+            if self._gate:
+                log.info("new peer: waiting for the host before streaming again")
+            self._gate = False
+
+    def _open_gate(self) -> None:
+        self._gate = True
+        if self._scenario_t0_us is None:
+            self._scenario_t0_us = self._t_us
+        self._next_hb = self._t_us / 1e6 if self.config.lockstep else self._now()
+        log.info("host heard at t=%.3f s: streaming", self._t_us / 1e6)
+
+    def _dispatch(self, msgs: list, lockstep: bool) -> int:
+        """Hand messages to the controller; in lockstep, advance one period per set-point."""
+        advanced = 0
+        for m in msgs:
+            if m.get_type() == "ARM_SETPOINT":
+                self.stats["setpoints"] += 1
+            for reply in self.controller.handle(m, self._t_us):
+                self._send(self._mav_ctl, reply)
+            self._maybe_status(force=False)
+            if lockstep and m.get_type() == "ARM_SETPOINT":
+                self._tick()
+                self._flush(self._now())
+                advanced += 1
+        return advanced
+
+    def _maybe_status(self, force: bool) -> None:
+        key = self.controller.status_key()
+        if self._gate and (force or key != self._status_key):
+            self._status_key = key
+            self._send(self._mav_ctl, self.controller.status(self._t_us))
+
+    def _heartbeats(self, now: float) -> None:
+        if now >= self._next_hb:
+            self._next_hb = max(self._next_hb + 1.0, now - 0.5)
+            self._send(self._mav_ctl, self.controller.heartbeat(), faults=False)
+            self._send(self._mav_trd, self.board.heartbeat(), faults=False)
+
+    def _timed_faults(self, now_s: float) -> None:
+        p, f = self.params, self.faults
+        if self._up and 0.0 <= p["FLT_DISC_T"] <= now_s:
+            d = p["FLT_DISC_D"]
+            p.force("FLT_DISC_T", -1.0)
+            lost = len(self._txq) + len(self._delay)
+            self._txq.clear()
+            self._delay.clear()
+            self._txq_bytes = 0
+            self.transport.close()
+            self._up = False
+            self._reconnect_at = now_s + d
+            f.count("disconnects")
+            f.count("frames_lost_in_disconnect", lost)
+            log.warning("link disconnected at t=%.3f s for %.3f s", now_s, d)
+        if not self._up and self._reconnect_at is not None and now_s >= self._reconnect_at:
+            self._reconnect_at = None
+            self.transport.open()
+            self._up = True
+            self._check_gen()
+            log.warning("link back at t=%.3f s: %s", now_s, self.device_path)
+        n = int(p["FLT_GARBAGE"])
+        if n > 0:
+            p.force("FLT_GARBAGE", 0.0)
+            self._enqueue(f.garbage(n))
+        if 0.0 <= self._garbage_at <= now_s:
+            self._garbage_at = -1.0
+            self._enqueue(f.garbage(self.config.garbage_bytes))
+
+    def _tick(self) -> None:
+        """One stream period: regulators + plant, then the period's frames (once streaming)."""
+        period_us, period_s, n_sub = self._period()
+        self._t_us += period_us
+        t_us = self._t_us
+        c = self.controller
+        c.advance(t_us, period_s, n_sub)
+        self.stats["ticks"] += 1
+        self._tick_index += 1
+        if not self._gate:
+            c.encoders.sample(c.plant.q, period_s)  # keep the velocity estimate current
+            return
+        state = c.joint_state(t_us, period_s)
+        self._send(self._mav_ctl, state)
+        if self.on_state is not None:
+            self.on_state(state)
+        trans_hz = self.params["TRANS_HZ"]
+        k = 1 if trans_hz <= 0 else max(1, int(round(self.params["STREAM_HZ"] / trans_hz)))
+        if self._tick_index % k == 0:
+            t_scn = (t_us - (self._scenario_t0_us or 0)) / 1e6
+            self._send(self._mav_trd, self.board.sample(t_scn, t_us))
+        for pv in c.pending_params():
+            self._send(self._mav_ctl, pv)
+        if t_us >= self._next_status_us:
+            self._next_status_us = t_us + int(1e6 / self.params["STATUS_HZ"])
+            self._maybe_status(force=True)
+        else:
+            self._maybe_status(force=False)
+        if self.config.lockstep:
+            self._heartbeats(t_us / 1e6)
+
+    # -- real time ------------------------------------------------------------------------------------
+    def _run_realtime(self) -> None:
+        self._wall0 = time.monotonic()
+        self._ready.set()
+        while not self._stop.is_set():
+            now = self._now()
+            self._timed_faults(now)
+            msgs = self._read(now, paced=True)
+            if msgs:
+                self._dispatch(msgs, lockstep=False)
+            period_us, _, _ = self._period()
+            lag = now - self._t_us / 1e6
+            if lag > 0.2:
+                self.stats["overruns"] += 1
+                self._wall0 += lag - period_us / 1e6  # re-anchor: device time slows down, never jumps
+                now = self._now()
+            while now >= (self._t_us + period_us) / 1e6:
+                self._tick()
+            self._heartbeats(now)
+            wait_tx = self._flush(now)
+            wait = min((self._t_us + period_us) / 1e6 - now, wait_tx, 0.05)
+            fds = self.transport.fds() if self._up else []
+            if fds and not self._in.unpaced and self._in.available(now) < 64:
+                fds = []
+                wait = min(wait, self._in.wait_for(64, now))
+            if wait > 0:
+                if fds:
+                    select.select(fds, [], [], wait)
+                else:
+                    time.sleep(wait)
+
+    # -- lockstep -------------------------------------------------------------------------------------
+    def _run_lockstep(self) -> None:
+        cfg = self.config
+        self._ready.set()
+        wall_hb = time.monotonic()
+        last_advance = time.monotonic()
+        while not self._stop.is_set():
+            self._timed_faults(self._now())
+            if not self._up:  # disconnected: device time runs at the wall-clock pace
+                _, period_s, _ = self._period()
+                time.sleep(period_s)
+                self._tick()
+                last_advance = time.monotonic()
+                continue
+            if not self._gate:
+                w = time.monotonic()
+                if w >= wall_hb:
+                    wall_hb = w + 1.0
+                    self._send(self._mav_ctl, self.controller.heartbeat(), faults=False)
+                    self._send(self._mav_trd, self.board.heartbeat(), faults=False)
+                self._flush(self._now())
+                fds = self.transport.fds()
+                if fds:
+                    select.select(fds, [], [], 0.05)
+                msgs = self._read(self._now(), paced=False)
+                if self._gate:  # the host is there: first state frame at the current device time
+                    self._first_frame()
+                    last_advance = time.monotonic()
+                if msgs and self._dispatch(msgs, lockstep=True):
+                    last_advance = time.monotonic()
+                continue
+            timeout = last_advance + cfg.lockstep_timeout_s - time.monotonic()
+            if timeout > 0:
+                fds = self.transport.fds()
+                r = select.select(fds, [], [], timeout)[0] if fds else time.sleep(timeout)
+                if r:
+                    msgs = self._read(self._now(), paced=False)
+                    if msgs and self._dispatch(msgs, lockstep=True):
+                        last_advance = time.monotonic()
+                    self._flush(self._now())
+                    continue
+            if time.monotonic() - last_advance >= cfg.lockstep_timeout_s:
+                self.stats["lockstep_timeouts"] += 1
+                self._tick()
+                self._flush(self._now())
+                last_advance = time.monotonic()
+
+    def _first_frame(self) -> None:
+        c = self.controller
+        _, period_s, _ = self._period()
+        state = c.joint_state(self._t_us, period_s)
+        self._send(self._mav_ctl, state)
+        if self.on_state is not None:
+            self.on_state(state)
+        self._send(self._mav_trd, self.board.sample(0.0, self._t_us))
+        self._maybe_status(force=True)
+        self._flush(self._now())
