@@ -59,19 +59,18 @@ def _fk_private(q: np.ndarray, a: float, l: float) -> tuple[np.ndarray, np.ndarr
 
 
 def forward_kinematics(q: np.ndarray, a: float, l: float) -> tuple[np.ndarray, np.ndarray]:
-    """bridge.synergy's forward kinematics when it offers one (a single source of truth), else ours."""
+    """Wrist position (m) and unit hand direction for q (n, 5): bridge.synergy.geometry's closed forms
+    (one source of truth for the arm) when that module is present, else the private copy above."""
     try:
-        from bridge.synergy import forward_kinematics as fk  # type: ignore[attr-defined]
+        from bridge.synergy.geometry import ArmGeometry, hand_direction, wrist_position
     except ImportError:
         return _fk_private(q, a, l)
     try:
-        out = fk(q, a, l)
-        wrist, hand = np.asarray(out[0], dtype=float), np.asarray(out[1], dtype=float)
-        if wrist.shape == (len(q), 3) and hand.shape == (len(q), 3):
-            return wrist, hand
-    except Exception as err:  # an incompatible signature must not break analysis
-        log.debug("bridge.synergy.forward_kinematics unusable (%s); using the private FK", err)
-    return _fk_private(q, a, l)
+        geom = ArmGeometry(a=a, l=l)
+    except (TypeError, ValueError) as err:  # geometry the synergy module rejects: still analyse
+        log.warning("geometry a=%r l=%r rejected by bridge.synergy (%s); using the private FK", a, l, err)
+        return _fk_private(q, a, l)
+    return wrist_position(q, geom), hand_direction(q)
 
 
 # ----------------------------------------------------------------------------------------------------

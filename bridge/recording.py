@@ -102,6 +102,8 @@ class Session:
     errors: list = field(default_factory=list)  # ReadError
     profile: str = ""
     library: str = ""
+    #: (first, last) log_time ns over every readable message of the file(s), loaded topics or not.
+    file_time_range_ns: tuple | None = None
 
     @property
     def geometry(self) -> Geometry:
@@ -136,7 +138,9 @@ class Session:
 
     @property
     def time_range_ns(self) -> tuple[int, int] | None:
-        """(first, last) log_time over every loaded message, or None if nothing was read."""
+        """(first, last) log_time over every readable message (loaded or not), or None if there is none."""
+        if self.file_time_range_ns is not None:
+            return self.file_time_range_ns
         lo, hi = [], []
         for cols in self.topics.values():
             t = cols["log_time_ns"]
@@ -211,6 +215,7 @@ class _Scanner:
         self.ended = False
         self.unknown_channel = 0
         self.progress = None  # callable(bytes done)
+        self.t_range: tuple[int, int] | None = None  # log_time range of every message, loaded or not
 
     def err(self, offset: int, message: str) -> None:
         e = ReadError(self.path, offset, message)
@@ -328,6 +333,8 @@ class _Scanner:
         cid = arr[off].astype(np.uint16) | (arr[off + 1].astype(np.uint16) << 8)
         hdr = arr[off[:, None] + np.arange(6, 22)]  # log_time, publish_time as 16 bytes per message
         times = np.ascontiguousarray(hdr).view("<u8").reshape(-1, 2).astype(np.int64)
+        lo, hi = int(times[:, 0].min()), int(times[:, 0].max())
+        self.t_range = (min(self.t_range[0], lo), max(self.t_range[1], hi)) if self.t_range else (lo, hi)
         for c in np.unique(cid):
             c = int(c)
             info = self.channels.get(c)
@@ -474,6 +481,10 @@ def load_session(path_or_paths, topics: Sequence[str] | None = None, progress: b
                                             "(truncated or still being written)"))
         if sc.unknown_channel:
             session.errors.append(ReadError(str(path), -1, f"{sc.unknown_channel} message(s) on unknown channels"))
+        if sc.t_range is not None:
+            r = session.file_time_range_ns
+            session.file_time_range_ns = sc.t_range if r is None else (min(r[0], sc.t_range[0]),
+                                                                       max(r[1], sc.t_range[1]))
         if not session.library:
             session.profile, session.library = sc.header
         for name, md in sc.metadata.items():
