@@ -22,7 +22,6 @@ import sys
 from pathlib import Path
 from typing import Iterator
 
-from mcap.exceptions import McapError
 from mcap.opcode import Opcode
 from mcap.reader import breakup_chunk
 from mcap.records import Attachment, Channel, Chunk, Footer, Header, Message, Metadata, Schema
@@ -120,8 +119,8 @@ class TolerantReader:
                 try:
                     parsed = _parse(head + body)
                     chunk_records = breakup_chunk(parsed, validate_crc=True) if isinstance(parsed, Chunk) else None
-                except (McapError, ValueError, struct.error, UnicodeDecodeError, EOFError, KeyError,
-                        MemoryError) as err:
+                except Exception as err:  # noqa: BLE001 - any failure to parse file bytes means "corrupt"
+                    # (McapError, struct.error, UnicodeDecodeError, zstd/lz4 errors, CRC mismatch, ...)
                     self.error = f"corrupt {_opname(opcode)} record at offset {offset}: {err}"
                     return
                 offset += 9 + length
