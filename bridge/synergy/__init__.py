@@ -1,0 +1,30 @@
+"""The artificial synergy level (Gavrilović & Marić): pure computation, no I/O, no clock.
+
+    from bridge.synergy import (step, step_batch, warmup, SynergyConfig, SynergyState, SynergyInputs,
+                                SynergyOutput, MovementType, c0, c1, c1_branch, ArmGeometry)
+
+docs/synergy.md: equations, conventions, branch choice, limits, configuration keys.
+"""
+
+from bridge.synergy.config import SynergyConfig
+from bridge.synergy.converters import c0, c1, c1_branch
+from bridge.synergy.geometry import (
+    FRAME_NAMES, SLOTS, ArmGeometry, JointLimit, JointLimits, direction_angles, direction_vector,
+    forward_kinematics, frames, hand_direction, rotation_to_quaternion, wrist_position, wrist_velocity,
+)
+from bridge.synergy.limits import LIMIT_NAMES, LimitMargins
+from bridge.synergy.signals import ChannelCalibration, SignalMapping, calibrate_channel, normalise
+from bridge.synergy.step import (
+    BATCH_FIELDS, SynergyInputs, SynergyOutput, SynergyState, pack_batch, pack_inputs, step, step_batch,
+    step_batch_raw, unpack_batch, warmup,
+)
+from bridge.synergy.switching import Gains, MovementType
+
+__all__ = [
+    "ArmGeometry", "BATCH_FIELDS", "ChannelCalibration", "FRAME_NAMES", "Gains", "JointLimit", "JointLimits",
+    "LIMIT_NAMES", "LimitMargins", "MovementType", "SLOTS", "SignalMapping", "SynergyConfig",
+    "SynergyInputs", "SynergyOutput", "SynergyState", "c0", "c1", "c1_branch", "calibrate_channel",
+    "direction_angles", "direction_vector", "forward_kinematics", "frames", "hand_direction", "normalise",
+    "pack_batch", "pack_inputs", "rotation_to_quaternion", "step", "step_batch", "step_batch_raw",
+    "unpack_batch", "warmup", "wrist_position", "wrist_velocity",
+]

@@ -1,0 +1,436 @@
+"""The compiled per-tick kernel of the synergy level: one function over float64 vectors.
+
+`step` runs it on one row and `step_batch` on many, so the two paths are bit-identical by construction.
+Deterministic: no fastmath, no parallelism, no clock. Layout of the vectors: _layout.py.
+
+Order of one tick (docs/synergy.md has the why):
+ 1. signals: validity (age, finite, range), deadband/gain/saturation, low-pass -> u, v_w, phi, theta
+ 2. gates: inactive / bad dt / non-finite measured state -> zero output
+ 3. switching network: mode from the selector; on entering a mode latch memory from the measured state
+ 4. bad signal -> zero output (memory kept, reference re-initialised from the measured state later)
+ 5. C0 at the measured q; ONE scale factor s from velocity, position and workspace-edge limits
+ 6. C1 (branch-aware) or memory -> alpha_s, gamma_w references; entry offset blended out;
+    velocity set-point = reference rate (finite difference) + kp·error
+ 7. acceleration: the wrist group moves from the previous command toward s·C0 by one factor k;
+    alpha_s, gamma_w, S4 slew per joint; hard position guard; velocity clip
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+from bridge.synergy._layout import (
+    C_A, C_BLEND, C_CH, C_DT_MAX, C_EDGE_MARGIN, C_EDGE_MIN, C_KP_OR, C_KP_S4, C_L, C_LIM, C_MAP_U,
+    C_MAX_AGE, C_PHI_C, C_PHI_R, C_POS_MARGIN, C_RHO_MIN, C_S4_ACT, C_SIGNED, C_TH_C, C_TH_R, C_V_MAX,
+    C_X1_EPS, CH_CUTOFF, CH_DEADBAND, CH_FULL, CH_GAIN, CH_NEUTRAL, CH_SAT, CH_VMAX, CH_VMIN, I_ACTIVE,
+    I_AGE, I_DT, I_Q, I_QD, I_RAW, I_S4, I_SEL, N_OUT, O_CMD, O_LIMIT, O_MEM_ALPHA, O_MEM_GAMMA,
+    O_MEM_PHI, O_MEM_THETA, O_MODE, O_PHI, O_REASON, O_REASON_ARG, O_REF_A, O_REF_G, O_SCALE, O_THETA,
+    O_U, O_VALID, O_VW, O_WV, R_AGE, R_ALPHA_UNDEF, R_DT, R_INACTIVE, R_NONFINITE, R_OK, R_RAW_NAN,
+    R_RAW_RANGE, R_RHO, R_SELECTOR, R_STALE, R_STATE, R_STOP, R_WRIST_RANGE, S_FILT, S_LATCHED,
+    S_MEM_ALPHA, S_MEM_GAMMA, S_MEM_PHI, S_MEM_THETA, S_MODE, S_OFF_A, S_OFF_G, S_PREV, S_PRIMED,
+    S_REF_A, S_REF_G, S_REF_VALID, S_TGT_A, S_TGT_G, S_WAS_ACTIVE,
+)
+from bridge.synergy.converters import c0_scalar, c1_branch_scalar
+from bridge.synergy.limits import (
+    ALPHA_UNDEFINED, INACTIVE, JOINT_ACCELERATION, JOINT_POSITION, JOINT_VELOCITY, NONE, SIGNAL_INVALID,
+    STATE_INVALID, STOP, WORKSPACE_EDGE, WRIST_RANGE, clamp_position_step, edge_factor, position_factor,
+    slew, velocity_factor,
+)
+from bridge.synergy.signals import lowpass_alpha, normalise_scalar
+from bridge.synergy.switching import blend_toward_zero, hand_angles_scalar, selector_to_mode
+
+M_STOP, M_TANGENTIAL, M_TRANSLATORY, M_FIXED = 0, 1, 2, 3
+HALF_PI = 0.5 * math.pi
+
+
+@njit(cache=True)
+def _lim(cfg, slot, k):
+    return cfg[C_LIM + 4 * slot + k]
+
+
+@njit(cache=True)
+def _zero_out(st, out, limit, reason, arg):
+    """Zero set-points; the previous command becomes zero (a restart ramps up from rest)."""
+    for j in range(6):
+        out[O_CMD + j] = 0.0
+        st[S_PREV + j] = 0.0
+    for j in range(3):
+        out[O_WV + j] = 0.0
+    out[O_SCALE] = 0.0
+    out[O_LIMIT] = limit
+    out[O_REASON] = reason
+    out[O_REASON_ARG] = arg
+    st[S_REF_VALID] = 0.0  # the next good tick re-initialises the references from the measured state
+
+
+@njit(cache=True)
+def _report_memory(st, out, mode):
+    if st[S_LATCHED] != 0.0 and mode == M_TRANSLATORY:
+        out[O_MEM_PHI] = st[S_MEM_PHI]
+        out[O_MEM_THETA] = st[S_MEM_THETA]
+    if st[S_LATCHED] != 0.0 and mode == M_FIXED:
+        out[O_MEM_ALPHA] = st[S_MEM_ALPHA]
+        out[O_MEM_GAMMA] = st[S_MEM_GAMMA]
+
+
+@njit(cache=True)
+def tick(cfg, st, inp, out):
+    """One tick: reads cfg and inp, updates st in place, writes out. See the module docstring."""
+    nan = np.nan
+    for i in range(N_OUT):
+        out[i] = 0.0
+    out[O_MEM_PHI] = nan
+    out[O_MEM_THETA] = nan
+    out[O_MEM_ALPHA] = nan
+    out[O_MEM_GAMMA] = nan
+    out[O_REF_A] = nan
+    out[O_REF_G] = nan
+    out[O_REASON_ARG] = -1.0
+
+    dt = inp[I_DT]
+    dt_ok = math.isfinite(dt) and dt > 0.0 and dt <= cfg[C_DT_MAX]
+    active = inp[I_ACTIVE] == 1.0
+    mode, sel_ok = selector_to_mode(inp[I_SEL])
+    out[O_MODE] = mode
+    s4_act = cfg[C_S4_ACT] != 0.0
+
+    # ---- 1. signals ---------------------------------------------------------------------------------
+    sig_reason = R_OK
+    sig_arg = -1
+    age = inp[I_AGE]
+    if not (math.isfinite(age) and age >= 0.0):
+        sig_reason = R_AGE
+    elif age > cfg[C_MAX_AGE]:
+        sig_reason = R_STALE
+    for k in range(3):
+        ch = int(cfg[C_MAP_U + k])
+        raw = inp[I_RAW + ch]
+        b = C_CH + 8 * ch
+        if sig_reason == R_OK:
+            if not math.isfinite(raw):
+                sig_reason = R_RAW_NAN
+                sig_arg = ch
+            elif raw < cfg[b + CH_VMIN] or raw > cfg[b + CH_VMAX]:
+                sig_reason = R_RAW_RANGE
+                sig_arg = ch
+            else:
+                out[O_U + k] = normalise_scalar(raw, cfg[b + CH_NEUTRAL], cfg[b + CH_DEADBAND],
+                                                cfg[b + CH_FULL], cfg[b + CH_GAIN], cfg[b + CH_SAT])
+    sig_ok = sig_reason == R_OK and dt_ok  # the low-pass needs a good dt
+    v_w = 0.0
+    phi = nan
+    theta = nan
+    if sig_ok:
+        if st[S_PRIMED] == 0.0:
+            # (re)start the filters at the sample: no lag transient after a gap
+            for k in range(3):
+                st[S_FILT + k] = out[O_U + k]
+            st[S_PRIMED] = 1.0
+        else:
+            for k in range(3):
+                ch = int(cfg[C_MAP_U + k])
+                al = lowpass_alpha(cfg[C_CH + 8 * ch + CH_CUTOFF], dt)
+                st[S_FILT + k] = st[S_FILT + k] + al * (out[O_U + k] - st[S_FILT + k])
+        u1 = st[S_FILT]
+        u2 = st[S_FILT + 1]
+        u3 = st[S_FILT + 2]
+        for k in range(3):
+            out[O_U + k] = st[S_FILT + k]
+        if cfg[C_SIGNED] != 0.0:
+            v_w = cfg[C_V_MAX] * u1
+        else:
+            v_w = cfg[C_V_MAX] * max(u1, 0.0)
+        phi = cfg[C_PHI_C] + u2 * cfg[C_PHI_R]
+        theta = min(HALF_PI, max(-HALF_PI, cfg[C_TH_C] + u3 * cfg[C_TH_R]))
+        out[O_VALID] = 1.0
+    else:
+        st[S_PRIMED] = 0.0
+        for k in range(3):
+            out[O_U + k] = nan
+    out[O_VW] = v_w
+    out[O_PHI] = phi
+    out[O_THETA] = theta
+
+    # ---- 2. gates -----------------------------------------------------------------------------------
+    if not active:
+        _zero_out(st, out, INACTIVE, R_INACTIVE, -1)
+        st[S_WAS_ACTIVE] = 0.0
+        st[S_LATCHED] = 0.0
+        st[S_MODE] = mode
+        return
+    if not dt_ok:
+        _zero_out(st, out, STATE_INVALID, R_DT, -1)
+        _report_memory(st, out, int(st[S_MODE]))
+        return
+    q_ok = True
+    for j in range(5):
+        if not (math.isfinite(inp[I_Q + j]) and math.isfinite(inp[I_QD + j])):
+            q_ok = False
+    if s4_act and not math.isfinite(inp[I_S4]):
+        q_ok = False
+    if not q_ok:
+        _zero_out(st, out, STATE_INVALID, R_STATE, -1)
+        _report_memory(st, out, int(st[S_MODE]))
+        return
+
+    gs = inp[I_Q]
+    bs = inp[I_Q + 1]
+    al = inp[I_Q + 2]
+    ge = inp[I_Q + 3]
+    gw = inp[I_Q + 4]
+    s4_pos = inp[I_S4] if s4_act else -0.5 * ge
+
+    # ---- 3. switching network and memory elements ---------------------------------------------------
+    if mode != int(st[S_MODE]) or st[S_WAS_ACTIVE] == 0.0:
+        st[S_LATCHED] = 0.0
+        st[S_REF_VALID] = 0.0
+    st[S_MODE] = mode
+    st[S_WAS_ACTIVE] = 1.0
+    if st[S_LATCHED] == 0.0:
+        if mode == M_TRANSLATORY:
+            p0, t0 = hand_angles_scalar(gs, bs, al, ge, gw)
+            st[S_MEM_PHI] = p0
+            st[S_MEM_THETA] = t0
+        elif mode == M_FIXED:
+            st[S_MEM_ALPHA] = al
+            st[S_MEM_GAMMA] = gw
+        st[S_LATCHED] = 1.0
+    _report_memory(st, out, mode)
+
+    # ---- 4. bad signal: zero speed ------------------------------------------------------------------
+    if not sig_ok:
+        _zero_out(st, out, SIGNAL_INVALID, sig_reason, sig_arg)
+        return
+
+    a = cfg[C_A]
+    l = cfg[C_L]  # noqa: E741
+    dt_pos_margin = cfg[C_POS_MARGIN]
+    limit = NONE
+    reason = R_OK if sel_ok else R_SELECTOR
+    s = 1.0
+    t0 = 0.0
+    t1 = 0.0
+    t2 = 0.0
+    t3 = 0.0
+    t4 = 0.0
+    ref_a = nan
+    ref_g = nan
+    ta = nan
+    tg = nan
+    und = False
+    clamped = False
+
+    if mode == M_STOP:
+        limit = STOP
+        s = 0.0
+        if sel_ok:
+            reason = R_STOP
+        st[S_REF_VALID] = 0.0
+    else:
+        # ---- 5. C0 and the wrist scale factor ----------------------------------------------------------
+        big_r = 2.0 * a + 2.0 * l * math.cos(0.5 * ge)
+        rho = a + math.cos(bs) * big_r
+        if v_w != 0.0:
+            g0, g1, g3 = c0_scalar(gs, bs, ge, v_w, phi, theta, a, l)
+        else:
+            g0, g1, g3 = 0.0, 0.0, 0.0
+        if rho < cfg[C_RHO_MIN]:
+            s = 0.0
+            limit = WORKSPACE_EDGE
+            reason = R_RHO
+            g0, g1, g3 = 0.0, 0.0, 0.0
+        elif not (math.isfinite(g0) and math.isfinite(g1) and math.isfinite(g3)):
+            s = 0.0
+            limit = WORKSPACE_EDGE
+            reason = R_NONFINITE
+            g0, g1, g3 = 0.0, 0.0, 0.0
+        else:
+            for j in range(4):
+                if j == 0:
+                    slot, r, p = 0, g0, gs
+                elif j == 1:
+                    slot, r, p = 1, g1, bs
+                elif j == 2:
+                    slot, r, p = 3, g3, ge
+                else:
+                    slot, r, p = 5, -0.5 * g3, s4_pos  # S4 moves with gamma_e, actuated or not
+                f = velocity_factor(r, _lim(cfg, slot, 2))
+                if f < s:
+                    s = f
+                    limit = JOINT_VELOCITY
+                f = position_factor(p, r, _lim(cfg, slot, 0), _lim(cfg, slot, 1), dt_pos_margin, dt)
+                if f < s:
+                    s = f
+                    limit = JOINT_POSITION
+            f = edge_factor(ge, g3, cfg[C_EDGE_MIN], cfg[C_EDGE_MARGIN])
+            if f < s:
+                s = f
+                limit = WORKSPACE_EDGE
+        t0 = s * g0
+        t1 = s * g1
+        t3 = s * g3
+
+        # ---- 6. orientation references ------------------------------------------------------------------
+        ref_valid = st[S_REF_VALID] != 0.0
+        if mode == M_FIXED:
+            ta = st[S_MEM_ALPHA]
+            tg = st[S_MEM_GAMMA]
+        else:
+            if mode == M_TANGENTIAL:
+                dphi, dth = phi, theta
+            else:
+                dphi, dth = st[S_MEM_PHI], st[S_MEM_THETA]
+            # continuity with the previous target once running, with the measured state on entry
+            near_a = st[S_TGT_A] if ref_valid else al
+            near_g = st[S_TGT_G] if ref_valid else gw
+            ta, tg, br, und, clamped = c1_branch_scalar(
+                gs, bs, ge, dphi, dth, near_a, near_g, near_a,
+                _lim(cfg, 2, 0), _lim(cfg, 2, 1), _lim(cfg, 4, 0), _lim(cfg, 4, 1), cfg[C_X1_EPS])
+        if not ref_valid:
+            off_a = al - ta
+            off_g = gw - tg
+            prev_a = al
+            prev_g = gw
+            st[S_REF_VALID] = 1.0
+        else:
+            step_b = cfg[C_BLEND] * dt
+            off_a = blend_toward_zero(st[S_OFF_A], step_b)
+            off_g = blend_toward_zero(st[S_OFF_G], step_b)
+            prev_a = st[S_REF_A]
+            prev_g = st[S_REF_G]
+        ref_a = ta + off_a
+        ref_g = tg + off_g
+        kp = cfg[C_KP_OR]
+        t2 = (ref_a - prev_a) / dt + kp * (ref_a - al)
+        t4 = (ref_g - prev_g) / dt + kp * (ref_g - gw)
+        t2 *= velocity_factor(t2, _lim(cfg, 2, 2))
+        t2 *= position_factor(al, t2, _lim(cfg, 2, 0), _lim(cfg, 2, 1), dt_pos_margin, dt)
+        t4 *= velocity_factor(t4, _lim(cfg, 4, 2))
+        t4 *= position_factor(gw, t4, _lim(cfg, 4, 0), _lim(cfg, 4, 1), dt_pos_margin, dt)
+        st[S_OFF_A] = off_a
+        st[S_OFF_G] = off_g
+        st[S_REF_A] = ref_a
+        st[S_REF_G] = ref_g
+        st[S_TGT_A] = ta
+        st[S_TGT_G] = tg
+        out[O_REF_A] = ref_a
+        out[O_REF_G] = ref_g
+
+    # ---- 7. acceleration, hard position guard, velocity clip --------------------------------------------
+    p0 = st[S_PREV]
+    p1 = st[S_PREV + 1]
+    p3 = st[S_PREV + 3]
+    k = 1.0
+    for j in range(4):
+        if j == 0:
+            d, amax = t0 - p0, _lim(cfg, 0, 3)
+        elif j == 1:
+            d, amax = t1 - p1, _lim(cfg, 1, 3)
+        elif j == 2:
+            d, amax = t3 - p3, _lim(cfg, 3, 3)
+        else:
+            d, amax = -0.5 * (t3 - p3), _lim(cfg, 5, 3)
+        ad = abs(d)
+        if ad > amax * dt:
+            k = min(k, amax * dt / ad)
+    c0v = p0 + k * (t0 - p0)
+    c1v = p1 + k * (t1 - p1)
+    c3v = p3 + k * (t3 - p3)
+    # hard guard, one factor for the group so the direction of what is commanded is kept
+    fg = 1.0
+    for j in range(3):
+        if j == 0:
+            slot, r, p = 0, c0v, gs
+        elif j == 1:
+            slot, r, p = 1, c1v, bs
+        else:
+            slot, r, p = 3, c3v, ge
+        if r != 0.0:
+            rr = clamp_position_step(p, r, _lim(cfg, slot, 0), _lim(cfg, slot, 1), dt)
+            fg = min(fg, rr / r)
+    rr = clamp_position_step(s4_pos, -0.5 * c3v, _lim(cfg, 5, 0), _lim(cfg, 5, 1), dt)
+    if c3v != 0.0:
+        fg = min(fg, rr / (-0.5 * c3v))
+    if fg < 1.0:
+        c0v *= fg
+        c1v *= fg
+        c3v *= fg
+        if mode != M_STOP:
+            limit = JOINT_POSITION
+    c2v = slew(st[S_PREV + 2], t2, _lim(cfg, 2, 3) * dt)
+    c2v = clamp_position_step(al, c2v, _lim(cfg, 2, 0), _lim(cfg, 2, 1), dt)
+    c4v = slew(st[S_PREV + 4], t4, _lim(cfg, 4, 3) * dt)
+    c4v = clamp_position_step(gw, c4v, _lim(cfg, 4, 0), _lim(cfg, 4, 1), dt)
+    if s4_act:
+        t5 = -0.5 * c3v + cfg[C_KP_S4] * (-0.5 * ge - s4_pos)
+        c5v = slew(st[S_PREV + 5], t5, _lim(cfg, 5, 3) * dt)
+        c5v = clamp_position_step(s4_pos, c5v, _lim(cfg, 5, 0), _lim(cfg, 5, 1), dt)
+    else:
+        c5v = 0.0
+    out[O_CMD] = c0v
+    out[O_CMD + 1] = c1v
+    out[O_CMD + 2] = c2v
+    out[O_CMD + 3] = c3v
+    out[O_CMD + 4] = c4v
+    out[O_CMD + 5] = c5v
+    finite = True
+    for j in range(6):
+        vmax = _lim(cfg, j, 2)
+        out[O_CMD + j] = min(vmax, max(-vmax, out[O_CMD + j]))  # safety net; a no-op by design
+        if not math.isfinite(out[O_CMD + j]):
+            finite = False
+    if not finite:
+        _zero_out(st, out, STATE_INVALID, R_NONFINITE, -1)
+        return
+
+    # commanded wrist velocity (A.2) from what is actually sent
+    big_r = 2.0 * a + 2.0 * l * math.cos(0.5 * ge)
+    rho = a + math.cos(bs) * big_r
+    cgs, sgs = math.cos(gs), math.sin(gs)
+    cbs, sbs = math.cos(bs), math.sin(bs)
+    c0o = out[O_CMD]
+    c1o = out[O_CMD + 1]
+    c3o = out[O_CMD + 3]
+    dr = -l * math.sin(0.5 * ge) * c3o
+    drho = -sbs * big_r * c1o + cbs * dr
+    wx = cgs * drho - sgs * rho * c0o
+    wy = sgs * drho + cgs * rho * c0o
+    wz = -cbs * big_r * c1o - sbs * dr
+    out[O_WV] = wx
+    out[O_WV + 1] = wy
+    out[O_WV + 2] = wz
+    if mode != M_STOP and v_w != 0.0:
+        ct = math.cos(theta)
+        vx = v_w * math.cos(phi) * ct
+        vy = v_w * math.sin(phi) * ct
+        vz = -v_w * math.sin(theta)
+        sc = (wx * vx + wy * vy + wz * vz) / (v_w * v_w)
+        sc = min(1.0, max(0.0, sc))
+        if sc < s * (1.0 - 1e-9) and limit != JOINT_POSITION:
+            limit = JOINT_ACCELERATION
+    else:
+        sc = s
+    out[O_SCALE] = sc
+    if limit == NONE and und:
+        limit = ALPHA_UNDEFINED
+    elif limit == NONE and clamped:
+        limit = WRIST_RANGE
+    if reason == R_OK:
+        if und:
+            reason = R_ALPHA_UNDEF
+        elif clamped:
+            reason = R_WRIST_RANGE
+    out[O_LIMIT] = limit
+    out[O_REASON] = reason
+    for j in range(6):
+        st[S_PREV + j] = out[O_CMD + j]
+
+
+@njit(cache=True)
+def run_batch(cfg, st, inp, out):
+    """tick() over the rows of inp (N, N_INP) into out (N, N_OUT), carrying st."""
+    for i in range(inp.shape[0]):
+        tick(cfg, st, inp[i], out[i])
