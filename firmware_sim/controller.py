@@ -7,6 +7,10 @@ messages to send. Time is integer microseconds of device time. No I/O here.
 State machine (ARM_CONTROLLER_STATE): DISABLED --enable--> ENABLED; any --e-stop--> ESTOP (latched);
 a firmware fault --> FAULT (latched); disable from any state clears the latches (then enable again).
 Outside ENABLED the torque is off and the holding brakes hold every joint (velocity 0).
+
+Watchdog: no valid set-point for WD_TIMEOUT_MS -> a stop of category 1 (SS1): the references ramp to
+zero at AMAX_<joint>, and once they are zero and the joints are at rest (|v| < WD_REST_V, or WD_HOLD_S
+after the ramp at the latest) the holding brakes engage. The next valid set-point releases them.
 """
 
 from __future__ import annotations
@@ -29,6 +33,8 @@ COMPID = 1  # MAV_COMP_ID_AUTOPILOT1
 STALL_REF = 0.05    # rad/s
 STALL_V = 0.005     # rad/s
 STALL_S = 0.2       # s
+WD_REST_V = 0.01   # rad/s
+WD_HOLD_S = 0.05   # s
 PARAMS_PER_PERIOD = 2  # PARAM_VALUE frames trickled per stream period while answering a list request
 
 F = al  # enum constants live on the codec module
@@ -62,6 +68,8 @@ class MotorController:
         self.setpoint_time_usec = 0
         self.last_setpoint_us: int | None = None
         self.watchdog = False
+        self.wd_brake = False
+        self._wd_hold_s = 0.0
         self.joint_flags = [0] * N_JOINTS
         self.state_seq = 0
         self._stall_s = [0.0] * N_JOINTS
@@ -97,13 +105,22 @@ class MotorController:
         self.setpoint = [0.0] * N_JOINTS
         self.last_setpoint_us = now_us
         self.watchdog = False
+        self.wd_brake = False
         log.info("enabled")
+
+    def _release_brake(self) -> None:
+        self.wd_brake = False
+        self._wd_hold_s = 0.0
+        grav = gravity_torques(self.plant.q, self.plant.p)
+        for i, r in enumerate(self.regs):
+            r.reset(preload_torque=grav[i])
 
     def _torque_off(self, state: int, fault_bit: int) -> None:
         self.state = state
         self.fault_flags |= fault_bit
         self.v_ref = [0.0] * N_JOINTS
         self.watchdog = False
+        self.wd_brake = False
 
     # -- messages ------------------------------------------------------------------------------------
     def handle(self, msg, now_us: int) -> list:
@@ -174,6 +191,8 @@ class MotorController:
         if self.watchdog:
             log.info("watchdog cleared by set-point seq %d", msg.seq)
         self.watchdog = False
+        if self.wd_brake:
+            self._release_brake()
         if self.state == ENABLED:
             self.v_ref = list(v)
 
@@ -192,6 +211,7 @@ class MotorController:
                 self.fault_flags = 0
                 self.v_ref = [0.0] * N_JOINTS
                 self.watchdog = False
+                self.wd_brake = False
                 log.info("disabled (latched faults cleared)")
                 return self._ack(c, al.MAV_RESULT_ACCEPTED, msg)
             return self._ack(c, al.MAV_RESULT_DENIED, msg)
@@ -211,6 +231,12 @@ class MotorController:
             log.error("firmware fault: torque off")
         enabled = self.state == ENABLED
         n = self._n_active()
+        if self.watchdog and not self.wd_brake and all(r == 0.0 for r in self.v_ref):
+            self._wd_hold_s += period_s
+            if all(abs(v) < WD_REST_V for v in self.plant.qd[:n]) or self._wd_hold_s >= WD_HOLD_S:
+                self.wd_brake = True
+                log.info("watchdog stop: joints at rest, holding brakes on")
+        running = enabled and not self.wd_brake
         if enabled and self.last_setpoint_us is not None:
             timeout_us = self.params["WD_TIMEOUT_MS"] * 1000.0
             if not self.watchdog and now_us - self.last_setpoint_us > timeout_us:
@@ -227,7 +253,7 @@ class MotorController:
         amax = self._slot_params("AMAX") if self.watchdog else None
         tau = [0.0] * N_JOINTS
         for _ in range(n_sub):
-            if enabled:
+            if running:
                 if amax is not None:
                     for i in range(n):
                         r, step = self.v_ref[i], amax[i] * dt
@@ -236,11 +262,11 @@ class MotorController:
                     blocked = -1 if plant.at_low[i] else (1 if plant.at_high[i] else 0)
                     tau[i] = regs[i].update(self.v_ref[i], qd[i], dt, blocked)
                     sat[i] = sat[i] or regs[i].saturated
-            plant.step(dt, tau, brake=not enabled, stalled=stall)
+            plant.step(dt, tau, brake=not running, stalled=stall)
         self._sat = sat
         # Stall detection: commanded to move, output not moving, not on a hard stop.
         for i in range(n):
-            if (enabled and abs(self.v_ref[i]) > STALL_REF and abs(qd[i]) < STALL_V
+            if (running and abs(self.v_ref[i]) > STALL_REF and abs(qd[i]) < STALL_V
                     and not plant.at_low[i] and not plant.at_high[i]):
                 self._stall_s[i] += period_s
             else:
@@ -313,7 +339,7 @@ class MotorController:
                                                         self.watchdog_trips, self.state, self.joint_flags)
 
     def status_key(self) -> tuple:
-        return (self.state, self.fault_flags)
+        return (self.state, self.fault_flags, self.rejected_setpoints, self.watchdog_trips)
 
     def heartbeat(self):
         base = al.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED

@@ -15,12 +15,13 @@ log = logging.getLogger(__name__)
 
 SLOTS = ("S1", "S2", "S3", "E", "W", "S4")
 
-# Per-slot defaults: inertia-scaled gains (velocity loop bandwidth ~40 rad/s), torque, speed, accel limits.
-_KP = (48.0, 48.0, 12.0, 16.0, 0.8, 8.0)        # N*m*s/rad
-_KI = (384.0, 384.0, 96.0, 128.0, 6.4, 64.0)    # N*m/rad
+# Per-slot defaults: inertia-scaled gains (velocity loop bandwidth ~100 rad/s: KP = 100 * J, PI zero at
+# 20 rad/s: KI = 20 * KP), torque, speed and watchdog ramp-down limits.
+_KP = (120.0, 120.0, 30.0, 40.0, 2.0, 20.0)            # N*m*s/rad
+_KI = (2400.0, 2400.0, 600.0, 800.0, 40.0, 400.0)      # N*m/rad
 _TMAX = (30.0, 40.0, 10.0, 20.0, 3.0, 10.0)     # N*m
 _VMAX = (1.5, 1.5, 2.0, 2.0, 3.0, 2.0)          # rad/s
-_AMAX = (20.0, 20.0, 20.0, 20.0, 40.0, 20.0)    # rad/s^2, watchdog ramp-down
+_AMAX = (50.0, 50.0, 50.0, 50.0, 100.0, 50.0)   # rad/s^2, watchdog ramp-down
 _PMIN = (-1.5, -1.2, -1.6, 0.05, -1.2, -1.5)     # rad
 _PMAX = (1.5, 1.2, 1.6, 2.6, 1.2, 0.0)           # rad
 
