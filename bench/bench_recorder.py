@@ -112,8 +112,12 @@ def bench_paced(out: Path, seconds: float) -> None:
     cpu0, t0 = os.times(), time.monotonic()
     next_t = t0
     late = 0
+    tick_ns = []
     for i in range(n):
-        one_tick(rec, i, frames(i) if i % 100 == 0 else fr_cache(i), tick_messages(i, time.time_ns()))
+        fr, msgs = fr_cache(i), tick_messages(i, time.time_ns())
+        c0 = time.perf_counter_ns()
+        one_tick(rec, i, fr, msgs)
+        tick_ns.append(time.perf_counter_ns() - c0)
         next_t += 0.001
         delay = next_t - time.monotonic()
         if delay > 0:
@@ -132,6 +136,9 @@ def bench_paced(out: Path, seconds: float) -> None:
     print(f"  written {st.written} of {st.enqueued}, dropped {st.dropped}, queue high-water {st.queue_high_water}")
     print(f"  MCAP {size / elapsed / 1e3:.1f} kB/s ({size / n:.0f} B/tick, zstd chunks), close() took {close_s * 1e3:.0f} ms")
     print(f"  process CPU {cpu * 100:.0f} % of one core (producer loop + JSON + recorder thread)")
+    print(f"  caller time per tick (9 writes): median {statistics.median(tick_ns) / 1e3:.1f} us, "
+          f"p99 {pct(tick_ns, 0.99) / 1e3:.1f} us, max {max(tick_ns) / 1e3:.0f} us "
+          f"(GIL switch interval {sys.getswitchinterval() * 1e3:.1f} ms)")
 
 
 _FR = {}
@@ -164,7 +171,11 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=5.0, help="duration of the paced 1 kHz run")
     ap.add_argument("--burst-ticks", type=int, default=20000)
+    ap.add_argument("--switch-interval-ms", type=float, default=None,
+                    help="sys.setswitchinterval for the run (the daemon's choice; Python's default is 5 ms)")
     args = ap.parse_args()
+    if args.switch_interval_ms is not None:
+        sys.setswitchinterval(args.switch_interval_ms / 1e3)
     with tempfile.TemporaryDirectory() as d:
         bench_enqueue(Path(d))
         bench_paced(Path(d), args.seconds)

@@ -175,6 +175,10 @@ class _McapFile:
         return self._chunk.count
 
     @property
+    def has_messages(self) -> bool:
+        return self._stats.message_count + self.chunk_messages > 0
+
+    @property
     def size(self) -> int:
         """Bytes on disk plus the open chunk (uncompressed), for size rotation."""
         return self.offset + self._chunk.count
@@ -424,6 +428,7 @@ class Recorder:
             raise RecorderError(f"cannot create log directory {cfg.out_dir}: {err}") from err
         self._started_utc = _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
         self._check_space()
+        self._rotate_requested = False
         self._open_part()
         self._accepting = True
         self._thread = threading.Thread(target=self._run, name="armbridge-recorder", daemon=True)
@@ -524,7 +529,7 @@ class Recorder:
         dropped_logged = 0
         while True:
             n = 0
-            while q and n < 2048:
+            while q and n < 256:  # small batches, then yield the GIL to the control thread
                 self._handle(q.popleft())
                 n += 1
                 if self._file.chunk_size >= cfg.chunk_bytes:
@@ -537,7 +542,10 @@ class Recorder:
                 self._flush_chunk()
             if self._dirty and now - self._last_sync >= 0.5:
                 self._sync()
-            if self._rotate_requested or (cfg.rotate_bytes is not None and f.size >= cfg.rotate_bytes) or (
+            # Size rotation needs a message in the part, or metadata larger than rotate_bytes would
+            # make empty parts forever.
+            if self._rotate_requested or (cfg.rotate_bytes is not None and f.size >= cfg.rotate_bytes
+                                          and f.has_messages) or (
                     cfg.rotate_seconds is not None and now - self._file_opened >= cfg.rotate_seconds):
                 self._rotate_requested = False
                 self._rotate_now()
@@ -545,13 +553,13 @@ class Recorder:
                 last_space = now
                 self._check_space()
             if self._dropped != dropped_logged and now - last_drop_log >= 1.0:
-                log.warning("recorder dropped %d items in the last %.1f s (queue full; %d dropped in total)",
+                log.warning("recorder dropped %d items in the last %.1f s (queue full or unencodable; "
+                            "%d dropped in total)",
                             self._dropped - dropped_logged, now - last_drop_log, self._dropped)
                 dropped_logged, last_drop_log = self._dropped, now
             if self._stopping and not q:
                 break
-            if n == 0:
-                time.sleep(0.002)
+            time.sleep(0.002 if n == 0 else 0)
         if self._dropped != dropped_logged:
             log.warning("recorder dropped %d items in total", self._dropped)
         self._finish_file()

@@ -259,6 +259,21 @@ def test_rotation_by_size(tmp_path):
     assert seen == list(range(1000))
 
 
+def test_rotation_by_size_smaller_than_the_metadata_makes_no_empty_parts(tmp_path):
+    """A rotate_bytes below the size of a part's metadata and attachment still rotates only after a
+    message has been recorded in the part: no endless stream of empty parts."""
+    rec = make(tmp_path, rotate_bytes=100, chunk_seconds=0.05).start()
+    time.sleep(0.3)
+    assert len(rec.paths) == 1
+    for i in range(3):
+        rec.write_raw("arm", "rx", b"\xfd", i)
+        assert wait_for(lambda: len(rec.paths) == i + 2)
+    time.sleep(0.3)
+    rec.close()
+    assert len(rec.paths) == 4
+    assert [len(read_messages(p)) for p in rec.paths] == [1, 1, 1, 0]
+
+
 def test_rotation_by_time(tmp_path):
     """With rotate_seconds set, the recorder starts a new part after that long, even with a steady
     trickle of messages; everything written is in exactly one part."""
