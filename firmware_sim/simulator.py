@@ -226,6 +226,9 @@ class Simulator:
         frame = msg.pack(mav)
         mav.seq = (mav.seq + 1) % 256
         self.stats["frames_generated"] += 1
+        if not self._up:  # no line: the bytes go nowhere
+            self.faults.count("frames_lost_in_disconnect")
+            return
         if faults and self._gate:
             frame = self.faults.outgoing(frame)
             if frame is None:
@@ -355,6 +358,7 @@ class Simulator:
             self._txq_bytes = 0
             self.transport.close()
             self._up = False
+            self._gate = False
             self._reconnect_at = now_s + d
             f.count("disconnects")
             f.count("frames_lost_in_disconnect", lost)

@@ -93,6 +93,13 @@ class PtyTransport(Transport):
         log.info("PTY %s%s", self.slave_name, f" (link {self.link_path})" if self.link_path else "")
 
     def _close(self) -> None:
+        # The symlink goes first: by the time the host's fd fails, the path is already gone.
+        if self.link_path:
+            try:
+                if os.path.islink(self.link_path):
+                    os.unlink(self.link_path)
+            except OSError as err:
+                log.warning("cannot remove %s: %s", self.link_path, err)
         for fd in (self.master, self.slave):
             if fd is not None:
                 try:
@@ -100,12 +107,6 @@ class PtyTransport(Transport):
                 except OSError:
                     pass
         self.master = self.slave = None
-        if self.link_path:
-            try:
-                if os.path.islink(self.link_path):
-                    os.unlink(self.link_path)
-            except OSError as err:
-                log.warning("cannot remove %s: %s", self.link_path, err)
 
     def fds(self) -> list[int]:
         return [self.master] if self.master is not None else []

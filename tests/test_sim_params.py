@@ -1,0 +1,87 @@
+"""The PARAM protocol with a stock ground station: pymavlink's mavutil on the simulator's PTY."""
+
+from __future__ import annotations
+
+import time
+
+import pytest
+from pymavlink import mavutil
+
+from firmware_sim import SimConfig, Simulator
+from firmware_sim.params import ParamTable, ParamError
+
+
+@pytest.fixture
+def gcs():
+    sim = Simulator(SimConfig(lockstep=False))
+    dev = sim.start()
+    # The common dialect: PARAM_* are common messages; the armlink ones are unknown to it (tolerated).
+    m = mavutil.mavlink_connection(dev, baud=921600, source_system=255, source_component=190, dialect="common")
+    try:
+        yield sim, m
+    finally:
+        m.close()
+        sim.stop()
+
+
+def _param_value(m, name=None, timeout=5.0):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        msg = m.recv_match(type="PARAM_VALUE", blocking=True, timeout=0.5)
+        if msg is not None and (name is None or msg.param_id == name):
+            return msg
+    return None
+
+
+def test_list_get_set_round_trip(gcs):
+    """PARAM_REQUEST_LIST returns every parameter (count and indices consistent, REAL32, names <= 16);
+    PARAM_REQUEST_READ by name and by index return the value; PARAM_SET changes it, answers the new value
+    and the controller uses it; an out-of-range set is refused and answered with the unchanged value."""
+    sim, m = gcs
+    m.target_system, m.target_component = 1, 1
+    m.mav.heartbeat_send(mavutil.mavlink.MAV_TYPE_GCS, mavutil.mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0)
+    hb = m.wait_heartbeat(timeout=5)
+    assert hb is not None and hb.get_srcSystem() == 1
+    m.param_fetch_all()
+    got = {}
+    count = None
+    deadline = time.monotonic() + 15
+    while time.monotonic() < deadline and (count is None or len(got) < count):
+        pv = m.recv_match(type="PARAM_VALUE", blocking=True, timeout=0.5)
+        if pv is not None:
+            count = pv.param_count
+            got[pv.param_index] = (pv.param_id, pv.param_value, pv.param_type)
+    table = ParamTable()
+    assert count == len(table) and sorted(got) == list(range(count))
+    assert {v[0] for v in got.values()} == set(table.names())
+    assert all(v[2] == mavutil.mavlink.MAV_PARAM_TYPE_REAL32 and len(v[0]) <= 16 for v in got.values())
+    assert dict((v[0], v[1]) for v in got.values())["KP_S1"] == pytest.approx(table["KP_S1"])
+    for name in ("WD_TIMEOUT_MS", "STREAM_HZ", "FLT_DROP", "FLT_GARBAGE", "TMAX_S2", "VMAX_E", "PMIN_W"):
+        assert name in table.names()
+
+    m.param_fetch_one("TMAX_S1")
+    pv = _param_value(m, "TMAX_S1")
+    assert pv is not None and pv.param_value == pytest.approx(table["TMAX_S1"])
+    m.mav.param_request_read_send(1, 1, b"", table.index("WD_TIMEOUT_MS"))
+    pv = _param_value(m, "WD_TIMEOUT_MS")
+    assert pv is not None and pv.param_value == 50.0
+
+    m.param_set_send("KP_S1", 55.5)
+    pv = _param_value(m, "KP_S1")
+    assert pv is not None and pv.param_value == pytest.approx(55.5)
+    assert sim.controller.regs[0].kp == pytest.approx(55.5)
+
+    m.param_set_send("WD_TIMEOUT_MS", -5.0)  # below its minimum
+    pv = _param_value(m, "WD_TIMEOUT_MS")
+    assert pv is not None and pv.param_value == 50.0
+    assert sim.params.rejected == 1
+
+
+def test_param_table_rejects_bad_values():
+    """Unknown names, NaN and out-of-range values raise ParamError and are counted."""
+    t = ParamTable()
+    for name, v in (("NOPE", 1.0), ("KP_S1", float("nan")), ("FLT_DROP", 2.0), ("STREAM_HZ", "x")):
+        with pytest.raises(ParamError):
+            t.set(name, v)
+    assert t.rejected == 4
+    assert t.set("FLT_DROP", 0.5) == 0.5
