@@ -441,6 +441,8 @@ class Recorder:
         if direction != "rx" and direction != "tx":
             raise ValueError(f"direction must be 'rx' or 'tx', not {direction!r}")
         if type(raw) is not bytes:
+            if not isinstance(raw, (bytearray, memoryview)):
+                raise TypeError(f"raw must be bytes, not {type(raw).__name__}")
             raw = bytes(raw)  # a bytearray could change under us before the recorder thread reads it
         return self._put(("r", link, direction, raw, t_ns))
 
@@ -566,31 +568,35 @@ class Recorder:
 
     def _handle(self, item: tuple) -> None:
         f = self._file
-        if item[0] == "r":
-            _, link, direction, raw, t_ns = item
-            topic = (topics.MAVLINK_RX_PREFIX if direction == "rx" else topics.MAVLINK_TX_PREFIX) + link
-            cid = self._channels.get(topic)
-            if cid is None:
-                cid = self._channels[topic] = f.add_channel(topic, topics.MAVLINK_ENCODING, 0)
-            data, log_time, publish_time = raw, t_ns, t_ns
-        else:
-            _, topic, message, log_time, publish_time = item
-            try:
+        try:  # a caller's bad value is a counted, logged rejection, never the end of the recording
+            if item[0] == "r":
+                _, link, direction, data, t_ns = item
+                topic = (topics.MAVLINK_RX_PREFIX if direction == "rx" else topics.MAVLINK_TX_PREFIX) + str(link)
+                log_time = publish_time = _time_ns(t_ns)
+                schema = None
+            else:
+                _, topic, message, log_time, publish_time = item
+                log_time, publish_time = _time_ns(log_time), _time_ns(publish_time)
                 data = topics.encode(message)
-            except (TypeError, ValueError) as err:
-                self._rejected += 1
+                schema = topics.SCHEMAS[topic]
+        except (TypeError, ValueError, OverflowError) as err:
+            self._rejected += 1
+            with self._lock:
                 self._dropped += 1  # unrecorded is unrecorded, whatever the reason
-                if self._rejected <= 10 or self._rejected % 1000 == 0:
-                    log.error("cannot record a %s message (%d rejected so far): %s", topic, self._rejected, err)
-                return
-            cid = self._channels.get(topic)
-            if cid is None:
-                entry = topics.SCHEMAS[topic]
-                sid = f.add_schema(entry.name, entry.encoding, entry.data)
-                cid = self._channels[topic] = f.add_channel(topic, entry.message_encoding, sid)
+            if self._rejected <= 10 or self._rejected % 1000 == 0:
+                log.error("cannot record a %s message (%d rejected so far): %s", item[1], self._rejected, err)
+            return
+        cid = self._channels.get(topic)
+        if cid is None:
+            if schema is None:
+                cid = f.add_channel(topic, topics.MAVLINK_ENCODING, 0)
+            else:
+                sid = f.add_schema(schema.name, schema.encoding, schema.data)
+                cid = f.add_channel(topic, schema.message_encoding, sid)
+            self._channels[topic] = cid
         seq = self._sequence[topic]
         self._sequence[topic] = seq + 1
-        f.add_message(cid, int(log_time), int(publish_time), data, seq)
+        f.add_message(cid, log_time, publish_time, data, seq)
 
     def _flush_chunk(self) -> None:
         try:
@@ -695,6 +701,14 @@ class Recorder:
                 self._on_error(err)
             except Exception:
                 log.exception("recorder on_error callback raised")
+
+
+def _time_ns(t) -> int:
+    """An MCAP timestamp: integer ns in [0, 2**64)."""
+    t = int(t)
+    if not 0 <= t < 2**64:
+        raise ValueError(f"timestamp {t} ns outside [0, 2**64)")
+    return t
 
 
 def _disk_error(err: OSError, path: Path) -> RecorderError:

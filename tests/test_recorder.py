@@ -204,9 +204,14 @@ def test_unencodable_message_is_rejected_counted_and_recording_goes_on(tmp_path,
     recorder keeps recording what follows."""
     with caplog.at_level(logging.ERROR, logger="bridge.recorder"), make(tmp_path) as rec:
         rec.write(topics.BRIDGE_STATE, 1, {"state": object()})
+        rec.write(topics.BRIDGE_STATE, -5, {"state": "ACTIVE"})  # negative time
+        rec.write(topics.BRIDGE_STATE, None, {"state": "ACTIVE"})  # no time
+        rec.write_raw("arm", "rx", b"\xfd", 2**64)
         rec.write(topics.BRIDGE_STATE, 2, sample_messages()[topics.BRIDGE_STATE])
+        with pytest.raises(TypeError):
+            rec.write_raw("arm", "rx", 5, 1)  # an int would become 5 zero bytes
     assert rec.error is None
-    assert rec.stats.rejected == 1 and rec.stats.dropped == 1
+    assert rec.stats.rejected == 4 and rec.stats.dropped == 4
     assert [m.log_time for _, _, m in read_messages(rec.paths[0])] == [2]
     assert "cannot record a /bridge/state message" in caplog.text
 
