@@ -200,16 +200,19 @@ def tick(cfg, st, inp, out):
         st[S_LATCHED] = 1.0
     _report_memory(st, out, mode)
 
-    # ---- 4. bad signal: zero speed ------------------------------------------------------------------
+    # ---- 4. bad signal or selector: zero speed -------------------------------------------------------
     if not sig_ok:
         _zero_out(st, out, SIGNAL_INVALID, sig_reason, sig_arg)
+        return
+    if not sel_ok:
+        _zero_out(st, out, SIGNAL_INVALID, R_SELECTOR, -1)
         return
 
     a = cfg[C_A]
     l = cfg[C_L]  # noqa: E741
-    dt_pos_margin = cfg[C_POS_MARGIN]
+    pos_margin = cfg[C_POS_MARGIN]
     limit = NONE
-    reason = R_OK if sel_ok else R_SELECTOR
+    reason = R_OK
     s = 1.0
     t0 = 0.0
     t1 = 0.0
@@ -226,8 +229,7 @@ def tick(cfg, st, inp, out):
     if mode == M_STOP:
         limit = STOP
         s = 0.0
-        if sel_ok:
-            reason = R_STOP
+        reason = R_STOP
         st[S_REF_VALID] = 0.0
     else:
         # ---- 5. C0 and the wrist scale factor ----------------------------------------------------------
@@ -261,11 +263,13 @@ def tick(cfg, st, inp, out):
                 if f < s:
                     s = f
                     limit = JOINT_VELOCITY
-                f = position_factor(p, r, _lim(cfg, slot, 0), _lim(cfg, slot, 1), dt_pos_margin, dt)
+                f = position_factor(p, r, _lim(cfg, slot, 0), _lim(cfg, slot, 1), pos_margin, dt,
+                                    _lim(cfg, slot, 3), _lim(cfg, slot, 2))
                 if f < s:
                     s = f
                     limit = JOINT_POSITION
-            f = edge_factor(ge, g3, cfg[C_EDGE_MIN], cfg[C_EDGE_MARGIN])
+            f = edge_factor(ge, g3, cfg[C_EDGE_MIN], cfg[C_EDGE_MARGIN], dt, _lim(cfg, 3, 3),
+                            _lim(cfg, 3, 2))
             if f < s:
                 s = f
                 limit = WORKSPACE_EDGE
@@ -307,9 +311,11 @@ def tick(cfg, st, inp, out):
         t2 = (ref_a - prev_a) / dt + kp * (ref_a - al)
         t4 = (ref_g - prev_g) / dt + kp * (ref_g - gw)
         t2 *= velocity_factor(t2, _lim(cfg, 2, 2))
-        t2 *= position_factor(al, t2, _lim(cfg, 2, 0), _lim(cfg, 2, 1), dt_pos_margin, dt)
+        t2 *= position_factor(al, t2, _lim(cfg, 2, 0), _lim(cfg, 2, 1), pos_margin, dt, _lim(cfg, 2, 3),
+                                 _lim(cfg, 2, 2))
         t4 *= velocity_factor(t4, _lim(cfg, 4, 2))
-        t4 *= position_factor(gw, t4, _lim(cfg, 4, 0), _lim(cfg, 4, 1), dt_pos_margin, dt)
+        t4 *= position_factor(gw, t4, _lim(cfg, 4, 0), _lim(cfg, 4, 1), pos_margin, dt, _lim(cfg, 4, 3),
+                                 _lim(cfg, 4, 2))
         st[S_OFF_A] = off_a
         st[S_OFF_G] = off_g
         st[S_REF_A] = ref_a
@@ -349,7 +355,10 @@ def tick(cfg, st, inp, out):
         else:
             slot, r, p = 3, c3v, ge
         if r != 0.0:
-            rr = clamp_position_step(p, r, _lim(cfg, slot, 0), _lim(cfg, slot, 1), dt)
+            lo = _lim(cfg, slot, 0)
+            if slot == 3:
+                lo = max(lo, cfg[C_EDGE_MIN])  # the workspace edge is a hard floor for gamma_e too
+            rr = clamp_position_step(p, r, lo, _lim(cfg, slot, 1), dt)
             fg = min(fg, rr / r)
     rr = clamp_position_step(s4_pos, -0.5 * c3v, _lim(cfg, 5, 0), _lim(cfg, 5, 1), dt)
     if c3v != 0.0:

@@ -8,6 +8,7 @@ reported. The names (LIMIT_NAMES) are the "limit" field of /synergy/status (logs
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 from numba import njit
@@ -53,11 +54,14 @@ class LimitMargins:
 
 
 @njit(cache=True)
-def position_factor(pos, rate, lo, hi, margin, dt):
+def position_factor(pos, rate, lo, hi, margin, dt, acc_max, vel_max):
     """Upper bound on the factor for a joint at pos moving at rate (rad/s) between lo and hi.
 
-    Motion away from a limit is never limited; toward it: slows linearly inside `margin`, and never
-    steps past the limit in one tick; beyond the limit: 0.
+    Motion away from a limit is never limited. Toward it, the speed is bounded: vel_max·d/margin inside
+    `margin` (linear to zero at the limit; a bound on the speed, not on the factor, so a joint that
+    barely moves toward the limit does not stop the others), never faster
+    than the braking speed sqrt(acc_max·d) (half the joint's deceleration stops it within the distance
+    d left, so the acceleration stage can follow), never past the limit in one tick; beyond it: 0.
     """
     if rate > 0.0:
         d = hi - pos
@@ -67,9 +71,8 @@ def position_factor(pos, rate, lo, hi, margin, dt):
         return 1.0
     if d <= 0.0:
         return 0.0
-    f = d / margin
-    g = d / (abs(rate) * dt)
-    return min(1.0, f, g)
+    ar = abs(rate)
+    return min(1.0, vel_max * d / (margin * ar), d / (ar * dt), math.sqrt(acc_max * d) / ar)
 
 
 @njit(cache=True)
@@ -82,18 +85,20 @@ def velocity_factor(rate, vel_max):
 
 
 @njit(cache=True)
-def edge_factor(gamma_e, gamma_e_rate, edge_min, edge_margin):
-    """Workspace edge: outward (gamma_e decreasing) motion slows linearly to 0 at gamma_e = edge_min.
+def edge_factor(gamma_e, gamma_e_rate, edge_min, edge_margin, dt, acc_max, vel_max):
+    """Workspace edge: outward (gamma_e decreasing) motion slows to 0 at gamma_e = edge_min.
 
-    gamma_e_dot ∝ 1/sin(gamma_e/2) but gamma_e never gets below edge_min > 0 under this bound, so the
-    commanded rate stays finite; inward motion (gamma_e increasing) is always allowed.
+    |gamma_e_dot| <= vel_max·d/edge_margin (linear to zero over edge_margin), and never faster than the braking speed sqrt(acc_max·d) toward the edge.
+    gamma_e_dot ∝ 1/sin(gamma_e/2), but gamma_e never gets below edge_min > 0, so the commanded rate stays
+    finite (no spike); inward motion (gamma_e increasing) is always allowed.
     """
     if gamma_e_rate >= 0.0:
         return 1.0
     d = gamma_e - edge_min
     if d <= 0.0:
         return 0.0
-    return min(1.0, d / edge_margin)
+    ar = abs(gamma_e_rate)
+    return min(1.0, vel_max * d / (edge_margin * ar), d / (ar * dt), math.sqrt(acc_max * d) / ar)
 
 
 @njit(cache=True)
