@@ -112,9 +112,8 @@ def test_approaching_the_straight_arm_stops_before_the_limit_without_a_spike():
     # inward motion from the edge is allowed at once
     st, qe = run["state"], tuple(run["q"][-1])
     signed = dataclasses.replace(CFG, mapping=dataclasses.replace(CFG.mapping, signed_speed=True))
-    out, _ = step(signed, st, SynergyInputs(dt_s=DT, q_measured=qe, raw_channels=raw_from_u(-1.0, 0.0, 0.0),
-                                            sample_age_s=0.0, selector=3, active=True))
-    assert out.qdot_cmd[3] > 0
+    back = simulate(signed, qe, lambda t: (-1.0, 0.0, 0.0), lambda t: 3, t_end=0.5, dt=DT, state=st)
+    assert back["q"][-1, 3] > edge + 0.1 and back["outputs"][-1].scale == pytest.approx(1.0)
 
 
 @settings(max_examples=40, deadline=None)
