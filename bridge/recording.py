@@ -23,6 +23,7 @@ string -> numpy unicode; a list of numbers -> a 2-D array (n, k); a nested objec
 from __future__ import annotations
 
 import fnmatch
+from operator import itemgetter
 import json
 import logging
 import struct
@@ -33,6 +34,15 @@ from pathlib import Path
 from typing import Iterable, Iterator, Sequence
 
 import numpy as np
+
+try:  # orjson decodes ~3x faster than json; optional (the project works without it)
+    import orjson as _fastjson
+
+    _loads = _fastjson.loads
+    _JSONError: tuple = (_fastjson.JSONDecodeError, ValueError)
+except ImportError:  # pragma: no cover - depends on the environment
+    _loads = json.loads
+    _JSONError = (ValueError,)
 
 log = logging.getLogger(__name__)
 
@@ -362,18 +372,20 @@ def _decode_json(datas: list, topic: str, path: str, errors: list) -> tuple[list
     if not datas:
         return [], np.ones(0, dtype=bool)
     try:
-        return json.loads(b"[" + b",".join(datas) + b"]"), np.ones(len(datas), dtype=bool)
-    except ValueError:
+        msgs = _loads(b"[" + b",".join(datas) + b"]")
+        if len(msgs) == len(datas) and all(type(m) is dict for m in msgs):
+            return msgs, np.ones(len(datas), dtype=bool)
+    except _JSONError:
         pass
     out, ok = [], np.ones(len(datas), dtype=bool)
     bad = 0
     for i, d in enumerate(datas):
         try:
-            obj = json.loads(d)
+            obj = _loads(d)
             if not isinstance(obj, dict):
                 raise ValueError("not a JSON object")
             out.append(obj)
-        except ValueError:
+        except _JSONError:
             ok[i] = False
             bad += 1
     errors.append(ReadError(path, -1, f"{topic}: {bad} message(s) are not valid JSON objects; skipped"))
@@ -386,20 +398,24 @@ def _column(values: list) -> np.ndarray:
     if first is None:
         return np.full(len(values), np.nan)
     try:
-        if isinstance(first, bool):
-            if all(isinstance(v, bool) for v in values):
-                return np.array(values, dtype=bool)
-        elif isinstance(first, (int, float)):
+        if isinstance(first, (bool, int, float, str)):
             arr = np.array(values)
-            if arr.dtype.kind in "if":
-                return arr if arr.dtype.kind == "f" else arr.astype(np.int64)
-            return np.array(values, dtype=np.float64)  # nulls -> NaN
-        elif isinstance(first, str):
-            if all(isinstance(v, str) for v in values):
-                return np.array(values, dtype=str)
+            kind = arr.dtype.kind
+            if isinstance(first, bool):
+                if kind == "b":
+                    return arr
+            elif isinstance(first, str):
+                if kind == "U":
+                    return arr
+            elif kind == "f":
+                return arr
+            elif kind in "iu":
+                return arr.astype(np.int64)
+            elif kind == "O" and not isinstance(first, bool):
+                return np.array(values, dtype=np.float64)  # numbers with nulls -> NaN
         elif isinstance(first, list) and all(isinstance(x, (int, float)) or x is None for x in first):
             arr = np.array(values)
-            if arr.ndim == 2 and arr.dtype.kind in "if":
+            if arr.ndim == 2 and arr.dtype.kind in "iuf":
                 return arr if arr.dtype.kind == "f" else arr.astype(np.int64)
             arr = np.array(values, dtype=np.float64)
             if arr.ndim == 2:
@@ -412,15 +428,15 @@ def _column(values: list) -> np.ndarray:
 
 
 def _columns(msgs: list, prefix: str = "") -> dict[str, np.ndarray]:
-    keys: dict[str, None] = {}
-    for m in msgs[:1] + msgs[-1:]:
-        keys.update(dict.fromkeys(m))
-    if len(msgs) > 2 and any(m.keys() != msgs[0].keys() for m in msgs[1:]):
+    k0 = msgs[0].keys()
+    uniform = all(m.keys() == k0 for m in msgs)
+    keys = dict.fromkeys(k0)
+    if not uniform:
         for m in msgs:
             keys.update(dict.fromkeys(m))
     out: dict[str, np.ndarray] = {}
     for k in keys:
-        vals = [m.get(k) for m in msgs]
+        vals = list(map(itemgetter(k), msgs)) if uniform else [m.get(k) for m in msgs]
         first = next((v for v in vals if v is not None), None)
         if isinstance(first, dict):
             sub = _columns([v if isinstance(v, dict) else {} for v in vals], prefix + k + ".")

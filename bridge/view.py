@@ -1,0 +1,195 @@
+"""`armbridge view FILE [--save OUT.rrd | --spawn | --serve]`: a session as a Rerun recording.
+
+Entities (timeline "time", host log time):
+    arm/links         LineStrips3D  S1 - S2 - S3 - S4 - elbow - wrist - hand tip, per joint state (decimated)
+    arm/wrist         Points3D      the wrist now;  arm/wrist_path  LineStrips3D (static) the whole path
+    arm/velocity      Arrows3D      measured wrist velocity (x 1 s, m) from the wrist
+    arm/hand          Arrows3D      hand direction (0.1 m) from the wrist
+    signals/{u1,u2,u3,v_w,phi,theta}, joints/{gamma_s,...}, setpoint/{S1..S4}, timing/latency_us,
+    synergy/scale     Scalars
+    bridge/state      TextLog       daemon state transitions and faults
+
+Everything goes through `rr.send_columns` (one call per entity), because a row-wise `rr.log` costs
+tens to hundreds of µs and an hour at 1 kHz has millions of rows.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from bridge.recording import RecordingError, Session, load_session
+
+log = logging.getLogger(__name__)
+
+VIEW_TOPICS = ("/arm/joint_state", "/arm/setpoint", "/patient/signals", "/synergy/status", "/bridge/state",
+               "/bridge/timing")
+Q_NAMES = ("gamma_s", "beta_s", "alpha_s", "gamma_e", "gamma_w")
+SLOTS = ("S1", "S2", "S3", "E", "W", "S4")
+HAND_LENGTH_M = 0.1
+
+
+def _rz(t):
+    c, s, z, o = np.cos(t), np.sin(t), np.zeros_like(t), np.ones_like(t)
+    return np.stack([np.stack([c, -s, z], -1), np.stack([s, c, z], -1), np.stack([z, z, o], -1)], -2)
+
+
+def _ry(t):
+    c, s, z, o = np.cos(t), np.sin(t), np.zeros_like(t), np.ones_like(t)
+    return np.stack([np.stack([c, z, s], -1), np.stack([z, o, z], -1), np.stack([-s, z, c], -1)], -2)
+
+
+def _rx(t):
+    c, s, z, o = np.cos(t), np.sin(t), np.zeros_like(t), np.ones_like(t)
+    return np.stack([np.stack([o, z, z], -1), np.stack([z, c, -s], -1), np.stack([z, s, c], -1)], -2)
+
+
+def chain_points(q: np.ndarray, a: float, l: float) -> np.ndarray:
+    """(n, 7, 3) points S1, S2, S3, S4, elbow, wrist, hand tip following the chain in paper-notes.md."""
+    gs, bs, al, ge, gw = (q[:, i] for i in range(5))
+    x = np.array([1.0, 0.0, 0.0])
+    r1 = _rz(gs)
+    p1 = np.zeros((len(q), 3))
+    p2 = p1 + a * (r1 @ x)
+    r2 = r1 @ _ry(bs)
+    p3 = p2 + a * (r2 @ x)
+    r3 = r2 @ _rx(al)
+    p4 = p3 + a * (r3 @ x)
+    r4 = r3 @ _rz(-ge / 2)
+    pe = p4 + l * (r4 @ x)
+    r5 = r4 @ _rz(ge)
+    pw = pe + l * (r5 @ x)
+    hand = (r5 @ _rz(gw)) @ x
+    return np.stack([p1, p2, p3, p4, pe, pw, pw + HAND_LENGTH_M * hand], 1)
+
+
+def _every(n: int, t_ns: np.ndarray, rate_hz: float) -> np.ndarray:
+    """Indices decimating samples to about rate_hz (by time)."""
+    if n == 0 or rate_hz <= 0:
+        return np.arange(n)
+    bucket = ((t_ns - t_ns[0]) * rate_hz // 1_000_000_000).astype(np.int64)
+    return np.nonzero(np.diff(np.concatenate([[-1], bucket])) > 0)[0]
+
+
+def build(session: Session, rec, rate_3d_hz: float = 50.0) -> dict[str, int]:
+    """Send the session to the Rerun recording stream `rec` in columns; returns rows per entity."""
+    import rerun as rr
+
+    rows: dict[str, int] = {}
+
+    def tcol(t_ns):
+        return [rr.TimeColumn("time", timestamp=np.asarray(t_ns, dtype=np.int64).astype("datetime64[ns]"))]
+
+    def scalars(path, t_ns, values):
+        values = np.asarray(values, dtype=np.float64)
+        if len(values):
+            rr.send_columns(path, indexes=tcol(t_ns), columns=rr.Scalars.columns(scalars=values), recording=rec)
+            rows[path] = len(values)
+
+    js = session.topics.get("/arm/joint_state")
+    g = session.geometry
+    if js is not None and len(js["log_time_ns"]):
+        t = js["log_time_ns"]
+        for i, name in enumerate(Q_NAMES):
+            scalars(f"joints/{name}", t, js["position"][:, i])
+        if g.a is not None and g.l is not None:
+            ok = np.all(np.isfinite(js["position"]), axis=1)
+            q, tq = js["position"][ok], t[ok]
+            pts_all = chain_points(q, g.a, g.l)
+            wrist = pts_all[:, 5]
+            ts = (tq - tq[0]) / 1e9
+            vel = np.gradient(wrist, ts, axis=0) if len(ts) > 2 and np.all(np.diff(ts) > 0) else np.zeros_like(wrist)
+            sel = _every(len(tq), tq, rate_3d_hz)
+            pts = pts_all[sel]
+            rr.send_columns("arm/links", indexes=tcol(tq[sel]),
+                            columns=rr.LineStrips3D.columns(strips=pts), recording=rec)
+            rr.send_columns("arm/wrist", indexes=tcol(tq[sel]),
+                            columns=rr.Points3D.columns(positions=pts[:, 5]), recording=rec)
+            rr.send_columns("arm/velocity", indexes=tcol(tq[sel]),
+                            columns=rr.Arrows3D.columns(origins=pts[:, 5], vectors=vel[sel]), recording=rec)
+            rr.send_columns("arm/hand", indexes=tcol(tq[sel]),
+                            columns=rr.Arrows3D.columns(origins=pts[:, 5], vectors=pts[:, 6] - pts[:, 5]),
+                            recording=rec)
+            rr.log("arm/wrist_path", rr.LineStrips3D([wrist[_every(len(tq), tq, 200.0)]]), static=True,
+                   recording=rec)
+            for k in ("arm/links", "arm/wrist", "arm/velocity", "arm/hand"):
+                rows[k] = len(sel)
+            rows["arm/wrist_path"] = 1
+    ps = session.topics.get("/patient/signals")
+    if ps is not None and len(ps["log_time_ns"]):
+        t = ps["log_time_ns"]
+        if "u" in ps:
+            for i in range(ps["u"].shape[1]):
+                scalars(f"signals/u{i + 1}", t, ps["u"][:, i])
+        for k in ("v_w", "phi", "theta"):
+            if k in ps:
+                scalars(f"signals/{k}", t, ps[k])
+    sp = session.topics.get("/arm/setpoint")
+    if sp is not None and len(sp["log_time_ns"]):
+        for i in range(min(6, sp["velocity"].shape[1])):
+            scalars(f"setpoint/{SLOTS[i]}", sp["log_time_ns"], sp["velocity"][:, i])
+    tm = session.topics.get("/bridge/timing")
+    if tm is not None and len(tm["log_time_ns"]):
+        scalars("timing/latency_us", tm["log_time_ns"], tm["latency_ns"] / 1e3)
+    st = session.topics.get("/synergy/status")
+    if st is not None and len(st["log_time_ns"]) and "scale" in st:
+        scalars("synergy/scale", st["log_time_ns"], st["scale"])
+    bs = session.topics.get("/bridge/state")
+    if bs is not None and len(bs["log_time_ns"]):
+        text = [f"{p} -> {s} ({e}): {r}" for p, s, e, r in zip(bs["previous"], bs["state"], bs["event"], bs["reason"])]
+        levels = ["ERROR" if s == "FAULT" or e == "fault" else "INFO" for s, e in zip(bs["state"], bs["event"])]
+        rr.send_columns("bridge/state", indexes=tcol(bs["log_time_ns"]),
+                        columns=rr.TextLog.columns(text=text, level=levels), recording=rec)
+        rows["bridge/state"] = len(text)
+    return rows
+
+
+def cli(argv: list[str], prog: str = "armbridge view") -> int:
+    ap = argparse.ArgumentParser(prog=prog, description="Show a session in Rerun (3D arm, trails, time series).")
+    ap.add_argument("file", metavar="FILE", help="MCAP recording")
+    out = ap.add_mutually_exclusive_group()
+    out.add_argument("--save", metavar="OUT.rrd", help="write a .rrd file instead of showing it")
+    out.add_argument("--spawn", action="store_true", help="spawn a Rerun viewer (the default)")
+    out.add_argument("--serve", action="store_true", help="serve over gRPC for a viewer to connect; Ctrl-C stops")
+    ap.add_argument("--rate-3d", type=float, default=50.0, metavar="HZ", help="3D arm rate (default 50 Hz)")
+    args = ap.parse_args(argv)
+    if args.save:
+        d = Path(args.save).resolve().parent
+        if not d.is_dir():
+            print(f"{prog}: error: --save {args.save}: directory {d} does not exist", file=sys.stderr)
+            return 2
+    try:
+        session = load_session(args.file, topics=VIEW_TOPICS, progress=sys.stderr.isatty())
+    except RecordingError as err:
+        print(f"{prog}: error: {err}", file=sys.stderr)
+        return 2
+    for e in session.errors:
+        print(f"{prog}: {args.file}: damaged recording, showing what is readable: {e}", file=sys.stderr)
+    import rerun as rr
+
+    rec = rr.RecordingStream("armbridge", recording_id=Path(args.file).stem)
+    if args.save:
+        rec.save(args.save)
+    elif args.serve:
+        uri = rec.serve_grpc()
+        print(f"serving: {uri}  (connect with: rerun {uri})", flush=True)
+    else:
+        rec.spawn()
+    rows = build(session, rec, rate_3d_hz=args.rate_3d)
+    log.info("sent %s", rows)
+    rec.flush()
+    if args.serve:
+        try:
+            while True:
+                time.sleep(1)
+        except KeyboardInterrupt:
+            pass
+    if args.save:
+        rec.disconnect()
+        print(f"wrote {args.save} ({sum(rows.values())} rows, {len(rows)} entities)")
+    return 1 if session.errors else 0
