@@ -97,6 +97,7 @@ class RawChannel:
     direction: str  # "rx" | "tx"
     log_time_ns: np.ndarray
     data: list
+    publish_time_ns: np.ndarray | None = None
 
 
 @dataclass
@@ -529,7 +530,7 @@ def load_session(path_or_paths, topics: Sequence[str] | None = None, progress: b
             bits = topic.strip("/").split("/")
             direction = bits[1] if len(bits) > 2 else ""
             link = "/".join(bits[2:]) if len(bits) > 2 else topic
-            session.raw[topic] = RawChannel(topic, link, direction, logt, datas)
+            session.raw[topic] = RawChannel(topic, link, direction, logt, datas, pubt)
             continue
         if info["message_encoding"] != "json":
             session.errors.append(ReadError(parts[0][1] if parts else "", -1,
