@@ -135,8 +135,9 @@ def cli(argv: list[str], prog: str = "armbridge sim") -> int:
             signal.signal(s, h)
         sim.stop()
         counts = sim.fault_counts
-        logging.getLogger(__name__).info("stopped at t=%.3f s; stats %s; faults %s", sim.time_s,
-                                         dict(sim.stats), counts)
+        logging.getLogger(__name__).log(logging.WARNING if counts else logging.INFO,
+                                        "stopped at t=%.3f s; stats %s; faults injected %s", sim.time_s,
+                                        dict(sim.stats), counts)
     if sim.error is not None:
         return 1
     return 0

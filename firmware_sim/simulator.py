@@ -126,6 +126,7 @@ class Simulator:
         self._txq_bytes = 0
         self._txq_cap = max(1024, int(cfg.baud / 10.0 * cfg.tx_queue_s)) if cfg.baud > 0 else 1 << 22
         self._delay: deque[tuple[float, bytes]] = deque()
+        self._coalesce = cfg.transport != "udp"  # UDP: one frame per datagram
         self._t_us = 0
         self._gate = False
         self._gate_gen = -1
@@ -258,21 +259,32 @@ class Simulator:
             return math.inf
         out, txq = self._out, self._txq
         while txq:
-            head = txq[0]
-            n = len(head)
-            if out.available(now) < n:
-                return out.wait_for(n, now)
-            w = self.transport.write(bytes(head))
+            # Gather the whole frames the line allows now into one write (a PTY write costs ~25 us).
+            budget = out.available(now)
+            n_frames, size = 0, 0
+            for f in txq:
+                if size + len(f) > budget or (n_frames and not self._coalesce):
+                    break
+                size += len(f)
+                n_frames += 1
+            if n_frames == 0:
+                return out.wait_for(len(txq[0]), now)
+            chunk = bytes(txq[0]) if n_frames == 1 else b"".join(txq[i] for i in range(n_frames))
+            w = self.transport.write(chunk)
             if w <= 0:
                 return 0.002  # OS buffer full (host not reading): retry soon
             out.take(w)
             self.stats["tx_bytes"] += w
             self._txq_bytes -= w
-            if w < n:
-                del head[:w]
-                return 0.0005
-            txq.popleft()
-            self.stats["tx_frames"] += 1
+            while w > 0:
+                head = txq[0]
+                if w >= len(head):
+                    w -= len(head)
+                    txq.popleft()
+                    self.stats["tx_frames"] += 1
+                else:
+                    del head[:w]  # a partial write: the rest goes first next time
+                    return 0.0005
         if self._delay:
             return max(0.0, self._delay[0][0] - now)
         return math.inf
@@ -293,7 +305,14 @@ class Simulator:
             self._in.take(len(data))
         self.stats["rx_bytes"] += len(data)
         self._check_gen()
-        msgs = self._parser.parse_buffer(data) or []
+        try:
+            msgs = self._parser.parse_buffer(data) or []
+        except Exception as err:  # a codec corner case must not take the firmware down
+            self.stats["rx_bad"] += 1
+            log.warning("undecodable input (%s): %d bytes discarded", err, len(data))
+            self._parser = al.MAVLink(None, 1, 0)
+            self._parser.robust_parsing = True
+            return []
         good = []
         for m in msgs:
             if m.get_type() == "BAD_DATA":
@@ -326,7 +345,13 @@ class Simulator:
         for m in msgs:
             if m.get_type() == "ARM_SETPOINT":
                 self.stats["setpoints"] += 1
-            for reply in self.controller.handle(m, self._t_us):
+            try:
+                replies = self.controller.handle(m, self._t_us)
+            except Exception:  # hostile field values: log and count, keep running
+                self.stats["rx_rejected"] += 1
+                log.exception("message %s rejected", m.get_type())
+                replies = []
+            for reply in replies:
                 self._send(self._mav_ctl, reply)
             self._maybe_status(force=False)
             if lockstep and m.get_type() == "ARM_SETPOINT":

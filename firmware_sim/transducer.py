@@ -18,6 +18,7 @@ SYSID = 1
 COMPID = 158  # MAV_COMP_ID_PERIPHERAL
 RAW_ZERO = 32768
 RAW_SCALE = 16384
+NOISE_BLOCK = 512
 
 
 class TransducerBoard:
@@ -29,13 +30,23 @@ class TransducerBoard:
         self.tremor_hz = scenario.tremor_hz if tremor_hz is None else tremor_hz
         self.rng = np.random.Generator(np.random.PCG64([int(seed) & 0xFFFFFFFF, 0x7A5D]))
         self.seq = 0
+        self._noise: list[list[float]] = []
+        self._noise_i = 0
 
     def sample(self, t_s: float, now_us: int):
         """ARM_TRANSDUCER for scenario time t_s (s) stamped with device time now_us."""
         u1, u2, u3, buttons, selector = self.scenario.at(t_s)
-        noise = self.rng.standard_normal(4) * self.noise_std
-        tr = self.tremor_amp * math.sin(2.0 * math.pi * self.tremor_hz * t_s)
-        tr2 = self.tremor_amp * math.sin(2.0 * math.pi * self.tremor_hz * t_s + 1.3)
+        if self._noise_i >= len(self._noise):
+            # Drawn in blocks (cheaper than one call per sample); the sequence is the same either way.
+            self._noise = (self.rng.standard_normal((NOISE_BLOCK, 4)) * self.noise_std).tolist()
+            self._noise_i = 0
+        noise = self._noise[self._noise_i]
+        self._noise_i += 1
+        if self.tremor_amp:
+            w = 2.0 * math.pi * self.tremor_hz * t_s
+            tr, tr2 = self.tremor_amp * math.sin(w), self.tremor_amp * math.sin(w + 1.3)
+        else:
+            tr = tr2 = 0.0
         us = (u1 + noise[0], u2 + tr + noise[1], u3 + tr2 + noise[2], noise[3])
         raw = [min(65535, max(0, int(round(RAW_ZERO + u * RAW_SCALE)))) for u in us]
         msg = al.MAVLink_arm_transducer_message(now_us, raw, self.seq & 0xFFFFFFFF, buttons, selector)

@@ -86,3 +86,34 @@ def test_token_bucket():
     assert abs(b.wait_for(184, 0.001) - (184 - 92.16) / 92160) < 1e-12
     assert b.available(10.0) == 500
     assert TokenBucket(0, 10).available(0.0) > 1 << 20
+
+
+def test_hostile_input_is_counted_not_fatal():
+    """Random bytes, bad-CRC frames, bit-flipped set-points, a PARAM_SET with a non-UTF-8 name, reads of
+    unknown names/indices, a NaN command parameter and set-points for another component: the simulator
+    keeps running, counts the bad frames, rejects (and counts) the NaN set-point, ignores the rest."""
+    import random
+
+    with connected(SimConfig(lockstep=True, lockstep_timeout_s=0.01)) as (sim, host):
+        rnd = random.Random(1)
+        host.write(bytes(rnd.randrange(256) for _ in range(5000)))
+        host.send(al.MAVLink_param_set_message(1, 1, b"\xff\xfe\x80abc", 1.0, al.MAV_PARAM_TYPE_REAL32))
+        host.send(al.MAVLink_param_request_read_message(1, 1, b"\xff\xfe", -1))
+        host.send(al.MAVLink_param_request_read_message(1, 1, b"", 9999))
+        host.send(al.MAVLink_command_long_message(1, 1, al.MAV_CMD_COMPONENT_ARM_DISARM, 0, float("nan"),
+                                                  0, 0, 0, 0, 0, 0))
+        host.send(al.MAVLink_arm_setpoint_message(0, 0, [float("nan")] * 6, 0, 0, 1, 1))
+        host.send(al.MAVLink_arm_setpoint_message(0, 0, [9.0] * 6, 0, 0, 1, 7))
+        for _ in range(50):
+            b = bytearray(al.MAVLink_arm_setpoint_message(0, 0, [0.0] * 6, 0, 0, 1, 1).pack(host.mav))
+            b[rnd.randrange(len(b))] ^= 1 << rnd.randrange(8)
+            host.write(bytes(b))
+        host.heartbeat()
+        msgs = []
+        s = host.run(30, on_msg=msgs.append)
+        assert len(s) == 30 and sim.error is None
+        assert sim.stats["rx_bad"] > 40
+        assert sim.controller.rejected_setpoints == 1
+        assert sim.controller.state == al.ARM_CONTROLLER_STATE_DISABLED
+        assert [m.result for m in msgs if m.get_type() == "COMMAND_ACK"] == [al.MAV_RESULT_DENIED]
+        assert sim.params.rejected == 1

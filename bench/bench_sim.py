@@ -1,0 +1,132 @@
+"""Benchmark of the firmware simulator: lockstep real-time factor and paced link throughput.
+
+    .venv/bin/python bench/bench_sim.py [--frames 5000] [--runs 3]
+
+1. Lockstep real-time factor: `armbridge sim --lockstep` as its own process, a scripted host in this
+   process answering every ARM_JOINT_STATE (500 Hz, 2 regulator steps per period at 1 kHz) with an
+   ARM_SETPOINT. RTF = simulated seconds / wall seconds (target >= 20). Also the same with the simulator
+   in-process (a thread: shares the GIL with the host), and the compute-only bound (regulators + plant +
+   encoders + frame packing, no I/O).
+2. Paced throughput: real-time simulator overloading the line (state + transducer at more than the baud
+   allows), host reading; bytes received per second as a fraction of baud/10 (target >= 95 %).
+Medians of `runs` runs are printed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from firmware_sim import SimConfig, Simulator  # noqa: E402
+from firmware_sim.testhost import ScriptedHost  # noqa: E402
+
+ANSWER = [0.0, 0.05, 0.0, 0.2, 0.1, 0.0]
+
+
+def _start_process(*args):
+    p = subprocess.Popen([sys.executable, "-m", "bridge.cli", "sim", *args], stdout=subprocess.PIPE,
+                         stderr=subprocess.DEVNULL, text=True, cwd=ROOT)
+    line = p.stdout.readline()
+    if not line.startswith("device: "):
+        p.kill()
+        raise RuntimeError(f"simulator did not start: {line!r}")
+    return p, line.split(" ", 1)[1].strip()
+
+
+def _lockstep_host(dev: str, frames: int) -> float:
+    with ScriptedHost(dev) as host:
+        host.heartbeat()
+        host.enable(True)
+        host.run(50, answer=lambda s: ANSWER)  # warm up
+        t0 = time.perf_counter()
+        s = host.run(frames, answer=lambda s: ANSWER, timeout=600)
+        wall = time.perf_counter() - t0
+    sim_s = (s[-1].time_usec - s[0].time_usec) / 1e6
+    return sim_s / wall
+
+
+def lockstep_rtf_process(frames: int) -> float:
+    p, dev = _start_process("--lockstep", "--seed", "1", "--rate", "500")
+    try:
+        return _lockstep_host(dev, frames)
+    finally:
+        p.terminate()
+        p.wait(timeout=10)
+
+
+def lockstep_rtf_thread(frames: int) -> float:
+    sim = Simulator(SimConfig(lockstep=True, seed=1))
+    dev = sim.start()
+    try:
+        return _lockstep_host(dev, frames)
+    finally:
+        sim.stop()
+
+
+def compute_only_rtf(frames: int) -> float:
+    sim = Simulator(SimConfig(lockstep=True, seed=1))
+    c = sim.controller
+    c._enable(0)
+    mav = sim._mav_ctl
+    t_us = 0
+    t0 = time.perf_counter()
+    for _ in range(frames):
+        t_us += 2000
+        c.setpoint, c.v_ref, c.last_setpoint_us = ANSWER, list(ANSWER), t_us
+        c.advance(t_us, 0.002, 2)
+        c.joint_state(t_us, 0.002).pack(mav)
+        sim.board.sample(t_us / 1e6, t_us).pack(sim._mav_trd)
+    return frames * 0.002 / (time.perf_counter() - t0)
+
+
+def throughput(baud: int, rate: int, seconds: float = 2.0) -> float:
+    p, dev = _start_process("--baud", str(baud), "--rate", str(rate))
+    try:
+        with ScriptedHost(dev) as host:
+            host.heartbeat()
+            t_end = time.monotonic() + 0.5
+            while time.monotonic() < t_end:
+                host.recv(0.05)
+            n0, t0 = host.rx_bytes, time.monotonic()
+            while time.monotonic() - t0 < seconds:
+                host.recv(0.05)
+            got = (host.rx_bytes - n0) / (time.monotonic() - t0)
+    finally:
+        p.terminate()
+        p.wait(timeout=10)
+    return got / (baud / 10.0)
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--frames", type=int, default=5000)
+    ap.add_argument("--runs", type=int, default=3)
+    a = ap.parse_args()
+
+    def med(fn, *args):
+        vals = [fn(*args) for _ in range(a.runs)]
+        return statistics.median(vals), vals
+
+    m, v = med(compute_only_rtf, a.frames)
+    print(f"compute-only bound (regulators+plant+encoders+packing), 500 Hz: RTF median {m:.1f}x  runs {[round(x, 1) for x in v]}")
+    m, v = med(lockstep_rtf_process, a.frames)
+    print(f"lockstep RTF, simulator process + host answering every frame at 500 Hz: median {m:.1f}x "
+          f"(target >= 20x)  runs {[round(x, 1) for x in v]}")
+    m, v = med(lockstep_rtf_thread, a.frames)
+    print(f"lockstep RTF, simulator thread in the host's process (shared GIL): median {m:.1f}x  runs {[round(x, 1) for x in v]}")
+    for baud, rate in ((921600, 2000), (115200, 500)):
+        m, v = med(throughput, baud, rate)
+        print(f"paced throughput, overloaded {baud} baud (state+transducer at {rate} Hz): median {100 * m:.1f} % "
+              f"of baud/10 (target >= 95 %)  runs {[round(100 * x, 1) for x in v]}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
