@@ -31,7 +31,10 @@ S_LATCHED, S_MEM_PHI, S_MEM_THETA, S_MEM_ALPHA, S_MEM_GAMMA = 6, 7, 8, 9, 10
 S_REF_VALID, S_REF_A, S_REF_G, S_TGT_A, S_OFF_A, S_OFF_G = 11, 12, 13, 14, 15, 16
 S_PREV = 17          # 6 previous commanded slot velocities
 S_TGT_G = 23
-N_STATE = 24
+S_LP_DT = 24         # low-pass coefficient cache: dt it was computed for,
+S_LP_FC = 25         # 3 cutoffs (Hz) it was computed for,
+S_LP_A = 28          # 3 coefficients
+N_STATE = 31
 
 # ---- outputs ----------------------------------------------------------------------------------------
 O_CMD = 0            # 6

@@ -21,35 +21,40 @@ TWO_PI = 2.0 * math.pi
 
 
 @njit(cache=True)
+def c0_from_trig(cd, sd, ct, st, cb, sb, c_half, s_half, v_w, a, l):  # noqa: E741
+    """C0 (Eq. 5) from precomputed cos/sin of (phi - gamma_s), theta, beta_s and gamma_e/2."""
+    big_r = 2.0 * a + 2.0 * l * c_half
+    rho = a + cb * big_r
+    gs_dot = v_w * sd * ct / rho
+    bs_dot = v_w * (st * cb - cd * ct * sb) / big_r
+    ge_dot = -v_w * (st * sb + cd * ct * cb) / (l * s_half)
+    return gs_dot, bs_dot, ge_dot
+
+
+@njit(cache=True)
 def c0_scalar(gs, bs, ge, v_w, phi, theta, a, l):  # noqa: E741
     """C0 for one sample: (gamma_s_dot, beta_s_dot, gamma_e_dot) rad/s.
 
     Singular at sin(gamma_e/2) = 0 (straight arm) and rho = 0 (wrist on the s1 axis); the limits stage
     keeps the arm away from both, here the result is just inf/NaN there.
     """
-    big_r = 2.0 * a + 2.0 * l * math.cos(0.5 * ge)
-    rho = a + math.cos(bs) * big_r
     d = phi - gs
-    cd, sd = math.cos(d), math.sin(d)
-    ct, st = math.cos(theta), math.sin(theta)
-    cb, sb = math.cos(bs), math.sin(bs)
-    gs_dot = v_w * sd * ct / rho
-    bs_dot = v_w * (st * cb - cd * ct * sb) / big_r
-    ge_dot = -v_w * (st * sb + cd * ct * cb) / (l * math.sin(0.5 * ge))
-    return gs_dot, bs_dot, ge_dot
+    return c0_from_trig(math.cos(d), math.sin(d), math.cos(theta), math.sin(theta), math.cos(bs),
+                        math.sin(bs), math.cos(0.5 * ge), math.sin(0.5 * ge), v_w, a, l)
+
+
+@njit(cache=True)
+def shoulder_direction_from_trig(cd, sd, ct, st, cb, sb):
+    """(x1, y1, z1) of Eq. B.2 from precomputed cos/sin of (phi - gamma_s), theta, beta_s."""
+    return cb * cd * ct + sb * st, sd * ct, sb * cd * ct - cb * st
 
 
 @njit(cache=True)
 def shoulder_direction_scalar(gs, bs, phi, theta):
     """(x1, y1, z1): the direction (phi, theta) expressed in the shoulder frame (Oxyz)_1 (Eq. B.2)."""
     d = phi - gs
-    cd, sd = math.cos(d), math.sin(d)
-    ct, st = math.cos(theta), math.sin(theta)
-    cb, sb = math.cos(bs), math.sin(bs)
-    x1 = cb * cd * ct + sb * st
-    y1 = sd * ct
-    z1 = sb * cd * ct - cb * st
-    return x1, y1, z1
+    return shoulder_direction_from_trig(math.cos(d), math.sin(d), math.cos(theta), math.sin(theta),
+                                        math.cos(bs), math.sin(bs))
 
 
 @njit(cache=True)
@@ -106,6 +111,13 @@ def c1_branch_scalar(gs, bs, ge, phi, theta, alpha_now, gamma_w_now, alpha_held,
     A result outside its window is clamped into it (clamped = True; the hand then misses the direction).
     """
     x1, y1, z1 = shoulder_direction_scalar(gs, bs, phi, theta)
+    return c1_branch_from_x(x1, y1, z1, ge, alpha_now, gamma_w_now, alpha_held, a_lo, a_hi, w_lo, w_hi,
+                            x1_eps)
+
+
+@njit(cache=True)
+def c1_branch_from_x(x1, y1, z1, ge, alpha_now, gamma_w_now, alpha_held, a_lo, a_hi, w_lo, w_hi, x1_eps):
+    """`c1_branch_scalar` from the shoulder-frame direction (x1, y1, z1) of Eq. B.2."""
     x1 = min(1.0, max(-1.0, x1))
     undefined = abs(x1) > 1.0 - x1_eps
     ac = math.acos(x1)

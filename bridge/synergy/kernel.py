@@ -31,9 +31,10 @@ from bridge.synergy._layout import (
     O_U, O_VALID, O_VW, O_WV, R_AGE, R_ALPHA_UNDEF, R_DT, R_INACTIVE, R_NONFINITE, R_OK, R_RAW_NAN,
     R_RAW_RANGE, R_RHO, R_SELECTOR, R_STALE, R_STATE, R_STOP, R_WRIST_RANGE, S_FILT, S_LATCHED,
     S_MEM_ALPHA, S_MEM_GAMMA, S_MEM_PHI, S_MEM_THETA, S_MODE, S_OFF_A, S_OFF_G, S_PREV, S_PRIMED,
-    S_REF_A, S_REF_G, S_REF_VALID, S_TGT_A, S_TGT_G, S_WAS_ACTIVE,
+    S_REF_A, S_REF_G, S_REF_VALID, S_TGT_A, S_TGT_G, S_WAS_ACTIVE, S_LP_DT, S_LP_FC, S_LP_A,
 )
-from bridge.synergy.converters import c0_scalar, c1_branch_scalar
+from bridge.synergy.converters import c0_from_trig, c1_branch_from_x, shoulder_direction_from_trig, \
+    shoulder_direction_scalar
 from bridge.synergy.limits import (
     ALPHA_UNDEFINED, INACTIVE, JOINT_ACCELERATION, JOINT_POSITION, JOINT_VELOCITY, NONE, SIGNAL_INVALID,
     STATE_INVALID, STOP, WORKSPACE_EDGE, WRIST_RANGE, clamp_position_step, edge_factor, position_factor,
@@ -131,9 +132,13 @@ def tick(cfg, st, inp, out):
             st[S_PRIMED] = 1.0
         else:
             for k in range(3):
-                ch = int(cfg[C_MAP_U + k])
-                al = lowpass_alpha(cfg[C_CH + 8 * ch + CH_CUTOFF], dt)
-                st[S_FILT + k] = st[S_FILT + k] + al * (out[O_U + k] - st[S_FILT + k])
+                fc = cfg[C_CH + 8 * int(cfg[C_MAP_U + k]) + CH_CUTOFF]
+                # exp() only when dt or the cutoff changed (cached in the state, keyed by both)
+                if dt != st[S_LP_DT] or fc != st[S_LP_FC + k]:
+                    st[S_LP_A + k] = lowpass_alpha(fc, dt)
+                    st[S_LP_FC + k] = fc
+                st[S_FILT + k] = st[S_FILT + k] + st[S_LP_A + k] * (out[O_U + k] - st[S_FILT + k])
+            st[S_LP_DT] = dt
         u1 = st[S_FILT]
         u2 = st[S_FILT + 1]
         u3 = st[S_FILT + 2]
@@ -182,6 +187,17 @@ def tick(cfg, st, inp, out):
     ge = inp[I_Q + 3]
     gw = inp[I_Q + 4]
     s4_pos = inp[I_S4] if s4_act else -0.5 * ge
+    # trigonometry of the measured arm, once per tick (C0, C1 and the commanded wrist velocity share it)
+    cgs = math.cos(gs)
+    sgs = math.sin(gs)
+    cbs = math.cos(bs)
+    sbs = math.sin(bs)
+    c_half = math.cos(0.5 * ge)
+    s_half = math.sin(0.5 * ge)
+    cph = math.cos(phi)
+    sph = math.sin(phi)
+    cth = math.cos(theta)
+    sth = math.sin(theta)
 
     # ---- 3. switching network and memory elements ---------------------------------------------------
     if mode != int(st[S_MODE]) or st[S_WAS_ACTIVE] == 0.0:
@@ -233,10 +249,12 @@ def tick(cfg, st, inp, out):
         st[S_REF_VALID] = 0.0
     else:
         # ---- 5. C0 and the wrist scale factor ----------------------------------------------------------
-        big_r = 2.0 * a + 2.0 * l * math.cos(0.5 * ge)
-        rho = a + math.cos(bs) * big_r
+        big_r = 2.0 * a + 2.0 * l * c_half
+        rho = a + cbs * big_r
+        cd = cph * cgs + sph * sgs  # cos(phi - gamma_s)
+        sd = sph * cgs - cph * sgs  # sin(phi - gamma_s)
         if v_w != 0.0:
-            g0, g1, g3 = c0_scalar(gs, bs, ge, v_w, phi, theta, a, l)
+            g0, g1, g3 = c0_from_trig(cd, sd, cth, sth, cbs, sbs, c_half, s_half, v_w, a, l)
         else:
             g0, g1, g3 = 0.0, 0.0, 0.0
         if rho < cfg[C_RHO_MIN]:
@@ -284,14 +302,14 @@ def tick(cfg, st, inp, out):
             tg = st[S_MEM_GAMMA]
         else:
             if mode == M_TANGENTIAL:
-                dphi, dth = phi, theta
+                x1, y1, z1 = shoulder_direction_from_trig(cd, sd, cth, sth, cbs, sbs)
             else:
-                dphi, dth = st[S_MEM_PHI], st[S_MEM_THETA]
+                x1, y1, z1 = shoulder_direction_scalar(gs, bs, st[S_MEM_PHI], st[S_MEM_THETA])
             # continuity with the previous target once running, with the measured state on entry
             near_a = st[S_TGT_A] if ref_valid else al
             near_g = st[S_TGT_G] if ref_valid else gw
-            ta, tg, br, und, clamped = c1_branch_scalar(
-                gs, bs, ge, dphi, dth, near_a, near_g, near_a,
+            ta, tg, br, und, clamped = c1_branch_from_x(
+                x1, y1, z1, ge, near_a, near_g, near_a,
                 _lim(cfg, 2, 0), _lim(cfg, 2, 1), _lim(cfg, 4, 0), _lim(cfg, 4, 1), cfg[C_X1_EPS])
         if not ref_valid:
             off_a = al - ta
@@ -396,14 +414,12 @@ def tick(cfg, st, inp, out):
         return
 
     # commanded wrist velocity (A.2) from what is actually sent
-    big_r = 2.0 * a + 2.0 * l * math.cos(0.5 * ge)
-    rho = a + math.cos(bs) * big_r
-    cgs, sgs = math.cos(gs), math.sin(gs)
-    cbs, sbs = math.cos(bs), math.sin(bs)
+    big_r = 2.0 * a + 2.0 * l * c_half
+    rho = a + cbs * big_r
     c0o = out[O_CMD]
     c1o = out[O_CMD + 1]
     c3o = out[O_CMD + 3]
-    dr = -l * math.sin(0.5 * ge) * c3o
+    dr = -l * s_half * c3o
     drho = -sbs * big_r * c1o + cbs * dr
     wx = cgs * drho - sgs * rho * c0o
     wy = sgs * drho + cgs * rho * c0o
@@ -412,10 +428,9 @@ def tick(cfg, st, inp, out):
     out[O_WV + 1] = wy
     out[O_WV + 2] = wz
     if mode != M_STOP and v_w != 0.0:
-        ct = math.cos(theta)
-        vx = v_w * math.cos(phi) * ct
-        vy = v_w * math.sin(phi) * ct
-        vz = -v_w * math.sin(theta)
+        vx = v_w * cph * cth
+        vy = v_w * sph * cth
+        vz = -v_w * sth
         sc = (wx * vx + wy * vy + wz * vz) / (v_w * v_w)
         sc = min(1.0, max(0.0, sc))
         if sc < s * (1.0 - 1e-9) and limit != JOINT_POSITION:

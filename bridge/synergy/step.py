@@ -45,7 +45,7 @@ class SynergyState:
         v = np.zeros(L.N_STATE)
         v[L.S_MODE] = -1.0  # no mode yet: the first active tick is an entry
         for i in (L.S_MEM_PHI, L.S_MEM_THETA, L.S_MEM_ALPHA, L.S_MEM_GAMMA, L.S_REF_A, L.S_REF_G,
-                  L.S_TGT_A, L.S_TGT_G):
+                  L.S_TGT_A, L.S_TGT_G, L.S_LP_DT):
             v[i] = _NAN
         v.setflags(write=False)
         return cls(v)
