@@ -562,14 +562,15 @@ class Link(abc.ABC):
         msgs = self._mav.parse_buffer(data)
         if not msgs:
             return
+        mono = time.monotonic()
         for m in msgs:
             kind = getattr(m, "_kind", None)
             if kind is None:
-                self._accept(m, t_ns)
+                self._accept(m, t_ns, mono)
             else:
                 self._reject(m, kind)
 
-    def _accept(self, m: armlink.MAVLink_message, t_ns: int) -> None:
+    def _accept(self, m: armlink.MAVLink_message, t_ns: int, mono: float) -> None:
         c = self._c
         c["frames_in"] += 1
         h = m.get_header()
@@ -586,7 +587,7 @@ class Link(abc.ABC):
         peer.last_seq = h.seq
         peer.frames += 1
         peer.last_heard_ns = t_ns
-        peer.last_heard_mono = time.monotonic()
+        peer.last_heard_mono = mono
         if m.get_msgId() == armlink.MAVLINK_MSG_ID_HEARTBEAT:
             peer.last_heartbeat_ns = t_ns
             peer.last_heartbeat_mono = peer.last_heard_mono

@@ -146,6 +146,47 @@ class SigningConfig:
         return frozenset(_message_id(n) for n in self.allow_unsigned)
 
 
+_crc = armlink.mcrf4xx  # fastcrc (a pymavlink dependency); None -> generated decode only
+_V2_HEADER = struct.Struct("<xBxBBBBHB")
+_plans: dict[int, tuple | None] = {}
+
+
+def _plan(msg_id: int):
+    """Per message type: class, unpacker, size, field extraction plan, crc_extra byte (cached)."""
+    try:
+        return _plans[msg_id]
+    except KeyError:
+        pass
+    msgtype = armlink.mavlink_map.get(msg_id)
+    if msgtype is None:
+        _plans[msg_id] = None
+        return None
+    unpacker = msgtype.unpacker
+    zero = unpacker.unpack(bytes(unpacker.size))
+    fields = []
+    for order in msgtype.orders:
+        length = msgtype.lengths[order]
+        tip = sum(msgtype.lengths[:order])
+        if isinstance(zero[tip], bytes):
+            fields.append((tip, -1))          # char array: one bytes value, NULs stripped
+        elif length == 1:
+            fields.append((tip, 0))
+        else:
+            fields.append((tip, tip + length))
+    # decode() copies the attributes a freshly constructed message has and fills the fields with a small
+    # generated function, instead of running the generated constructor (a third of the decode time).
+    exprs = []
+    for name, (a, b) in zip(msgtype.fieldnames, fields):
+        value = f"t[{a}]" if b == 0 else f"t[{a}].rstrip(b'\\x00')" if b < 0 else f"list(t[{a}:{b}])"
+        exprs.append(f"{name!r}: {value}")
+    fill = eval(f"lambda t: {{{', '.join(exprs)}}}")  # noqa: S307 - built from the dialect's own field table
+    # Char fields get converted by the constructors (bytes -> str, with a raw copy): those types keep them.
+    template = None if any(b < 0 for _, b in fields) else msgtype(*fill(zero).values()).__dict__
+    plan = (msgtype, unpacker, unpacker.size, fill, bytes([msgtype.crc_extra]), template)
+    _plans[msg_id] = plan
+    return plan
+
+
 class ArmlinkMAVLink(armlink.MAVLink):
     """The generated codec with signature-first verification and frame re-synchronisation.
 
@@ -199,6 +240,113 @@ class ArmlinkMAVLink(armlink.MAVLink):
         self.signing.timestamp = max(self.signing.timestamp, timestamp)
         self._last_signature_failed = False
         return True
+
+    # --- fast path -----------------------------------------------------------------------------------
+    # pymavlink's generic framing and decode cost ~25 µs per frame in pure Python, which is most of a 1 kHz
+    # loop's budget on a small CPU. parse_buffer below frames whole buffers with bytes.find/slicing, and
+    # decode() takes a precomputed per-message plan for unsigned MAVLink 2 frames; everything else
+    # (signed frames, signing on, MAVLink 1, unknown ids) goes through the generated decode unchanged.
+    # tests/test_link_conformance.py checks both give identical messages for every dialect message.
+
+    def parse_buffer(self, s):
+        """Decode every complete frame in the buffered bytes + `s`; bad input comes back as tagged
+        MAVLink_bad_data (see the class docstring). None when nothing completed."""
+        buf = self.buf
+        if self.buf_index:
+            del buf[: self.buf_index]
+            self.buf_index = 0
+        buf.extend(s)
+        self.total_bytes_received += len(s)
+        out = []
+        i, n = 0, len(buf)
+        while i < n:
+            b = buf[i]
+            if b != 0xFD and b != 0xFE:
+                j2, j1 = buf.find(b"\xfd", i), buf.find(b"\xfe", i)
+                j = n if j1 < 0 and j2 < 0 else (j2 if j1 < 0 else j1 if j2 < 0 else min(j1, j2))
+                bad = armlink.MAVLink_bad_data(buf[i:j], "Bad prefix")
+                bad._kind = KIND_NOISE
+                out.append(bad)
+                i = j
+                continue
+            if n - i < 3:
+                break
+            if b == 0xFD:
+                flen = buf[i + 1] + 12 + (armlink.MAVLINK_SIGNATURE_BLOCK_LEN if buf[i + 2] & 1 else 0)
+            else:
+                flen = buf[i + 1] + 8
+            if n - i < flen:
+                break
+            mbuf = buf[i:i + flen]
+            i += flen
+            m = self._decode_tagged(mbuf)
+            kind = getattr(m, "_kind", None)
+            if kind == KIND_FRAME or kind == KIND_UNKNOWN:
+                i -= flen - 1  # the start byte was noise: rescan from the byte after it
+            else:
+                self.total_packets_received += 1
+            out.append(m)
+        del buf[:i]
+        self.expected_length = armlink.HEADER_LEN_V1 + 2
+        return out or None
+
+    def _decode_tagged(self, mbuf: bytearray):
+        try:
+            if mbuf[0] == 0xFD and mbuf[2] & ~armlink.MAVLINK_IFLAG_SIGNED:
+                raise armlink.MAVError(f"invalid incompat_flags 0x{mbuf[2]:x}")
+            m = self.decode(mbuf)
+        except armlink.MAVError as err:
+            bad = armlink.MAVLink_bad_data(mbuf, err.message)
+            self.total_receive_errors += 1
+            if err.message.startswith("Invalid signature"):
+                bad._kind = KIND_SIGNATURE if mbuf[0] == 0xFD and mbuf[2] & 1 else KIND_UNSIGNED
+                self._last_signature_failed = False
+            else:
+                bad._kind = KIND_FRAME
+            return bad
+        if isinstance(m, armlink.MAVLink_unknown):
+            msg_id = mbuf[7] | mbuf[8] << 8 | mbuf[9] << 16 if mbuf[0] == 0xFD else mbuf[5]
+            bad = armlink.MAVLink_bad_data(mbuf, f"unknown message id {msg_id}")
+            bad._kind = KIND_UNKNOWN
+            return bad
+        return m
+
+    def decode(self, msgbuf: bytearray):
+        if msgbuf[0] != 0xFD or msgbuf[2] or self.signing.secret_key is not None or _crc is None:
+            return super().decode(msgbuf)
+        mlen, compat, seq, sysid, compid, lo, hi = _V2_HEADER.unpack_from(msgbuf)
+        msg_id = lo | hi << 16
+        plan = _plan(msg_id)
+        if plan is None:
+            return super().decode(msgbuf)
+        msgtype, unpacker, size, fill, crc_extra, template = plan
+        if mlen != len(msgbuf) - 12:
+            raise armlink.MAVError(f"invalid MAVLink message length. Got {len(msgbuf) - 12} expected {mlen}, "
+                                   f"msgId={msg_id} headerlen=10")
+        crc = msgbuf[-2] | msgbuf[-1] << 8
+        if _crc(crc_extra, _crc(bytes(msgbuf[1:-2]), 0xFFFF)) != crc:
+            raise armlink.MAVError(f"invalid MAVLink CRC in msgID {msg_id}")
+        payload = bytes(msgbuf[10:-2])
+        if len(payload) < size:
+            payload += bytes(size - len(payload))
+        t = unpacker.unpack(payload[:size])
+        if template is None:
+            try:
+                m = msgtype(*fill(t).values())
+            except Exception as err:
+                raise armlink.MAVError(f"Unable to instantiate MAVLink message of type {msgtype} : {err}") from err
+            d = m.__dict__
+        else:
+            d = template.copy()
+            d.update(fill(t))
+            m = object.__new__(msgtype)
+            m.__dict__ = d
+        d["_signed"] = False
+        d["_msgbuf"] = msgbuf
+        d["_payload"] = msgbuf[6:-2]
+        d["_crc"] = crc
+        d["_header"] = armlink.MAVLink_header(msg_id, 0, compat, mlen, seq, sysid, compid)
+        return m
 
     def parse_char(self, c):
         m = super().parse_char(c)

@@ -365,3 +365,56 @@ def test_signing_key_file_with_wide_mode_is_refused(tmp_path):
     os.chmod(p, 0o644)
     with pytest.raises(LinkInitializationError, match=rf"{p}.*0644"):
         open_link("loop://keytest", signing=str(p))
+
+
+def _frame(msg_id: int, payload: bytes, seq: int = 7) -> bytes:
+    cls = armlink.mavlink_map[msg_id]
+    body = payload.rstrip(b"\x00") or payload[:1]   # MAVLink 2 trailing-zero truncation
+    header = bytes([0xFD, len(body), 0, 0, seq, 3, 4, msg_id & 0xFF, (msg_id >> 8) & 0xFF, msg_id >> 16])
+    crc = armlink.x25crc(header[1:] + body)
+    crc.accumulate(bytes([cls.crc_extra]))
+    return header + body + crc.crc.to_bytes(2, "little")
+
+
+def _snapshot(m) -> dict:
+    h = m.get_header()
+    return {"type": m.get_type(), "fields": {n: repr(getattr(m, n)) for n in m.get_fieldnames()},
+            "header": (h.msgId, h.incompat_flags, h.compat_flags, h.mlen, h.seq, h.srcSystem, h.srcComponent),
+            "msgbuf": bytes(m.get_msgbuf()), "payload": bytes(m.get_payload()), "crc": m.get_crc(),
+            "signed": m._signed, "attrs": sorted(vars(m))}
+
+
+def test_fast_decoder_matches_the_generated_decoder_for_every_message():
+    """The link's codec decodes every message of the dialect (random payloads, truncated trailing zeros)
+    to exactly what the generated pymavlink decoder produces, alone and in a concatenated stream."""
+    import random
+    from drivers.signing import ArmlinkMAVLink
+    rng = random.Random(44)
+    frames = []
+    for msg_id in sorted(armlink.mavlink_map):
+        size = armlink.mavlink_map[msg_id].unpacker.size
+        for zeros in (0, size // 3):
+            payload = bytes(rng.randrange(256) for _ in range(size - zeros)) + bytes(zeros)
+            f = _frame(msg_id, payload, seq=len(frames) % 256)
+            frames.append(f)
+            want = armlink.MAVLink(None).decode(bytearray(f))
+            got = ArmlinkMAVLink(None).decode(bytearray(f))
+            assert _snapshot(got) == _snapshot(want), armlink.mavlink_map[msg_id].msgname
+    stream = b"".join(frames)
+    ref = armlink.MAVLink(None)
+    ref.robust_parsing = True
+    want = [_snapshot(m) for m in ref.parse_buffer(stream)]
+    got = [_snapshot(m) for m in ArmlinkMAVLink(None).parse_buffer(stream)]
+    assert len(got) == len(frames) and got == want
+
+
+def test_selftest_command_passes():
+    """`armbridge selftest` (PTY pair, one link per side, every armlink message both ways) exits 0."""
+    import subprocess
+    import sys
+    from pathlib import Path
+    for extra in ([], ["--signed"]):
+        r = subprocess.run([str(Path(sys.executable).with_name("armbridge")), "selftest", *extra],
+                           capture_output=True, text=True, timeout=60)
+        assert r.returncode == 0, r.stdout + r.stderr
+        assert "selftest passed" in r.stdout and r.stdout.count(" ok") == 8
