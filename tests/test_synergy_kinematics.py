@@ -6,13 +6,14 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
 from bridge.synergy import (
     ArmGeometry, c0, c1, c1_branch, direction_angles, direction_vector, forward_kinematics, frames,
     hand_direction, rotation_to_quaternion, wrist_position, wrist_velocity,
 )
+from bridge.synergy.converters import shoulder_direction_scalar
 from bridge.synergy.geometry import rot_x, rot_y, rot_z
 
 GEO = ArmGeometry()
@@ -120,6 +121,9 @@ def test_c1_points_the_hand_along_the_commanded_direction(q, d):
     """With alpha_s, gamma_w from C1 (either branch), the FK hand direction is (φ, ϑ)'s unit vector."""
     phi, theta = d
     q = np.array(q)
+    # away from the hand-on-the-axis singularity, where acos(x1) loses half the digits
+    x1 = shoulder_direction_scalar(q[0], q[1], phi, theta)[0]
+    assume(abs(x1) < 1 - 1e-6)
     al, gw = c1(q, phi, theta)
     q2 = q.copy()
     q2[2], q2[4] = al, gw
