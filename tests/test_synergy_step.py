@@ -366,3 +366,53 @@ def test_the_daemon_config_loader_builds_and_validates_synergy_config():
         build(SynergyConfig, {"geometry": {"limits": {"w": {"pos_min": 2.0, "pos_max": 1.0}}}}, "rig.toml",
               "synergy", default=SynergyConfig.default())
     assert ArmGeometry().a == 0.05
+
+
+def test_joint_position_limit_slows_stops_and_allows_motion_away():
+    """Driving S1 into its limit: gamma_s slows inside the margin and stops at the limit, never past it;
+    the wrist's direction is kept while slowing (one factor); moving away is allowed at once."""
+    lim = CFG.geometry.limits.s1
+    q0 = np.array([1.2, 0.0, 0.0, 2.6, 0.0])     # folded arm: the straight line stays in the workspace
+    # horizontal, perpendicular to the arm's plane: gamma_s increases toward its 1.6 rad limit
+    cfg = dataclasses.replace(CFG, mapping=dataclasses.replace(CFG.mapping, phi_center=1.2 + math.pi / 2))
+    run = simulate(cfg, q0, lambda t: (1.0, 0.0, 0.0), lambda t: 3, t_end=3.0, dt=DT)
+    gs = run["q"][:, 0]
+    assert gs.max() <= lim.pos_max + 1e-12
+    assert gs[-1] > lim.pos_max - 0.02
+    outs = run["outputs"]
+    assert "joint_position" in [o.limit for o in outs]
+    for o in outs:
+        if o.limit == "joint_position" and np.linalg.norm(o.wrist_velocity) > 1e-4:
+            want = np.array([math.cos(o.phi) * math.cos(o.theta), math.sin(o.phi) * math.cos(o.theta),
+                             -math.sin(o.theta)])
+            assert _angle(np.array(o.wrist_velocity), want) < 0.02   # slowed along the same direction
+    away = simulate(cfg, run["q"][-1], lambda t: (1.0, -1.0, 0.0), lambda t: 3, t_end=0.5, dt=DT,
+                    state=run["state"])
+    assert away["q"][-1, 0] < gs[-1] - 0.01
+
+
+def test_hand_on_the_shoulder_to_wrist_axis_holds_alpha_s():
+    """Tangential with the wrist moving straight out along the shoulder-to-wrist axis: alpha_s held,
+    reported as alpha_undefined, gamma_w points the hand along the axis."""
+    q0 = np.array([0.0, 0.0, 0.7, 2.0, -0.5])    # the hand starts off the axis
+    run = simulate(CFG, q0, lambda t: (0.3, 0.0, 0.0), lambda t: 1, t_end=1.0, dt=DT)
+    outs = run["outputs"]
+    assert all(o.references["alpha_s"] == pytest.approx(0.7, abs=1e-9) for o in outs)
+    assert outs[-1].limit == "alpha_undefined" and "alpha_s held" in outs[-1].reason
+    # gamma_w converges toward -gamma_e/2 (hand along x1)
+    q = run["q"][-1]
+    assert abs(q[4] + q[3] / 2) < abs(q0[4] + q0[3] / 2)
+
+
+def test_direction_outside_the_wrist_range_is_clamped_and_reported():
+    """A hand direction no admissible (alpha_s, gamma_w) reaches: the gamma_w reference is clamped into
+    its limits, the step reports wrist_range, and the wrist still moves."""
+    # mostly backward: x1 = cos(phi) = -0.9, so |gamma_w| = acos(-0.9) ± 0.6 > 1.6 on both branches
+    cfg = dataclasses.replace(CFG, mapping=dataclasses.replace(CFG.mapping, phi_center=math.pi - 0.451))
+    q0 = np.array([0.0, 0.0, 0.0, 1.2, 0.0])
+    run = simulate(cfg, q0, lambda t: (0.2, 0.0, 0.0), lambda t: 1, t_end=0.5, dt=DT)
+    last = run["outputs"][-1]
+    wl = CFG.geometry.limits.w
+    assert last.limit == "wrist_range" and "clamped" in last.reason
+    assert wl.pos_min <= last.references["gamma_w"] <= wl.pos_max
+    assert np.linalg.norm(last.wrist_velocity) > 0.01

@@ -29,7 +29,7 @@ _MODES = tuple(MovementType(i) for i in range(4))
 _LIMIT_ARRAY = np.array(LIMIT_NAMES)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class SynergyState:
     """Everything the synergy level carries between ticks, as one read-only float64 vector.
 
