@@ -15,6 +15,7 @@ Medians of `runs` runs are printed.
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
 import subprocess
 import sys
@@ -40,22 +41,35 @@ def _start_process(*args):
     return p, line.split(" ", 1)[1].strip()
 
 
-def _lockstep_host(dev: str, frames: int) -> float:
+def _cpu_s(pid: int) -> float:
+    """utime + stime of a process, s (Linux /proc)."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def _lockstep_host(dev: str, frames: int, sim_pid: int | None = None, cpu: list | None = None) -> float:
     with ScriptedHost(dev) as host:
         host.heartbeat()
         host.enable(True)
         host.run(50, answer=lambda s: ANSWER)  # warm up
+        c0 = _cpu_s(sim_pid) if sim_pid else 0.0
+        h0 = time.process_time()
         t0 = time.perf_counter()
         s = host.run(frames, answer=lambda s: ANSWER, timeout=600)
         wall = time.perf_counter() - t0
+        if cpu is not None and sim_pid:
+            cpu.append(((_cpu_s(sim_pid) - c0) / len(s), (time.process_time() - h0) / len(s)))
     sim_s = (s[-1].time_usec - s[0].time_usec) / 1e6
     return sim_s / wall
+
+
+_CPU: list = []
 
 
 def lockstep_rtf_process(frames: int) -> float:
     p, dev = _start_process("--lockstep", "--seed", "1", "--rate", "500")
     try:
-        return _lockstep_host(dev, frames)
+        return _lockstep_host(dev, frames, p.pid, _CPU)
     finally:
         p.terminate()
         p.wait(timeout=10)
@@ -119,6 +133,10 @@ def main() -> int:
     m, v = med(lockstep_rtf_process, a.frames)
     print(f"lockstep RTF, simulator process + host answering every frame at 500 Hz: median {m:.1f}x "
           f"(target >= 20x)  runs {[round(x, 1) for x in v]}")
+    sim_cpu = statistics.median(c[0] for c in _CPU) * 1e6
+    host_cpu = statistics.median(c[1] for c in _CPU) * 1e6
+    print(f"  CPU per 500 Hz frame: simulator {sim_cpu:.0f} us, host {host_cpu:.0f} us -> CPU-bound RTF "
+          f"{2000 / (sim_cpu + host_cpu):.1f}x (lockstep is a ping-pong: the two add up, plus scheduling)")
     m, v = med(lockstep_rtf_thread, a.frames)
     print(f"lockstep RTF, simulator thread in the host's process (shared GIL): median {m:.1f}x  runs {[round(x, 1) for x in v]}")
     for baud, rate in ((921600, 2000), (115200, 500)):
