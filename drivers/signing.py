@@ -304,6 +304,11 @@ class ArmlinkMAVLink(armlink.MAVLink):
             else:
                 bad._kind = KIND_FRAME
             return bad
+        except Exception as err:  # whatever the generated code trips over, bad input must not raise
+            bad = armlink.MAVLink_bad_data(mbuf, f"undecodable frame: {err!r}")
+            bad._kind = KIND_FRAME
+            self.total_receive_errors += 1
+            return bad
         if isinstance(m, armlink.MAVLink_unknown):
             msg_id = mbuf[7] | mbuf[8] << 8 | mbuf[9] << 16 if mbuf[0] == 0xFD else mbuf[5]
             bad = armlink.MAVLink_bad_data(mbuf, f"unknown message id {msg_id}")

@@ -168,12 +168,10 @@ def drain_until_bytes(link: Link, bytes_in: int, timeout: float = 5.0) -> list:
     """recv() until the link has read `bytes_in` bytes in total; returns the frames received meanwhile."""
     out = []
     deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
+    while link.stats.bytes_in < bytes_in and time.monotonic() < deadline:
         rx = link.recv(timeout=0.01)
         if rx is not None:
             out.append(rx)
-        elif link.stats.bytes_in >= bytes_in:
-            break
     while (rx := link.recv(timeout=0)) is not None:
         out.append(rx)
     return out

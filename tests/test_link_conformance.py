@@ -418,3 +418,38 @@ def test_selftest_command_passes():
                            capture_output=True, text=True, timeout=60)
         assert r.returncode == 0, r.stdout + r.stderr
         assert "selftest passed" in r.stdout and r.stdout.count(" ok") == 8
+
+
+def test_random_bytes_never_raise_and_are_accounted_for():
+    """120 KiB of random bytes with valid frames sprinkled in, fed in random-sized reads: recv() never
+    raises, the byte accounting identity holds, and the valid frames not hit by a false start byte's
+    bogus length are still decoded (each one at most delayed)."""
+    import random
+    rng = random.Random(7)
+    link, peer = make_transport("loop")
+    try:
+        fw = Packer(1, 1)
+        msgs = custom_messages()
+        blob, valid = bytearray(), []
+        for i in range(400):
+            blob += rng.randbytes(rng.randrange(0, 600))
+            f = fw.pack(msgs[i % 4])
+            valid.append(f)
+            blob += f
+        blob += b"".join(fw.pack(msgs[0]) for _ in range(5))  # settle the parser
+        got = []
+        i = 0
+        while i < len(blob):
+            n = rng.randrange(1, 2000)
+            peer.write(bytes(blob[i:i + n]))
+            i = min(i + n, len(blob))
+            got += drain_until_bytes(link, i)
+        s = link.stats
+        assert s.bytes_in == len(blob)
+        assert s.bytes_in == sum(len(r.raw) for r in got) + s.bytes_discarded + link.mav.buf_len()
+        raws = {r.raw for r in got}
+        assert sum(f in raws for f in valid) >= 0.9 * len(valid)
+        assert all(isinstance(r.msg, armlink.MAVLink_message) for r in got)
+    finally:
+        link.close()
+        peer.close()
