@@ -33,7 +33,7 @@ sys.path.insert(0, str(ROOT / "tests"))
 sys.path.insert(0, str(ROOT))
 
 import session_factory as sf  # noqa: E402
-from bridge.analysis import ANALYSIS_TOPICS, analyze  # noqa: E402
+from bridge.analysis import analyze, load_for_analysis  # noqa: E402
 from bridge.recording import MAGIC, load_session  # noqa: E402
 from drivers import armlink  # noqa: E402
 
@@ -166,6 +166,11 @@ def generate(path: Path, minutes: float) -> int:
     return count
 
 
+def _cpu() -> float:
+    t = os.times()
+    return t.user + t.system + t.children_user + t.children_system
+
+
 def self_check(path: Path) -> None:
     """The bench's writer must produce MCAP that mcap's own reader accepts."""
     from mcap.stream_reader import StreamReader
@@ -180,6 +185,7 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--minutes", type=float, default=5.0, help="recording length to generate (default 5)")
     ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--jobs", type=int, default=os.cpu_count() or 1, help="load processes (default: cores)")
     ap.add_argument("--keep", metavar="FILE", help="write the session here (and reuse it if it exists)")
     args = ap.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
@@ -191,11 +197,12 @@ def main() -> int:
             t = time.perf_counter()
             generate(path, args.minutes)
             print(f"generated {args.minutes} min in {time.perf_counter() - t:.1f} s: {path.stat().st_size / 1e6:.1f} MB")
-        load_t, ana_t = [], []
+        load_t, ana_t, cpu_t = [], [], []
         for _ in range(args.repeat):
-            t = time.perf_counter()
-            s = load_session(path, topics=ANALYSIS_TOPICS)
+            t, c = time.perf_counter(), _cpu()
+            s = load_for_analysis(path, jobs=args.jobs)
             load_t.append(time.perf_counter() - t)
+            cpu_t.append(_cpu() - c)
             t = time.perf_counter()
             r = analyze(s)
             ana_t.append(time.perf_counter() - t)
@@ -210,7 +217,11 @@ def main() -> int:
         print(f"analyze (numpy):            median {ana_m:.2f} s")
         print(f"total: median {total:.2f} s = {minutes / total:.2f} min of recording per s; "
               f"projected one hour (3.6 M ticks): {60 / (minutes / total):.1f} s (target <= 60 s)")
-        print(f"cpu: {os.cpu_count()} cores; runs: load {['%.2f' % x for x in load_t]}, analyze {['%.2f' % x for x in ana_t]}")
+        cpu_m = statistics.median(cpu_t)
+        print(f"load_session CPU time (this process + workers): median {cpu_m:.2f} s -> one hour needs "
+              f"{60 / minutes * cpu_m:.1f} CPU-s ({60 / minutes * cpu_m / max(1, args.jobs):.1f} s wall on "
+              f"{args.jobs} idle cores); the wall figures above depend on what else runs")
+        print(f"cpu: {os.cpu_count()} cores, --jobs {args.jobs}; runs: load {['%.2f' % x for x in load_t]}, analyze {['%.2f' % x for x in ana_t]}")
     return 0
 
 

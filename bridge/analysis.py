@@ -33,6 +33,14 @@ log = logging.getLogger(__name__)
 #: The typed topics analysis needs (raw /mavlink frames are skipped: they are most of the file).
 ANALYSIS_TOPICS = ("/arm/joint_state", "/arm/setpoint", "/patient/signals", "/synergy/status",
                    "/bridge/state", "/bridge/timing", "/link/stats")
+#: The fields analysis reads (load_session decodes only these; the other topics are read whole).
+ANALYSIS_FIELDS = {
+    "/arm/joint_state": ["seq", "t_device_ns", "position", "velocity", "s4_velocity"],
+    "/arm/setpoint": ["state_seq", "velocity", "zero"],
+    "/patient/signals": ["u", "v_w", "phi", "theta"],
+    "/synergy/status": ["mode", "limit"],
+    "/bridge/timing": ["latency_ns", "late"],
+}
 SLOTS = ("S1", "S2", "S3", "E", "W", "S4")
 Q_NAMES = ("gamma_s", "beta_s", "alpha_s", "gamma_e", "gamma_w")
 LINK_COUNTERS = ("bytes_in", "bytes_out", "frames_in", "frames_out", "crc_errors", "seq_gaps",
@@ -113,12 +121,23 @@ def _pct(x: np.ndarray, p: float) -> float | None:
     return float(np.percentile(x, p)) if len(x) else None
 
 
+def _flag(col, n: int) -> np.ndarray:
+    """A boolean column; absent or null entries count as False."""
+    if col is None:
+        return np.zeros(n, dtype=bool)
+    if col.dtype.kind == "b":
+        return col
+    if col.dtype.kind == "O":
+        return np.array([v is True for v in col], dtype=bool)
+    return np.nan_to_num(col.astype(np.float64), nan=0.0) != 0
+
+
 def _latency(session: Session) -> dict:
     tm = session.topics.get("/bridge/timing")
     if tm is None or not len(tm["log_time_ns"]):
         return {"ticks": 0}
     lat_us = tm["latency_ns"].astype(np.float64) / 1e3
-    late = tm["late"].astype(bool) if "late" in tm else np.zeros(len(lat_us), bool)
+    late = _flag(tm.get("late"), len(lat_us))
     edges = np.arange(0.0, HIST_MAX_US + HIST_BIN_US, HIST_BIN_US)
     counts, _ = np.histogram(lat_us, bins=edges)
     finite = lat_us[np.isfinite(lat_us)]
@@ -234,7 +253,7 @@ def _tracking(session: Session) -> dict:
     sp, js = session.topics.get("/arm/setpoint"), session.topics.get("/arm/joint_state")
     if sp is None or js is None or not len(sp["log_time_ns"]) or not len(js["log_time_ns"]):
         return {"pairs": 0}
-    use = ~sp["zero"].astype(bool) if "zero" in sp else np.ones(len(sp["log_time_ns"]), bool)
+    use = ~_flag(sp.get("zero"), len(sp["log_time_ns"]))
     want = sp["state_seq"][use] + 1  # the state measured after the set-point was applied
     seqs = js["seq"]
     order = np.argsort(seqs, kind="stable")
@@ -422,10 +441,15 @@ def format_markdown(r: dict, plots: dict[str, str], report_dir: Path) -> str:
 # CLI
 
 
-def _job(path: str, report_dir: str | None, plots: bool, threshold: float, progress: bool):
+def load_for_analysis(path, jobs: int = 1, progress: bool = False) -> Session:
+    """The topics and fields `analyze` and the plots need, nothing else."""
+    return load_session(path, topics=ANALYSIS_TOPICS, fields=ANALYSIS_FIELDS, jobs=jobs, progress=progress)
+
+
+def _job(path: str, report_dir: str | None, plots: bool, threshold: float, progress: bool, jobs: int = 1):
     """One file, in a worker process: (result | None, markdown | None, fatal error | None)."""
     try:
-        session = load_session(path, topics=ANALYSIS_TOPICS, progress=progress)
+        session = load_for_analysis(path, jobs=jobs, progress=progress)
     except RecordingError as err:
         return None, None, str(err)
     r = analyze(session, speed_threshold=threshold)
@@ -487,7 +511,7 @@ def cli(argv: list[str], prog: str = "armbridge analyze") -> int:
     if jobs == 1:
         for i, f in enumerate(args.files):
             results[i] = _job(f, str(report_dir) if report_dir else None, not args.no_plots,
-                              args.speed_threshold, progress)
+                              args.speed_threshold, progress, jobs=args.jobs)
     else:
         with ProcessPoolExecutor(max_workers=jobs) as ex:
             futs = {ex.submit(_job, f, str(report_dir) if report_dir else None, not args.no_plots,
