@@ -18,7 +18,7 @@ import time
 import numpy as np
 
 from bridge.synergy import (
-    ArmGeometry, SynergyConfig, SynergyInputs, SynergyState, c0, frames, pack_inputs, step, step_batch,
+    ArmGeometry, SynergyConfig, SynergyInputs, SynergyState, c0, frames, step, step_batch,
     step_batch_raw, warmup,
 )
 from bridge.synergy.converters import c0_scalar
