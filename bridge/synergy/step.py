@@ -127,7 +127,8 @@ def _none_if_nan(x: float):
 
 def reason_text(code: int, arg: int) -> str:
     """The reason string for a kernel reason code and its argument (a channel number or -1)."""
-    return L.REASONS[code].format(arg=arg)
+    text = L.REASONS[code]
+    return text.format(arg=arg) if "{" in text else text
 
 
 def _as_float(x) -> float:
@@ -158,8 +159,24 @@ def _fill(row: np.ndarray, start: int, n: int, values) -> None:
         row[start:start + n] = _NAN  # hostile input becomes NaN: the kernel zeroes the output
 
 
+_FLOATS = (float, int)
+
+
 def pack_inputs(inputs: SynergyInputs) -> np.ndarray:
     """The kernel's input row for `inputs` (malformed fields become NaN)."""
+    q, qd, raw = inputs.q_measured, inputs.qdot_measured, inputs.raw_channels
+    act = inputs.active
+    sel = inputs.selector
+    # fast path: plain tuples of numbers of the right lengths (what the daemon sends)
+    if (type(q) is tuple and type(qd) is tuple and type(raw) is tuple and len(q) == 5 and len(qd) == 5
+            and len(raw) == 4 and type(act) is bool and type(sel) in (int, MovementType)
+            and type(inputs.dt_s) in _FLOATS and type(inputs.sample_age_s) in _FLOATS
+            and type(inputs.s4_measured) in _FLOATS):
+        try:
+            return np.array((inputs.dt_s, *q, *qd, inputs.s4_measured, *raw, inputs.sample_age_s,
+                             int(sel), 1.0 if act else 0.0), dtype=np.float64)
+        except (TypeError, ValueError):
+            pass  # e.g. None or a string inside a tuple: the careful path below
     row = np.empty(L.N_INP)
     row[L.I_DT] = _as_float(inputs.dt_s)
     _fill(row, L.I_Q, 5, inputs.q_measured)
