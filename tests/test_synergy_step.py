@@ -416,3 +416,22 @@ def test_direction_outside_the_wrist_range_is_clamped_and_reported():
     assert last.limit == "wrist_range" and "clamped" in last.reason
     assert wl.pos_min <= last.references["gamma_w"] <= wl.pos_max
     assert np.linalg.norm(last.wrist_velocity) > 0.01
+
+
+def test_input_containers_do_not_change_the_result():
+    """Tuples (the fast path), lists and numpy arrays of the same inputs give bit-identical outputs;
+    state and packed config are read-only."""
+    from bridge.synergy import pack_inputs
+    base = dict(dt_s=DT, s4_measured=-0.8, sample_age_s=0.001, active=True)
+    a = SynergyInputs(q_measured=(0.1, -0.2, 0.3, 1.6, 0.2), qdot_measured=(0.0,) * 5,
+                      raw_channels=(41000.0, 36000, 30000, 32768), selector=MovementType.TRANSLATORY, **base)
+    b = SynergyInputs(q_measured=np.array(a.q_measured), qdot_measured=[0.0] * 5,
+                      raw_channels=np.array(a.raw_channels, dtype=np.uint16), selector=np.int64(2), **base)
+    assert np.array_equal(pack_inputs(a), pack_inputs(b))
+    oa, sa = step(CFG, SynergyState.initial(), a)
+    ob, sb = step(CFG, SynergyState.initial(), b)
+    assert oa == ob and np.array_equal(sa.vec, sb.vec, equal_nan=True)
+    with pytest.raises(ValueError):
+        sa.vec[0] = 1.0
+    with pytest.raises(ValueError):
+        CFG.packed()[0] = 1.0
