@@ -31,6 +31,7 @@ import logging
 import math
 import os
 import select
+import struct
 import threading
 import time
 import urllib.parse
@@ -438,7 +439,11 @@ class Link(abc.ABC):
                 # Keep the signing clock near real time (pymavlink only adds 1 per frame), so a restarted
                 # sender is never "a minute in the past" for its peers.
                 mav.signing.timestamp = max(mav.signing.timestamp, signing_timestamp_now())
-            raw = msg.pack(mav)
+            try:
+                raw = msg.pack(mav)
+            except (struct.error, TypeError, AttributeError) as err:
+                # A caller's bug (a field out of its type's range, a missing field), not a link fault.
+                raise ValueError(f"{self.name}: cannot pack {msg.get_type()}: {err}") from err
             mav.seq = (mav.seq + 1) % 256
             t_ns = time.time_ns()
             ok = self._write_guarded(raw)

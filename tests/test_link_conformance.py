@@ -453,3 +453,58 @@ def test_random_bytes_never_raise_and_are_accounted_for():
     finally:
         link.close()
         peer.close()
+
+
+def test_unpackable_message_is_a_value_error_and_sends_nothing():
+    """A message whose field does not fit its wire type is the caller's error (ValueError), nothing is
+    written and the sequence number is not used up."""
+    link, peer = make_transport("loop")
+    try:
+        bad = armlink.MAVLink_arm_setpoint_message(0, 0, [0.0] * 6, -1, 0, 1, 1)   # seq is uint32
+        with pytest.raises(ValueError, match="cannot pack ARM_SETPOINT"):
+            link.send(bad)
+        assert (link.stats.frames_out, link.stats.bytes_out) == (0, 0)
+        assert link.send(custom_messages()[1]).raw[4] == 0
+    finally:
+        link.close()
+        peer.close()
+
+
+def test_heartbeat_factory_and_send_from_another_thread():
+    """heartbeat=callable sends the callable's HEARTBEAT; send() from a second thread while the first is
+    blocked in recv() delivers every frame intact."""
+    import threading
+    hb = armlink.MAVLink_heartbeat_message(armlink.MAV_TYPE_GENERIC, armlink.MAV_AUTOPILOT_INVALID,
+                                           armlink.MAV_MODE_FLAG_SAFETY_ARMED, 1, armlink.MAV_STATE_ACTIVE, 3)
+    link, peer = make_transport("loop", heartbeat=lambda: hb, source_component=1)
+    try:
+        stop = threading.Event()
+        wire = bytearray()
+
+        def reader():
+            while not stop.is_set():
+                link.recv(timeout=0.05)
+
+        def drain_peer():  # a real peer reads as it goes; a Unix socket holds only ~200 small writes
+            while not stop.is_set():
+                wire.extend(peer.read_until(1, timeout=0.05))
+
+        threads = [threading.Thread(target=reader), threading.Thread(target=drain_peer)]
+        for t in threads:
+            t.start()
+        sent = [link.send(custom_messages()[i % 4]) for i in range(200)]
+        total = sum(len(s.raw) for s in sent) + 21
+        deadline = time.monotonic() + 5
+        while len(wire) < total and time.monotonic() < deadline:
+            time.sleep(0.01)
+        stop.set()
+        for t in threads:
+            t.join(5)
+        assert all(s.written for s in sent) and link.stats.link_down_events == 0
+        msgs = armlink.MAVLink(None).parse_buffer(wire)
+        assert msgs[0].get_type() == "HEARTBEAT" and msgs[0].base_mode == armlink.MAV_MODE_FLAG_SAFETY_ARMED
+        data = [m for m in msgs if m.get_type() != "HEARTBEAT"]
+        assert [bytes(m.get_msgbuf()) for m in data] == [s.raw for s in sent]
+    finally:
+        link.close()
+        peer.close()

@@ -114,3 +114,33 @@ def test_missing_device_at_open_is_an_initialization_error(tmp_path):
     import pytest
     with pytest.raises(LinkInitializationError, match="ttyNONE"):
         open_link(str(tmp_path / "ttyNONE")).open()
+
+
+def test_full_output_buffer_drops_frames_without_link_down():
+    """A device that stops reading: send() blocks at most briefly, then drops the frame (tx_dropped);
+    that is not a link-down event, and sending works again once the device reads."""
+    master, path = open_pty()
+    link = open_link(path, heartbeat=False).open()
+    peer = FdPeer(master)
+    try:
+        msg = state(1)
+        results = []
+        for _ in range(2000):
+            results.append(link.send(msg))
+            if not results[-1].written:
+                break
+        assert not results[-1].written and all(r.written for r in results[:-1])
+        s = link.stats
+        assert (s.tx_dropped, s.link_down_events, s.connected) == (1, 0, True)
+        os.set_blocking(master, False)
+        while True:
+            try:
+                if not os.read(master, 65536):
+                    break
+            except BlockingIOError:
+                break
+        os.set_blocking(master, True)
+        assert link.send(msg).written
+    finally:
+        link.close()
+        peer.close()

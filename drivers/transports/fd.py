@@ -11,12 +11,13 @@ reopened: EIO or EOF (the other end closed) is a final link-down event.
 
 from __future__ import annotations
 
+import logging
 import os
 import select
 
 from drivers.link import Link, LinkInitializationError, _TransportLost
 
-WRITE_TIMEOUT_S = 0.5
+WRITE_TIMEOUT_S = 0.1   # how long send() may block on a full output buffer before dropping the frame
 
 
 class FdLink(Link):
@@ -64,7 +65,8 @@ class FdLink(Link):
                 n = os.write(self._fd, view)
             except BlockingIOError:
                 if not select.select([], [self._fd], [], WRITE_TIMEOUT_S)[1]:
-                    raise OSError("write timed out")
+                    self._ratelog(logging.WARNING, "fd-tx", "%s: peer not reading, frame dropped", self.name)
+                    return False
                 continue
             view = view[n:]
         return True

@@ -13,6 +13,7 @@ a Unix stream socket pair, so select(), partial reads and fd accounting are thos
 
 from __future__ import annotations
 
+import logging
 import socket
 import threading
 
@@ -67,5 +68,10 @@ class LoopLink(Link):
         return data
 
     def _write(self, data: bytes) -> bool:
-        self._sock.sendall(data)
+        try:
+            self._sock.sendall(data)
+        except socket.timeout:
+            # The other end has not read for a second: drop the frame rather than end the loop for good.
+            self._ratelog(logging.WARNING, "loop-tx", "%s: other end not reading, frame dropped", self.name)
+            return False
         return True

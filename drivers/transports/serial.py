@@ -22,7 +22,6 @@ with backoff until the device is back.
 
 from __future__ import annotations
 
-import errno
 import logging
 import os
 import select
@@ -34,7 +33,7 @@ from drivers.link import Link, LinkInitializationError, _TransportLost
 logger = logging.getLogger(__name__)
 
 DEFAULT_BAUD = 921600
-WRITE_TIMEOUT_S = 0.5
+WRITE_TIMEOUT_S = 0.1   # how long send() may block on a full output buffer before dropping the frame
 
 
 class SerialLink(Link):
@@ -130,7 +129,12 @@ class SerialLink(Link):
             except BlockingIOError:
                 _, w, _ = select.select([], [self._fd], [], WRITE_TIMEOUT_S)
                 if not w:
-                    raise OSError(errno.ETIMEDOUT, "write timed out (output buffer full)")
+                    # The device is not draining (flow control, a stalled peer): drop this frame, do not
+                    # call the link down; an unplug shows up as EIO instead.
+                    self._ratelog(logging.WARNING, "serial-tx", "%s: output buffer full for %.1f s, frame "
+                                  "dropped%s", self.name, WRITE_TIMEOUT_S,
+                                  " (partly written)" if len(view) < len(data) else "")
+                    return False
                 continue
             view = view[n:]
         return True
