@@ -98,6 +98,12 @@ def cli(argv: list[str], prog: str = "armbridge export") -> int:
     ap.add_argument("files", nargs="+", metavar="FILE", help="MCAP recording(s)")
     ap.add_argument("--parquet", required=True, metavar="DIR", help="output directory (created if missing)")
     args = ap.parse_args(argv)
+    from bridge.analysis import _check_file
+    bad = [m for m in (_check_file(f) for f in args.files) if m]
+    if bad:
+        for m in bad:
+            print(f"{prog}: error: {m}", file=sys.stderr)
+        return 2
     out = Path(args.parquet)
     try:
         out.mkdir(parents=True, exist_ok=True)

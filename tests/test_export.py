@@ -101,6 +101,8 @@ def test_export_bad_arguments_exit_2(tmp_path):
     assert out.returncode == 2 and "no such file" in out.stderr
     blocker = tmp_path / "file"
     blocker.write_text("x")
-    out = subprocess.run([ARMBRIDGE, "export", str(tmp_path / "none.mcap"), "--parquet", str(blocker / "o")],
+    good = tmp_path / "good.mcap"
+    write_session(good, SPEC)
+    out = subprocess.run([ARMBRIDGE, "export", str(good), "--parquet", str(blocker / "o")],
                          capture_output=True, text=True, timeout=60)
     assert out.returncode == 2 and "cannot create" in out.stderr

@@ -200,3 +200,51 @@ def test_unreadable_inputs_raise_recording_error(tmp_path, content, needle):
     with pytest.raises(RecordingError) as exc:
         load_session(path)
     assert str(path) in str(exc.value) and needle in str(exc.value)
+
+
+def _same(a, b):
+    assert set(a.topics) == set(b.topics) and set(a.raw) == set(b.raw)
+    for t in a.topics:
+        assert set(a.topics[t]) == set(b.topics[t]), t
+        for k in a.topics[t]:
+            x, y = a.topics[t][k], b.topics[t][k]
+            if x.dtype.kind == "f":
+                np.testing.assert_array_equal(x, y)
+            else:
+                assert x.tolist() == y.tolist(), (t, k)
+    for t in a.raw:
+        assert a.raw[t].data == b.raw[t].data
+        assert a.raw[t].log_time_ns.tolist() == b.raw[t].log_time_ns.tolist()
+
+
+def test_parallel_load_equals_serial(tmp_path):
+    """jobs=2 reads groups of chunks in worker processes (channels defined inside chunks are taken from
+    the summary) and gives exactly the serial result, also for a truncated file (no summary)."""
+    path = tmp_path / "many.mcap"
+    write_session(path, SMALL, chunk_size=8 * 1024)
+    with open(path, "rb") as fh:
+        assert len(make_reader(fh).get_summary().chunk_indexes) >= 32
+    serial, par = load_session(path), load_session(path, jobs=2)
+    assert serial.errors == par.errors == []
+    _same(serial, par)
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(path.read_bytes()[: int(path.stat().st_size * 0.7)])
+    serial, par = load_session(cut), load_session(cut, jobs=2)
+    assert serial.errors and [str(e) for e in serial.errors] == [str(e) for e in par.errors]
+    _same(serial, par)
+
+
+def test_field_subset(small):
+    """fields= decodes only the listed fields of a topic (equal to a full decode); a listed field the
+    messages lack is a NaN column; other topics decode whole."""
+    full = load_session(small)
+    sub = load_session(small, fields={"/arm/joint_state": ["seq", "position", "no_such_field"],
+                                      "/synergy/status": ["mode", "memory"]})
+    js = sub.topics["/arm/joint_state"]
+    assert set(js) == {"log_time_ns", "publish_time_ns", "seq", "position", "no_such_field"}
+    np.testing.assert_array_equal(js["position"], full.topics["/arm/joint_state"]["position"])
+    assert js["seq"].dtype == np.int64 and np.isnan(js["no_such_field"]).all()
+    st = sub.topics["/synergy/status"]
+    assert set(st) == {"log_time_ns", "publish_time_ns", "mode", "memory.phi", "memory.theta",
+                       "memory.alpha_s", "memory.gamma_w"}
+    assert set(sub.topics["/bridge/timing"]) == set(full.topics["/bridge/timing"])
