@@ -248,3 +248,27 @@ def test_field_subset(small):
     assert set(st) == {"log_time_ns", "publish_time_ns", "mode", "memory.phi", "memory.theta",
                        "memory.alpha_s", "memory.gamma_w"}
     assert set(sub.topics["/bridge/timing"]) == set(full.topics["/bridge/timing"])
+
+
+def test_file_written_by_the_recorder_loads(tmp_path):
+    """A session written by bridge.recorder (the daemon's writer) loads: typed topics, raw frames and
+    metadata, values as written."""
+    recorder = pytest.importorskip("bridge.recorder")
+    rec = recorder.Recorder(recorder.RecorderConfig(out_dir=tmp_path, prefix="real"),
+                            metadata={"geometry": {"a": "0.04", "l": "0.28", "limits": "{}"},
+                                      "armbridge": {"version": "9.9"}})
+    rec.start()
+    t0 = 1_765_650_000_000_000_000
+    for k in range(40):
+        t = t0 + k * 1_000_000
+        rec.write("/bridge/timing", t, {"state_seq": k, "rx_ns": t, "tx_ns": t + 250_000,
+                                       "latency_ns": 250_000 + k, "late": k == 7})
+        rec.write_raw("arm", "rx", bytes([0xFD, k, 0]), t)
+    rec.close()
+    assert rec.error is None
+    s = load_session(tmp_path / "real.mcap")
+    assert s.errors == []
+    assert s.topics["/bridge/timing"]["latency_ns"].tolist() == [250_000 + k for k in range(40)]
+    assert s.topics["/bridge/timing"]["late"].tolist() == [k == 7 for k in range(40)]
+    assert s.raw["/mavlink/rx/arm"].data == [bytes([0xFD, k, 0]) for k in range(40)]
+    assert s.geometry.a == 0.04 and s.version == "9.9"
