@@ -42,6 +42,7 @@ class ScriptedHost:
         self.bad_bytes = 0
         self.rx_bytes = 0
         self.setpoint_seq = 0
+        self._pending: list = []
 
     def close(self) -> None:
         if self.fd is not None:
@@ -125,7 +126,11 @@ class ScriptedHost:
         return data
 
     def recv(self, timeout: float = 0.5) -> list:
-        """Messages decoded from what arrives within `timeout` (one read); bad frames are counted."""
+        """Messages decoded from what arrives within `timeout` (one read); bad frames are counted.
+        Messages left over by a previous run() come first."""
+        if self._pending:
+            out, self._pending = self._pending, []
+            return out
         data = self.read_raw(timeout)
         out = []
         for m in self.mav.parse_buffer(data) or []:
@@ -137,15 +142,24 @@ class ScriptedHost:
         return out
 
     def wait_for(self, msg_type: str, timeout: float = 5.0, pred=None, keep: list | None = None):
-        """The first message of `msg_type` (matching pred) within timeout, else None; others go to keep."""
+        """The first message of `msg_type` (matching pred) within timeout, else None; others go to keep
+        (default: joint states are kept for the next run(), so a lockstep simulator is not left waiting)."""
         deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            for m in self.recv(min(0.2, max(0.0, deadline - time.monotonic()))):
-                if m.get_type() == msg_type and (pred is None or pred(m)):
-                    return m
-                if keep is not None:
-                    keep.append(m)
-        return None
+        skipped: list = []
+        try:
+            while time.monotonic() < deadline:
+                msgs = self.recv(min(0.2, max(0.0, deadline - time.monotonic())))
+                for k, m in enumerate(msgs):
+                    if m.get_type() == msg_type and (pred is None or pred(m)):
+                        skipped += msgs[k + 1:]
+                        return m
+                    if keep is not None:
+                        keep.append(m)
+                    elif m.get_type() == "ARM_JOINT_STATE":
+                        skipped.append(m)
+            return None
+        finally:
+            self._pending = skipped + self._pending
 
     def run(self, n_states: int, answer=None, timeout: float = 10.0, on_msg=None) -> list:
         """Answer up to n_states ARM_JOINT_STATE frames with answer(state) -> velocities (or None = no
@@ -153,7 +167,11 @@ class ScriptedHost:
         states = []
         deadline = time.monotonic() + timeout
         while len(states) < n_states and time.monotonic() < deadline:
-            for m in self.recv(0.5):
+            msgs = self.recv(0.5)
+            for k, m in enumerate(msgs):
+                if len(states) >= n_states:
+                    self._pending = msgs[k:] + self._pending  # for the next call
+                    break
                 if m.get_type() == "ARM_JOINT_STATE":
                     states.append(m)
                     v = answer(m) if answer is not None else [0.0] * 6

@@ -114,15 +114,18 @@ def test_watchdog_stops_motion_within_timeout_plus_period(mode):
     timeout + one period + v/AMAX + 30 ms (three time constants of the 100 rad/s velocity loop); the
     next valid set-point clears it."""
     v0 = 0.3
-    with connected(SimConfig(lockstep=True, lockstep_timeout_s=0.005)) as (sim, host):
+    with connected(SimConfig(lockstep=True, lockstep_timeout_s=2.0)) as (sim, host):
         _enable(host)
-        s = host.run(100, answer=lambda s: [0, 0, 0, v0, 0, 0])
-        t_last = s[-1].time_usec  # the last valid set-point answers this state
+        host.run(100, answer=lambda s: [0, 0, 0, v0, 0, 0])
+        last_seq = host.setpoint_seq - 1
+        sim.config.lockstep_timeout_s = 0.005  # from now on a silent host does not hold time up
         answer = (lambda s: None) if mode == "dead_host" else (lambda s: [0, 0, 0, math.nan, 0, 0])
-        after = host.run(60, answer=answer, timeout=20.0)
-        assert len(after) == 60
-        assert all(x.setpoint_seq == s[-1].setpoint_seq + 1 for x in after[1:])  # nothing valid applied
+        after = host.run(80, answer=answer, timeout=20.0)
+        assert len(after) == 80
         period = 2000
+        # The last valid set-point was applied one period before the first frame that echoes it.
+        t_last = next(x.time_usec for x in after if x.setpoint_seq == last_seq) - period
+        assert all(x.setpoint_seq == last_seq for x in after if x.time_usec > t_last + period)
         flagged = [x for x in after if x.flags[E] & al.ARM_JOINT_FLAGS_WATCHDOG]
         assert flagged, "watchdog never tripped"
         assert flagged[0].time_usec <= t_last + 50_000 + period
