@@ -23,6 +23,7 @@ string -> numpy unicode; a list of numbers -> a 2-D array (n, k); a nested objec
 from __future__ import annotations
 
 import fnmatch
+from itertools import chain
 from operator import attrgetter, itemgetter
 import json
 import logging
@@ -502,6 +503,15 @@ def _column(values: list) -> np.ndarray:
             elif kind == "O":
                 return np.array(values, dtype=np.float64)  # numbers with nulls -> NaN
         elif isinstance(first, list) and all(isinstance(x, (int, float)) or x is None for x in first):
+            if any(type(x) is float for x in first) and first is values[0]:
+                lengths = set(map(len, values)) if all(type(v) is list for v in values) else None
+                if lengths is not None and len(lengths) == 1:
+                    k = lengths.pop()
+                    try:  # twice as fast as np.array on a list of lists; None raises -> the slow path
+                        return np.fromiter(chain.from_iterable(values), np.float64,
+                                           count=k * len(values)).reshape(len(values), k)
+                    except TypeError:
+                        pass
             arr = np.array(values)
             if arr.ndim == 2 and arr.dtype.kind in "iuf":
                 return arr if arr.dtype.kind == "f" else arr.astype(np.int64)

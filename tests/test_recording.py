@@ -272,3 +272,23 @@ def test_file_written_by_the_recorder_loads(tmp_path):
     assert s.topics["/bridge/timing"]["late"].tolist() == [k == 7 for k in range(40)]
     assert s.raw["/mavlink/rx/arm"].data == [bytes([0xFD, k, 0]) for k in range(40)]
     assert s.geometry.a == 0.04 and s.version == "9.9"
+
+
+def test_nulls_and_mixed_numbers(tmp_path):
+    """null (a non-finite value in the daemon) becomes NaN in float columns and arrays; integers mixed
+    with floats make a float column; integer arrays stay int64."""
+    from mcap.writer import Writer
+    path = tmp_path / "n.mcap"
+    msgs = [{"v": 1, "a": [0.5, 1.5], "i": [1, 2]}, {"v": 2.5, "a": [None, 2.0], "i": [3, 4]},
+            {"v": None, "a": [1, 2], "i": [5, 6]}]
+    with open(path, "wb") as fh:
+        w = Writer(fh)
+        w.start()
+        cid = w.register_channel("/x", "json", w.register_schema("x", "jsonschema", b"{}"))
+        for i, m in enumerate(msgs):
+            w.add_message(cid, log_time=i, publish_time=i, data=json.dumps(m).encode())
+        w.finish()
+    c = load_session(path).topics["/x"]
+    np.testing.assert_array_equal(c["v"], [1.0, 2.5, np.nan])
+    np.testing.assert_array_equal(c["a"], [[0.5, 1.5], [np.nan, 2.0], [1.0, 2.0]])
+    assert c["i"].dtype == np.int64 and c["i"].tolist() == [[1, 2], [3, 4], [5, 6]]
