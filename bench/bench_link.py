@@ -17,6 +17,7 @@ Each figure is the median over --reps repetitions.
 from __future__ import annotations
 
 import argparse
+import gc
 import os
 import statistics
 import subprocess
@@ -49,23 +50,44 @@ def build_buffer(n: int) -> bytes:
     return bytes(out)
 
 
-def bench_decode(buf: bytes, n: int, codec_cls) -> float:
+def _clock(cpu: bool) -> float:
+    # CPU time of this process (all its threads): on a shared, loaded machine it measures the work, not
+    # how much of the CPU the scheduler happened to give us.
+    return time.process_time() if cpu else time.perf_counter()
+
+
+def bench_decode(buf: bytes, n: int, codec_cls, chunk: int | None = None, cpu: bool = True,
+                 no_gc: bool = False) -> float:
+    """Frames/s decoding `buf`, in one parse_buffer call or in reads of `chunk` bytes. One call keeps
+    all n messages alive at once, so the cyclic GC's scans of them show up (no_gc: without them)."""
+    if no_gc:
+        gc.disable()
+        try:
+            return bench_decode(buf, n, codec_cls, chunk, cpu)
+        finally:
+            gc.enable()
     mav = codec_cls(None)
-    t0 = time.perf_counter()
-    msgs = mav.parse_buffer(buf)
-    dt = time.perf_counter() - t0
-    assert len(msgs) == n and msgs[-1].get_type() == "ARM_JOINT_STATE"
+    got = 0
+    t0 = _clock(cpu)
+    if chunk is None:
+        msgs = mav.parse_buffer(buf)
+        got = len(msgs)
+    else:
+        for i in range(0, len(buf), chunk):
+            got += len(mav.parse_buffer(buf[i:i + chunk]) or ())
+    dt = _clock(cpu) - t0
+    assert got == n
     return n / dt
 
 
 def bench_encode(n: int) -> float:
     mav = armlink.MAVLink(None, 1, 1)
     msgs = [joint_state(i) for i in range(n)]
-    t0 = time.perf_counter()
+    t0 = _clock(True)
     for m in msgs:
         m.pack(mav)
         mav.seq = (mav.seq + 1) % 256
-    return n / (time.perf_counter() - t0)
+    return n / (_clock(True) - t0)
 
 
 def open_pty() -> tuple[int, str]:
@@ -86,21 +108,21 @@ def _writer(master: int, buf: bytes, start: threading.Event) -> None:
             return
 
 
-def bench_pty_link(buf: bytes, n: int) -> float:
+def bench_pty_link(buf: bytes, n: int, cpu: bool = True) -> float:
     master, path = open_pty()
     link = open_link(path, heartbeat=False).open()
     start = threading.Event()
     w = threading.Thread(target=_writer, args=(master, buf, start))
     w.start()
     got = 0
-    t0 = time.perf_counter()
+    t0 = _clock(cpu)
     start.set()
     while got < n:
         rx = link.recv(timeout=5)
         if rx is None:
             break
         got += rx.msg.get_msgId() == armlink.MAVLINK_MSG_ID_ARM_JOINT_STATE
-    dt = time.perf_counter() - t0
+    dt = _clock(cpu) - t0
     w.join()
     link.close()
     os.close(master)
@@ -119,7 +141,7 @@ def _mavutil():
     return mavutil
 
 
-def bench_pty_mavutil(buf: bytes, n: int) -> float:
+def bench_pty_mavutil(buf: bytes, n: int, cpu: bool = True) -> float:
     mavutil = _mavutil()
     master, path = open_pty()
     conn = mavutil.mavlink_connection(path, baud=921600, dialect="armlink")
@@ -127,14 +149,14 @@ def bench_pty_mavutil(buf: bytes, n: int) -> float:
     w = threading.Thread(target=_writer, args=(master, buf, start))
     w.start()
     got = 0
-    t0 = time.perf_counter()
+    t0 = _clock(cpu)
     start.set()
     while got < n:
         m = conn.recv_match(type="ARM_JOINT_STATE", blocking=True, timeout=5)
         if m is None:
             break
         got += 1
-    dt = time.perf_counter() - t0
+    dt = _clock(cpu) - t0
     w.join()
     conn.close()
     os.close(master)
@@ -198,30 +220,45 @@ def main() -> int:
 
     buf = build_buffer(args.frames)
     pty_buf = build_buffer(args.pty_frames)
-    res: dict[str, list] = {k: [] for k in ("dec", "dec_plain", "enc", "pty_link", "pty_mavutil", "rt")}
+    keys = ("dec", "dec_nogc", "dec_chunked", "dec_plain", "enc", "pty_link", "pty_mavutil", "pty_link_wall",
+            "pty_mavutil_wall")
+    res: dict[str, list] = {k: [] for k in keys}
+    res["rt"] = []
     for _ in range(args.reps):
         res["dec"].append(bench_decode(buf, args.frames, ArmlinkMAVLink))
+        res["dec_nogc"].append(bench_decode(buf, args.frames, ArmlinkMAVLink, no_gc=True))
+        res["dec_chunked"].append(bench_decode(buf, args.frames, ArmlinkMAVLink, chunk=4096))
         res["dec_plain"].append(bench_decode(buf, args.frames, armlink.MAVLink))
         res["enc"].append(bench_encode(args.frames))
         res["pty_link"].append(bench_pty_link(pty_buf, args.pty_frames))
         res["pty_mavutil"].append(bench_pty_mavutil(pty_buf, args.pty_frames))
+        res["pty_link_wall"].append(bench_pty_link(pty_buf, args.pty_frames, cpu=False))
+        res["pty_mavutil_wall"].append(bench_pty_mavutil(pty_buf, args.pty_frames, cpu=False))
         res["rt"].append(bench_round_trip(args.rounds))
-    med = {k: statistics.median(v) for k, v in res.items() if k != "rt"}
+    med = {k: statistics.median(res[k]) for k in keys}
     rt = tuple(statistics.median(r[i] for r in res["rt"]) for i in range(3))
+    # Ratios per repetition (measured back to back under the same load), then the median.
+    ratio = lambda a, b: statistics.median(x / y for x, y in zip(res[a], res[b]))  # noqa: E731
     frame_len = len(buf) // args.frames
-    print(f"armlink link benchmark: ARM_JOINT_STATE ({frame_len} B/frame), median of {args.reps} repetitions")
-    print(f"  decode, ArmlinkMAVLink.parse_buffer, {args.frames} frames in one buffer: {med['dec']:>10,.0f} msgs/s")
-    print(f"  decode, armlink.MAVLink.parse_buffer (generated, unmodified):       {med['dec_plain']:>10,.0f} msgs/s")
-    print(f"  encode, msg.pack:                                                   {med['enc']:>10,.0f} msgs/s")
-    print(f"  over a PTY, drivers.link recv(), {args.pty_frames} frames:               {med['pty_link']:>10,.0f} msgs/s")
-    print(f"  over a PTY, mavutil recv_match(type='ARM_JOINT_STATE'):            {med['pty_mavutil']:>10,.0f} msgs/s")
-    # Ratios per repetition (both figures measured back to back under the same load), then the median.
-    r_dec = statistics.median(d / m for d, m in zip(res["dec"], res["pty_mavutil"]))
-    r_link = statistics.median(d / m for d, m in zip(res["pty_link"], res["pty_mavutil"]))
-    print(f"  ratio parse_buffer / recv_match: {r_dec:.1f}x (target >= 5x); link recv() / recv_match: {r_link:.1f}x")
-    print(f"  round trip ARM_SETPOINT -> ARM_JOINT_STATE over a PTY, {args.rounds} rounds: "
-          f"p50 {rt[0]:.0f} us, p99 {rt[1]:.0f} us, max {rt[2]:.0f} us")
-    print(f"  (all repetitions: decode {[round(x) for x in res['dec']]}, recv_match "
+    print(f"armlink link benchmark: ARM_JOINT_STATE ({frame_len} B/frame), median of {args.reps} repetitions; "
+          f"msgs per CPU-second of this process unless marked wall")
+    print(f"  decode, ArmlinkMAVLink.parse_buffer, one {len(buf) // 1024} KiB buffer:     {med['dec']:>9,.0f} msgs/s")
+    print(f"  decode, the same with the cyclic GC off ({args.frames} live messages):   {med['dec_nogc']:>9,.0f} msgs/s")
+    print(f"  decode, ArmlinkMAVLink.parse_buffer, same buffer in 4 KiB reads:  {med['dec_chunked']:>9,.0f} msgs/s")
+    print(f"  decode, armlink.MAVLink.parse_buffer (generated, unmodified):    {med['dec_plain']:>9,.0f} msgs/s")
+    print(f"  encode, msg.pack:                                                {med['enc']:>9,.0f} msgs/s")
+    print(f"  over a PTY, drivers.link recv():                                 {med['pty_link']:>9,.0f} msgs/s"
+          f"  (wall {med['pty_link_wall']:,.0f})")
+    print(f"  over a PTY, mavutil recv_match(type='ARM_JOINT_STATE'):          {med['pty_mavutil']:>9,.0f} msgs/s"
+          f"  (wall {med['pty_mavutil_wall']:,.0f})")
+    print(f"  ratio parse_buffer / recv_match: {ratio('dec', 'pty_mavutil'):.1f}x one buffer "
+          f"({ratio('dec_nogc', 'pty_mavutil'):.1f}x GC off), "
+          f"{ratio('dec_chunked', 'pty_mavutil'):.1f}x 4 KiB reads (target >= 5x); "
+          f"link recv() / recv_match over the PTY: {ratio('pty_link', 'pty_mavutil'):.1f}x "
+          f"(wall {ratio('pty_link_wall', 'pty_mavutil_wall'):.1f}x)")
+    print(f"  round trip ARM_SETPOINT -> ARM_JOINT_STATE over a PTY (echo in a child process), "
+          f"{args.rounds} rounds: p50 {rt[0]:.0f} us, p99 {rt[1]:.0f} us, max {rt[2]:.0f} us (wall)")
+    print(f"  (per repetition: decode {[round(x) for x in res['dec']]}, recv_match "
           f"{[round(x) for x in res['pty_mavutil']]}, rt p50 {[round(r[0]) for r in res['rt']]} us)")
     return 0
 

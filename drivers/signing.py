@@ -149,6 +149,7 @@ class SigningConfig:
 _crc = armlink.mcrf4xx  # fastcrc (a pymavlink dependency); None -> generated decode only
 _V2_HEADER = struct.Struct("<xBxBBBBHB")
 _plans: dict[int, tuple | None] = {}
+_MISSING = object()
 
 
 def _plan(msg_id: int):
@@ -257,6 +258,7 @@ class ArmlinkMAVLink(armlink.MAVLink):
             self.buf_index = 0
         buf.extend(s)
         self.total_bytes_received += len(s)
+        fast = self._fast if self.signing.secret_key is None and _crc is not None else None
         out = []
         i, n = 0, len(buf)
         while i < n:
@@ -279,12 +281,15 @@ class ArmlinkMAVLink(armlink.MAVLink):
                 break
             mbuf = buf[i:i + flen]
             i += flen
-            m = self._decode_tagged(mbuf)
-            kind = getattr(m, "_kind", None)
-            if kind == KIND_FRAME or kind == KIND_UNKNOWN:
-                i -= flen - 1  # the start byte was noise: rescan from the byte after it
-            else:
-                self.total_packets_received += 1
+            m = fast(mbuf) if fast is not None else None
+            if m is None:
+                m = self._decode_tagged(mbuf)
+                kind = getattr(m, "_kind", None)
+                if kind == KIND_FRAME or kind == KIND_UNKNOWN:
+                    i -= flen - 1  # the start byte was noise: rescan from the byte after it
+                    out.append(m)
+                    continue
+            self.total_packets_received += 1
             out.append(m)
         del buf[:i]
         self.expected_length = armlink.HEADER_LEN_V1 + 2
@@ -317,40 +322,43 @@ class ArmlinkMAVLink(armlink.MAVLink):
         return m
 
     def decode(self, msgbuf: bytearray):
-        if msgbuf[0] != 0xFD or msgbuf[2] or self.signing.secret_key is not None or _crc is None:
-            return super().decode(msgbuf)
+        m = self._fast(msgbuf) if self.signing.secret_key is None and _crc is not None else None
+        return m if m is not None else super().decode(msgbuf)
+
+    @staticmethod
+    def _fast(msgbuf: bytearray):
+        """An unsigned MAVLink 2 frame of a known type without char fields, decoded; None for anything
+        else or anything wrong with it (the generated decoder then says what)."""
+        if msgbuf[0] != 0xFD or msgbuf[2]:
+            return None
         mlen, compat, seq, sysid, compid, lo, hi = _V2_HEADER.unpack_from(msgbuf)
         msg_id = lo | hi << 16
-        plan = _plan(msg_id)
+        plan = _plans.get(msg_id, _MISSING)
+        if plan is _MISSING:
+            plan = _plan(msg_id)
         if plan is None:
-            return super().decode(msgbuf)
+            return None
         msgtype, unpacker, size, fill, crc_extra, template = plan
-        if mlen != len(msgbuf) - 12:
-            raise armlink.MAVError(f"invalid MAVLink message length. Got {len(msgbuf) - 12} expected {mlen}, "
-                                   f"msgId={msg_id} headerlen=10")
+        if template is None or mlen != len(msgbuf) - 12:
+            return None
+        mv = memoryview(msgbuf)
         crc = msgbuf[-2] | msgbuf[-1] << 8
-        if _crc(crc_extra, _crc(bytes(msgbuf[1:-2]), 0xFFFF)) != crc:
-            raise armlink.MAVError(f"invalid MAVLink CRC in msgID {msg_id}")
-        payload = bytes(msgbuf[10:-2])
-        if len(payload) < size:
-            payload += bytes(size - len(payload))
-        t = unpacker.unpack(payload[:size])
-        if template is None:
-            try:
-                m = msgtype(*fill(t).values())
-            except Exception as err:
-                raise armlink.MAVError(f"Unable to instantiate MAVLink message of type {msgtype} : {err}") from err
-            d = m.__dict__
+        if _crc(crc_extra, _crc(mv[1:-2], 0xFFFF)) != crc:
+            return None
+        if mlen == size:
+            t = unpacker.unpack_from(msgbuf, 10)
         else:
-            d = template.copy()
-            d.update(fill(t))
-            m = object.__new__(msgtype)
-            m.__dict__ = d
-        d["_signed"] = False
+            payload = bytes(mv[10:-2])
+            t = unpacker.unpack((payload + bytes(size - mlen)) if mlen < size else payload[:size])
+        mv.release()
+        d = template.copy()
+        d.update(fill(t))
         d["_msgbuf"] = msgbuf
         d["_payload"] = msgbuf[6:-2]
         d["_crc"] = crc
         d["_header"] = armlink.MAVLink_header(msg_id, 0, compat, mlen, seq, sysid, compid)
+        m = object.__new__(msgtype)
+        m.__dict__ = d
         return m
 
     def parse_char(self, c):
