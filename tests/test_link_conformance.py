@@ -351,11 +351,26 @@ def test_tcp_server_accepts_the_next_client():
     ("serial:///dev/ttyUSB0?baud=fast", "baud"),
     ("serial:///dev/ttyUSB0?bauds=9600", "unknown option"),
     ("/nonexistent/tty-armbridge", "cannot open"),
+    ("serial://dev/ttyUSB0", "three slashes"),
+    ("loop://", "loop://NAME"),
+    ("fd://x", "fd://N"),
 ])
 def test_bad_urls_and_missing_devices_raise_initialization_errors(url, fragment):
     """Malformed URLs and missing devices fail with a specific LinkInitializationError."""
     with pytest.raises(LinkInitializationError, match=fragment):
         open_link(url).open()
+
+
+def test_url_forms_parse_to_the_documented_settings():
+    """The URL grammar of each handler: paths, options and defaults end up where the docs say."""
+    s = open_link("serial:///dev/ttyUSB0?baud=460800&by_id=/dev/serial/by-id/usb-X&low_latency=0")
+    assert (s.path, s.baud, s.by_id, s._want_low_latency) == ("/dev/ttyUSB0", 460800, "/dev/serial/by-id/usb-X", False)
+    b = open_link("/dev/pts/7")
+    assert (type(b).__name__, b.path, b.baud, b.by_id) == ("SerialLink", "/dev/pts/7", 921600, None)
+    u = open_link("udp://[::1]:14550?listen=1")
+    assert (u.host, u.port, u.listen) == ("::1", 14550, True)
+    t = open_link("tcp://localhost:5760")
+    assert (t.host, t.port, t.listen) == ("localhost", 5760, False)
 
 
 def test_signing_key_file_with_wide_mode_is_refused(tmp_path):

@@ -43,6 +43,9 @@ class SerialLink(Link):
         super().__init__(url, **kwargs)
         p = self._parsed
         self.path = p.path
+        if p.netloc:
+            raise LinkInitializationError(f"link URL {url!r}: a serial URL has three slashes and an absolute "
+                                          f"path: serial:///{p.netloc}{p.path}")
         if not self.path:
             raise LinkInitializationError(f"link URL {url!r}: no device path (serial:///dev/ttyUSB0)")
         self.baud = p.integer("baud", DEFAULT_BAUD)
