@@ -259,13 +259,16 @@ def pack_batch(batch: Mapping[str, Any]) -> np.ndarray:
     return rows
 
 
+# reason strings by (code, channel + 1): a table lookup instead of formatting per tick
+_REASON_TABLE = np.array([[reason_text(c, a - 1) for a in range(5)] for c in range(len(L.REASONS))],
+                         dtype=object)
+
+
 def unpack_batch(out: np.ndarray) -> dict:
     """Kernel output rows -> named arrays (None memory/references are NaN; limit/reason are str arrays)."""
     codes = out[:, L.O_REASON].astype(np.int64)
     args = out[:, L.O_REASON_ARG].astype(np.int64)
-    key = codes * 16 + (args + 1)
-    uniq, inv = np.unique(key, return_inverse=True)
-    texts = np.array([reason_text(int(k // 16), int(k % 16) - 1) for k in uniq], dtype=object)
+    texts = _REASON_TABLE[codes, np.clip(args + 1, 0, _REASON_TABLE.shape[1] - 1)]
     limit_codes = out[:, L.O_LIMIT].astype(np.int64)
     return {
         "qdot_cmd": out[:, 0:6].copy(),
@@ -281,7 +284,7 @@ def unpack_batch(out: np.ndarray) -> dict:
         "limit_code": limit_codes,
         "limit": _LIMIT_ARRAY[limit_codes],
         "reason_code": codes,
-        "reason": texts[inv.reshape(-1)],
+        "reason": texts,
         "u": out[:, L.O_U:L.O_U + 3].copy(),
         "v_w": out[:, L.O_VW].copy(),
         "phi": out[:, L.O_PHI].copy(),
