@@ -494,6 +494,7 @@ class Simulator:
                     last_advance = time.monotonic()
                 if msgs and self._dispatch(msgs, lockstep=True):
                     last_advance = time.monotonic()
+                self._flush(self._now())  # replies (acks, params) go out now, not with the next tick
                 continue
             timeout = last_advance + cfg.lockstep_timeout_s - time.monotonic()
             if timeout > 0:

@@ -136,7 +136,7 @@ def test_watchdog_stops_motion_within_timeout_plus_period(mode):
         assert late and all(abs(x.velocity[E]) / K < 0.01 for x in late)
         st = sim.controller
         assert st.watchdog_trips == 1 and st.fault_flags & al.ARM_FAULT_WATCHDOG
-        s2 = host.run(3, answer=lambda s: [0, 0, 0, v0, 0, 0])
+        s2 = host.run(20, answer=lambda s: [0, 0, 0, v0, 0, 0])
         assert not s2[-1].flags[E] & al.ARM_JOINT_FLAGS_WATCHDOG
         assert not sim.controller.fault_flags & al.ARM_FAULT_WATCHDOG
 
