@@ -23,15 +23,17 @@ string -> numpy unicode; a list of numbers -> a 2-D array (n, k); a nested objec
 from __future__ import annotations
 
 import fnmatch
-from itertools import chain
-from operator import attrgetter, itemgetter
 import json
 import logging
+import mmap
+import os
 import struct
 import sys
 import zlib
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
+from itertools import chain
+from operator import attrgetter, itemgetter
 from pathlib import Path
 from typing import Any, Iterable, Iterator, Sequence
 
@@ -661,9 +663,13 @@ def _open(path: Path):
     if not path.is_file():
         raise RecordingError(path, "not a regular file")
     try:
-        data = path.read_bytes()
-    except OSError as err:
-        raise RecordingError(path, f"cannot read: {err.strerror or err}") from err
+        with open(path, "rb") as fh:
+            size = os.fstat(fh.fileno()).st_size
+            # Map large files: the reader touches only the records it needs (chunk headers in parallel
+            # mode), and an hour-long file need not be copied into memory.
+            data = mmap.mmap(fh.fileno(), 0, access=mmap.ACCESS_READ) if size > MMAP_MIN_BYTES else fh.read()
+    except (OSError, ValueError) as err:
+        raise RecordingError(path, f"cannot read: {getattr(err, 'strerror', None) or err}") from err
     if len(data) < len(MAGIC) or data[:len(MAGIC)] != MAGIC:
         what = "empty file" if not data else "does not start with the MCAP magic"
         raise RecordingError(path, f"not an MCAP file ({what})")
@@ -671,6 +677,7 @@ def _open(path: Path):
 
 
 MIN_CHUNKS_PER_JOB = 8
+MMAP_MIN_BYTES = 64 << 20
 
 
 def load_session(path_or_paths, topics: Sequence[str] | None = None, progress: bool = False,

@@ -292,3 +292,18 @@ def test_nulls_and_mixed_numbers(tmp_path):
     np.testing.assert_array_equal(c["v"], [1.0, 2.5, np.nan])
     np.testing.assert_array_equal(c["a"], [[0.5, 1.5], [np.nan, 2.0], [1.0, 2.0]])
     assert c["i"].dtype == np.int64 and c["i"].tolist() == [[1, 2], [3, 4], [5, 6]]
+
+
+def test_memory_mapped_read_is_identical(small, tmp_path, monkeypatch):
+    """Large files are memory-mapped instead of read; the result is the same, truncated files included."""
+    import bridge.recording as recording
+    plain = load_session(small)
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(small.read_bytes()[:-5000])
+    plain_cut = load_session(cut)
+    monkeypatch.setattr(recording, "MMAP_MIN_BYTES", 0)
+    _same(plain, load_session(small))
+    _same(plain, load_session(small, jobs=2))
+    mapped_cut = load_session(cut)
+    _same(plain_cut, mapped_cut)
+    assert [str(e) for e in plain_cut.errors] == [str(e) for e in mapped_cut.errors]
