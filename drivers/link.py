@@ -403,6 +403,16 @@ class Link(abc.ABC):
         except Exception:
             pass
 
+    def fileno(self) -> int | None:
+        """The descriptor recv() would wait on right now (None while down), for callers that select()
+        over several links; frames already decoded but not yet returned are counted by `pending`."""
+        return self._fileno() if self._connected else None
+
+    @property
+    def pending(self) -> int:
+        """Frames decoded and queued, returned by the next recv() calls without waiting."""
+        return len(self._rx)
+
     @property
     def is_open(self) -> bool:
         return self._is_open
