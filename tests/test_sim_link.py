@@ -117,3 +117,26 @@ def test_hostile_input_is_counted_not_fatal():
         assert sim.controller.state == al.ARM_CONTROLLER_STATE_DISABLED
         assert [m.result for m in msgs if m.get_type() == "COMMAND_ACK"] == [al.MAV_RESULT_DENIED]
         assert sim.params.rejected == 1
+
+
+def test_input_is_paced_to_the_line():
+    """At 115200 baud the simulator accepts at most ~11520 B/s: 8000 bytes sent at once are not all read
+    after 0.3 s, and are all read (and decoded) after 1 s."""
+    with connected(SimConfig(lockstep=False, baud=115200)) as (sim, host):
+        time.sleep(0.2)
+        hb = al.MAVLink_heartbeat_message(al.MAV_TYPE_ONBOARD_CONTROLLER, al.MAV_AUTOPILOT_INVALID, 0, 0, 4, 3)
+        frames = b""
+        while len(frames) < 8000:
+            frames += hb.pack(host.mav)
+            host.mav.seq = (host.mav.seq + 1) % 256
+        n0 = sim.stats["rx_bytes"]
+        f0 = sim.stats["rx_frames"]
+        host.write(frames)
+        time.sleep(0.3)
+        early = sim.stats["rx_bytes"] - n0
+        assert early < 0.6 * 11520 + 600, early
+        t0 = time.monotonic()
+        while sim.stats["rx_bytes"] - n0 < len(frames) and time.monotonic() - t0 < 3.0:
+            time.sleep(0.05)
+        assert sim.stats["rx_bytes"] - n0 == len(frames)
+        assert sim.stats["rx_frames"] - f0 == len(frames) // len(hb.pack(host.mav))
