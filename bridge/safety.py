@@ -118,6 +118,14 @@ class Supervisor:
         self._go(State.FAULT, "fault", reason, Observation(now_ns=now_ns, peers_up=False), out)
         return out
 
+    def disarm(self, reason: str, now_ns: int) -> list[Transition]:
+        """ACTIVE -> DISARMED for a reason outside the observation (the daemon stopping)."""
+        if self.state is not State.ACTIVE:
+            return []
+        out: list[Transition] = []
+        self._go(State.DISARMED, "transition", reason, Observation(now_ns=now_ns, peers_up=False), out)
+        return out
+
     # -- helpers ---------------------------------------------------------------------------------
     @staticmethod
     def _fresh(age: float | None, limit: float) -> bool:

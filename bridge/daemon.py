@@ -1,0 +1,679 @@
+"""The bridge daemon: read -> update -> write, one tick per joint-state frame, with the safety state.
+
+    armbridge run --link URL [--link URL] [--config rig.toml] [--operator URL] [--out DIR]
+
+Each ARM_JOINT_STATE frame triggers one synergy step and one ARM_SETPOINT that carries the sequence
+number and device time of the state it answers. The set-point is zero unless the safety supervisor is
+ACTIVE. Every frame in and out goes to the recorder (raw bytes, host times in ns), plus the typed
+topics of logs/README.md. The control loop never waits on disk: the recorder runs on its own thread
+behind a bounded queue.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import os
+import signal
+import socket
+import sys
+import threading
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from bridge import __version__
+from bridge.config import Config, ConfigError, load_config
+from bridge.inputs import InputAssembler
+from bridge.safety import Observation, State, Supervisor, Transition
+from drivers import armlink
+from drivers.dialect import JOINT_SLOTS, dialect_hash
+from drivers.motor_controller import command_long
+
+log = logging.getLogger("armbridge.daemon")
+
+CONTROLLER = (1, 1)
+TRANSDUCER = (1, 158)
+HOST = (1, 191)
+SELECTOR_NAMES = {0: "STOP", 1: "TANGENTIAL", 2: "TRANSLATORY", 3: "FIXED_HAND"}
+_FAULT_BITS = {
+    armlink.ARM_FAULT_WATCHDOG: "set-point watchdog",
+    armlink.ARM_FAULT_ESTOP: "e-stop",
+    armlink.ARM_FAULT_FIRMWARE: "firmware fault",
+    armlink.ARM_FAULT_ENCODER: "encoder fault",
+    armlink.ARM_FAULT_STALL: "joint stalled",
+}
+_JOINT_FAULT_BITS = {
+    armlink.ARM_JOINT_FLAGS_ENCODER_FAULT: "encoder fault",
+    armlink.ARM_JOINT_FLAGS_STALLED: "stalled",
+}
+
+
+@dataclass
+class DaemonSummary:
+    """What a run did, for the demo's summary and for tests."""
+
+    duration_s: float = 0.0
+    ticks: int = 0
+    active_ticks: int = 0
+    latency_ns: list = field(default_factory=list)
+    late_ticks: int = 0
+    wrist_path_m: float = 0.0
+    mode_changes: int = 0
+    transitions: list = field(default_factory=list)  # (state, previous, event, reason)
+    faults: list = field(default_factory=list)       # reasons
+    recording: list = field(default_factory=list)    # paths
+    recorder_dropped: int = 0
+    recorder_high_water: int = 0
+    recorder_error: str | None = None
+    final_state: str = ""
+
+    def latency_percentiles_us(self) -> tuple[float, float, float]:
+        if not self.latency_ns:
+            return (math.nan, math.nan, math.nan)
+        a = np.asarray(self.latency_ns, dtype=np.float64) / 1e3
+        return (float(np.percentile(a, 50)), float(np.percentile(a, 99)), float(a.max()))
+
+
+class Daemon:
+    """Wires links, devices, the synergy level, the supervisor and the recorder."""
+
+    def __init__(self, config: Config, link_urls: list[str], *, operator_url: str = "",
+                 record: bool | None = None, out_dir: str | Path | None = None, prefix: str | None = None,
+                 rerun: str | None = None):
+        from bridge import synergy
+        from drivers.link import open_link
+        from drivers.motor_controller import EncoderCalibration, MotorController
+        from drivers.transducer_board import TransducerBoard
+
+        self.config = config
+        self.syn = synergy
+        self.syn_config = config.synergy
+        self.syn_state = synergy.SynergyState.initial()
+        self.supervisor = Supervisor(config.daemon)
+        self.summary = DaemonSummary()
+        self._stop = threading.Event()
+        self._rotate = threading.Event()
+
+        signing = None
+        if config.signing.key_file:
+            from drivers.signing import SigningConfig as LinkSigning
+            signing = LinkSigning.from_key_file(config.signing.key_file,
+                                                allow_unsigned=set(config.signing.allow_unsigned))
+        if not link_urls:
+            raise ConfigError("no link: give --link URL or [links] arm in the config")
+        names = ["arm", "transducer"] + [f"link{i}" for i in range(2, len(link_urls))]
+        self.links = {}
+        for name, url in zip(names, link_urls):
+            self.links[name] = open_link(url, source_system=HOST[0], source_component=HOST[1],
+                                         signing=signing, name=name)
+        self.operator = None
+        if operator_url:
+            self.operator = open_link(operator_url, source_system=HOST[0], source_component=HOST[1],
+                                      heartbeat=True, name="operator")
+        self.arm_link = self.links["arm"]
+        cal = [EncoderCalibration(**asdict(config.encoders[n])) for n in JOINT_SLOTS]
+        lims = config.synergy.geometry.limits.by_slot()[:5]
+        self._pos_lo = np.array([lim.pos_min for lim in lims])
+        self._pos_hi = np.array([lim.pos_max for lim in lims])
+        self.motor = MotorController(self.arm_link, cal, target=CONTROLLER)
+        self.board = TransducerBoard(self.arm_link, source=TRANSDUCER)
+
+        rec_cfg = config.recording
+        self.record = rec_cfg.enabled if record is None else record
+        self.recorder = None
+        if self.record:
+            from bridge.recorder import Recorder, RecorderConfig
+            self.recorder = Recorder(
+                RecorderConfig(out_dir=Path(out_dir or rec_cfg.dir), prefix=prefix,
+                               rotate_bytes=rec_cfg.rotate_bytes, rotate_seconds=rec_cfg.rotate_seconds,
+                               queue_size=rec_cfg.queue_size, min_free_bytes=rec_cfg.min_free_bytes),
+                metadata=self._metadata(),
+                attachments=({"config.toml": ("application/toml", config.text.encode())}
+                             if config.text else None),
+                on_error=self._on_recorder_error)
+        self._recorder_failed = ""
+        self.live_view = None
+        if rerun:
+            from bridge.view import LiveView
+            self.live_view = LiveView(rerun, self.syn_config.geometry)
+
+        # per-tick memory
+        self._seq = 0
+        self.inputs = InputAssembler()
+        self._last_state_rx_ns: int | None = None
+        self._last_wrist: np.ndarray | None = None
+        self._buttons_prev = 0
+        self._controller_state = None
+        self._controller_fault_flags = 0
+        self._controller_enabled = False
+        self._input_fault = ""
+        self._neutral = False
+        self._mode = None
+        self._stop_request = ""
+        self._last_stats_ns = 0
+        self._last_tf_ns = 0
+        self._commanded_enabled = False
+        self._last_out = None
+        self._t0_ns = 0
+        self._notify = _SdNotify()
+
+    # -- public ----------------------------------------------------------------------------------
+    def stop(self) -> None:
+        self._stop.set()
+
+    def rotate(self) -> None:
+        self._rotate.set()
+
+    def request_arm(self, source: str = "cli") -> None:
+        if source in self.config.daemon.sources:
+            self.supervisor.request_arm(source)
+        else:
+            log.warning("arm request from %s ignored: source not allowed by [daemon] sources", source)
+
+    def run(self, duration_s: float | None = None) -> DaemonSummary:
+        """Run until stop(), a signal, or `duration_s` elapses. Always ends safe and recorded."""
+        if hasattr(self.syn, "warmup"):
+            self.syn.warmup()
+        opened = []
+        try:
+            for link in self.links.values():
+                link.open()
+                opened.append(link)
+            if self.operator:
+                self.operator.open()
+                opened.append(self.operator)
+            if self.recorder:
+                self.recorder.start()
+            self._t0_ns = time.time_ns()
+            self._notify.send("READY=1", f"STATUS=armbridge {__version__}: {self.supervisor.state.value}")
+            self._loop(duration_s)
+        finally:
+            self._shutdown(opened)
+        return self.summary
+
+    # -- the loop --------------------------------------------------------------------------------
+    def _loop(self, duration_s: float | None) -> None:
+        end_ns = None if duration_s is None else self._t0_ns + int(duration_s * 1e9)
+        others = [l for n, l in self.links.items() if l is not self.arm_link]
+        watchdog_period_ns = self._notify.watchdog_period_ns
+        next_watchdog_ns = 0
+        while not self._stop.is_set():
+            rx = self.arm_link.recv(timeout=0.005)
+            if rx is not None:
+                self._handle(rx, "arm")
+            for other in others:
+                while (orx := other.recv(timeout=0)) is not None:
+                    self._handle(orx, other.name)
+            if self.operator is not None:
+                while (orx := self.operator.recv(timeout=0)) is not None:
+                    self._handle_operator(orx)
+            now = time.time_ns()
+            # supervise even when no state arrives (a silent link must still fault)
+            if rx is None or rx.msg.get_msgId() != armlink.MAVLINK_MSG_ID_ARM_JOINT_STATE:
+                self._supervise(now)
+            if self._rotate.is_set():
+                self._rotate.clear()
+                if self.recorder:
+                    self.recorder.rotate()
+            if now - self._last_stats_ns >= self.config.daemon.stats_period_s * 1e9:
+                self._last_stats_ns = now
+                self._write_stats(now)
+            if watchdog_period_ns and now >= next_watchdog_ns:
+                next_watchdog_ns = now + watchdog_period_ns
+                self._notify.send("WATCHDOG=1", f"STATUS={self.supervisor.state.value}")
+            if end_ns is not None and now >= end_ns:
+                break
+
+    def _handle(self, rx, link_name: str) -> None:
+        msg = rx.msg
+        if self.recorder:
+            self.recorder.write_raw(link_name, "rx", rx.raw, rx.t_ns)
+        mid = msg.get_msgId()
+        src = (msg.get_srcSystem(), msg.get_srcComponent())
+        if mid == armlink.MAVLINK_MSG_ID_ARM_JOINT_STATE and src == CONTROLLER:
+            self._tick(rx)
+        elif mid == armlink.MAVLINK_MSG_ID_ARM_TRANSDUCER and src == TRANSDUCER:
+            self._on_sample(rx)
+        elif mid == armlink.MAVLINK_MSG_ID_ARM_CONTROLLER_STATUS and src == CONTROLLER:
+            self._controller_state = msg.state
+            self._controller_fault_flags = msg.fault_flags
+            self._controller_enabled = msg.state == armlink.ARM_CONTROLLER_STATE_ENABLED
+        elif mid == armlink.MAVLINK_MSG_ID_HEARTBEAT and src == CONTROLLER:
+            self._controller_enabled = msg.custom_mode == armlink.ARM_CONTROLLER_STATE_ENABLED
+        elif mid == armlink.MAVLINK_MSG_ID_COMMAND_LONG:
+            self._handle_command(msg, self.links.get(link_name))
+        elif mid == armlink.MAVLINK_MSG_ID_STATUSTEXT:
+            log.info("%s/%s says: %s", *src, msg.text)
+
+    def _handle_operator(self, rx) -> None:
+        if self.recorder:
+            self.recorder.write_raw("operator", "rx", rx.raw, rx.t_ns)
+        if rx.msg.get_msgId() == armlink.MAVLINK_MSG_ID_COMMAND_LONG:
+            self._handle_command(rx.msg, self.operator)
+
+    def _handle_command(self, msg, link) -> None:
+        if (msg.target_system, msg.target_component) not in (HOST, (HOST[0], 0), (0, 0)):
+            return
+        if msg.command != armlink.MAV_CMD_COMPONENT_ARM_DISARM:
+            result = armlink.MAV_RESULT_UNSUPPORTED
+        elif msg.param1 >= 0.5:
+            if "command" in self.config.daemon.sources:
+                self.supervisor.request_arm("command")
+                result = armlink.MAV_RESULT_ACCEPTED  # accepted for evaluation; /bridge/state tells
+            else:
+                result = armlink.MAV_RESULT_DENIED
+        else:
+            self._stop_request = "operator command"
+            result = armlink.MAV_RESULT_ACCEPTED
+        if link is not None:
+            ack = armlink.MAVLink_command_ack_message(msg.command, result, 0, 0,
+                                                      msg.get_srcSystem(), msg.get_srcComponent())
+            self._send(link, ack)
+
+    def _on_sample(self, rx) -> None:
+        s = self.board.decode_sample(rx.msg)
+        self.inputs.on_sample(s, rx.t_ns)
+        pressed = s.buttons & ~self._buttons_prev
+        self._buttons_prev = s.buttons
+        if pressed & armlink.ARM_BUTTONS_ARM:
+            self.request_arm("button")
+        if pressed & armlink.ARM_BUTTONS_STOP:
+            self._stop_request = "patient stop button"
+
+    def _tick(self, rx) -> None:
+        js = self.motor.decode_state(rx.msg)
+        t_rx = rx.t_ns
+        self._last_state_rx_ns = t_rx
+        q = np.asarray(js.position_rad[:5], dtype=np.float64)
+        qdot = np.asarray(js.velocity_rad_s[:5], dtype=np.float64)
+        s4 = float(js.position_rad[5])
+        self._input_fault = self._check_state(js, q, qdot)
+
+        self._supervise(t_rx)
+        active = self.supervisor.state is State.ACTIVE and self._commanded_enabled
+        sample = self.inputs.sample
+        inputs = self.inputs.on_state(self.syn, js, t_rx, active)
+        out, self.syn_state = self.syn.step(self.syn_config, self.syn_state, inputs)
+        self._neutral = bool(out.signal_valid) and bool(
+            np.all(np.abs(np.asarray(out.u)) <= self.config.daemon.neutral_tolerance))
+        vel = np.asarray(out.qdot_cmd, dtype=np.float64) if active else np.zeros(6)
+        if not np.all(np.isfinite(vel)):  # never send a non-finite set-point
+            vel = np.zeros(6)
+            self._fault_now("synergy produced a non-finite set-point", t_rx)
+            active = False
+        self._seq = (self._seq + 1) & 0xFFFFFFFF
+        sent = self.motor.send_setpoints(vel, seq=self._seq, state_seq=js.seq,
+                                         state_time_usec=rx.msg.time_usec)
+        t_tx = sent.t_ns
+        latency = t_tx - t_rx
+        sm = self.summary
+        sm.ticks += 1
+        sm.active_ticks += active
+        sm.latency_ns.append(latency)
+        late = latency > self.config.daemon.late_deadline_s * 1e9
+        sm.late_ticks += late
+        mode = out.mode.name if hasattr(out.mode, "name") else str(out.mode)
+        if self._mode is not None and mode != self._mode:
+            sm.mode_changes += 1
+        self._mode = mode
+        wrist = None
+        if hasattr(self.syn, "forward_kinematics"):
+            wrist = self._wrist(q)
+            if self._last_wrist is not None and wrist is not None:
+                sm.wrist_path_m += float(np.linalg.norm(wrist - self._last_wrist))
+            self._last_wrist = wrist
+        self._last_out = out
+        if self.recorder:
+            self._record_tick(rx, js, q, qdot, s4, sample, out, vel, active, sent, latency, late, mode)
+        if self.live_view is not None:
+            self.live_view.offer(t_rx, q, out)
+
+    def _wrist(self, q):
+        return self.syn.wrist_position(q, self.syn_config.geometry)
+
+    def _check_state(self, js, q, qdot) -> str:
+        if not (np.all(np.isfinite(q)) and np.all(np.isfinite(qdot)) and math.isfinite(js.position_rad[5])):
+            return "non-finite joint state"
+        tol = self.config.daemon.position_tolerance_rad
+        lo, hi = self._pos_lo, self._pos_hi
+        bad = np.nonzero((q < lo - tol) | (q > hi + tol))[0]
+        if bad.size:
+            j = int(bad[0])
+            return (f"limit violation: {JOINT_SLOTS[j]} at {q[j]:.3f} rad outside "
+                    f"[{lo[j]:.3f}, {hi[j]:.3f}]")
+        for j, flags in enumerate(js.flags):
+            for bit, what in _JOINT_FAULT_BITS.items():
+                if flags & bit:
+                    return f"{JOINT_SLOTS[j]} {what}"
+        return ""
+
+    def _controller_fault(self) -> str:
+        flags = self._controller_fault_flags
+        if self._controller_state in (armlink.ARM_CONTROLLER_STATE_ESTOP, armlink.ARM_CONTROLLER_STATE_FAULT) \
+                and not flags:
+            return "controller in " + ("ESTOP" if self._controller_state == armlink.ARM_CONTROLLER_STATE_ESTOP
+                                       else "FAULT")
+        return ", ".join(what for bit, what in _FAULT_BITS.items() if flags & bit)
+
+    def _peers(self, now_ns: int) -> tuple[bool, str]:
+        timeout = self.config.daemon.heartbeat_timeout_s
+        missing = []
+        for who, name in ((CONTROLLER, "motor controller"), (TRANSDUCER, "transducer board")):
+            if not any(_heard(l, who, now_ns, timeout) for l in self.links.values()):
+                missing.append(name)
+        return (not missing, ("no heartbeat from " + " and ".join(missing)) if missing else "")
+
+    def _supervise(self, now_ns: int) -> None:
+        up, why = self._peers(now_ns)
+        state_age = None if self._last_state_rx_ns is None else (now_ns - self._last_state_rx_ns) / 1e9
+        rx_s = self.inputs.sample_rx_ns
+        sample_age = None if rx_s is None else (now_ns - rx_s) / 1e9
+        obs = Observation(now_ns=now_ns, peers_up=up, peers_reason=why, state_age_s=state_age,
+                          transducer_age_s=sample_age, controller_enabled=self._controller_enabled,
+                          controller_fault=self._controller_fault(), input_fault=self._input_fault,
+                          neutral=self._neutral, stop_request=self._stop_request)
+        self._stop_request = ""
+        for t in self.supervisor.update(obs):
+            self._on_transition(t)
+        self._sync_enable()
+
+    def _fault_now(self, reason: str, now_ns: int) -> None:
+        for t in self.supervisor.force_fault(reason, now_ns):
+            self._on_transition(t)
+        self._sync_enable()
+
+    def _sync_enable(self) -> None:
+        want = self.supervisor.want_enabled
+        if want != self._commanded_enabled:
+            if want:
+                # a latched fault in the controller is cleared by disable, then enable
+                self._send_command(0.0)
+                self._send_command(1.0)
+                self._controller_enabled = False
+            else:
+                self._send_command(0.0)
+            self._commanded_enabled = want
+
+    def _send_command(self, enable: float) -> None:
+        """MAV_CMD_COMPONENT_ARM_DISARM to the motor controller (param1 1 enable, 0 disable)."""
+        try:
+            self._send(self.arm_link, command_long(armlink.MAV_CMD_COMPONENT_ARM_DISARM, enable, CONTROLLER))
+        except Exception as err:  # a command that cannot be sent is logged, not a crash
+            log.error("enable=%g command failed: %s", enable, err)
+
+    def _send(self, link, msg) -> None:
+        sent = link.send(msg)
+        if sent is not None and self.recorder:
+            self.recorder.write_raw(link.name, "tx", sent.raw, sent.t_ns)
+
+    def _on_transition(self, t: Transition) -> None:
+        sm = self.summary
+        sm.transitions.append((t.state.value, t.previous.value, t.event, t.reason))
+        level = logging.WARNING if t.event in ("fault", "arm_refused") else logging.INFO
+        log.log(level, "%s -> %s (%s): %s", t.previous.value, t.state.value, t.event, t.reason)
+        if t.event == "fault":
+            sm.faults.append(t.reason)
+        if self.recorder:
+            self.recorder.write("/bridge/state", t.now_ns, {
+                "state": t.state.value, "previous": t.previous.value, "event": t.event, "reason": t.reason})
+        self._notify.send(f"STATUS={t.state.value}: {t.reason}")
+        if self.operator is not None:  # operator tools see the verdict (STATUSTEXT carries 50 chars)
+            sev = armlink.MAV_SEVERITY_WARNING if t.event != "transition" else armlink.MAV_SEVERITY_INFO
+            text = f"{t.state.value}: {t.reason}"[:50]
+            try:
+                self._send(self.operator, armlink.MAVLink_statustext_message(sev, text.encode()))
+            except Exception as err:
+                log.debug("operator STATUSTEXT failed: %s", err)
+
+    def _on_recorder_error(self, err: Exception) -> None:
+        # called on the recorder thread: only flag it; the loop brings the arm to a safe stop
+        self._recorder_failed = str(err)
+        log.error("recording stopped: %s", err)
+
+    # -- recording -------------------------------------------------------------------------------
+    def _record_tick(self, rx, js, q, qdot, s4, sample, out, vel, active, sent, latency, late, mode):
+        rec = self.recorder
+        t_rx = rx.t_ns
+        if self._recorder_failed:
+            self._fault_now(f"recording failed: {self._recorder_failed}", t_rx)
+        rec.write_raw("arm", "tx", sent.raw, sent.t_ns)
+        dev = js.time_ns
+        rec.write("/arm/joint_state", t_rx, {
+            "seq": js.seq, "t_device_ns": dev, "position": q.tolist(), "velocity": qdot.tolist(),
+            "s4_position": s4, "s4_velocity": float(js.velocity_rad_s[5]),
+            "flags": list(js.flags), "setpoint_seq": js.setpoint_seq}, publish_time_ns=dev)
+        rec.write("/arm/setpoint", sent.t_ns, {
+            "seq": self._seq, "state_seq": js.seq, "velocity": vel.tolist(), "zero": not active})
+        if sample is not None:
+            rec.write("/patient/signals", t_rx, {
+                "seq": sample.seq, "t_device_ns": sample.time_ns, "raw": list(sample.channels),
+                "u": [float(x) for x in out.u], "v_w": float(out.v_w), "phi": float(out.phi),
+                "theta": float(out.theta), "buttons": sample.buttons,
+                "selector": SELECTOR_NAMES.get(sample.selector, str(sample.selector)),
+                "valid": bool(out.signal_valid), "reason": "" if out.signal_valid else out.reason},
+                publish_time_ns=sample.time_ns)
+        mem = out.memory or {}
+        ref = out.references or {}
+        rec.write("/synergy/status", t_rx, {
+            "mode": mode,
+            "memory": {k: _num(mem.get(k)) for k in ("phi", "theta", "alpha_s", "gamma_w")},
+            "references": {k: _num(ref.get(k)) for k in ("alpha_s", "gamma_w")},
+            "wrist_velocity": [float(x) for x in out.wrist_velocity], "scale": float(out.scale),
+            "limit": out.limit, "reason": out.reason})
+        rec.write("/bridge/timing", sent.t_ns, {
+            "state_seq": js.seq, "rx_ns": t_rx, "tx_ns": sent.t_ns, "latency_ns": latency, "late": bool(late)})
+        rate = self.config.daemon.tf_rate_hz
+        if rate > 0 and t_rx - self._last_tf_ns >= 1e9 / rate:
+            self._last_tf_ns = t_rx
+            rec.write("/tf", t_rx, _frame_transforms(self.syn, q, self.syn_config.geometry, t_rx))
+
+    def _write_stats(self, now_ns: int) -> None:
+        rec = self.recorder
+        dropped = rec.stats.dropped if rec else 0
+        for name, link in list(self.links.items()) + ([("operator", self.operator)] if self.operator else []):
+            st = link.stats
+            d = {"link": name, "up": bool(link.is_up()), "bytes_in": st.bytes_in, "bytes_out": st.bytes_out,
+                 "frames_in": st.frames_in, "frames_out": st.frames_out, "crc_errors": st.crc_errors,
+                 "seq_gaps": st.seq_gaps, "signature_rejects": st.signature_rejects,
+                 "reconnects": st.reconnects, "dropped_by_recorder": dropped}
+            if rec:
+                rec.write("/link/stats", now_ns, d)
+        if rec and self._recorder_failed:
+            self._fault_now(f"recording failed: {self._recorder_failed}", now_ns)
+
+    def _metadata(self) -> dict:
+        cfg = self.config
+        geo = cfg.synergy.geometry
+        limits = cfg.synergy.geometry.limits
+        return {
+            "armbridge": {"version": __version__, "dialect_hash": dialect_hash(),
+                          "started_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+                          "config_toml": cfg.text or "", "config_source": cfg.source,
+                          "calibration": json.dumps(_jsonable(getattr(cfg.synergy, "mapping", None)))},
+            "geometry": {"a": repr(float(geo.a)), "l": repr(float(geo.l)),
+                         "limits": json.dumps(_jsonable(limits))},
+        }
+
+    # -- shutdown --------------------------------------------------------------------------------
+    def _shutdown(self, opened) -> None:
+        """Zero set-points, disable, close links and the recording. Never raises."""
+        self._notify.send("STOPPING=1")
+        try:
+            if self.arm_link in opened:
+                for _ in range(3):
+                    self._seq = (self._seq + 1) & 0xFFFFFFFF
+                    try:
+                        sent = self.motor.send_setpoints(np.zeros(6), seq=self._seq, state_seq=0, state_time_usec=0)
+                        if self.recorder:
+                            self.recorder.write_raw("arm", "tx", sent.raw, sent.t_ns)
+                    except Exception as err:
+                        log.warning("zero set-point at shutdown failed: %s", err)
+                self._send_command(0.0)
+                self._commanded_enabled = False
+            for t in self.supervisor.disarm("daemon stopping", time.time_ns()):
+                self._on_transition(t)
+        finally:
+            for link in opened:
+                try:
+                    link.close()
+                except Exception as err:
+                    log.warning("closing %s: %s", getattr(link, "name", link), err)
+            if self.live_view is not None:
+                self.live_view.close()
+            sm = self.summary
+            sm.duration_s = (time.time_ns() - self._t0_ns) / 1e9 if self._t0_ns else 0.0
+            sm.final_state = self.supervisor.state.value
+            if self.recorder:
+                try:
+                    self.recorder.close()
+                except Exception as err:
+                    log.error("closing the recording: %s", err)
+                st = self.recorder.stats
+                sm.recording = [str(p) for p in st.files]
+                sm.recorder_dropped = st.dropped
+                sm.recorder_high_water = st.queue_high_water
+                sm.recorder_error = st.error
+
+
+def _heard(link, who, now_ns, timeout_s) -> bool:
+    peer = link.peers.get(who) if hasattr(link, "peers") else None
+    if peer is None:
+        return False
+    t = getattr(peer, "last_heartbeat_ns", None)
+    return t is not None and (now_ns - t) <= timeout_s * 1e9
+
+
+def _num(x):
+    if x is None:
+        return None
+    x = float(x)
+    return x if math.isfinite(x) else None
+
+
+def _jsonable(obj):
+    import dataclasses
+    import enum
+    if obj is None:
+        return None
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        return {f.name: _jsonable(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
+    if isinstance(obj, enum.Enum):
+        return obj.name
+    if isinstance(obj, dict):
+        return {str(k): _jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple, np.ndarray)):
+        return [_jsonable(v) for v in obj]
+    if isinstance(obj, (np.floating, float)):
+        return _num(obj)
+    if isinstance(obj, (np.integer, int, bool, str)):
+        return obj.item() if isinstance(obj, np.generic) else obj
+    return str(obj)
+
+
+def _frame_transforms(syn, q, geometry, t_ns) -> dict:
+    """The arm as a foxglove.FrameTransforms chain world -> s1 -> ... -> hand, from forward kinematics."""
+    pos, rot = syn.frames(q, geometry)
+    quats = syn.rotation_to_quaternion(rot)
+    stamp = {"sec": int(t_ns // 1_000_000_000), "nsec": int(t_ns % 1_000_000_000)}
+    names = ("world",) + tuple(syn.FRAME_NAMES)
+    transforms = []
+    prev_r, prev_p = np.eye(3), np.zeros(3)
+    for i, child in enumerate(syn.FRAME_NAMES):
+        r, p = rot[i], pos[i]
+        rel_p = prev_r.T @ (p - prev_p)
+        qx, qy, qz, qw = syn.rotation_to_quaternion(prev_r.T @ r).tolist()
+        transforms.append({"timestamp": stamp, "parent_frame_id": names[i], "child_frame_id": child,
+                           "translation": {"x": float(rel_p[0]), "y": float(rel_p[1]), "z": float(rel_p[2])},
+                           "rotation": {"x": qx, "y": qy, "z": qz, "w": qw}})
+        prev_r, prev_p = r, p
+    return {"transforms": transforms}
+
+
+class _SdNotify:
+    """sd_notify(3) without a dependency: a datagram to $NOTIFY_SOCKET when systemd gave us one."""
+
+    def __init__(self):
+        self.addr = os.environ.get("NOTIFY_SOCKET", "")
+        if self.addr.startswith("@"):
+            self.addr = "\0" + self.addr[1:]
+        usec = os.environ.get("WATCHDOG_USEC", "")
+        # ping at half the watchdog period, as sd_watchdog_enabled(3) advises
+        self.watchdog_period_ns = int(usec) * 500 if usec.isdigit() and self.addr else 0
+        self.sock = None
+        if self.addr:
+            try:
+                self.sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+            except OSError as err:
+                log.warning("sd_notify unavailable: %s", err)
+
+    def send(self, *lines: str) -> None:
+        if self.sock is None:
+            return
+        try:
+            self.sock.sendto("\n".join(lines).encode(), self.addr)
+        except OSError as err:
+            log.debug("sd_notify failed: %s", err)
+
+
+# -- CLI ------------------------------------------------------------------------------------------
+def setup_logging(level: str) -> None:
+    logging.basicConfig(level=getattr(logging, level.upper(), logging.INFO), stream=sys.stderr,
+                        format="%(asctime)s %(levelname)-7s %(name)s: %(message)s")
+
+
+def build_parser(prog: str) -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog=prog, description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--link", action="append", default=[], metavar="URL",
+                    help="link URL (first: motor controller; second: transducer board if separate); "
+                         "overrides [links] in the config")
+    ap.add_argument("--config", metavar="FILE", help="TOML config (default: built-in simulator defaults)")
+    ap.add_argument("--operator", metavar="URL", help="operator command link, e.g. udp://127.0.0.1:14560?listen=1")
+    ap.add_argument("--out", metavar="DIR", help="recording folder (default: [recording] dir, logs/)")
+    ap.add_argument("--no-record", action="store_true", help="do not record")
+    ap.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
+    ap.add_argument("--rerun", metavar="ADDR", help="stream a decimated live view to a Rerun viewer")
+    ap.add_argument("--check-config", action="store_true", help="validate the config and exit")
+    ap.add_argument("--log-level", default="info", choices=["debug", "info", "warning", "error"])
+    return ap
+
+
+def install_signal_handlers(daemon: Daemon) -> None:
+    def _stop(signum, frame):
+        log.info("signal %s: stopping", signal.Signals(signum).name)
+        daemon.stop()
+
+    signal.signal(signal.SIGINT, _stop)
+    signal.signal(signal.SIGTERM, _stop)
+    if hasattr(signal, "SIGHUP"):
+        signal.signal(signal.SIGHUP, lambda s, f: daemon.rotate())
+
+
+def cli(argv: list[str], prog: str = "armbridge run") -> int:
+    args = build_parser(prog).parse_args(argv)
+    setup_logging(args.log_level)
+    try:
+        config = load_config(args.config)
+    except ConfigError as err:
+        print(f"{prog}: {err}", file=sys.stderr)
+        return 2
+    if args.check_config:
+        print(f"{config.source}: OK")
+        return 0
+    urls = args.link or [u for u in (config.links.arm, config.links.transducer) if u]
+    try:
+        daemon = Daemon(config, urls, operator_url=args.operator or config.links.operator,
+                        record=False if args.no_record else None, out_dir=args.out, rerun=args.rerun)
+    except Exception as err:  # bad URL, unreadable key file, ...: a clear error, no traceback
+        print(f"{prog}: {err}", file=sys.stderr)
+        return 2
+    install_signal_handlers(daemon)
+    summary = daemon.run(duration_s=args.duration)
+    for path in summary.recording:
+        print(f"recording: {path}")
+    return 0
