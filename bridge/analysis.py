@@ -85,6 +85,42 @@ def forward_kinematics(q: np.ndarray, a: float, l: float) -> tuple[np.ndarray, n
 # Figures
 
 
+def _num(col, n: int | None = None) -> np.ndarray:
+    """A column as float64 (n,) or (n, k); values that are not numbers (hostile or broken input) -> NaN."""
+    if col is None:
+        return np.full(n or 0, np.nan)
+    if col.dtype.kind in "iufb" and col.ndim == 1:
+        return col.astype(np.float64)
+    out = np.full(len(col), np.nan)
+    for i, v in enumerate(col):
+        if isinstance(v, (int, float)) and not isinstance(v, bool):
+            out[i] = v
+    return out
+
+
+def _matrix(col, k: int) -> np.ndarray | None:
+    """A column of arrays as float64 (n, >=k); rows of the wrong length or type -> NaN rows; None if absent."""
+    if col is None:
+        return None
+    if col.ndim == 2 and col.dtype.kind in "iuf":
+        return col.astype(np.float64) if col.shape[1] >= k else None
+    out = np.full((len(col), k), np.nan)
+    for i, v in enumerate(col):
+        if isinstance(v, (list, tuple, np.ndarray)) and len(v) >= k:
+            try:
+                out[i] = np.asarray(v[:k], dtype=np.float64)
+            except (TypeError, ValueError):
+                pass
+    return out
+
+
+def _labels(col, n: int) -> np.ndarray:
+    """A column of strings (non-strings shown as their repr, so np.unique can sort them)."""
+    if col is None:
+        return np.full(n, "", dtype="U1")
+    return col if col.dtype.kind == "U" else np.array([v if isinstance(v, str) else repr(v) for v in col], dtype=str)
+
+
 def _interval_weights(t_ns: np.ndarray) -> np.ndarray:
     """Each sample holds until the next one (s); the last sample holds for 0 s."""
     w = np.zeros(len(t_ns))
@@ -129,14 +165,16 @@ def _flag(col, n: int) -> np.ndarray:
         return col
     if col.dtype.kind == "O":
         return np.array([v is True for v in col], dtype=bool)
-    return np.nan_to_num(col.astype(np.float64), nan=0.0) != 0
+    if col.dtype.kind in "iuf":
+        return np.nan_to_num(col.astype(np.float64), nan=0.0) != 0
+    return np.zeros(len(col), dtype=bool)  # strings are not flags
 
 
 def _latency(session: Session) -> dict:
     tm = session.topics.get("/bridge/timing")
     if tm is None or not len(tm["log_time_ns"]):
         return {"ticks": 0}
-    lat_us = tm["latency_ns"].astype(np.float64) / 1e3
+    lat_us = _num(tm.get("latency_ns"), len(tm["log_time_ns"])) / 1e3
     late = _flag(tm.get("late"), len(lat_us))
     edges = np.arange(0.0, HIST_MAX_US + HIST_BIN_US, HIST_BIN_US)
     counts, _ = np.histogram(lat_us, bins=edges)
@@ -158,14 +196,15 @@ def _links(session: Session) -> dict:
     out: dict = {}
     if st is None or not len(st["log_time_ns"]):
         return out
-    for name in np.unique(st["link"]):
-        sel = st["link"] == name
+    links = _labels(st.get("link"), len(st["log_time_ns"]))
+    for name in np.unique(links):
+        sel = links == name
         entry: dict = {"messages": int(sel.sum()), "up_at_end": bool(st["up"][sel][-1]) if "up" in st else None}
         final, delta = {}, {}
         for c in LINK_COUNTERS:
             if c not in st:
                 continue
-            v = st[c][sel].astype(np.int64)
+            v = np.nan_to_num(_num(st[c][sel]), nan=0.0).astype(np.int64)
             final[c] = int(v[-1])
             d = np.diff(v)
             # A counter that went down was reset (daemon restart): count its new value as the increase.
@@ -183,14 +222,13 @@ def _states(session: Session, t_end: int) -> tuple[dict, list, list]:
     w = np.zeros(len(t))
     w[:-1] = np.diff(t) / 1e9
     w[-1] = max(t_end - int(t[-1]), 0) / 1e9
-    times = _time_by(bs["state"], w)
+    state = _labels(bs.get("state"), len(t))
+    times = _time_by(state, w)
     t0 = session.time_range_ns[0]
-    ev = bs["event"] if "event" in bs else np.full(len(t), "")
-    reason = bs["reason"] if "reason" in bs else np.full(len(t), "")
-    prev = bs["previous"] if "previous" in bs else np.full(len(t), "")
-    faults = [{"t_s": (int(t[i]) - t0) / 1e9, "state": str(bs["state"][i]), "previous": str(prev[i]),
+    ev, reason, prev = (_labels(bs.get(k), len(t)) for k in ("event", "reason", "previous"))
+    faults = [{"t_s": (int(t[i]) - t0) / 1e9, "state": str(state[i]), "previous": str(prev[i]),
                "event": str(ev[i]), "reason": str(reason[i])}
-              for i in np.nonzero((bs["state"] == "FAULT") | (ev == "fault"))[0]]
+              for i in np.nonzero((state == "FAULT") | (ev == "fault"))[0]]
     refused = [{"t_s": (int(t[i]) - t0) / 1e9, "reason": str(reason[i])} for i in np.nonzero(ev == "arm_refused")[0]]
     return times, faults, refused
 
@@ -202,7 +240,7 @@ def _mode_at(status: dict | None, t_ns: np.ndarray) -> np.ndarray:
         return np.full(len(t_ns), "", dtype="U1")
     i = np.searchsorted(status["log_time_ns"], t_ns, side="left")
     i = np.minimum(i, len(status["log_time_ns"]) - 1)
-    return status["mode"][i]
+    return _labels(status.get("mode"), len(status["log_time_ns"]))[i]
 
 
 def _state_time(js: dict) -> np.ndarray:
@@ -216,26 +254,34 @@ def _state_time(js: dict) -> np.ndarray:
 def _wrist(session: Session, threshold: float) -> dict:
     js = session.topics.get("/arm/joint_state")
     g = session.geometry
-    if js is None or len(js["log_time_ns"]) < 2 or "position" not in js:
+    if js is None or len(js["log_time_ns"]) < 2:
         return {"note": "fewer than 2 joint states"}
+    q = _matrix(js.get("position"), 5)
+    if q is None:
+        return {"note": "no usable joint positions (position must be 5 numbers)"}
     if g.a is None or g.l is None:
         return {"note": "no geometry metadata (a, l): wrist figures need forward kinematics"}
-    q = js["position"]
-    ok = np.all(np.isfinite(q), axis=1)
-    q, t = q[ok], _state_time(js)[ok]
+    ok = np.all(np.isfinite(q[:, :5]), axis=1)
+    q, t = q[ok][:, :5], _state_time(js)[ok]
+    if len(q) < 2:
+        return {"note": "fewer than 2 joint states with finite positions"}
     tsec = (t - t[0]) / 1e9
     wrist, hand = forward_kinematics(q, g.a, g.l)
     seg = np.linalg.norm(np.diff(wrist, axis=0), axis=1)
     vel = np.empty_like(wrist)
     n = len(wrist)
-    if n >= 3:
-        vel[1:-1] = (wrist[2:] - wrist[:-2]) / (tsec[2:] - tsec[:-2])[:, None]
-    vel[0] = (wrist[1] - wrist[0]) / (tsec[1] - tsec[0])
-    vel[-1] = (wrist[-1] - wrist[-2]) / (tsec[-1] - tsec[-2])
+    with np.errstate(divide="ignore", invalid="ignore"):  # repeated timestamps: NaN, left out below
+        if n >= 3:
+            vel[1:-1] = (wrist[2:] - wrist[:-2]) / (tsec[2:] - tsec[:-2])[:, None]
+        vel[0] = (wrist[1] - wrist[0]) / (tsec[1] - tsec[0])
+        vel[-1] = (wrist[-1] - wrist[-2]) / (tsec[-1] - tsec[-2])
+    vel[~np.all(np.isfinite(vel), axis=1)] = np.nan
     speed = np.linalg.norm(vel, axis=1)
     mode = _mode_at(session.topics.get("/synergy/status"), js["log_time_ns"][ok])
-    out: dict = {"path_length_m": float(seg.sum()), "speed_mps": {"mean": float(speed.mean()),
-                                                                  "max": float(speed.max())}}
+    moving = speed[np.isfinite(speed)]
+    out: dict = {"path_length_m": float(seg.sum()),
+                 "speed_mps": {"mean": float(moving.mean()) if len(moving) else None,
+                               "max": float(moving.max()) if len(moving) else None}}
     tang = (mode == "TANGENTIAL") & (speed > threshold)
     err = _angle_deg(hand[tang], vel[tang])
     out["tangential_colinearity_deg"] = {"median": _pct(err, 50), "p95": _pct(err, 95),
@@ -254,17 +300,23 @@ def _tracking(session: Session) -> dict:
     if sp is None or js is None or not len(sp["log_time_ns"]) or not len(js["log_time_ns"]):
         return {"pairs": 0}
     use = ~_flag(sp.get("zero"), len(sp["log_time_ns"]))
-    want = sp["state_seq"][use] + 1  # the state measured after the set-point was applied
-    seqs = js["seq"]
+    sp_vel, js_vel = _matrix(sp.get("velocity"), 5), _matrix(js.get("velocity"), 5)
+    if sp_vel is None or js_vel is None or "state_seq" not in sp or "seq" not in js:
+        return {"pairs": 0}
+    if sp.get("velocity") is not None and sp["velocity"].ndim == 2 and sp["velocity"].shape[1] >= 6:
+        sp_vel = sp["velocity"].astype(np.float64)
+    state_seq, seqs = _num(sp["state_seq"]), _num(js["seq"])
+    use &= np.isfinite(state_seq)
+    want = state_seq[use] + 1  # the state measured after the set-point was applied
     order = np.argsort(seqs, kind="stable")
     pos = np.searchsorted(seqs[order], want)
     pos = np.minimum(pos, len(seqs) - 1)
     hit = seqs[order][pos] == want
     meas_idx = order[pos[hit]]
-    measured = js["velocity"][meas_idx]
-    if "s4_velocity" in js:
-        measured = np.column_stack([measured, js["s4_velocity"][meas_idx]])
-    cmd = sp["velocity"][use][hit][:, :measured.shape[1]]
+    measured = js_vel[meas_idx][:, :5]
+    if "s4_velocity" in js and sp_vel.shape[1] >= 6:
+        measured = np.column_stack([measured, _num(js["s4_velocity"])[meas_idx]])
+    cmd = sp_vel[use][hit][:, :measured.shape[1]]
     e = cmd - measured
     ok = np.all(np.isfinite(e), axis=1)
     rms = np.sqrt(np.mean(e[ok] ** 2, axis=0)) if ok.any() else np.full(e.shape[1], np.nan)
@@ -288,8 +340,8 @@ def analyze(session: Session, speed_threshold: float = DEFAULT_SPEED_THRESHOLD) 
     status = session.topics.get("/synergy/status")
     if status is not None and len(status["log_time_ns"]):
         w = _interval_weights(status["log_time_ns"])
-        out["time_in_mode_s"] = _time_by(status["mode"], w)
-        lim = status["limit"] if "limit" in status else np.full(len(w), "none")
+        out["time_in_mode_s"] = _time_by(_labels(status.get("mode"), len(w)), w)
+        lim = _labels(status["limit"], len(w)) if "limit" in status else np.full(len(w), "none")
         limited = lim != "none"
         out["time_limited_s"] = _time_by(lim[limited], w[limited])
     else:
@@ -350,8 +402,8 @@ def format_text(r: dict) -> str:
         lines.append(f"wrist: {w['note']}")
     elif w:
         c, d = w["tangential_colinearity_deg"], w["translatory_drift_deg"]
-        lines.append(f"wrist path {w['path_length_m']:.4f} m, speed mean {w['speed_mps']['mean']:.4f} m/s, "
-                     f"max {w['speed_mps']['max']:.4f} m/s")
+        lines.append(f"wrist path {w['path_length_m']:.4f} m, speed mean {_f(w['speed_mps']['mean'], '.4f')} "
+                     f"m/s, max {_f(w['speed_mps']['max'], '.4f')} m/s")
         lines.append(f"tangential colinearity error: median {_f(c['median'], '.3f')} deg, p95 "
                      f"{_f(c['p95'], '.3f')} deg ({c['samples']} samples above {c['speed_threshold_mps']} m/s)")
         lines.append(f"translatory hand-direction drift: max {_f(d['max'], '.3f')} deg; per segment "

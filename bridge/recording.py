@@ -496,7 +496,7 @@ def _column(values: list) -> np.ndarray:
                 if kind == "b":
                     return arr
             elif isinstance(first, str):
-                if kind == "U":
+                if kind == "U" and all(type(v) is str for v in values):  # numpy would stringify others
                     return arr
             elif kind == "f":
                 return arr

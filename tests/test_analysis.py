@@ -276,3 +276,45 @@ def test_cli_bad_arguments_exit_2(rec, tmp_path, case):
         out, needle = _run(path, "--jobs", "0"), "--jobs"
     assert out.returncode == 2
     assert needle in out.stderr and out.stdout == ""
+
+
+def test_hostile_values_do_not_crash(tmp_path):
+    """Wrong-length arrays, strings where numbers belong, nulls and repeated timestamps give notes or
+    NaN-free partial figures, never an exception; the CLI still exits 0 (the file itself is intact)."""
+    from mcap.writer import Writer
+    path = tmp_path / "hostile.mcap"
+    with open(path, "wb") as fh:
+        w = Writer(fh)
+        w.start()
+        w.add_metadata("geometry", {"a": "0.04", "l": "0.28", "limits": "{}"})
+        sid = w.register_schema("x", "jsonschema", b"{}")
+        ch = {t: w.register_channel(t, "json", sid) for t in
+              ("/arm/joint_state", "/arm/setpoint", "/synergy/status", "/bridge/timing", "/bridge/state",
+               "/link/stats")}
+        rows = [
+            ("/arm/joint_state", {"seq": 0, "t_device_ns": 5, "position": [0.1, 0.2, 0.3, 1.5, 0.1],
+                                  "velocity": [0, 0, 0, 0, 0], "s4_velocity": 0}),
+            ("/arm/joint_state", {"seq": 1, "t_device_ns": 5, "position": [0.1, 0.2], "velocity": "fast"}),
+            ("/arm/joint_state", {"seq": "two", "t_device_ns": 5, "position": [0.2, 0.2, 0.3, 1.5, None],
+                                  "velocity": [1, 2, 3, 4, 5]}),
+            ("/arm/joint_state", {"seq": 3, "t_device_ns": 5, "position": [0.3, 0.2, 0.3, 1.5, 0.2],
+                                  "velocity": [1, 2, 3, 4, 5], "s4_velocity": None}),
+            ("/arm/setpoint", {"seq": 0, "state_seq": 0, "velocity": [1, 2], "zero": "no"}),
+            ("/arm/setpoint", {"seq": 1, "state_seq": None, "velocity": [1, 2, 3, 4, 5, 6], "zero": False}),
+            ("/synergy/status", {"mode": None, "limit": 7}),
+            ("/synergy/status", {"mode": "TANGENTIAL", "limit": "none"}),
+            ("/bridge/timing", {"latency_ns": "slow", "late": None}),
+            ("/bridge/timing", {"latency_ns": 2_000_000, "late": True}),
+            ("/bridge/state", {"state": 3, "reason": None}),
+            ("/link/stats", {"link": None, "crc_errors": "x"}),
+        ]
+        for i, (topic, m) in enumerate(rows):
+            w.add_message(ch[topic], log_time=1000 + i, publish_time=1000 + i, data=json.dumps(m).encode())
+        w.finish()
+    r = analyze(load_session(path))
+    assert r["ticks"] == 2 and r["late_ticks"]["count"] == 1
+    assert r["latency_us"]["max"] == 2000.0
+    assert r["wrist"].get("note") or r["wrist"]["speed_mps"]["max"] is None or math.isfinite(r["wrist"]["speed_mps"]["max"])
+    json.dumps(r)  # JSON-clean (no NaN objects)
+    out = _run(path)
+    assert out.returncode == 0, out.stderr
