@@ -37,7 +37,9 @@ WD_REST_V = 0.01   # rad/s
 WD_HOLD_S = 0.05   # s
 PARAMS_PER_PERIOD = 2  # PARAM_VALUE frames trickled per stream period while answering a list request
 
-F = al  # enum constants live on the codec module
+_F_ENABLED, _F_LOW, _F_HIGH = al.ARM_JOINT_FLAGS_ENABLED, al.ARM_JOINT_FLAGS_LIMIT_LOW, al.ARM_JOINT_FLAGS_LIMIT_HIGH
+_F_SAT, _F_STALLED = al.ARM_JOINT_FLAGS_TORQUE_SATURATED, al.ARM_JOINT_FLAGS_STALLED
+_F_ENC, _F_WATCHDOG = al.ARM_JOINT_FLAGS_ENCODER_FAULT, al.ARM_JOINT_FLAGS_WATCHDOG
 DISABLED, ENABLED, ESTOP, FAULT = (al.ARM_CONTROLLER_STATE_DISABLED, al.ARM_CONTROLLER_STATE_ENABLED,
                                    al.ARM_CONTROLLER_STATE_ESTOP, al.ARM_CONTROLLER_STATE_FAULT)
 
@@ -77,11 +79,19 @@ class MotorController:
         self._prev_reported: list[int] | None = None
         self._param_queue: list[int] = []
         self._sat = [False] * N_JOINTS
-        self.mav = al.MAVLink(None, SYSID, COMPID)  # only for the *_encode helpers
 
     # -- helpers -------------------------------------------------------------------------------------
+    _cache_version = -1
+
     def _slot_params(self, prefix: str) -> list[float]:
-        return [self.params[f"{prefix}_{s}"] for s in SLOTS]
+        """Per-slot values of one parameter family, cached until a parameter changes."""
+        if self.params.version != self._cache_version:
+            self._cache_version = self.params.version
+            self._cache = {}
+        v = self._cache.get(prefix)
+        if v is None:
+            v = self._cache[prefix] = [self.params[f"{prefix}_{s}"] for s in SLOTS]
+        return v
 
     def _n_active(self) -> int:
         return N_JOINTS if self.s4_actuated else N_JOINTS - 1
@@ -299,34 +309,21 @@ class MotorController:
         self._prev_reported = counts
         k = self.encoders.counts_per_rad
         vmax = self._slot_params("VMAX")
-        enc_bad = [False] * N_JOINTS
         if prev is not None:
-            for i in range(N_JOINTS):
-                if abs(counts[i] - prev[i]) > 2.0 * vmax[i] * period_s * k + 2:
-                    enc_bad[i] = True
-        if any(enc_bad):
+            lim = 2.0 * period_s * k
+            enc_bad = [abs(c - q) > lim * v + 2 for c, q, v in zip(counts, prev, vmax)]
+        else:
+            enc_bad = [False] * N_JOINTS
+        if True in enc_bad:
             self.fault_flags |= al.ARM_FAULT_ENCODER
-        enabled = self.state == ENABLED
-        flags = [0] * N_JOINTS
         n = self._n_active()
         p = self.plant
-        for i in range(N_JOINTS):
-            b = 0
-            if enabled and i < n:
-                b |= al.ARM_JOINT_FLAGS_ENABLED
-            if p.at_low[i]:
-                b |= al.ARM_JOINT_FLAGS_LIMIT_LOW
-            if p.at_high[i]:
-                b |= al.ARM_JOINT_FLAGS_LIMIT_HIGH
-            if self._sat[i]:
-                b |= al.ARM_JOINT_FLAGS_TORQUE_SATURATED
-            if self._stall_s[i] >= STALL_S:
-                b |= al.ARM_JOINT_FLAGS_STALLED
-            if enc_bad[i]:
-                b |= al.ARM_JOINT_FLAGS_ENCODER_FAULT
-            if self.watchdog and i < n:
-                b |= al.ARM_JOINT_FLAGS_WATCHDOG
-            flags[i] = b
+        common = ((_F_ENABLED if self.state == ENABLED else 0) | (_F_WATCHDOG if self.watchdog else 0))
+        flags = [(common if i < n else 0)
+                 | (_F_LOW if p.at_low[i] else 0) | (_F_HIGH if p.at_high[i] else 0)
+                 | (_F_SAT if self._sat[i] else 0) | (_F_STALLED if self._stall_s[i] >= STALL_S else 0)
+                 | (_F_ENC if enc_bad[i] else 0)
+                 for i in range(N_JOINTS)]
         self.joint_flags = flags
         msg = al.MAVLink_arm_joint_state_message(now_us, self.setpoint_time_usec, counts,
                                                  [float(v) for v in vel], self.state_seq & 0xFFFFFFFF,

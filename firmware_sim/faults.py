@@ -30,26 +30,43 @@ class FaultInjector:
         self.counts: Counter[str] = Counter()
         self._last_logged: dict[str, tuple] = {}
 
-    # -- device faults (read by the controller) -------------------------------------------------------
-    def _slot(self, name: str) -> int:
-        v = int(round(self.params[name]))
-        return v if 0 <= v <= 5 else -1
+    # -- switches, re-read only when a parameter changed -----------------------------------------------
+    _version = -1
+
+    def _refresh(self) -> None:
+        p = self.params
+        if p.version == self._version:
+            return
+        self._version = p.version
+
+        def slot(name: str) -> int:
+            v = int(round(p[name]))
+            return v if 0 <= v <= 5 else -1
+
+        self._enc_stuck, self._enc_jump, self._stall = slot("FLT_ENC_STUCK"), slot("FLT_ENC_JUMP"), slot("FLT_STALL")
+        self._firmware = p["FLT_FW"] >= 0.5
+        self._drop, self._corrupt = p["FLT_DROP"], p["FLT_CORRUPT"]
+        self._latency_s = p["FLT_LATENCY_MS"] * 1e-3
 
     @property
     def enc_stuck(self) -> int:
-        return self._slot("FLT_ENC_STUCK")
+        self._refresh()
+        return self._enc_stuck
 
     @property
     def enc_jump(self) -> int:
-        return self._slot("FLT_ENC_JUMP")
+        self._refresh()
+        return self._enc_jump
 
     @property
     def stall(self) -> int:
-        return self._slot("FLT_STALL")
+        self._refresh()
+        return self._stall
 
     @property
     def firmware(self) -> bool:
-        return self.params["FLT_FW"] >= 0.5
+        self._refresh()
+        return self._firmware
 
     def count(self, what: str, n: int = 1) -> None:
         if self.counts[what] == 0:
@@ -59,7 +76,8 @@ class FaultInjector:
     # -- link faults (applied by the simulator to each outgoing frame) --------------------------------
     def outgoing(self, frame: bytes) -> bytes | None:
         """Drop (None) or corrupt one frame per FLT_DROP / FLT_CORRUPT. Draws are made for every frame."""
-        drop_p, corrupt_p = self.params["FLT_DROP"], self.params["FLT_CORRUPT"]
+        self._refresh()
+        drop_p, corrupt_p = self._drop, self._corrupt
         if drop_p <= 0.0 and corrupt_p <= 0.0:
             return frame
         r_drop, r_corrupt, r_pos, r_mask = self.rng.random(4)
@@ -76,7 +94,8 @@ class FaultInjector:
 
     @property
     def latency_s(self) -> float:
-        return self.params["FLT_LATENCY_MS"] * 1e-3
+        self._refresh()
+        return self._latency_s
 
     def garbage(self, n: int) -> bytes:
         """n random bytes (no 0xFD start markers, so the burst cannot fake a frame start)."""

@@ -80,6 +80,7 @@ class ParamTable:
         self._params = {p.name: p for p in default_params()}
         self._names = list(self._params)
         self.rejected = 0
+        self.version = 0  # bumped on every change: lets hot paths cache derived values
         for name, value in (overrides or {}).items():
             self.set(name, value)
 
@@ -118,9 +119,11 @@ class ParamTable:
                 raise
             raise ParamError(f"{name}: bad value {value!r}") from err
         p.value = v
+        self.version += 1
         log.debug("param %s = %g", name, v)
         return v
 
     def force(self, name: str, value: float) -> None:
         """Internal update that bypasses validation (e.g. a one-shot trigger resetting itself)."""
         self._params[name].value = float(value)
+        self.version += 1

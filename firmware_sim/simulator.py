@@ -216,12 +216,21 @@ class Simulator:
             return self._t_us / 1e6
         return time.monotonic() - self._wall0
 
+    _period_version = -1
+
     def _period(self) -> tuple[int, float, int]:
-        hz = self.params["STREAM_HZ"]
-        period_us = max(1, int(round(1e6 / hz)))
-        period_s = period_us / 1e6
-        n_sub = max(1, int(round(self.params["REG_HZ"] * period_s)))
-        return period_us, period_s, n_sub
+        """(period_us, period_s, internal steps per period), cached until a parameter changes."""
+        if self.params.version != self._period_version:
+            self._period_version = self.params.version
+            hz = self.params["STREAM_HZ"]
+            period_us = max(1, int(round(1e6 / hz)))
+            period_s = period_us / 1e6
+            n_sub = max(1, int(round(self.params["REG_HZ"] * period_s)))
+            trans_hz = self.params["TRANS_HZ"]
+            self._trans_every = 1 if trans_hz <= 0 else max(1, int(round(hz / trans_hz)))
+            self._status_us = int(1e6 / self.params["STATUS_HZ"])
+            self._period_cache = (period_us, period_s, n_sub)
+        return self._period_cache
 
     def _send(self, mav, msg, faults: bool = True) -> None:
         frame = msg.pack(mav)
@@ -418,15 +427,13 @@ class Simulator:
         self._send(self._mav_ctl, state)
         if self.on_state is not None:
             self.on_state(state)
-        trans_hz = self.params["TRANS_HZ"]
-        k = 1 if trans_hz <= 0 else max(1, int(round(self.params["STREAM_HZ"] / trans_hz)))
-        if self._tick_index % k == 0:
+        if self._tick_index % self._trans_every == 0:
             t_scn = (t_us - (self._scenario_t0_us or 0)) / 1e6
             self._send(self._mav_trd, self.board.sample(t_scn, t_us))
         for pv in c.pending_params():
             self._send(self._mav_ctl, pv)
         if t_us >= self._next_status_us:
-            self._next_status_us = t_us + int(1e6 / self.params["STATUS_HZ"])
+            self._next_status_us = t_us + self._status_us
             self._maybe_status(force=True)
         else:
             self._maybe_status(force=False)
