@@ -328,7 +328,8 @@ def analyze(session: Session, speed_threshold: float = DEFAULT_SPEED_THRESHOLD) 
     rng = session.time_range_ns
     out: dict = {"files": list(session.paths), "version": session.version,
                  "read_errors": [str(e) for e in session.errors],
-                 "messages": {t: session.count(t) for t in sorted(set(session.topics) | set(session.raw))}}
+                 "messages": dict(sorted((session.message_counts or {t: session.count(t) for t in
+                                          set(session.topics) | set(session.raw)}).items()))}
     if rng is None:
         out.update({"duration_s": 0.0, "ticks": 0})
         return out
@@ -493,15 +494,16 @@ def format_markdown(r: dict, plots: dict[str, str], report_dir: Path) -> str:
 # CLI
 
 
-def load_for_analysis(path, jobs: int = 1, progress: bool = False) -> Session:
-    """The topics and fields `analyze` and the plots need, nothing else."""
-    return load_session(path, topics=ANALYSIS_TOPICS, fields=ANALYSIS_FIELDS, jobs=jobs, progress=progress)
+def load_for_analysis(path, jobs: int = 1, progress: bool = False, plots: bool = False) -> Session:
+    """The topics and fields `analyze` (and, with plots, the report's plots) need, nothing else."""
+    topics = ANALYSIS_TOPICS if plots else tuple(t for t in ANALYSIS_TOPICS if t != "/patient/signals")
+    return load_session(path, topics=topics, fields=ANALYSIS_FIELDS, jobs=jobs, progress=progress)
 
 
 def _job(path: str, report_dir: str | None, plots: bool, threshold: float, progress: bool, jobs: int = 1):
     """One file, in a worker process: (result | None, markdown | None, fatal error | None)."""
     try:
-        session = load_for_analysis(path, jobs=jobs, progress=progress)
+        session = load_for_analysis(path, jobs=jobs, progress=progress, plots=report_dir is not None and plots)
     except RecordingError as err:
         return None, None, str(err)
     r = analyze(session, speed_threshold=threshold)

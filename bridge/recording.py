@@ -124,6 +124,8 @@ class Session:
     library: str = ""
     #: (first, last) log_time ns over every readable message of the file(s), loaded topics or not.
     file_time_range_ns: tuple | None = None
+    #: Messages per topic in the file(s), loaded or not.
+    message_counts: dict = field(default_factory=dict)
 
     @property
     def geometry(self) -> Geometry:
@@ -237,6 +239,7 @@ class _Scanner:
         self.progress = None  # callable(bytes done)
         self.t_range: tuple[int, int] | None = None  # log_time range of every message, loaded or not
         self.unknown_acc: dict[int, _Acc] = {}  # messages of channels not (yet) defined
+        self.counts: dict[int, int] = {}  # channel id -> messages seen, loaded or not
         self.defer = False  # top-level chunks: record their spans instead of reading them (parallel load)
         self.deferred: list[tuple[int, int]] = []
         self.top_buf = None
@@ -397,8 +400,10 @@ class _Scanner:
         msg_end = ends
         lo, hi = int(times[:, 0].min()), int(times[:, 0].max())
         self.t_range = (min(self.t_range[0], lo), max(self.t_range[1], hi)) if self.t_range else (lo, hi)
-        for c in np.unique(cid):
-            c = int(c)
+        chans, counts = np.unique(cid, return_counts=True)
+        for c, k in zip(chans.tolist(), counts.tolist()):
+            self.counts[c] = self.counts.get(c, 0) + k
+        for c in chans.tolist():
             info = self.channels.get(c)
             sel = np.nonzero(cid == c)[0]
             if info is None:
@@ -617,7 +622,7 @@ def _scan_group(path: str, spans: list, topics, fields_by_topic, channels: dict,
     pieces = {cid: _piece(sc.channels[cid], *_acc_arrays(acc), acc.data, fields_by_topic, path, errors, True)
               for cid, acc in sc.acc.items()}
     unknown = {cid: (*_acc_arrays(acc), acc.data) for cid, acc in sc.unknown_acc.items()}
-    return pieces, unknown, sc.channels, sc.schemas, errors, sc.t_range
+    return pieces, unknown, sc.channels, sc.schemas, errors, sc.t_range, sc.counts
 
 
 def _summary_channels(data: bytes, path: str) -> tuple[dict, dict]:
@@ -740,7 +745,14 @@ def load_session(path_or_paths, topics: Sequence[str] | None = None, progress: b
         unknown = 0
         for cid, acc in sc.unknown_acc.items():
             unknown += sum(len(x) for x in acc.log)
-        for pieces, unk, _c, _s, errs, t_range in groups:
+        counts = dict(sc.counts)
+        for g in groups:
+            for c, k in g[6].items():
+                counts[c] = counts.get(c, 0) + k
+        for c, k in counts.items():
+            topic = all_channels[c][0] if c in all_channels else f"<channel {c}>"
+            session.message_counts[topic] = session.message_counts.get(topic, 0) + k
+        for pieces, unk, _c, _s, errs, t_range, _n in groups:
             session.errors.extend(errs)
             if t_range is not None:
                 sc.t_range = t_range if sc.t_range is None else (min(sc.t_range[0], t_range[0]),

@@ -117,12 +117,14 @@ def test_metadata_geometry_and_attachment(small):
 
 
 def test_topic_patterns_select_topics(small):
-    """topics= takes names or fnmatch patterns; the session time range still covers every message."""
+    """topics= takes names or fnmatch patterns; the session time range and the message counts still
+    cover every message."""
     full = load_session(small)
     s = load_session(small, topics=["/arm/*", "/mavlink/tx/*"])
     assert set(s.topics) == {"/arm/joint_state", "/arm/setpoint"}
     assert set(s.raw) == {"/mavlink/tx/arm"}
     assert s.time_range_ns == full.time_range_ns
+    assert s.message_counts == {t: len(m) for t, m in reference(small).items()}
 
 
 def test_truncated_file_keeps_readable_prefix(small, tmp_path):
