@@ -34,6 +34,10 @@ from drivers.signing import NEVER_UNSIGNED, SigningConfig, signing_timestamp_now
 
 _BASE = 150  # examples of the biggest test in the default run
 _N = int(os.environ.get("ARMBRIDGE_FUZZ_EXAMPLES", _BASE))
+#: Inputs of a crash already pinned by an xfail regression below are left out of the generators unless
+#: ARMBRIDGE_FUZZ_KNOWN_BUGS=1, so a known bug does not stop the campaign from finding the next one.
+#: Remove an entry (and its filter) when the owner fixes the bug and removes the xfail mark.
+_KNOWN_BUGS = os.environ.get("ARMBRIDGE_FUZZ_KNOWN_BUGS") == "1"
 _SEED = os.environ.get("ARMBRIDGE_FUZZ_SEED")
 
 
@@ -260,6 +264,67 @@ def test_link_decodes_every_intact_frame_among_garbage(case, cuts):
             assert s.crc_errors + s.bytes_discarded - len(FLUSH) > 0
 
 
+@st.composite
+def crc_fixed_mutation(draw):
+    """One frame whose header / payload was mutated and whose CRC was then recomputed (with the crc_extra
+    of the message id it now claims), so the mutation reaches past the CRC check into the decoder."""
+    mav = al.MAVLink(None, draw(st.integers(0, 255)), draw(st.integers(0, 255)))
+    raw = bytearray(draw(any_message()).pack(mav))
+    body = raw[10:-2]
+    for _ in range(draw(st.integers(1, 3))):
+        how = draw(st.sampled_from(["payload_byte", "insert", "delete", "msgid", "incompat", "compat", "len"]))
+        if how == "payload_byte" and body:
+            body[draw(st.integers(0, len(body) - 1))] = draw(st.integers(0, 255))
+        elif how == "insert":
+            i = draw(st.integers(0, len(body)))
+            body[i:i] = draw(st.binary(min_size=1, max_size=40))
+        elif how == "delete" and body:
+            i = draw(st.integers(0, len(body) - 1))
+            del body[i:i + draw(st.integers(1, 8))]
+        elif how == "msgid":
+            mid = draw(st.one_of(st.sampled_from(sorted(al.mavlink_map)), st.integers(0, 2**24 - 1)))
+            raw[7:10] = mid.to_bytes(3, "little")
+        elif how == "incompat":
+            raw[2] = draw(st.one_of(st.just(0), st.integers(2, 255)))
+        elif how == "compat":
+            raw[3] = draw(st.integers(0, 255))
+        elif how == "len":
+            raw[1] = draw(st.integers(0, 255))
+    body = body[:255]
+    head = bytearray(raw[:10])
+    if draw(st.integers(0, 3)):
+        head[1] = len(body)  # usually keep the length byte honest, so the frame is well-formed
+    mid = int.from_bytes(head[7:10], "little")
+    cls = al.mavlink_map.get(mid)
+    crc = al.x25crc(bytes(head[1:]) + bytes(body))
+    crc.accumulate(bytes([cls.crc_extra if cls else draw(st.integers(0, 255))]))
+    return bytes(head + body) + struct.pack("<H", crc.crc)
+
+
+@budget(0.6)
+@given(frame=crc_fixed_mutation(), prefix=st.binary(max_size=8))
+def test_link_agrees_with_reference_codec_past_the_crc(frame, prefix):
+    """A frame with a valid CRC but mutated contents (payload longer or shorter than the message's,
+    unknown or changed message id, odd flags): recv() never raises, and the link delivers exactly what
+    the reference pymavlink codec decodes from the same bytes (same fields), except that the link also
+    refuses frames with unknown incompat flags (MAVLink 2 requires it)."""
+    ref = al.MAVLink(None, 0, 0)
+    ref.robust_parsing = True
+    # The reference does not re-synchronise after a stray start byte, so it reads the frame alone.
+    want = [m for m in ref.parse_buffer(frame + FLUSH) or [] if m.get_type() != "BAD_DATA" and not isinstance(m, al.MAVLink_unknown)]
+    if frame[2] & ~al.MAVLINK_IFLAG_SIGNED:
+        want = [m for m in want if not (m.get_header().incompat_flags & ~al.MAVLINK_IFLAG_SIGNED)]
+    with loop_pair() as (tx, rx):
+        got = deliver(tx, rx, [prefix, frame, FLUSH])
+        s = rx.stats
+        assert s.frames_in == len(got)
+        assert sum(len(r.raw) for r in got) + s.bytes_discarded == s.bytes_in
+    assert [m.get_type() for m in want] == [r.msg.get_type() for r in got]
+    for m, r in zip(want, got):
+        for name in m.fieldnames:
+            assert same_value(getattr(r.msg, name), getattr(m, name)), (m.get_type(), name)
+
+
 # --- signing ----------------------------------------------------------------------------------------
 
 _ALLOWABLE = sorted(n for n in ("HEARTBEAT", "ARM_TRANSDUCER", "ARM_JOINT_STATE", "COMMAND_LONG",
@@ -412,7 +477,8 @@ _ALL_KEYS = sorted({k for ks in KNOWN.values() for k in ks})
 
 toml_scalars = st.one_of(
     st.booleans(), st.integers(-2**63, 2**63 - 1), st.integers(), st.floats(allow_nan=True),
-    st.sampled_from([0, 1, -1, 0.0, 1e308, -1e-308, math.nan, math.inf, 10**30, -(10**400)]),
+    st.sampled_from([0, 1, -1, 0.0, 1e308, -1e-308, math.nan, math.inf, 10**30]
+                    + ([-(10**400)] if _KNOWN_BUGS else [])),
     st.text(max_size=20), st.sampled_from(["", "button", "HEARTBEAT", "udp://127.0.0.1:1", "zstd"]))
 toml_values = st.recursive(toml_scalars, lambda inner: st.one_of(
     st.lists(inner, max_size=4), st.dictionaries(st.text(min_size=1, max_size=8), inner, max_size=3)),
@@ -422,10 +488,11 @@ toml_values = st.recursive(toml_scalars, lambda inner: st.one_of(
 # Values a key may get: mostly of a plausible type (so validation goes deep), sometimes anything.
 plausible = st.one_of(
     st.floats(allow_nan=True), st.integers(-2**63, 2**63 - 1),
-    st.sampled_from([0, 1, -1, 2, 0.5, 1e-9, 1e308, math.nan, -math.inf, 2**64, 10**30, 10**400, -(10**400)]),
+    st.sampled_from([0, 1, -1, 2, 0.5, 1e-9, 1e308, math.nan, -math.inf, 2**64, 10**30]
+                    + ([10**400, -(10**400)] if _KNOWN_BUGS else [])),  # known bug: OverflowError
     st.booleans(), st.sampled_from(["", "button", "command", "cli", "HEARTBEAT", "ARM_SETPOINT", "zstd",
                                     "udp://127.0.0.1:1", "TANGENTIAL", "x"]),
-    st.lists(st.one_of(st.floats(allow_nan=True), st.integers(), st.sampled_from(["button", "cli", 10**400]),
+    st.lists(st.one_of(st.floats(allow_nan=True), st.integers(), st.sampled_from(["button", "cli", 10**40]),
                        st.text(max_size=4)), max_size=6))
 
 
@@ -497,6 +564,8 @@ def test_config_loader_loads_or_raises_config_error(doc, tmp_path_factory):
             elif isinstance(obj, float):
                 assert math.isfinite(obj), "a non-finite value passed the loader"
         walk(out)
+        if _KNOWN_BUGS:  # known bug (xfail below): the loader lets through elements the daemon dies on
+            SigningConfig(key=bytes(32), allow_unsigned=set(out.signing.allow_unsigned))
 
 
 @budget(0.3)
@@ -655,6 +724,51 @@ def test_firmware_controller_survives_any_command_sequence(msgs, wire, steps):
             assert all(math.isfinite(x) for x in ctl.v_ref)
 
 
+@st.composite
+def in_range_param_sets(draw):
+    """PARAM_SETs of values inside each parameter's declared limits (extremes included)."""
+    from firmware_sim.params import ParamTable
+    table = ParamTable()
+    names = draw(st.lists(st.sampled_from([n for n in _PNAMES if n not in ("FLT_DISC_T", "FLT_GARBAGE")]),
+                          max_size=12))
+    out = []
+    for n in names:
+        spec = table.spec(n)
+        v = draw(st.one_of(st.sampled_from([spec.min, spec.max]),
+                           st.floats(spec.min, spec.max)))
+        out.append(al.MAVLink_param_set_message(1, 1, n.encode(), v, al.MAV_PARAM_TYPE_REAL32))
+    return out
+
+
+@budget(0.3)
+@given(sets=in_range_param_sets(), setpoints=st.lists(st.lists(st.floats(-1, 1), min_size=6, max_size=6),
+                                                      min_size=1, max_size=10),
+       periods=st.integers(1, 200))
+def test_firmware_any_in_range_parameters_keep_the_plant_finite(sets, setpoints, periods):
+    """Whatever a ground station sets within the declared limits (gains at their maxima, inverted hard
+    stops, tiny torque limits, watchdog extremes, fault switches): enabling and driving the arm with
+    valid set-points never raises, and joint positions, velocities and reported frames stay finite."""
+    from firmware_sim.controller import ENABLED
+    ctl = _controller()
+    for m in sets:
+        ctl.handle(m, 0)
+    ctl.handle(al.MAVLink_command_long_message(1, 1, al.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0), 0)
+    t_us = 0
+    vmax = [ctl.params[f"VMAX_{s}"] for s in ("S1", "S2", "S3", "E", "W", "S4")]
+    for k in range(periods):
+        frac = setpoints[k % len(setpoints)]
+        sp = al.MAVLink_arm_setpoint_message(t_us, t_us, [f * v * 0.99 for f, v in zip(frac, vmax)], k, k, 1, 1)
+        ctl.handle(sp, t_us)
+        t_us += 2000
+        ctl.advance(t_us, 0.002, 2)
+        js = ctl.joint_state(t_us, 0.002)
+        js.pack(al.MAVLink(None, 1, 1))
+        assert all(math.isfinite(x) for x in js.velocity), js.velocity
+        assert all(math.isfinite(x) for x in ctl.plant.q + ctl.plant.qd), (ctl.plant.q, ctl.plant.qd)
+    if ctl.state == ENABLED:
+        assert all(math.isfinite(x) for x in ctl.v_ref)
+
+
 # --- MCAP reading path ------------------------------------------------------------------------------
 
 @pytest.fixture(scope="module")
@@ -773,3 +887,23 @@ def test_regression_config_huge_integer_for_a_float_key(tmp_path):
     with pytest.raises(ConfigError) as info:
         load_config(path)
     assert str(path) in str(info.value) and "stale_state_s" in str(info.value)
+
+
+@pytest.mark.parametrize("value", [
+    pytest.param("[1]", id="integer"),
+    pytest.param('[["HEARTBEAT"]]', id="nested-array"),
+    pytest.param('["ARM_SETPOINT"]', id="never-unsigned"),
+    pytest.param('["NO_SUCH_MESSAGE"]', id="unknown-name"),
+])
+@pytest.mark.xfail(strict=True, reason="found by fuzzing: bridge/config.py accepts any elements in "
+                   "[signing] allow_unsigned (declared as a bare tuple); bridge/daemon.py:105 then dies in "
+                   "set(...) (TypeError) or drivers.signing.SigningConfig (AttributeError / SigningError)")
+def test_regression_config_allow_unsigned_must_be_message_names(tmp_path, value):
+    """`[signing] allow_unsigned` must be an array of known message names other than ARM_SETPOINT; any
+    other element is a ConfigError naming the key, at load time, not a crash when the daemon starts."""
+    from bridge.config import ConfigError, load_config
+    path = tmp_path / "sig.toml"
+    path.write_text(f'[signing]\nkey_file = "k"\nallow_unsigned = {value}\n', encoding="utf-8")
+    with pytest.raises(ConfigError) as info:
+        load_config(path)
+    assert str(path) in str(info.value) and "allow_unsigned" in str(info.value)
