@@ -83,8 +83,7 @@ class Plant:
         self.pmax = list(pmax)
         self.at_low = [False] * N_JOINTS
         self.at_high = [False] * N_JOINTS
-        if not params.s4_actuated:
-            self.q[S4] = -0.5 * self.q[E]
+        self.q[S4] = -0.5 * self.q[E]  # also the start of an actuated S4: the coupled posture
         self._clamp_all()
 
     def _clamp_all(self) -> None:

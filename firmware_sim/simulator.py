@@ -505,19 +505,20 @@ class Simulator:
                 continue
             timeout = last_advance + cfg.lockstep_timeout_s - time.monotonic()
             if timeout > 0:
+                # Waits are capped so stop() is honoured promptly whatever the lockstep timeout.
                 fds = self.transport.fds()
-                r = select.select(fds, [], [], timeout)[0] if fds else time.sleep(timeout)
+                wait = min(timeout, 0.05)
+                r = select.select(fds, [], [], wait)[0] if fds else time.sleep(wait)
                 if r:
                     msgs = self._read(self._now(), paced=False)
                     if msgs and self._dispatch(msgs, lockstep=True):
                         last_advance = time.monotonic()
                     self._flush(self._now())
-                    continue
-            if time.monotonic() - last_advance >= cfg.lockstep_timeout_s:
-                self.stats["lockstep_timeouts"] += 1
-                self._tick()
-                self._flush(self._now())
-                last_advance = time.monotonic()
+                continue
+            self.stats["lockstep_timeouts"] += 1
+            self._tick()
+            self._flush(self._now())
+            last_advance = time.monotonic()
 
     def _first_frame(self) -> None:
         c = self.controller

@@ -166,3 +166,31 @@ def test_saturated_step_no_windup_from_host_side():
         v = [x.velocity[S1] / K for x in s]
         assert max(v[sat[-1]:]) < 1.03 + 1 / (K * 0.002)
         assert all(abs(x - 1.0) < 0.03 for x in v[-100:])
+
+
+def test_s4_coupled_and_actuated():
+    """Coupled (default): slot 5 reports -gamma_e/2 and ignores its set-point; with s4_actuated it is a
+    regulated joint that follows its own set-point."""
+    with connected(SimConfig(lockstep=True)) as (sim, host):
+        _enable(host)
+        s = host.run(100, answer=lambda s: [0, 0, 0, 0.3, 0, 0.5])
+        assert all(abs(x.position[5] + x.position[E] / 2) <= 1 for x in s)
+        assert s[-1].position[E] > s[0].position[E]
+        assert not s[-1].flags[5] & al.ARM_JOINT_FLAGS_ENABLED
+    with connected(SimConfig(lockstep=True, s4_actuated=True)) as (sim, host):
+        _enable(host)
+        s = host.run(100, answer=lambda s: [0, 0, 0, 0, 0, -0.5])
+        assert s[-1].flags[5] & al.ARM_JOINT_FLAGS_ENABLED
+        assert abs(s[-1].velocity[5] / K + 0.5) < 0.03 and s[-1].position[E] == s[0].position[E]
+
+
+def test_stop_is_prompt_in_lockstep():
+    """stop() returns promptly even with a long lockstep timeout and a silent host."""
+    import time
+
+    with connected(SimConfig(lockstep=True, lockstep_timeout_s=5.0)) as (sim, host):
+        host.run(3)
+        t0 = time.monotonic()
+        sim.stop()
+        assert time.monotonic() - t0 < 1.0
+        assert sim._thread is None
