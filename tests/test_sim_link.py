@@ -140,3 +140,31 @@ def test_input_is_paced_to_the_line():
             time.sleep(0.05)
         assert sim.stats["rx_bytes"] - n0 == len(frames)
         assert sim.stats["rx_frames"] - f0 == len(frames) // len(hb.pack(host.mav))
+
+
+def test_simulator_shares_only_the_dialect():
+    """firmware_sim imports drivers.armlink (the dialect) and nothing of bridge/ or drivers.link: checked
+    on the source (every import statement) and on sys.modules of a fresh interpreter."""
+    import ast
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    pkg = Path(__file__).resolve().parents[1] / "firmware_sim"
+    for path in pkg.glob("*.py"):
+        for node in ast.walk(ast.parse(path.read_text(), str(path))):
+            if isinstance(node, ast.Import):
+                names = [a.name for a in node.names]
+            elif isinstance(node, ast.ImportFrom):
+                names = [f"{node.module}.{a.name}" if node.module == "drivers" else node.module or ""
+                         for a in node.names]
+            else:
+                names = []
+            for n in names:
+                assert not n.startswith("bridge"), f"{path.name} imports {n}"
+                assert not n.startswith("drivers.") or n in ("drivers.armlink",), f"{path.name} imports {n}"
+    code = ("import sys, firmware_sim, firmware_sim.cli, firmware_sim.testhost; "
+            "bad = [m for m in sys.modules if m.startswith('bridge') or m == 'drivers.link']; "
+            "assert not bad, bad")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
