@@ -211,8 +211,8 @@ def main() -> int:
         n_msgs = sum(r["messages"].values())
         load_m, ana_m = statistics.median(load_t), statistics.median(ana_t)
         total = load_m + ana_m
-        print(f"session: {minutes:.2f} min, {r['ticks']} ticks, {n_msgs} typed messages decoded "
-              f"(file {path.stat().st_size / 1e6:.1f} MB, raw frames scanned and skipped)")
+        print(f"session: {minutes:.2f} min, {r['ticks']} ticks, {n_msgs} messages in the file "
+              f"(file {path.stat().st_size / 1e6:.1f} MB; raw frames and /patient/signals scanned, not decoded)")
         print(f"load_session (scan + JSON): median {load_m:.2f} s  ({n_msgs / load_m:,.0f} msg/s)")
         print(f"analyze (numpy):            median {ana_m:.2f} s")
         print(f"total: median {total:.2f} s = {minutes / total:.2f} min of recording per s; "
