@@ -36,6 +36,7 @@ from drivers.motor_controller import command_long
 
 log = logging.getLogger("armbridge.daemon")
 
+_ZERO6 = (0.0,) * 6
 CONTROLLER = (1, 1)
 TRANSDUCER = (1, 158)
 HOST = (1, 191)
@@ -118,8 +119,8 @@ class Daemon:
         self.arm_link = self.links["arm"]
         cal = [EncoderCalibration(**asdict(config.encoders[n])) for n in JOINT_SLOTS]
         lims = config.synergy.geometry.limits.by_slot()[:5]
-        self._pos_lo = np.array([lim.pos_min for lim in lims])
-        self._pos_hi = np.array([lim.pos_max for lim in lims])
+        self._pos_lo = tuple(lim.pos_min for lim in lims)
+        self._pos_hi = tuple(lim.pos_max for lim in lims)
         self.motor = MotorController(self.arm_link, cal, target=CONTROLLER)
         self.board = TransducerBoard(self.arm_link, source=TRANSDUCER)
 
@@ -179,6 +180,9 @@ class Daemon:
         """Run until stop(), a signal, or `duration_s` elapses. Always ends safe and recorded."""
         if hasattr(self.syn, "warmup"):
             self.syn.warmup()
+        # the recorder thread encodes JSON: a short GIL switch interval bounds how long it can hold the
+        # loop off (5 ms by default)
+        sys.setswitchinterval(0.0005)
         opened = []
         try:
             for link in self.links.values():
@@ -289,9 +293,9 @@ class Daemon:
         js = self.motor.decode_state(rx.msg)
         t_rx = rx.t_ns
         self._last_state_rx_ns = t_rx
-        q = np.asarray(js.position_rad[:5], dtype=np.float64)
-        qdot = np.asarray(js.velocity_rad_s[:5], dtype=np.float64)
-        s4 = float(js.position_rad[5])
+        q = js.position_rad[:5]
+        qdot = js.velocity_rad_s[:5]
+        s4 = js.position_rad[5]
         self._input_fault = self._check_state(js, q, qdot)
 
         self._supervise(t_rx)
@@ -299,11 +303,11 @@ class Daemon:
         sample = self.inputs.sample
         inputs = self.inputs.on_state(self.syn, js, t_rx, active)
         out, self.syn_state = self.syn.step(self.syn_config, self.syn_state, inputs)
-        self._neutral = bool(out.signal_valid) and bool(
-            np.all(np.abs(np.asarray(out.u)) <= self.config.daemon.neutral_tolerance))
-        vel = np.asarray(out.qdot_cmd, dtype=np.float64) if active else np.zeros(6)
-        if not np.all(np.isfinite(vel)):  # never send a non-finite set-point
-            vel = np.zeros(6)
+        tol = self.config.daemon.neutral_tolerance
+        self._neutral = out.signal_valid and all(abs(u) <= tol for u in out.u)
+        vel = out.qdot_cmd if active else _ZERO6
+        if not all(math.isfinite(v) for v in vel):  # never send a non-finite set-point
+            vel = _ZERO6
             self._fault_now("synergy produced a non-finite set-point", t_rx)
             active = False
         self._seq = (self._seq + 1) & 0xFFFFFFFF
@@ -324,8 +328,8 @@ class Daemon:
         wrist = None
         if hasattr(self.syn, "forward_kinematics"):
             wrist = self._wrist(q)
-            if self._last_wrist is not None and wrist is not None:
-                sm.wrist_path_m += float(np.linalg.norm(wrist - self._last_wrist))
+            if self._last_wrist is not None:
+                sm.wrist_path_m += math.dist(wrist, self._last_wrist)
             self._last_wrist = wrist
         self._last_out = out
         if self.recorder:
@@ -333,19 +337,25 @@ class Daemon:
         if self.live_view is not None:
             self.live_view.offer(t_rx, q, out)
 
-    def _wrist(self, q):
-        return self.syn.wrist_position(q, self.syn_config.geometry)
+    def _wrist(self, q) -> tuple[float, float, float]:
+        """Wrist position (A.1), scalar math: cheaper than the vectorised FK for one sample."""
+        g = self.syn_config.geometry
+        gs, bs, ge = q[0], q[1], q[3]
+        big_r = 2 * g.a + 2 * g.l * math.cos(ge / 2)
+        rho = g.a + math.cos(bs) * big_r
+        return (math.cos(gs) * rho, math.sin(gs) * rho, -math.sin(bs) * big_r)
 
     def _check_state(self, js, q, qdot) -> str:
-        if not (np.all(np.isfinite(q)) and np.all(np.isfinite(qdot)) and math.isfinite(js.position_rad[5])):
+        isfinite = math.isfinite
+        if not (all(isfinite(x) for x in q) and all(isfinite(x) for x in qdot)
+                and isfinite(js.position_rad[5])):
             return "non-finite joint state"
         tol = self.config.daemon.position_tolerance_rad
         lo, hi = self._pos_lo, self._pos_hi
-        bad = np.nonzero((q < lo - tol) | (q > hi + tol))[0]
-        if bad.size:
-            j = int(bad[0])
-            return (f"limit violation: {JOINT_SLOTS[j]} at {q[j]:.3f} rad outside "
-                    f"[{lo[j]:.3f}, {hi[j]:.3f}]")
+        for j in range(5):
+            if q[j] < lo[j] - tol or q[j] > hi[j] + tol:
+                return (f"limit violation: {JOINT_SLOTS[j]} at {q[j]:.3f} rad outside "
+                        f"[{lo[j]:.3f}, {hi[j]:.3f}]")
         for j, flags in enumerate(js.flags):
             for bit, what in _JOINT_FAULT_BITS.items():
                 if flags & bit:
@@ -364,7 +374,7 @@ class Daemon:
         timeout = self.config.daemon.heartbeat_timeout_s
         missing = []
         for who, name in ((CONTROLLER, "motor controller"), (TRANSDUCER, "transducer board")):
-            if not any(_heard(l, who, now_ns, timeout) for l in self.links.values()):
+            if not any(l.is_up(max_age_s=timeout, peer=who) for l in self.links.values()):
                 missing.append(name)
         return (not missing, ("no heartbeat from " + " and ".join(missing)) if missing else "")
 
@@ -444,11 +454,11 @@ class Daemon:
         rec.write_raw("arm", "tx", sent.raw, sent.t_ns)
         dev = js.time_ns
         rec.write("/arm/joint_state", t_rx, {
-            "seq": js.seq, "t_device_ns": dev, "position": q.tolist(), "velocity": qdot.tolist(),
+            "seq": js.seq, "t_device_ns": dev, "position": list(q), "velocity": list(qdot),
             "s4_position": s4, "s4_velocity": float(js.velocity_rad_s[5]),
             "flags": list(js.flags), "setpoint_seq": js.setpoint_seq}, publish_time_ns=dev)
         rec.write("/arm/setpoint", sent.t_ns, {
-            "seq": self._seq, "state_seq": js.seq, "velocity": vel.tolist(), "zero": not active})
+            "seq": self._seq, "state_seq": js.seq, "velocity": list(vel), "zero": not active})
         if sample is not None:
             rec.write("/patient/signals", t_rx, {
                 "seq": sample.seq, "t_device_ns": sample.time_ns, "raw": list(sample.channels),
@@ -470,7 +480,7 @@ class Daemon:
         rate = self.config.daemon.tf_rate_hz
         if rate > 0 and t_rx - self._last_tf_ns >= 1e9 / rate:
             self._last_tf_ns = t_rx
-            rec.write("/tf", t_rx, _frame_transforms(self.syn, q, self.syn_config.geometry, t_rx))
+            rec.write("/tf", t_rx, _frame_transforms(self.syn, np.asarray(q), self.syn_config.geometry, t_rx))
 
     def _write_stats(self, now_ns: int) -> None:
         rec = self.recorder
@@ -538,14 +548,6 @@ class Daemon:
                 sm.recorder_dropped = st.dropped
                 sm.recorder_high_water = st.queue_high_water
                 sm.recorder_error = st.error
-
-
-def _heard(link, who, now_ns, timeout_s) -> bool:
-    peer = link.peers.get(who) if hasattr(link, "peers") else None
-    if peer is None:
-        return False
-    t = getattr(peer, "last_heartbeat_ns", None)
-    return t is not None and (now_ns - t) <= timeout_s * 1e9
 
 
 def _num(x):

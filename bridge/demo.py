@@ -128,9 +128,9 @@ def cli(argv: list[str], prog: str = "armbridge demo") -> int:
 
 def _scenario_duration(name: str) -> float:
     try:
-        from firmware_sim.scenarios import scenario_duration
-        return float(scenario_duration(name))
-    except Exception:  # unknown scenario or file: the simulator will say so; run a default time
+        from firmware_sim.scenarios import get_scenario
+        return float(get_scenario(name).duration_s) + 0.5  # + the time to connect
+    except Exception:  # unknown scenario or bad file: the simulator will say so; run a default time
         return 20.0
 
 

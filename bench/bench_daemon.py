@@ -1,0 +1,106 @@
+"""Closed-loop benchmark: the daemon against the simulator, real time, at several stream rates.
+
+    .venv/bin/python bench/bench_daemon.py [--seconds 20] [--rates 250,500,1000] [--reps 1]
+
+For each rate the simulator (`armbridge sim`, 921600 baud, 2 Mbaud at 1 kHz) and the daemon
+(`armbridge run`, recording on) run as separate processes for --seconds. Figures come from the
+daemon's own recording (/bridge/timing: receive -> send latency per tick) and from the daemon's
+rusage (CPU % of one core). Targets at 1 kHz: p99 <= 1 ms, <= 0.1 % late ticks, zero recorder drops,
+daemon <= 50 % of one core.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from bridge.demo import SimulatorProcess  # noqa: E402
+from mcap.reader import make_reader  # noqa: E402
+
+CONFIG = """
+[daemon]
+stale_state_s = 0.2
+stale_transducer_s = 0.2
+[synergy.mapping]
+max_age_s = 0.2
+"""
+
+
+def run_once(rate: float, seconds: float, tmp: Path) -> dict:
+    baud = 2_000_000 if rate > 500 else 921_600
+    tmp.mkdir(parents=True, exist_ok=True)
+    out = tmp / f"r{int(rate)}"
+    cfg = tmp / "bench.toml"
+    cfg.write_text(CONFIG)
+    with SimulatorProcess(scenario="tremor", rate_hz=rate, baud=baud, seed=3) as sim:
+        cmd = [sys.executable, "-m", "bridge.cli", "run", "--link", sim.device, "--config", str(cfg),
+               "--out", str(out), "--duration", str(seconds), "--log-level", "warning"]
+        t0 = time.monotonic()
+        p = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+        _, status, ru = os.wait4(p.pid, 0)
+        wall = time.monotonic() - t0
+        p.returncode = os.waitstatus_to_exitcode(status)
+        err = p.stderr.read().decode()
+    files = sorted(out.glob("*.mcap"))
+    lat, late, stats = [], 0, {}
+    size = sum(f.stat().st_size for f in files)
+    t_first = t_last = None
+    for f in files:
+        with open(f, "rb") as fh:
+            for _, ch, m in make_reader(fh).iter_messages(topics=["/bridge/timing", "/link/stats"]):
+                d = json.loads(m.data)
+                if ch.topic == "/bridge/timing":
+                    lat.append(d["latency_ns"])
+                    late += d["late"]
+                    t_first = m.log_time if t_first is None else t_first
+                    t_last = m.log_time
+                else:
+                    stats = d
+    lat = np.asarray(lat, dtype=np.float64) / 1e3
+    span = (t_last - t_first) / 1e9 if lat.size > 1 else float("nan")
+    # the daemon's CPU includes start-up (imports, kernel cache load): report it per second of wall time
+    cpu = (ru.ru_utime + ru.ru_stime) / wall * 100
+    return {"rate_hz": rate, "baud": baud, "ticks": int(lat.size), "tick_rate_hz": lat.size / span if span else 0,
+            "p50_us": float(np.percentile(lat, 50)) if lat.size else float("nan"),
+            "p99_us": float(np.percentile(lat, 99)) if lat.size else float("nan"),
+            "max_us": float(lat.max()) if lat.size else float("nan"),
+            "late_pct": 100.0 * late / max(1, lat.size), "cpu_pct": cpu,
+            "mcap_bytes_per_s": size / max(span, 1e-9), "recorder_dropped": stats.get("dropped_by_recorder"),
+            "exit": p.returncode, "stderr_tail": err.strip().splitlines()[-3:]}
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--seconds", type=float, default=20.0)
+    ap.add_argument("--rates", default="250,500,1000")
+    ap.add_argument("--reps", type=int, default=1)
+    args = ap.parse_args()
+    rates = [float(r) for r in args.rates.split(",")]
+    print(f"load average at start: {os.getloadavg()}")
+    print(f"{'rate':>6} {'baud':>8} {'ticks':>7} {'Hz':>7} {'p50 us':>8} {'p99 us':>8} {'max us':>9} "
+          f"{'late %':>7} {'CPU %':>6} {'MCAP B/s':>10} {'drops':>6}")
+    with tempfile.TemporaryDirectory() as tmp:
+        for rate in rates:
+            for rep in range(args.reps):
+                r = run_once(rate, args.seconds, Path(tmp) / f"{rep}")
+                print(f"{r['rate_hz']:6.0f} {r['baud']:8d} {r['ticks']:7d} {r['tick_rate_hz']:7.1f} "
+                      f"{r['p50_us']:8.0f} {r['p99_us']:8.0f} {r['max_us']:9.0f} {r['late_pct']:7.3f} "
+                      f"{r['cpu_pct']:6.1f} {r['mcap_bytes_per_s']:10.0f} {r['recorder_dropped']!s:>6}"
+                      + ("" if r["exit"] == 0 else f"  exit {r['exit']}: {r['stderr_tail']}"), flush=True)
+    print(f"load average at end: {os.getloadavg()}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
