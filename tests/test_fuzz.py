@@ -874,6 +874,58 @@ def test_mcap_readers_survive_arbitrary_bytes(blob, keep_magic, tmp_path_factory
     _check_mcap_readers((MCAP_MAGIC if keep_magic else b"") + blob, tmp_path_factory.mktemp("mcap"))
 
 
+def _serialize(*records) -> bytes:
+    from mcap.data_stream import RecordBuilder
+    rb = RecordBuilder()
+    for r in records:
+        r.write(rb)
+    return rb.end()
+
+
+@pytest.fixture(scope="module")
+def inner_records(small_recording) -> bytes:
+    """The data records (schemas, channels, messages, metadata, attachments) of the small recording,
+    uncompressed and concatenated: what a chunk holds."""
+    import io
+
+    from mcap.records import Attachment, Channel, Message, Metadata, Schema
+    from mcap.stream_reader import StreamReader
+    keep = (Schema, Channel, Message, Metadata, Attachment)
+    recs = [r for r in StreamReader(io.BytesIO(small_recording)).records if isinstance(r, keep)]
+    return _serialize(*recs)
+
+
+def _envelope(inner: bytes, how: str, crc_ok: bool) -> bytes:
+    """A complete MCAP file around (mutated) inner records: at top level, or in one uncompressed or
+    zstd chunk whose size and CRC match the mutated bytes, so the damage reaches the record parsers."""
+    import zlib
+
+    import zstandard
+    from mcap.records import Chunk, DataEnd, Footer, Header
+    from bridge.recover import MCAP_MAGIC
+    head = _serialize(Header(profile="", library="fuzz"))
+    if how == "top":
+        body = inner
+    else:
+        data = inner if how == "chunk" else zstandard.ZstdCompressor().compress(inner)
+        body = _serialize(Chunk(compression="" if how == "chunk" else "zstd", data=data, message_start_time=0,
+                                message_end_time=2**40, uncompressed_crc=zlib.crc32(inner) if crc_ok else 0,
+                                uncompressed_size=len(inner)))
+    tail = _serialize(DataEnd(data_section_crc=0), Footer(summary_start=0, summary_offset_start=0, summary_crc=0))
+    return MCAP_MAGIC + head + body + tail + MCAP_MAGIC
+
+
+@budget(0.6)
+@given(data=st.data(), how=st.sampled_from(["top", "chunk", "zstd"]), crc_ok=st.booleans())
+def test_mcap_readers_survive_damaged_records_inside_valid_chunks(inner_records, data, how, crc_ok,
+                                                                  tmp_path_factory):
+    """Damage to the records themselves (lengths, string sizes, ids, maps, message headers), carried in
+    an envelope whose chunk size/CRC/compression are valid so it is not caught at the chunk level: the
+    same outcome rules as above for read_messages_tolerant, recover and load_session."""
+    inner = data.draw(damaged_mcap(inner_records))
+    _check_mcap_readers(_envelope(inner, how, crc_ok), tmp_path_factory.mktemp("mcap"))
+
+
 # --- regressions found by fuzzing -------------------------------------------------------------------
 
 @pytest.mark.xfail(strict=True, reason="found by fuzzing: an integer too large for a float (TOML allows "
