@@ -81,6 +81,10 @@ _INT_RANGES = {
     "int64_t": (-2**63, 2**63 - 1), "uint64_t": (0, 2**64 - 1), "uint8_t_mavlink_version": (0, 255),
 }
 _MSG_TYPES = sorted(al.mavlink_map.values(), key=lambda c: c.id)
+#: The messages the rig actually exchanges; drawn most of the time (the dialect has ~200 others).
+_RIG_TYPES = [getattr(al, f"MAVLink_{n.lower()}_message") for n in (
+    "ARM_SETPOINT", "ARM_JOINT_STATE", "ARM_TRANSDUCER", "ARM_CONTROLLER_STATUS", "HEARTBEAT", "COMMAND_LONG",
+    "COMMAND_ACK", "PARAM_SET", "PARAM_VALUE", "PARAM_REQUEST_READ", "PARAM_REQUEST_LIST")]
 _FLOAT32_SPECIAL = [math.nan, math.inf, -math.inf, 0.0, -0.0, 3.4e38, -3.4e38, 1e-45]
 
 
@@ -96,7 +100,11 @@ def _scalar(ftype: str):
 @st.composite
 def any_message(draw, types=None):
     """A message of any dialect type (or one of `types`) with arbitrary field values, NaN/inf included."""
-    cls = draw(st.sampled_from(types or _MSG_TYPES))
+    if types is None:  # an explicit draw per rig type: sampled_from alone favours the list's head
+        rig = draw(st.integers(0, len(_RIG_TYPES) + 4))
+        cls = _RIG_TYPES[rig] if rig < len(_RIG_TYPES) else draw(st.sampled_from(_MSG_TYPES))
+    else:
+        cls = draw(st.sampled_from(types))
     alens = dict(zip(cls.ordered_fieldnames, cls.array_lengths))  # array_lengths is in wire order
     args = {}
     for name, ftype in zip(cls.fieldnames, cls.fieldtypes):
