@@ -13,15 +13,21 @@ Targets (the same properties as tests/test_fuzz.py, see docs/fuzzing.md):
               message handed to MotorController.handle(); params stay finite and in range
     mcap      recover / read_messages_tolerant / load_session on arbitrary bytes behind the MCAP magic
 
+Seed corpus (valid frames, a real recording, the example config) for a faster start:
+
+    .venv/bin/python tests/fuzz_atheris.py corpus fuzz-corpus        # writes fuzz-corpus/TARGET/*
+    .venv/bin/python tests/fuzz_atheris.py link fuzz-corpus/link -atheris_runs=100000
+
 A crash prints the input and writes it as crash-<sha1> (libFuzzer's behaviour); reproduce with
 `python tests/fuzz_atheris.py TARGET crash-<sha1>`. Not collected by pytest (no test_ prefix).
 """
 
 from __future__ import annotations
 
+import atexit
 import hashlib
 import math
-import os
+import shutil
 import sys
 import tempfile
 from pathlib import Path
@@ -50,6 +56,7 @@ import logging
 logging.disable(logging.CRITICAL)  # rejection warnings at libFuzzer speed would drown the output
 
 _TMP = Path(tempfile.mkdtemp(prefix="armbridge-atheris-"))
+atexit.register(shutil.rmtree, _TMP, True)
 _KEY = bytes(range(32))
 
 
@@ -170,7 +177,44 @@ def fuzz_mcap(data: bytes) -> None:
 TARGETS = {"link": fuzz_link, "signed": fuzz_signed, "config": fuzz_config, "sim": fuzz_sim, "mcap": fuzz_mcap}
 
 
+def write_corpus(root: Path) -> None:
+    """A few valid inputs per target, so the fuzzer starts from the interesting structure."""
+    from bridge.recorder import Recorder, RecorderConfig
+    mav = al.MAVLink(None, 1, 1)
+    frames = [al.MAVLink_heartbeat_message(0, 8, 0, 0, 3, 3),
+              al.MAVLink_arm_setpoint_message(1, 2, [0.1] * 6, 3, 4, 1, 1),
+              al.MAVLink_arm_joint_state_message(1, 2, [1] * 6, [0.5] * 6, 3, 4, [0] * 6),
+              al.MAVLink_command_long_message(1, 1, al.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0),
+              al.MAVLink_param_set_message(1, 1, b"VMAX_S1", 1.0, al.MAV_PARAM_TYPE_REAL32)]
+    for target in ("link", "signed", "sim"):
+        (root / target).mkdir(parents=True, exist_ok=True)
+    for i, f in enumerate(frames):
+        (root / "link" / f"frame{i}").write_bytes(f.pack(mav))
+    signer = al.MAVLink(None, 1, 1)
+    signer.signing.secret_key, signer.signing.sign_outgoing = _KEY, True
+    signer.signing.timestamp = 1 << 40
+    for i, f in enumerate(frames):
+        (root / "signed" / f"frame{i}").write_bytes(f.pack(signer))
+    for i in range(5):
+        (root / "sim" / f"seed{i}").write_bytes(bytes([i]) + bytes(range(i, 60 + i)))
+    (root / "config").mkdir(parents=True, exist_ok=True)
+    (root / "config" / "example.toml").write_bytes(
+        b'[links]\narm = "loop://x"\n[daemon]\nstale_state_s = 0.05\nsources = ["button"]\n'
+        b'[encoders.S1]\nsign = -1\n[signing]\nallow_unsigned = ["HEARTBEAT"]\n')
+    (root / "mcap").mkdir(parents=True, exist_ok=True)
+    rec = Recorder(RecorderConfig(out_dir=_TMP / "rec", prefix="seed", chunk_bytes=400, min_free_bytes=0),
+                   {"geometry": {"a": "0.04"}}).start()
+    for i in range(20):
+        rec.write_raw("arm", "rx", frames[i % len(frames)].pack(mav), 1000 * i)
+    rec.close()
+    (root / "mcap" / "recording").write_bytes(rec.paths[0].read_bytes()[len(_recover.MCAP_MAGIC):])
+
+
 def main() -> None:
+    if len(sys.argv) == 3 and sys.argv[1] == "corpus":
+        write_corpus(Path(sys.argv[2]))
+        print(f"wrote seed inputs under {sys.argv[2]}/{{{','.join(TARGETS)}}}")
+        return
     if len(sys.argv) < 2 or sys.argv[1] not in TARGETS:
         print(f"usage: {sys.argv[0]} {{{','.join(TARGETS)}}} [libFuzzer options]", file=sys.stderr)
         sys.exit(2)

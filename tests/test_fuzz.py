@@ -32,7 +32,7 @@ from drivers.signing import NEVER_UNSIGNED, SigningConfig, signing_timestamp_now
 
 # --- budget -----------------------------------------------------------------------------------------
 
-_BASE = 150  # examples of the biggest test in the default run
+_BASE = 200  # examples of the biggest test in the default run
 _N = int(os.environ.get("ARMBRIDGE_FUZZ_EXAMPLES", _BASE))
 #: Inputs of a crash already pinned by an xfail regression below are left out of the generators unless
 #: ARMBRIDGE_FUZZ_KNOWN_BUGS=1, so a known bug does not stop the campaign from finding the next one.
