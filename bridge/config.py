@@ -134,11 +134,12 @@ def from_mapping(data: dict, source: str = "<config>", text: str = "") -> Config
     links = build(LinksConfig, data.get("links", {}), source, "links")
     daemon = build(DaemonConfig, data.get("daemon", {}), source, "daemon")
     for s in daemon.sources:
-        if s not in ("button", "command", "cli"):
+        if not isinstance(s, str) or s not in ("button", "command", "cli"):
             raise ConfigError(f"{source}: [daemon] sources: unknown source {s!r} "
                               "(choose from 'button', 'command', 'cli')")
     recording = build(RecordingConfig, data.get("recording", {}), source, "recording")
     signing = build(SigningConfig, data.get("signing", {}), source, "signing")
+    _check_message_names(signing.allow_unsigned, source)
     enc_data = data.get("encoders", {})
     if not isinstance(enc_data, dict):
         raise ConfigError(f"{source}: [encoders] must be a table of joint tables")
@@ -149,6 +150,19 @@ def from_mapping(data: dict, source: str = "<config>", text: str = "") -> Config
                     default=SynergyConfig.default())
     return Config(links=links, daemon=daemon, recording=recording, signing=signing,
                   encoders=encoders, synergy=synergy, source=source, text=text)
+
+
+def _check_message_names(names, source: str) -> None:
+    from drivers import armlink
+
+    for i, name in enumerate(names):
+        key = f"[signing] allow_unsigned[{i}]"
+        if not isinstance(name, str):
+            raise ConfigError(f"{source}: {key}: expected a message name, got {name!r}")
+        if f"MAVLINK_MSG_ID_{name}" not in vars(armlink):
+            raise ConfigError(f"{source}: {key}: unknown message {name!r}")
+        if name == "ARM_SETPOINT":
+            raise ConfigError(f"{source}: {key}: set-points are never accepted unsigned while signing is on")
 
 
 def _reject_unknown(data: dict, known: set, source: str, section: str) -> None:
@@ -215,7 +229,10 @@ def _convert(hint, value, f, base, source, dotted, key):
     if hint is float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise ConfigError(f"{source}: {key}: expected a number, got {value!r}")
-        value = float(value)
+        try:
+            value = float(value)
+        except OverflowError as err:  # TOML integers have no size limit
+            raise ConfigError(f"{source}: {key}: number too large, got {str(value)[:20]}...") from err
         if not math.isfinite(value):
             raise ConfigError(f"{source}: {key}: must be finite, got {value!r}")
         _check_range(value, meta, source, key)
@@ -236,7 +253,7 @@ def _convert(hint, value, f, base, source, dotted, key):
         out = []
         for i, v in enumerate(value):
             if elem in (float, int):
-                if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(float(v)):
+                if isinstance(v, bool) or not isinstance(v, (int, float)) or not _finite_number(v):
                     raise ConfigError(f"{source}: {key}[{i}]: expected a finite number, got {v!r}")
                 v = float(v) if elem is float else v
                 _check_range(v, meta, source, f"{key}[{i}]")
@@ -247,6 +264,13 @@ def _convert(hint, value, f, base, source, dotted, key):
             raise ConfigError(f"{source}: {key}: expected one of {', '.join(hint.__members__)}, got {value!r}")
         return hint.__members__[value.upper()]
     return value
+
+
+def _finite_number(v) -> bool:
+    try:
+        return math.isfinite(float(v))
+    except OverflowError:
+        return False
 
 
 def _check_range(value, meta, source, key):

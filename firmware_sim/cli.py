@@ -35,6 +35,18 @@ def _t_d(text: str) -> tuple[float, float]:
         raise argparse.ArgumentTypeError(f"expected T[:D] in seconds, got {text!r}") from err
 
 
+def _at(text: str) -> tuple[float, str, float]:
+    t, sep, rest = text.partition(":")
+    if not sep:
+        raise argparse.ArgumentTypeError(f"expected T:NAME=VALUE, got {text!r}")
+    try:
+        t_s = float(t)
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(f"expected T:NAME=VALUE with T in seconds, got {text!r}") from err
+    name, value = _name_value(rest)
+    return t_s, name, value
+
+
 def _n_at_t(text: str) -> tuple[int, float]:
     n, sep, t = text.partition("@")
     try:
@@ -88,6 +100,8 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
     f.add_argument("--enc-jump", type=int, default=-1, metavar="SLOT")
     f.add_argument("--stall", type=int, default=-1, metavar="SLOT")
     f.add_argument("--firmware-fault", action="store_true")
+    f.add_argument("--at", type=_at, action="append", default=[], metavar="T:NAME=VALUE",
+                   help="set parameter NAME at scenario time T s (e.g. --at 4:FLT_FW=1); repeatable")
     f.add_argument("--garbage", type=_n_at_t, metavar="N[@T]", help="burst of N garbage bytes at T s")
     ap.add_argument("-v", "--verbose", action="count", default=0)
     return ap
@@ -105,7 +119,7 @@ def config_from_args(args: argparse.Namespace) -> SimConfig:
         tremor_amp=args.tremor_amp, tremor_hz=args.tremor_hz, drop_rate=args.drop, corrupt_rate=args.corrupt,
         latency_ms=args.latency_ms, disconnect_at_s=disc_t, disconnect_for_s=disc_d, enc_stuck=args.enc_stuck,
         enc_jump=args.enc_jump, stall_joint=args.stall, firmware_fault=args.firmware_fault,
-        garbage_bytes=g_n, garbage_at_s=g_t, params=dict(args.param),
+        garbage_bytes=g_n, garbage_at_s=g_t, params=dict(args.param), schedule=tuple(args.at),
     )
 
 

@@ -127,14 +127,15 @@ def _modes() -> Scenario:
 def _demo() -> Scenario:
     return Scenario("demo", [
         _s(0.0), _s(1.5), _s(1.501, buttons=ARM), _s(2.0, buttons=ARM), _s(2.001),
-        # tangential reach forward
+        # tangential reach forward and slightly down, ~0.12 m: stays clear of the straight-arm edge
         _s(2.5, selector=TANGENTIAL), _s(3.0, 0.0, 0.0, 0.1, 0, TANGENTIAL),
-        _s(3.5, 0.6, 0.0, 0.1, 0, TANGENTIAL), _s(6.0, 0.6, 0.0, 0.1, 0, TANGENTIAL),
-        _s(6.5, 0.0, 0.0, 0.1, 0, TANGENTIAL), _s(7.0, selector=TANGENTIAL),
-        # switch to translatory, feed toward the face
-        _s(7.5, selector=TRANSLATORY), _s(8.0, 0.0, 0.6, -0.5, 0, TRANSLATORY),
-        _s(8.5, 0.5, 0.6, -0.5, 0, TRANSLATORY), _s(11.0, 0.5, 0.6, -0.5, 0, TRANSLATORY),
-        _s(11.5, 0.0, 0.6, -0.5, 0, TRANSLATORY), _s(12.0, selector=TRANSLATORY),
+        _s(3.5, 0.4, 0.0, 0.1, 0, TANGENTIAL), _s(5.0, 0.4, 0.0, 0.1, 0, TANGENTIAL),
+        _s(5.5, 0.0, 0.0, 0.1, 0, TANGENTIAL), _s(7.0, selector=TANGENTIAL),
+        # switch to translatory, feed toward the face: medial (phi = +pi/2) and up (theta = -pi/4),
+        # an inward motion that keeps the hand's orientation
+        _s(7.5, selector=TRANSLATORY), _s(8.0, 0.0, 1.0, -0.5, 0, TRANSLATORY),
+        _s(8.5, 0.5, 1.0, -0.5, 0, TRANSLATORY), _s(10.5, 0.5, 1.0, -0.5, 0, TRANSLATORY),
+        _s(11.0, 0.0, 1.0, -0.5, 0, TRANSLATORY), _s(12.0, selector=TRANSLATORY),
         # back to neutral and STOP (button and selector)
         _s(13.0, selector=STOP), _s(13.001, buttons=STOPBTN), _s(13.5, buttons=STOPBTN), _s(13.501),
         _s(15.0),

@@ -87,6 +87,9 @@ class SimConfig:
     garbage_bytes: int = 0
     garbage_at_s: float = -1.0             # one-shot burst of garbage_bytes at this device time (s)
     params: dict[str, float] = field(default_factory=dict)  # any parameter by name, applied last
+    # (t_s, NAME, value): set parameter NAME at scenario time t_s (s since the host connected), as a
+    # ground station's PARAM_SET would; turns any fault switch on or off mid-run (--at T:NAME=VALUE)
+    schedule: tuple = ()
 
     def param_overrides(self) -> dict[str, float]:
         p = {
@@ -138,6 +141,10 @@ class Simulator:
         self._up = False
         self._reconnect_at: float | None = None
         self._garbage_at = cfg.garbage_at_s if cfg.garbage_bytes > 0 else -1.0
+        self._schedule = sorted((float(t), str(n), float(v)) for t, n, v in cfg.schedule)
+        for _, name, _ in self._schedule:
+            if name not in self.params.names():
+                raise ValueError(f"--at: unknown parameter {name!r}")
         self._wall0 = 0.0
         self._stop = threading.Event()
         self._ready = threading.Event()
@@ -427,6 +434,13 @@ class Simulator:
         self._send(self._mav_ctl, state)
         if self.on_state is not None:
             self.on_state(state)
+        if self._schedule:
+            t_sched = (t_us - (self._scenario_t0_us or 0)) / 1e6
+            while self._schedule and self._schedule[0][0] <= t_sched:
+                _, name, value = self._schedule.pop(0)
+                self.params.set(name, value)
+                self.faults.count("scheduled_param_sets")
+                log.warning("t=%.3f s (scenario): %s = %g (scheduled)", t_sched, name, value)
         if self._tick_index % self._trans_every == 0:
             t_scn = (t_us - (self._scenario_t0_us or 0)) / 1e6
             self._send(self._mav_trd, self.board.sample(t_scn, t_us))

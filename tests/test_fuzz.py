@@ -486,7 +486,7 @@ _ALL_KEYS = sorted({k for ks in KNOWN.values() for k in ks})
 toml_scalars = st.one_of(
     st.booleans(), st.integers(-2**63, 2**63 - 1), st.integers(), st.floats(allow_nan=True),
     st.sampled_from([0, 1, -1, 0.0, 1e308, -1e-308, math.nan, math.inf, 10**30]
-                    + ([-(10**400)] if _KNOWN_BUGS else [])),
+                    + [-(10**400)]),
     st.text(max_size=20), st.sampled_from(["", "button", "HEARTBEAT", "udp://127.0.0.1:1", "zstd"]))
 toml_values = st.recursive(toml_scalars, lambda inner: st.one_of(
     st.lists(inner, max_size=4), st.dictionaries(st.text(min_size=1, max_size=8), inner, max_size=3)),
@@ -497,7 +497,7 @@ toml_values = st.recursive(toml_scalars, lambda inner: st.one_of(
 plausible = st.one_of(
     st.floats(allow_nan=True), st.integers(-2**63, 2**63 - 1),
     st.sampled_from([0, 1, -1, 2, 0.5, 1e-9, 1e308, math.nan, -math.inf, 2**64, 10**30]
-                    + ([10**400, -(10**400)] if _KNOWN_BUGS else [])),  # known bug: OverflowError
+                    + [10**400, -(10**400)]),  # found by fuzzing: OverflowError (fixed)
     st.booleans(), st.sampled_from(["", "button", "command", "cli", "HEARTBEAT", "ARM_SETPOINT", "zstd",
                                     "udp://127.0.0.1:1", "TANGENTIAL", "x"]),
     st.lists(st.one_of(st.floats(allow_nan=True), st.integers(), st.sampled_from(["button", "cli", 10**40]),
@@ -572,8 +572,8 @@ def test_config_loader_loads_or_raises_config_error(doc, tmp_path_factory):
             elif isinstance(obj, float):
                 assert math.isfinite(obj), "a non-finite value passed the loader"
         walk(out)
-        if _KNOWN_BUGS:  # known bug (xfail below): the loader lets through elements the daemon dies on
-            SigningConfig(key=bytes(32), allow_unsigned=set(out.signing.allow_unsigned))
+        # found by fuzzing (fixed): the loader let through elements the daemon then died on
+        SigningConfig(key=bytes(32), allow_unsigned=set(out.signing.allow_unsigned))
 
 
 @budget(0.3)
@@ -936,9 +936,6 @@ def test_mcap_readers_survive_damaged_records_inside_valid_chunks(inner_records,
 
 # --- regressions found by fuzzing -------------------------------------------------------------------
 
-@pytest.mark.xfail(strict=True, reason="found by fuzzing: an integer too large for a float (TOML allows "
-                   "arbitrary-size integers in tomllib) makes bridge/config.py:_convert raise OverflowError "
-                   "from float(value) instead of ConfigError")
 def test_regression_config_huge_integer_for_a_float_key(tmp_path):
     """`[daemon] stale_state_s = 1e400 written as an integer` is a ConfigError naming the file and key."""
     from bridge.config import ConfigError, load_config
@@ -955,9 +952,6 @@ def test_regression_config_huge_integer_for_a_float_key(tmp_path):
     pytest.param('["ARM_SETPOINT"]', id="never-unsigned"),
     pytest.param('["NO_SUCH_MESSAGE"]', id="unknown-name"),
 ])
-@pytest.mark.xfail(strict=True, reason="found by fuzzing: bridge/config.py accepts any elements in "
-                   "[signing] allow_unsigned (declared as a bare tuple); bridge/daemon.py:105 then dies in "
-                   "set(...) (TypeError) or drivers.signing.SigningConfig (AttributeError / SigningError)")
 def test_regression_config_allow_unsigned_must_be_message_names(tmp_path, value):
     """`[signing] allow_unsigned` must be an array of known message names other than ARM_SETPOINT; any
     other element is a ConfigError naming the key, at load time, not a crash when the daemon starts."""

@@ -142,9 +142,10 @@ def test_watchdog_stops_motion_within_timeout_plus_period(mode):
 
 
 def test_hard_stop_holds_and_releases():
-    """Driven at +2 rad/s into PMAX_W (1.2 rad), W stops exactly at the stop (counts of 1.2 rad), velocity
-    0, LIMIT_HIGH set, and stays; commanded back it leaves the stop within 30 ms (no wound-up integrator)."""
-    with connected(SimConfig(lockstep=True)) as (sim, host):
+    """Driven at +2 rad/s into PMAX_W (set to 1.2 rad), W stops exactly at the stop (counts of 1.2 rad),
+    velocity 0, LIMIT_HIGH set, and stays; commanded back it leaves the stop within 30 ms (no wound-up
+    integrator)."""
+    with connected(SimConfig(lockstep=True, params={"PMAX_W": 1.2})) as (sim, host):
         _enable(host)
         s = host.run(600, answer=lambda s: [0, 0, 0, 0, 2.0, 0])
         at = [x for x in s if x.flags[W] & al.ARM_JOINT_FLAGS_LIMIT_HIGH]

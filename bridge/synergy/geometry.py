@@ -43,6 +43,8 @@ class JointLimit:
 class JointLimits:
     """Per-slot limits, slots S1 S2 S3 E W S4 (gamma_s, beta_s, alpha_s, gamma_e, gamma_w, S4)."""
 
+    # Software limits: the simulator's hard stops (firmware_sim/params.py) lie 0.05 rad outside them,
+    # as a rig's mechanical stops must.
     s1: JointLimit = field(default_factory=lambda: JointLimit(-1.6, 1.6, 1.0, 4.0))
     s2: JointLimit = field(default_factory=lambda: JointLimit(-1.2, 1.2, 1.0, 4.0))
     s3: JointLimit = field(default_factory=lambda: JointLimit(-3.0, 3.0, 1.5, 6.0))

@@ -328,6 +328,17 @@ def tick(cfg, st, inp, out):
         kp = cfg[C_KP_OR]
         t2 = (ref_a - prev_a) / dt + kp * (ref_a - al)
         t4 = (ref_g - prev_g) / dt + kp * (ref_g - gw)
+        # The orientation joints follow the wrist: when alpha_s or gamma_w would exceed its velocity
+        # limit, the wrist velocity is scaled by the same factor (direction kept), so the hand keeps
+        # up with its reference instead of lagging behind a saturated joint.
+        fo = min(velocity_factor(t2, _lim(cfg, 2, 2)), velocity_factor(t4, _lim(cfg, 4, 2)))
+        if fo < 1.0:
+            t0 *= fo
+            t1 *= fo
+            t3 *= fo
+            if fo * s < s:
+                s *= fo
+                limit = JOINT_VELOCITY
         t2 *= velocity_factor(t2, _lim(cfg, 2, 2))
         t2 *= position_factor(al, t2, _lim(cfg, 2, 0), _lim(cfg, 2, 1), pos_margin, dt, _lim(cfg, 2, 3),
                                  _lim(cfg, 2, 2))

@@ -1,0 +1,167 @@
+"""Helpers for end-to-end tests: the simulator and the daemon as real processes over a real PTY, and
+recordings read back with the reference `mcap` reader."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from mcap.reader import make_reader
+
+from bridge.demo import SimulatorProcess
+
+ARMBRIDGE = [sys.executable, "-m", "bridge.cli"]
+
+#: Thresholds relaxed for a loaded CI machine: staleness is tested on purpose, not by accident.
+RELAXED_CONFIG = """
+[daemon]
+stale_state_s = 0.5
+stale_transducer_s = 0.5
+heartbeat_timeout_s = 3.0
+arm_neutral_hold_s = 0.3
+enable_timeout_s = 2.0
+[synergy.mapping]
+max_age_s = 0.5
+"""
+
+
+def write_config(tmp: Path, extra: str = "", base: str = RELAXED_CONFIG) -> Path:
+    p = tmp / "test.toml"
+    p.write_text(base + "\n" + extra)
+    return p
+
+
+@dataclass
+class DaemonProcess:
+    """`armbridge run` as a child process."""
+
+    link: str
+    out: Path
+    config: Path | None = None
+    extra: list = field(default_factory=list)
+    proc: subprocess.Popen | None = None
+    stderr_path: Path | None = None
+
+    def start(self) -> "DaemonProcess":
+        cmd = ARMBRIDGE + ["run", "--link", self.link, "--out", str(self.out), "--log-level", "info"]
+        if self.config:
+            cmd += ["--config", str(self.config)]
+        cmd += self.extra
+        self.out.mkdir(parents=True, exist_ok=True)
+        self.stderr_path = self.out.parent / f"{self.out.name}-daemon.log"
+        self._err = open(self.stderr_path, "w")
+        self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=self._err, text=True)
+        return self
+
+    def wait(self, timeout: float = 60) -> int:
+        try:
+            return self.proc.wait(timeout)
+        finally:
+            self._err.close()
+
+    def signal(self, sig) -> None:
+        self.proc.send_signal(sig)
+
+    @property
+    def log(self) -> str:
+        return self.stderr_path.read_text() if self.stderr_path and self.stderr_path.exists() else ""
+
+    def kill(self) -> None:
+        if self.proc and self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.wait()
+
+
+def wait_for(predicate, timeout: float, period: float = 0.05) -> bool:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(period)
+    return predicate()
+
+
+def recordings(folder: Path) -> list[Path]:
+    return sorted(p for p in folder.glob("*.mcap"))
+
+
+@dataclass
+class Rec:
+    """A recording's typed topics as lists of (log_time_ns, dict), in log-time order."""
+
+    path: Path
+    topics: dict
+    raw_counts: dict
+    metadata: dict
+    schemas: dict
+
+    def times(self, topic: str) -> np.ndarray:
+        return np.array([t for t, _ in self.topics.get(topic, [])], dtype=np.int64)
+
+    def field(self, topic: str, name: str) -> np.ndarray:
+        return np.array([d[name] for _, d in self.topics.get(topic, [])])
+
+    def states(self) -> list:
+        return [d for _, d in self.topics.get("/bridge/state", [])]
+
+
+def read_recording(path: Path, seeking: bool = True) -> Rec:
+    """Read every message with the reference reader (seeking: uses the summary/index)."""
+    topics: dict = {}
+    raw: dict = {}
+    schemas: dict = {}
+    with open(path, "rb") as f:
+        reader = make_reader(f) if seeking else make_reader(f, validate_crcs=True)
+        for schema, channel, message in reader.iter_messages(log_time_order=True):
+            if channel.message_encoding == "json":
+                topics.setdefault(channel.topic, []).append((message.log_time, json.loads(message.data)))
+                if schema is not None:
+                    schemas[channel.topic] = schema.name
+            else:
+                raw[channel.topic] = raw.get(channel.topic, 0) + 1
+        f.seek(0)
+        metadata = {m.name: dict(m.metadata) for m in make_reader(f).iter_metadata()}
+    return Rec(path, topics, raw, metadata, schemas)
+
+
+def run_session(tmp: Path, *, scenario: str = "demo", duration: float | None = None, config_extra: str = "",
+                sim_extra: list | None = None, daemon_extra: list | None = None, seed: int = 1,
+                rate: float = 250.0) -> tuple[Rec, DaemonProcess, int]:
+    """Simulator + daemon as processes for `duration` s (default: the scenario's); returns the recording."""
+    from firmware_sim.scenarios import get_scenario
+
+    if duration is None:
+        duration = get_scenario(scenario).duration_s + 0.5
+    out = tmp / "logs"
+    cfg = write_config(tmp, config_extra)
+    # the firmware's set-point watchdog relaxed like the daemon's staleness: a loaded CI machine can
+    # stall a process for tens of ms; the watchdog itself is tested in tests/test_sim_*.py
+    extra = ["--param", "WD_TIMEOUT_MS=400"] + (sim_extra or [])
+    with SimulatorProcess(scenario=scenario, rate_hz=rate, baud=921600, seed=seed, extra=extra) as sim:
+        d = DaemonProcess(sim.device, out, cfg, ["--duration", str(duration)] + (daemon_extra or [])).start()
+        rc = d.wait(timeout=duration + 60)
+    recs = recordings(out)
+    assert recs, f"no recording; daemon log:\n{d.log[-3000:]}"
+    return read_recording(recs[0]), d, rc
+
+
+def angle_deg(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Angle between rows of a and b, degrees."""
+    na = np.linalg.norm(a, axis=-1)
+    nb = np.linalg.norm(b, axis=-1)
+    c = np.sum(a * b, axis=-1) / (na * nb)
+    return np.degrees(np.arccos(np.clip(c, -1.0, 1.0)))
+
+
+def kill_group(proc: subprocess.Popen) -> None:
+    try:
+        os.killpg(proc.pid, signal.SIGKILL)
+    except OSError:
+        pass

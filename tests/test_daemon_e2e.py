@@ -1,0 +1,297 @@
+"""The daemon end to end: `armbridge demo`/`run` and `armbridge sim` as real processes over a real PTY,
+recordings read back with the reference mcap reader.
+
+Timing-sensitive thresholds (staleness) are relaxed in these runs (tests/e2e.py: RELAXED_CONFIG) so a
+loaded CI machine does not fault them by accident; the fault tests then trigger each fault on purpose.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import time
+
+import numpy as np
+import pytest
+
+from bridge import synergy as syn
+from tests.e2e import (ARMBRIDGE, DaemonProcess, SimulatorProcess, angle_deg, read_recording, recordings,
+                       run_session, wait_for, write_config)
+
+SIM_RELAXED = ["--param", "WD_TIMEOUT_MS=400"]
+DOCUMENTED_TOPICS = ["/arm/joint_state", "/arm/setpoint", "/patient/signals", "/synergy/status",
+                     "/bridge/state", "/bridge/timing", "/link/stats", "/tf"]
+
+
+@pytest.fixture(scope="module")
+def demo(tmp_path_factory):
+    """One full `armbridge demo` run (the README's first command), shared by the checks below."""
+    tmp = tmp_path_factory.mktemp("demo")
+    r = subprocess.run(ARMBRIDGE + ["demo", "--out", str(tmp), "--rate", "250"], capture_output=True,
+                       text=True, timeout=180)
+    assert r.returncode == 0, f"demo failed:\n{r.stdout}\n{r.stderr[-3000:]}"
+    files = recordings(tmp)
+    assert len(files) == 1
+    return r.stdout, read_recording(files[0])
+
+
+def _active_window(rec):
+    """(t_active_ns, t_end_ns) of the first ACTIVE period."""
+    t_on = t_off = None
+    for t, d in rec.topics["/bridge/state"]:
+        if d["state"] == "ACTIVE" and t_on is None:
+            t_on = t
+        elif t_on is not None and d["previous"] == "ACTIVE" and t_off is None:
+            t_off = t
+    return t_on, t_off
+
+
+def _kinematics(rec):
+    js = rec.topics["/arm/joint_state"]
+    t = np.array([d["t_device_ns"] for _, d in js], dtype=np.float64) / 1e9
+    q = np.array([d["position"] for _, d in js])
+    return np.array([lt for lt, _ in js]), t, q
+
+
+def test_demo_prints_a_summary_with_the_recording_path(demo):
+    out, rec = demo
+    for word in ("duration", "ticks", "latency", "p50", "p99", "wrist path", "mode changes", "faults"):
+        assert word in out
+    assert str(rec.path) in out or rec.path.name in out
+
+
+def test_every_documented_topic_is_present_with_a_schema(demo):
+    _, rec = demo
+    for topic in DOCUMENTED_TOPICS:
+        assert rec.topics.get(topic), f"{topic} missing"
+    assert rec.schemas["/tf"] == "foxglove.FrameTransforms"
+    assert rec.raw_counts.get("/mavlink/rx/arm", 0) > 1000 and rec.raw_counts.get("/mavlink/tx/arm", 0) > 1000
+    js = rec.topics["/arm/joint_state"][0][1]
+    assert len(js["position"]) == 5 and len(js["velocity"]) == 5
+    assert len(rec.topics["/arm/setpoint"][0][1]["velocity"]) == 6
+    sig = rec.topics["/patient/signals"][-1][1]
+    assert {"raw", "u", "v_w", "phi", "theta", "buttons", "selector"} <= set(sig)
+    st = rec.topics["/synergy/status"][-1][1]
+    assert {"mode", "memory", "references", "scale", "limit"} <= set(st)
+    geo = rec.metadata["geometry"]
+    assert float(geo["a"]) == 0.05 and float(geo["l"]) == 0.30 and json.loads(geo["limits"])
+    meta = rec.metadata["armbridge"]
+    assert meta["version"] and len(meta["dialect_hash"]) == 64
+
+
+def test_one_setpoint_per_state_carrying_its_sequence(demo):
+    _, rec = demo
+    js_seq = rec.field("/arm/joint_state", "seq")
+    sp_state_seq = rec.field("/arm/setpoint", "state_seq")
+    assert np.array_equal(js_seq, sp_state_seq)
+    timing = rec.topics["/bridge/timing"]
+    assert all(d["latency_ns"] == d["tx_ns"] - d["rx_ns"] >= 0 for _, d in timing)
+
+
+def test_no_motion_before_arming(demo):
+    """Until the ACTIVE transition every set-point is zero and the arm does not move."""
+    _, rec = demo
+    t_on, _ = _active_window(rec)
+    assert t_on is not None, "the demo never armed"
+    sp = rec.topics["/arm/setpoint"]
+    before = [d for t, d in sp if t < t_on]
+    assert len(before) > 50
+    assert all(d["zero"] and not any(d["velocity"]) for d in before)
+    lt, _, q = _kinematics(rec)
+    qb = q[lt < t_on]
+    assert np.max(np.abs(qb - qb[0])) < 1e-3  # rad: encoder quantisation only
+
+
+def _phase(rec, mode, min_speed=0.02):
+    """Ticks of `mode` in ACTIVE where the measured wrist speed exceeds min_speed (m/s): indices, wrist
+    velocity (measured, finite differences over 40 ms), hand directions."""
+    lt, t, q = _kinematics(rec)
+    modes = rec.field("/synergy/status", "mode")
+    zero = rec.field("/arm/setpoint", "zero")
+    w = syn.wrist_position(q)
+    h = syn.hand_direction(q)
+    k = 10  # 40 ms at 250 Hz
+    v = np.full_like(w, np.nan)
+    v[k:-k] = (w[2 * k:] - w[:-2 * k]) / (t[2 * k:] - t[:-2 * k])[:, None]
+    speed = np.linalg.norm(v, axis=1)
+    idx = np.nonzero((modes == mode) & (~zero) & (speed > min_speed))[0]
+    return idx, v, h, w
+
+
+def test_wrist_velocity_follows_the_scripted_direction(demo):
+    """While moving, the measured wrist velocity points along (phi, theta) from /patient/signals:
+    median error below 8 degrees (the regulators and the signal low-pass lag behind the script)."""
+    _, rec = demo
+    # /patient/signals shares its log time with the tick's /arm/joint_state (the state's receive time)
+    sig = {t: d for t, d in rec.topics["/patient/signals"]}
+    tick_t = rec.times("/arm/joint_state")
+    phi = np.array([sig[t]["phi"] if t in sig else np.nan for t in tick_t], dtype=float)
+    theta = np.array([sig[t]["theta"] if t in sig else np.nan for t in tick_t], dtype=float)
+    errs = []
+    for mode in ("TANGENTIAL", "TRANSLATORY"):
+        idx, v, _, _ = _phase(rec, mode)
+        idx = idx[np.isfinite(phi[idx])]
+        assert len(idx) > 100, f"too little motion in {mode}"
+        errs.append(angle_deg(v[idx], syn.direction_vector(phi[idx], theta[idx])))
+    err = np.concatenate(errs)
+    assert np.median(err) < 8.0, np.percentile(err, [50, 90, 99])
+
+
+def test_tangential_keeps_the_hand_colinear_with_the_wrist_velocity(demo):
+    """In tangential mode the hand points along the measured wrist velocity: median error < 10 degrees."""
+    _, rec = demo
+    idx, v, h, _ = _phase(rec, "TANGENTIAL")
+    err = angle_deg(h[idx], v[idx])
+    assert np.median(err) < 10.0, np.percentile(err, [50, 90, 99])
+
+
+def test_translatory_keeps_the_hand_direction(demo):
+    """In translatory mode the hand keeps the world direction it had on entering: drift < 5 degrees."""
+    _, rec = demo
+    modes = rec.field("/synergy/status", "mode")
+    _, _, q = _kinematics(rec)
+    h = syn.hand_direction(q)
+    entry = int(np.nonzero(modes == "TRANSLATORY")[0][0])
+    idx, _, _, w = _phase(rec, "TRANSLATORY")
+    assert np.linalg.norm(w[idx[-1]] - w[entry]) > 0.05, "the feeding move should carry the wrist > 5 cm"
+    drift = angle_deg(h[idx], np.broadcast_to(h[entry], h[idx].shape))
+    assert np.max(drift) < 5.0, np.percentile(drift, [50, 99, 100])
+
+
+def test_replay_of_the_demo_is_bit_exact(demo):
+    _, rec = demo
+    r = subprocess.run(ARMBRIDGE + ["replay", str(rec.path)], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "bit-identical" in r.stdout
+
+
+def test_arming_is_refused_with_a_non_neutral_input(tmp_path):
+    """The patient presses ARM while pushing u1: the request is refused and the arm never moves."""
+    scen = tmp_path / "pushing.json"
+    samples = [{"t_s": 0.0, "u1": 0.0, "u2": 0.0, "u3": 0.0, "buttons": 0, "selector": 1},
+               {"t_s": 1.0, "u1": 0.5, "u2": 0.0, "u3": 0.0, "buttons": 0, "selector": 1},
+               {"t_s": 1.5, "u1": 0.5, "u2": 0.0, "u3": 0.0, "buttons": 1, "selector": 1},
+               {"t_s": 2.0, "u1": 0.5, "u2": 0.0, "u3": 0.0, "buttons": 0, "selector": 1},
+               {"t_s": 3.0, "u1": 0.5, "u2": 0.0, "u3": 0.0, "buttons": 0, "selector": 1}]
+    scen.write_text(json.dumps(samples))
+    rec, d, rc = run_session(tmp_path, scenario=str(scen), duration=3.5)
+    assert rc == 0, d.log[-2000:]
+    states = rec.states()
+    assert any(s["event"] == "arm_refused" and "neutral" in s["reason"] for s in states), states
+    assert not any(s["state"] == "ACTIVE" for s in states)
+    assert all(d["zero"] for _, d in rec.topics["/arm/setpoint"])
+
+
+def _assert_fault_then_still(rec, words: str, after_s: float = 0.2):
+    """A FAULT naming `words` happened; from `after_s` after it every set-point is zero, and nothing
+    re-armed."""
+    states = rec.states()
+    faults = [(i, s) for i, s in enumerate(states) if s["event"] == "fault"]
+    assert faults, states
+    assert any(words in s["reason"] for _, s in faults), [s["reason"] for _, s in faults]
+    t_fault = [t for t, s in rec.topics["/bridge/state"] if s["event"] == "fault"][0]
+    later = [s for s in states[faults[0][0] + 1:] if s["state"] == "ACTIVE"]
+    assert not later, f"re-armed by itself: {later}"
+    sp = [(t, d) for t, d in rec.topics["/arm/setpoint"] if t >= t_fault]
+    assert all(d["zero"] and not any(d["velocity"]) for _, d in sp)
+    return t_fault
+
+
+@pytest.mark.parametrize("sim_extra, words", [
+    (["--at", "4.0:FLT_FW=1"], "firmware fault"),
+    (["--at", "4.0:FLT_STALL=3"], "stall"),
+    (["--at", "4.0:FLT_ENC_JUMP=1"], ""),       # an encoder jumping: encoder fault or limit violation
+    (["--at", "4.0:FLT_DROP=1"], "stale"),      # every frame dropped: stale state / link down
+])
+def test_each_fault_trigger_stops_the_arm(tmp_path, sim_extra, words):
+    """Injected while the arm is ACTIVE and moving (the reach scenario), each fault gives FAULT with its
+    reason, zero set-points from then on, and no re-arm; the daemon keeps running and exits 0."""
+    rec, d, rc = run_session(tmp_path, scenario="reach", duration=6.0, sim_extra=sim_extra)
+    assert rc == 0, d.log[-2000:]
+    _assert_fault_then_still(rec, words)
+
+
+def test_pty_disappears_and_returns(tmp_path):
+    """The simulator's PTY vanishes at 4 s for 1.5 s: the daemon survives, goes to FAULT, reconnects,
+    and the arm stays still (set-points zero) without a re-arm."""
+    link = tmp_path / "arm-tty"
+    rec, d, rc = run_session(tmp_path, scenario="reach", duration=8.0,
+                             sim_extra=["--link-path", str(link), "--disconnect", "4.0:1.5"])
+    assert rc == 0, d.log[-2000:]
+    t_fault = _assert_fault_then_still(rec, "")
+    # it reconnected: joint states arrive again after the outage
+    js_t = rec.times("/arm/joint_state")
+    assert np.sum(js_t > t_fault + int(2.0e9)) > 50, "no joint state after the PTY came back"
+    stats = [d for _, d in rec.topics["/link/stats"]]
+    assert stats[-1]["reconnects"] >= 1
+
+
+def test_sigterm_leaves_a_valid_file_and_exits_0(tmp_path):
+    out = tmp_path / "logs"
+    with SimulatorProcess(scenario="reach", rate_hz=250, baud=921600, seed=1, extra=SIM_RELAXED) as sim:
+        d = DaemonProcess(sim.device, out, write_config(tmp_path)).start()
+        assert wait_for(lambda: recordings(out) and recordings(out)[0].stat().st_size > 20000, 30)
+        time.sleep(3.0)
+        d.signal(signal.SIGTERM)
+        rc = d.wait(20)
+    assert rc == 0, d.log[-2000:]
+    rec = read_recording(recordings(out)[0], seeking=True)  # uses the summary and index
+    assert len(rec.topics["/arm/joint_state"]) > 300
+    sp = rec.topics["/arm/setpoint"]
+    assert sp, "no set-points recorded"
+    assert "daemon stopping" in " ".join(s["reason"] for s in rec.states()) or \
+        rec.states()[-1]["state"] != "ACTIVE"
+
+
+def test_sigkill_loses_at_most_the_last_second(tmp_path):
+    """SIGKILL mid-run: `armbridge recover` restores an indexed file holding every tick recorded up to
+    one second before the kill."""
+    out = tmp_path / "logs"
+    with SimulatorProcess(scenario="reach", rate_hz=250, baud=921600, seed=1, extra=SIM_RELAXED) as sim:
+        d = DaemonProcess(sim.device, out, write_config(tmp_path)).start()
+        assert wait_for(lambda: recordings(out) and recordings(out)[0].stat().st_size > 20000, 30)
+        time.sleep(3.0)
+        t_kill = time.time_ns()
+        d.signal(signal.SIGKILL)
+        d.wait(10)
+    src = recordings(out)[0]
+    fixed = tmp_path / "recovered.mcap"
+    r = subprocess.run(ARMBRIDGE + ["recover", str(src), "-o", str(fixed)], capture_output=True, text=True,
+                       timeout=60)
+    assert r.returncode == 0, r.stdout + r.stderr
+    rec = read_recording(fixed, seeking=True)
+    last = rec.times("/arm/joint_state").max()
+    assert last >= t_kill - 1_000_000_000, f"lost {(t_kill - last) / 1e9:.2f} s before the kill"
+
+
+def test_disk_full_stops_recording_and_the_arm(tmp_path):
+    """Recording onto a 3 MiB tmpfs: when it fills, recording stops with a clear error, the daemon
+    brings the arm to a safe stop (FAULT: zero set-points) and what was written stays readable."""
+    mnt = tmp_path / "tiny"
+    mnt.mkdir()
+    r = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=3m", "tmpfs", str(mnt)], capture_output=True)
+    if r.returncode != 0:
+        pytest.skip(f"cannot mount a tmpfs here: {r.stderr.decode().strip()}")
+    try:
+        out = mnt / "logs"
+        cfg = write_config(tmp_path, "[recording]\nmin_free_bytes = 0\n")
+        with SimulatorProcess(scenario="reach", rate_hz=500, baud=921600, seed=1, extra=SIM_RELAXED) as sim:
+            d = DaemonProcess(sim.device, out, cfg, ["--duration", "40"]).start()
+            assert wait_for(lambda: "recording" in d.log and ("No space" in d.log or "disk" in d.log.lower()),
+                            45), d.log[-3000:]
+            time.sleep(0.5)
+            assert d.proc.poll() is None, "the daemon died on a full disk"
+            d.signal(signal.SIGTERM)
+            rc = d.wait(20)
+        assert rc == 0, d.log[-2000:]
+        src = recordings(out)[0]
+        fixed = tmp_path / "recovered.mcap"
+        r = subprocess.run(ARMBRIDGE + ["recover", str(src), "-o", str(fixed)], capture_output=True, text=True,
+                           timeout=60)
+        assert r.returncode == 0, r.stdout + r.stderr
+        rec = read_recording(fixed)
+        assert len(rec.topics["/arm/joint_state"]) > 100
+    finally:
+        subprocess.run(["umount", "-l", str(mnt)], capture_output=True)
