@@ -9,7 +9,11 @@ Default mapping on the host (docs/interfaces.md): v_w = 0.15 m/s * max(u1, 0), p
 theta = u3 * pi/2 (theta > 0 points down). So "forward" is u2 = u3 = 0, "up" is u3 < 0.
 
 Every built-in scenario starts at neutral with the selector at STOP and presses ARM (bit 0) for 0.5 s
-at t = 1.0 s (the demo at 1.5 s), at neutral, before any movement. Files (`--scenario FILE`):
+at t = 1.0 s (the demo at 1.5 s), at neutral, before any movement, except `calibration`: it never
+presses ARM and keeps the selector at STOP (nothing moves), and plays what `armbridge calibrate --yes`
+expects with its default timings (docs/calibration.md): a neutral hold of 3.5 s, then u1, u2, u3 each
+swept through its full range in turn, 4 s per channel (neutral, +1, -1, neutral, dwelling at each
+extreme so the 99th-percentile full scale is reached even if the phases are offset by ~0.5 s). Files (`--scenario FILE`):
   CSV with a header row containing t_s,u1,u2,u3,buttons,selector (extra columns ignored), or
   JSON: a list of objects with those keys, or {"samples": [...], "tremor_amp": A, "tremor_hz": F}.
 Times in seconds, strictly increasing; u in [-1, 1]; buttons 0..65535; selector 0..3.
@@ -142,7 +146,25 @@ def _demo() -> Scenario:
     ])
 
 
-_BUILTIN = {"reach": _reach, "feeding": _feeding, "tremor": _tremor, "modes": _modes, "demo": _demo}
+def calibration_scenario(quiet_s: float = 3.5, sweep_s: float = 4.0) -> Scenario:
+    """Neutral for quiet_s (s), then u1, u2, u3 each swept 0 -> +1 -> -1 -> 0 in sweep_s (s), in turn.
+
+    Within one sweep (fractions of sweep_s): rest until 0.06, ramp to +1 by 0.3, hold to 0.44, ramp to
+    -1 by 0.69, hold to 0.81, back to 0 by 0.94, rest. No ARM press, selector STOP throughout.
+    """
+    samples = [_s(0.0), _s(quiet_s)]
+    shape = ((0.06, 0.0), (0.30, 1.0), (0.44, 1.0), (0.69, -1.0), (0.81, -1.0), (0.94, 0.0), (1.0, 0.0))
+    for k in range(3):
+        t0 = quiet_s + k * sweep_s
+        for frac, u in shape:
+            us = [0.0, 0.0, 0.0]
+            us[k] = u
+            samples.append(_s(t0 + frac * sweep_s, *us))
+    return Scenario("calibration", samples)
+
+
+_BUILTIN = {"reach": _reach, "feeding": _feeding, "tremor": _tremor, "modes": _modes, "demo": _demo,
+            "calibration": calibration_scenario}
 
 
 def scenario_names() -> list[str]:

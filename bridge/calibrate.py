@@ -1,0 +1,323 @@
+"""`armbridge calibrate`: a guided neutral hold and one excursion per mapped channel -> the transducer
+calibration under [synergy.mapping.chN] of the daemon's TOML.
+
+    armbridge calibrate --link URL [--config rig.toml] [--write | --out NEW.toml]
+                        [--quiet-s 3] [--excursion-s 4] [--wait-s 5] [--yes]
+
+Phases: the operator holds still at neutral for --quiet-s (all channels recorded), then moves the
+source of u1, u2, u3 (their raw channels from [synergy.mapping]) through its full range, one channel at
+a time, for --excursion-s each. On a TTY each phase waits for Enter; with --yes or without a TTY the
+phases run back to back on a timer (that is how it runs against `armbridge sim --scenario calibration`).
+The numbers come from the synergy level's own routine (`bridge.synergy.calibrate_channel`); this module
+adds the checks an operator needs (no samples, channel not moving, railed, neutral outside the
+excursion), the table and the TOML edit (tomlkit: comments and layout kept). docs/calibration.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import shutil
+import sys
+import time
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+log = logging.getLogger("armbridge.calibrate")
+
+HOST = (1, 191)
+TRANSDUCER = (1, 158)
+#: fraction of excursion samples at/beyond the valid range (a rail) above which a channel is rejected
+RAIL_FRACTION = 0.01
+#: keys written per channel; the others (gain, cutoff, saturation, valid range) are kept as configured
+WRITTEN_KEYS = ("neutral", "deadband", "full_scale")
+
+
+class CalibrationError(ValueError):
+    """A channel's recorded samples cannot give a usable calibration; the message says why."""
+
+
+@dataclass(frozen=True)
+class ChannelResult:
+    """One channel's outcome: `calibration` (a ChannelCalibration) or `error` (the reason), plus the
+    figures shown in the table (counts)."""
+
+    channel: int
+    role: str                 # "u1", "u2", "u3" (several when one raw channel feeds more than one)
+    n_quiet: int
+    n_excursion: int
+    noise_sigma: float
+    calibration: object = None
+    error: str = ""
+
+
+def calibrate_checked(channel: int, quiet, excursion, base) -> object:
+    """The calibration of one raw channel, or CalibrationError with an operator-readable reason.
+
+    quiet, excursion: raw counts (1-D); base: the configured ChannelCalibration (gain, cutoff, valid
+    range are kept). Checks, in order: enough samples; not railed (more than RAIL_FRACTION of the samples
+    outside [valid_min, valid_max]: a broken wire or a gain too high); moving (calibrate_channel's own
+    check, excursion > 1.5 deadband); the neutral inside the excursion's span (otherwise the hold was
+    not at rest or the channel drifted between phases).
+    """
+    from bridge.synergy import calibrate_channel
+
+    quiet = np.asarray(quiet, dtype=float).ravel()
+    exc = np.asarray(excursion, dtype=float).ravel()
+    quiet, exc = quiet[np.isfinite(quiet)], exc[np.isfinite(exc)]
+    name = f"channel {channel}"
+    if quiet.size == 0 and exc.size == 0:
+        raise CalibrationError(f"{name}: no samples")
+    if quiet.size < 10:
+        raise CalibrationError(f"{name}: only {quiet.size} samples in the neutral hold (need >= 10)")
+    if exc.size < 10:
+        raise CalibrationError(f"{name}: only {exc.size} samples in the excursion (need >= 10)")
+    for what, x in (("neutral hold", quiet), ("excursion", exc)):
+        railed = float(np.mean((x <= base.valid_min) | (x >= base.valid_max)))
+        if railed > RAIL_FRACTION:
+            raise CalibrationError(
+                f"{name}: saturated at the rails in the {what} ({100 * railed:.1f}% of samples outside "
+                f"[{base.valid_min:g}, {base.valid_max:g}] counts): check the wiring or reduce the "
+                "transducer's gain")
+    try:
+        cal = calibrate_channel(quiet, exc, base=base)
+    except ValueError as err:
+        raise CalibrationError(f"{name}: not moving: {err}") from err
+    lo, hi = float(exc.min()), float(exc.max())
+    if not lo - cal.deadband <= cal.neutral <= hi + cal.deadband:
+        raise CalibrationError(
+            f"{name}: neutral {cal.neutral:.0f} counts lies outside the excursion [{lo:.0f}, {hi:.0f}]: "
+            "the hold was not at rest, or the channel drifted; repeat the calibration")
+    return cal
+
+
+def mapped_channels(mapping) -> dict[int, str]:
+    """raw channel -> the role(s) it feeds ("u1", or "u1+u2" when shared), in u order."""
+    out: dict[int, str] = {}
+    for role in ("u1", "u2", "u3"):
+        ch = int(getattr(mapping, f"channel_{role}"))
+        out[ch] = f"{out[ch]}+{role}" if ch in out else role
+    return out
+
+
+def format_table(results: list[ChannelResult]) -> str:
+    rows = [f"{'ch':>2}  {'role':<8} {'neutral':>9} {'deadband':>9} {'full_scale':>10} {'sigma':>7}  result"]
+    for r in results:
+        c = r.calibration
+        if c is not None:
+            rows.append(f"{r.channel:>2}  {r.role:<8} {c.neutral:9.1f} {c.deadband:9.1f} {c.full_scale:10.1f} "
+                        f"{r.noise_sigma:7.2f}  ok")
+        else:
+            rows.append(f"{r.channel:>2}  {r.role:<8} {'-':>9} {'-':>9} {'-':>10} {r.noise_sigma:7.2f}  "
+                        f"REJECTED: {r.error}")
+    return "\n".join(rows)
+
+
+def updated_config_text(text: str, calibrations: dict[int, object], stamp: str = "") -> str:
+    """`text` (a TOML document) with neutral, deadband, full_scale set under [synergy.mapping.chN] for
+    each channel; everything else (comments, order, other keys) as it was. Tables are created if absent."""
+    import tomlkit
+
+    doc = tomlkit.parse(text)
+    syn = doc.get("synergy")
+    if syn is None:
+        syn = tomlkit.table(is_super_table=True)
+        doc["synergy"] = syn
+    mapping = syn.get("mapping")
+    if mapping is None:
+        mapping = tomlkit.table()
+        syn["mapping"] = mapping
+    for ch in sorted(calibrations):
+        cal = calibrations[ch]
+        key = f"ch{ch}"
+        table = mapping.get(key)
+        if table is None:
+            table = tomlkit.table()
+            if stamp:
+                table.comment(stamp)
+        new = key not in mapping
+        for k in WRITTEN_KEYS:
+            value = round(float(getattr(cal, k)), 1)
+            if k in table:  # keep the key's own trailing comment
+                old = table[k]
+                item = tomlkit.item(value)
+                item.trivia.comment_ws, item.trivia.comment = old.trivia.comment_ws, old.trivia.comment
+                table[k] = item
+            else:
+                table[k] = value
+        if new:
+            table.add(tomlkit.nl())
+            mapping[key] = table
+    return tomlkit.dumps(doc)
+
+
+class _Collector:
+    """ARM_TRANSDUCER samples from the transducer board, read off a link."""
+
+    def __init__(self, link, source=TRANSDUCER):
+        from drivers import armlink
+        self.link = link
+        self.source = source
+        self.msg_id = armlink.MAVLINK_MSG_ID_ARM_TRANSDUCER
+        self.rejected = 0
+
+    def _sample(self, rx):
+        m = rx.msg
+        if m.get_msgId() != self.msg_id:
+            return None
+        h = m.get_header()
+        if (h.srcSystem, h.srcComponent) != self.source:
+            return None
+        ch = list(m.channels)
+        if len(ch) != 4:
+            self.rejected += 1
+            return None
+        return ch
+
+    def wait_first(self, timeout_s: float) -> bool:
+        deadline = time.monotonic() + timeout_s
+        while (left := deadline - time.monotonic()) > 0:
+            rx = self.link.recv(timeout=min(left, 0.1))
+            if rx is not None and self._sample(rx) is not None:
+                return True
+        return False
+
+    def drain(self) -> None:
+        """Drop what queued up while the operator was reading the prompt."""
+        while self.link.recv(timeout=0) is not None:
+            pass
+
+    def collect(self, duration_s: float) -> np.ndarray:
+        out = []
+        deadline = time.monotonic() + duration_s
+        while (left := deadline - time.monotonic()) > 0:
+            rx = self.link.recv(timeout=min(left, 0.05))
+            if rx is not None and (s := self._sample(rx)) is not None:
+                out.append(s)
+        return np.asarray(out, dtype=float).reshape(-1, 4)
+
+
+def _parser(prog: str) -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog=prog, description=(
+        "Guide a neutral hold and one excursion per mapped transducer channel; compute neutral, deadband "
+        "and full scale; write them under [synergy.mapping.chN]."))
+    ap.add_argument("--link", required=True, metavar="URL", help="link to the transducer board (1, 158)")
+    ap.add_argument("--config", metavar="FILE", help="the daemon's TOML (mapping and base values); "
+                    "default: the built-in defaults")
+    g = ap.add_mutually_exclusive_group()
+    g.add_argument("--write", action="store_true", help="edit --config in place (the old file kept as FILE.bak)")
+    g.add_argument("--out", metavar="FILE", help="write the updated config to FILE")
+    ap.add_argument("--quiet-s", type=float, default=3.0, metavar="S", help="neutral hold (default 3 s)")
+    ap.add_argument("--excursion-s", type=float, default=4.0, metavar="S",
+                    help="excursion per channel (default 4 s)")
+    ap.add_argument("--wait-s", type=float, default=5.0, metavar="S",
+                    help="give up if no transducer sample arrives within this (default 5 s)")
+    ap.add_argument("--yes", action="store_true", help="do not wait for Enter: run the phases on a timer")
+    ap.add_argument("--log-level", default="warning")
+    return ap
+
+
+def cli(argv: list[str], prog: str = "armbridge calibrate") -> int:
+    args = _parser(prog).parse_args(argv)
+    logging.basicConfig(level=args.log_level.upper(), format="%(levelname)s %(name)s: %(message)s")
+    from bridge.config import ConfigError, from_mapping, load_config
+    from drivers.link import LinkError, open_link
+
+    if args.write and not args.config:
+        print(f"{prog}: --write needs --config FILE", file=sys.stderr)
+        return 2
+    for name in ("quiet_s", "excursion_s", "wait_s"):
+        v = getattr(args, name)
+        if not 0.1 <= v <= 600:
+            print(f"{prog}: --{name.replace('_', '-')} must be within 0.1 .. 600 s, got {v}", file=sys.stderr)
+            return 2
+    try:
+        cfg = load_config(args.config)
+    except ConfigError as err:
+        print(f"{prog}: {err}", file=sys.stderr)
+        return 2
+    mapping = cfg.synergy.mapping
+    roles = mapped_channels(mapping)
+    interactive = sys.stdin.isatty() and not args.yes
+
+    def phase(prompt: str) -> None:
+        if interactive:
+            input(f"{prompt}. Press Enter to start ")
+            collector.drain()
+        else:
+            print(prompt, flush=True)
+
+    try:
+        link = open_link(args.link, source_system=HOST[0], source_component=HOST[1], name="calibrate")
+        link.open()
+    except (LinkError, OSError) as err:
+        print(f"{prog}: cannot open {args.link}: {err}", file=sys.stderr)
+        return 1
+    try:
+        collector = _Collector(link)
+        print(f"waiting for transducer samples from {TRANSDUCER} on {args.link} ...", flush=True)
+        if not collector.wait_first(args.wait_s):
+            print(f"{prog}: no samples: no ARM_TRANSDUCER from {TRANSDUCER} within {args.wait_s:g} s "
+                  "(is the board powered and the link right?)", file=sys.stderr)
+            return 1
+        phase(f"Hold still: neutral for {args.quiet_s:g} s")
+        quiet = collector.collect(args.quiet_s)
+        excursions = {}
+        for ch, role in roles.items():
+            phase(f"Move the {role} source (channel {ch}) through its full range ({args.excursion_s:g} s)")
+            excursions[ch] = collector.collect(args.excursion_s)
+    except (EOFError, KeyboardInterrupt):
+        print(f"{prog}: interrupted, nothing written", file=sys.stderr)
+        return 130
+    finally:
+        link.close()
+
+    results = []
+    for ch, role in roles.items():
+        q, e = quiet[:, ch], excursions[ch][:, ch]
+        sigma = float(np.std(q)) if q.size else float("nan")
+        try:
+            cal = calibrate_checked(ch, q, e, mapping.channels()[ch])
+            results.append(ChannelResult(ch, role, q.size, e.size, sigma, calibration=cal))
+        except CalibrationError as err:
+            results.append(ChannelResult(ch, role, q.size, e.size, sigma, error=str(err)))
+    print(format_table(results), flush=True)
+    bad = [r for r in results if r.calibration is None]
+    if bad:
+        for r in bad:
+            print(f"{prog}: rejected: {r.error}", file=sys.stderr)
+        print(f"{prog}: calibration rejected, nothing written", file=sys.stderr)
+        return 1
+    if not (args.write or args.out):
+        print("(not written: give --write or --out FILE)")
+        return 0
+
+    src = Path(args.config) if args.config else None
+    text = src.read_text(encoding="utf-8") if src else ""
+    stamp = f"written by armbridge calibrate {time.strftime('%Y-%m-%dT%H:%M:%S')}"
+    new_text = updated_config_text(text, {r.channel: r.calibration for r in results}, stamp)
+    dest = src if args.write else Path(args.out)
+    try:  # the result must load exactly as the daemon will load it
+        from_mapping(tomllib.loads(new_text), source=str(dest), text=new_text)
+    except (ConfigError, tomllib.TOMLDecodeError) as err:
+        print(f"{prog}: the updated config would not load, nothing written: {err}", file=sys.stderr)
+        return 1
+    try:
+        if args.write:
+            shutil.copy2(src, src.with_name(src.name + ".bak"))
+        tmp = dest.with_name(f".{dest.name}.tmp{os.getpid()}")
+        tmp.write_text(new_text, encoding="utf-8")
+        os.replace(tmp, dest)  # never a half-written config
+    except OSError as err:
+        print(f"{prog}: cannot write {dest}: {err}", file=sys.stderr)
+        return 1
+    print(f"wrote {dest}" + (f" (previous version: {src.name}.bak)" if args.write else ""))
+    return 0
+
+
+__all__ = ["CalibrationError", "ChannelResult", "calibrate_checked", "cli", "format_table",
+           "mapped_channels", "updated_config_text"]
