@@ -140,7 +140,7 @@ class Daemon:
         self._recorder_failed = ""
         self.live_view = None
         if rerun:
-            from bridge.view import LiveView
+            from bridge.liveview import LiveView
             self.live_view = LiveView(rerun, self.syn_config.geometry)
 
         # per-tick memory
