@@ -13,6 +13,7 @@ import sys
 
 from firmware_sim.params import ParamError
 from firmware_sim.scenarios import ScenarioError, scenario_names
+from firmware_sim.signing import DEFAULT_ALLOW_UNSIGNED, KeyFileError, check_allow_unsigned, load_key
 from firmware_sim.simulator import DEFAULT_POSE, SimConfig, Simulator
 from firmware_sim.transport import TransportError
 
@@ -91,6 +92,13 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
     ap.add_argument("--tremor-hz", type=float, help="tremor frequency, Hz")
     ap.add_argument("--param", type=_name_value, action="append", default=[], metavar="NAME=VALUE",
                     help="set any parameter (repeatable), e.g. --param KP_S1=40")
+    s = ap.add_argument_group("MAVLink 2 signing")
+    s.add_argument("--key-file", metavar="PATH",
+                   help="32-byte signing key (armbridge keygen; mode 0600): sign every frame sent, accept only "
+                        "correctly signed frames")
+    s.add_argument("--allow-unsigned", metavar="NAMES", default=",".join(sorted(DEFAULT_ALLOW_UNSIGNED)),
+                   help="with --key-file: comma-separated message types accepted unsigned (default "
+                        "%(default)s; never ARM_SETPOINT, COMMAND_LONG, PARAM_SET; empty: none)")
     f = ap.add_argument_group("fault injection (also FLT_* parameters at run time)")
     f.add_argument("--drop", type=float, default=0.0, metavar="P", help="fraction of outgoing frames dropped")
     f.add_argument("--corrupt", type=float, default=0.0, metavar="P", help="fraction of frames with a corrupted byte")
@@ -120,6 +128,8 @@ def config_from_args(args: argparse.Namespace) -> SimConfig:
         latency_ms=args.latency_ms, disconnect_at_s=disc_t, disconnect_for_s=disc_d, enc_stuck=args.enc_stuck,
         enc_jump=args.enc_jump, stall_joint=args.stall, firmware_fault=args.firmware_fault,
         garbage_bytes=g_n, garbage_at_s=g_t, params=dict(args.param), schedule=tuple(args.at),
+        signing_key=load_key(args.key_file) if args.key_file else None,
+        signing_allow_unsigned=check_allow_unsigned(n for n in args.allow_unsigned.split(",") if n.strip()),
     )
 
 
@@ -133,7 +143,7 @@ def cli(argv: list[str], prog: str = "armbridge sim") -> int:
     try:
         sim = Simulator(config_from_args(args))
         device = sim.open()
-    except (ParamError, ScenarioError, TransportError, ValueError) as err:
+    except (ParamError, ScenarioError, TransportError, KeyFileError, ValueError) as err:
         print(f"{prog}: {err}", file=sys.stderr)
         return 2
 

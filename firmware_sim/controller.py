@@ -176,6 +176,12 @@ class MotorController:
             return [self._param_value(name)]
         return []
 
+    def count_rejected_setpoint(self) -> None:
+        """A set-point refused before it got here (signing: unsigned, bad signature, replay): counted in
+        ARM_CONTROLLER_STATUS.rejected_setpoints. No fault flag: it is not the host's set-point, and a
+        forger on the wire must not be able to raise faults the real host then acts on."""
+        self.rejected_setpoints += 1
+
     def _param_value(self, name: str):
         return al.MAVLink_param_value_message(name.encode(), self.params[name], al.MAV_PARAM_TYPE_REAL32,
                                               len(self.params), self.params.index(name))

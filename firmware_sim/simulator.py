@@ -34,6 +34,7 @@ from dataclasses import dataclass, field
 
 from drivers import armlink as al
 from firmware_sim import controller as ctl
+from firmware_sim import signing as sig
 from firmware_sim import transducer as trd
 from firmware_sim.controller import MotorController
 from firmware_sim.faults import FaultInjector
@@ -90,6 +91,11 @@ class SimConfig:
     # (t_s, NAME, value): set parameter NAME at scenario time t_s (s since the host connected), as a
     # ground station's PARAM_SET would; turns any fault switch on or off mid-run (--at T:NAME=VALUE)
     schedule: tuple = ()
+    # MAVLink 2 signing (firmware_sim/signing.py): with a 32-byte key every frame sent is signed (both
+    # components, link_id 0) and every frame received must be correctly signed, except the types named in
+    # signing_allow_unsigned (never ARM_SETPOINT, COMMAND_LONG, PARAM_SET). None = no signing.
+    signing_key: bytes | None = None
+    signing_allow_unsigned: frozenset = sig.DEFAULT_ALLOW_UNSIGNED
 
     def param_overrides(self) -> dict[str, float]:
         p = {
@@ -119,8 +125,13 @@ class Simulator:
         self.transport: Transport = make_transport(cfg.transport, cfg.link_path, cfg.port)
         self._mav_ctl = al.MAVLink(None, ctl.SYSID, ctl.COMPID)
         self._mav_trd = al.MAVLink(None, trd.SYSID, trd.COMPID)
-        self._parser = al.MAVLink(None, 1, 0)
+        self._parser = al.MAVLink(None, 1, 0)  # decodes without a key: self.verifier checks signatures
         self._parser.robust_parsing = True
+        self.verifier: sig.SignatureVerifier | None = None
+        if cfg.signing_key is not None:
+            self.verifier = sig.SignatureVerifier(cfg.signing_key, cfg.signing_allow_unsigned)
+            sig.configure_outgoing(self._mav_ctl, cfg.signing_key)
+            sig.configure_outgoing(self._mav_trd, cfg.signing_key)
         self.stats: Counter[str] = Counter()
         burst = max(512.0, cfg.baud / 10.0 * 0.005)
         self._out = TokenBucket(cfg.baud, burst)
@@ -240,6 +251,10 @@ class Simulator:
         return self._period_cache
 
     def _send(self, mav, msg, faults: bool = True) -> None:
+        if self.verifier is not None:
+            # pymavlink adds 1 per frame; keep the signing clock at or after wall time (also in lockstep),
+            # so the host never sees this stream as a minute in the past after a restart.
+            mav.signing.timestamp = max(mav.signing.timestamp, sig.timestamp_now())
         frame = msg.pack(mav)
         mav.seq = (mav.seq + 1) % 256
         self.stats["frames_generated"] += 1
@@ -330,15 +345,33 @@ class Simulator:
             self._parser.robust_parsing = True
             return []
         good = []
+        verifier = self.verifier
         for m in msgs:
             if m.get_type() == "BAD_DATA":
                 self.stats["rx_bad"] += 1
                 continue
+            if verifier is not None:
+                verdict = verifier.check(m.get_msgbuf())
+                if verdict != sig.ACCEPTED:
+                    self._signature_reject(m, verdict)
+                    continue
             self.stats["rx_frames"] += 1
             good.append(m)
         if good and not self._gate:
             self._open_gate()
         return good
+
+    def _signature_reject(self, m, verdict: str) -> None:
+        """Count (and log, sparsely) a frame the signing policy refused; it never reaches the firmware."""
+        key = f"sig_rejects_{verdict}"
+        self.stats[key] += 1
+        t = m.get_type()
+        if t == "ARM_SETPOINT":
+            self.controller.count_rejected_setpoint()
+        n = self.stats[key]
+        if n in (1, 10, 100, 1000, 10000) or n % 100000 == 0:
+            log.warning("%s from (%d, %d) rejected: %s (%d so far)", t, m.get_srcSystem(),
+                        m.get_srcComponent(), verdict.replace("_", " "), n)
 
     def _check_gen(self) -> None:
         gen = self.transport.peer_generation
