@@ -295,3 +295,78 @@ def test_disk_full_stops_recording_and_the_arm(tmp_path):
         assert len(rec.topics["/arm/joint_state"]) > 100
     finally:
         subprocess.run(["umount", "-l", str(mnt)], capture_output=True)
+
+
+def _quat_to_matrix(r):
+    x, y, z, w = r["x"], r["y"], r["z"], r["w"]
+    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                     [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                     [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+
+
+def test_tf_chain_composes_to_the_measured_wrist(demo):
+    """Composing the /tf transforms world -> ... -> wrist gives the wrist of the same tick's joint state
+    (to 1 µm), so Foxglove shows the arm where the encoders say it is."""
+    _, rec = demo
+    js = {t: d for t, d in rec.topics["/arm/joint_state"]}
+    checked = 0
+    for t, d in rec.topics["/tf"][::25]:
+        r, p = np.eye(3), np.zeros(3)
+        frames = {}
+        for tr in d["transforms"]:
+            tt = tr["translation"]
+            p = p + r @ np.array([tt["x"], tt["y"], tt["z"]])
+            r = r @ _quat_to_matrix(tr["rotation"])
+            frames[tr["child_frame_id"]] = (p, r)
+        q = np.array(js[t]["position"])
+        assert np.allclose(frames["wrist"][0], syn.wrist_position(q), atol=1e-6)
+        assert np.allclose(frames["hand"][1][:, 0], syn.hand_direction(q), atol=1e-6)
+        checked += 1
+    assert checked > 10
+
+
+def test_operator_arms_and_disarms_over_command_long(tmp_path):
+    """`armbridge arm` (COMMAND_LONG on the operator link) arms a daemon whose patient never presses the
+    button; `armbridge disarm` returns it to DISARMED."""
+    import socket
+
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+    s.close()
+    scen = tmp_path / "quiet.json"
+    scen.write_text(json.dumps([{"t_s": 0.0, "u1": 0, "u2": 0, "u3": 0, "buttons": 0, "selector": 1},
+                                {"t_s": 30.0, "u1": 0, "u2": 0, "u3": 0, "buttons": 0, "selector": 1}]))
+    out = tmp_path / "logs"
+    with SimulatorProcess(scenario=str(scen), rate_hz=250, baud=921600, seed=1, extra=SIM_RELAXED) as sim:
+        d = DaemonProcess(sim.device, out, write_config(tmp_path),
+                          ["--operator", f"udp://127.0.0.1:{port}?listen=1", "--duration", "8"]).start()
+        assert wait_for(lambda: "DISCONNECTED -> DISARMED" in d.log, 30), d.log[-2000:]
+        time.sleep(0.5)
+        arm = subprocess.run(ARMBRIDGE + ["arm", "--to", f"udp://127.0.0.1:{port}"], capture_output=True,
+                             text=True, timeout=30)
+        assert arm.returncode == 0, arm.stdout + arm.stderr
+        assert "ACCEPTED" in arm.stdout and "ACTIVE" in arm.stdout
+        disarm = subprocess.run(ARMBRIDGE + ["disarm", "--to", f"udp://127.0.0.1:{port}"], capture_output=True,
+                                text=True, timeout=30)
+        assert disarm.returncode == 0, disarm.stdout + disarm.stderr
+        assert d.wait(30) == 0
+    states = read_recording(recordings(out)[0]).states()
+    seq = [(s["previous"], s["state"]) for s in states if s["event"] == "transition"]
+    assert ("DISARMED", "ACTIVE") in seq and ("ACTIVE", "DISARMED") in seq
+    assert any("operator" in s["reason"] or "command" in s["reason"] for s in states if s["state"] == "ACTIVE")
+
+
+def test_sighup_rotates_the_recording(tmp_path):
+    """SIGHUP closes the current part and starts the next; both parts are complete, indexed files."""
+    out = tmp_path / "logs"
+    with SimulatorProcess(scenario="tremor", rate_hz=250, baud=921600, seed=1, extra=SIM_RELAXED) as sim:
+        d = DaemonProcess(sim.device, out, write_config(tmp_path), ["--duration", "6"]).start()
+        assert wait_for(lambda: recordings(out) and recordings(out)[0].stat().st_size > 20000, 30)
+        time.sleep(1.0)
+        d.signal(signal.SIGHUP)
+        assert d.wait(30) == 0, d.log[-2000:]
+    parts = recordings(out)
+    assert len(parts) == 2, parts
+    counts = [len(read_recording(p, seeking=True).topics["/arm/joint_state"]) for p in parts]
+    assert all(c > 100 for c in counts), counts
