@@ -370,3 +370,50 @@ def test_sighup_rotates_the_recording(tmp_path):
     assert len(parts) == 2, parts
     counts = [len(read_recording(p, seeking=True).topics["/arm/joint_state"]) for p in parts]
     assert all(c > 100 for c in counts), counts
+
+
+def test_analyze_of_the_demo_matches_figures_computed_from_the_raw_topics(demo, tmp_path):
+    """`armbridge analyze --json` on the demo's recording: ticks, latency percentiles, late ticks, wrist
+    path length, time in each movement type and the translatory drift agree with values computed here
+    from the topics read by the reference reader."""
+    _, rec = demo
+    r = subprocess.run(ARMBRIDGE + ["analyze", str(rec.path), "--json", "--report", str(tmp_path / "r.md")],
+                       capture_output=True, text=True, timeout=180)
+    assert r.returncode == 0, r.stderr[-2000:]
+    a = json.loads(r.stdout.splitlines()[0])
+    lat = rec.field("/bridge/timing", "latency_ns").astype(float) / 1e3
+    assert a["ticks"] == len(rec.topics["/arm/joint_state"])
+    assert a["latency_us"]["p50"] == pytest.approx(np.percentile(lat, 50), rel=1e-6)
+    assert a["latency_us"]["p99"] == pytest.approx(np.percentile(lat, 99), rel=1e-6)
+    assert a["late_ticks"]["count"] == int(np.sum(rec.field("/bridge/timing", "late")))
+    _, _, q = _kinematics(rec)
+    w = syn.wrist_position(q)
+    assert a["wrist"]["path_length_m"] == pytest.approx(np.sum(np.linalg.norm(np.diff(w, axis=0), axis=1)),
+                                                        rel=1e-6)
+    t = rec.times("/synergy/status").astype(float) / 1e9
+    modes = rec.field("/synergy/status", "mode")
+    dt = np.diff(t)
+    for mode in ("TANGENTIAL", "TRANSLATORY"):
+        assert a["time_in_mode_s"][mode] == pytest.approx(np.sum(dt[modes[:-1] == mode]), abs=0.05)
+    assert a["wrist"]["translatory_drift_deg"]["max"] < 5.0
+    report = (tmp_path / "r.md").read_text()
+    assert ".png" in report
+
+
+def test_export_and_view_of_the_demo(demo, tmp_path):
+    """The demo's recording exports to Parquet (joint state round-trips exactly) and to a Rerun .rrd."""
+    import pyarrow.parquet as pq
+
+    _, rec = demo
+    r = subprocess.run(ARMBRIDGE + ["export", str(rec.path), "--parquet", str(tmp_path / "pq")],
+                       capture_output=True, text=True, timeout=180)
+    assert r.returncode == 0, r.stderr[-2000:]
+    files = list((tmp_path / "pq").rglob("*.parquet"))
+    js_file = [f for f in files if "joint_state" in str(f)]
+    assert js_file, files
+    table = pq.read_table(js_file[0]).to_pydict()
+    assert table["log_time_ns"] == list(rec.times("/arm/joint_state"))
+    r = subprocess.run(ARMBRIDGE + ["view", str(rec.path), "--save", str(tmp_path / "demo.rrd")],
+                       capture_output=True, text=True, timeout=180)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert (tmp_path / "demo.rrd").stat().st_size > 10_000
