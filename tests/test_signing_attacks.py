@@ -14,6 +14,7 @@ import subprocess
 from contextlib import contextmanager
 
 import pytest
+from mcap.reader import make_reader
 
 from drivers import armlink as al
 from drivers.link import open_link
@@ -283,11 +284,16 @@ def test_signed_daemon_and_signed_simulator_arm_and_move_end_to_end(tmp_path):
     rec = read_recording(recs[0])
     assert "ACTIVE" in [s["state"] for s in rec.states()], rec.states()
     sp = rec.field("/arm/setpoint", "velocity")
-    assert len(sp) and abs(sp).max() > 0.01
-    js = rec.topics["/arm/joint_state"]
-    assert max(d["setpoint_seq"] for _, d in js if "setpoint_seq" in d) > 0 if "setpoint_seq" in js[0][1] else True
-    stats = rec.topics.get("/link/stats", [])
-    assert stats, "no /link/stats"
-    last = stats[-1][1]
-    flat = str(last)
-    assert "signature_rejects" in flat
+    assert len(sp) and abs(sp).max() > 0.01, "no non-zero set-point sent"
+    applied = [d["setpoint_seq"] for _, d in rec.topics["/arm/joint_state"]]
+    assert max(applied) > 100, "the simulator applied (almost) no set-point"
+    arm_stats = [d for _, d in rec.topics["/link/stats"] if d["link"] == "arm"]
+    assert arm_stats and arm_stats[-1]["signature_rejects"] == 0 and arm_stats[-1]["frames_in"] > 100
+    # every frame on the wire, both directions, carries a signature
+    with open(recs[0], "rb") as f:
+        raw = [(ch.topic, bytes(m.data)) for _, ch, m in make_reader(f).iter_messages(
+            topics=["/mavlink/rx/arm", "/mavlink/tx/arm"])]
+    for topic in ("/mavlink/rx/arm", "/mavlink/tx/arm"):
+        frames = [b for t, b in raw if t == topic]
+        assert len(frames) > 100, topic
+        assert all(b[0] == 0xFD and b[2] & 1 for b in frames), topic
