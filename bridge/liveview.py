@@ -34,6 +34,8 @@ ENTITIES = ("arm/segments", "arm/wrist", "arm/wrist_trail", "arm/hand", "arm/vel
 JOINT_NAMES = ("gamma_s", "beta_s", "alpha_s", "gamma_e", "gamma_w")
 SLOT_NAMES = ("S1", "S2", "S3", "E", "W", "S4")
 HAND_ARROW_M = 0.1
+FLUSH_TIMEOUT_S = 1.0
+PROBE_TIMEOUT_S = 1.0
 
 
 class LiveViewError(ValueError):
@@ -57,6 +59,17 @@ def parse_addr(addr: str) -> Target:
         return Target("save", a)
     raise LiveViewError(f"--rerun {addr!r}: expected rerun+http://HOST:PORT/proxy, 'spawn' or a path ending "
                         "in .rrd")
+
+
+def _probe(url: str) -> None:
+    """Raise OSError unless something accepts TCP connections at the URL's host:port."""
+    import socket
+    from urllib.parse import urlsplit
+
+    u = urlsplit(url.replace("rerun+", "", 1).replace("rerun://", "http://", 1))
+    port = u.port or 9876
+    with socket.create_connection((u.hostname or "127.0.0.1", port), timeout=PROBE_TIMEOUT_S):
+        pass
 
 
 @dataclass(frozen=True)
@@ -106,7 +119,7 @@ class LiveView:
             self.dropped += 1  # deque(maxlen) discards the oldest on append
         self._q.append((t_ns, q, out))
 
-    def close(self, timeout_s: float = 5.0) -> None:
+    def close(self, timeout_s: float = 3.0) -> None:
         """Log what is queued (decimated), flush and close the sink. Idempotent."""
         self._stop.set()
         self._thread.join(timeout_s)
@@ -135,6 +148,7 @@ class LiveView:
             Path(t.where).parent.mkdir(parents=True, exist_ok=True)
             rec.save(t.where)
         elif t.kind == "connect":
+            _probe(t.where)  # the SDK would buffer forever for a viewer that is not there
             rec.connect_grpc(t.where)
         else:
             rec.spawn(connect=True)
@@ -153,7 +167,10 @@ class LiveView:
                 self._drain(rr)
                 if stopping:
                     break
-            self._rec.flush()
+            try:
+                self._rec.flush(timeout_sec=FLUSH_TIMEOUT_S)
+            except RuntimeError as err:  # the viewer went away: what is unsent is lost, nothing else
+                log.warning("live view: flush at close: %s", err)
             if self.target.kind == "save":
                 self._rec.disconnect()  # writes the .rrd's footer
         except Exception as err:

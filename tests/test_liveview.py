@@ -122,3 +122,44 @@ def test_unreachable_viewer_disables_the_view_without_raising(tmp_path, caplog):
         view.close()
     assert view.stats.disabled and view.stats.logged == 0
     assert sum("live view disabled" in r.message for r in caplog.records) == 1
+
+
+def test_no_viewer_at_the_url_disables_the_view_quickly():
+    """--rerun rerun+http://127.0.0.1:PORT/proxy with nothing listening: disabled with a reason naming
+    the failure, offer() stays a no-op, close() returns within its timeout."""
+    import socket
+    s = socket.socket()
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+    s.close()
+    view = LiveView(f"rerun+http://127.0.0.1:{port}/proxy", GEOM)
+    deadline = time.monotonic() + 20
+    while view.stats.disabled == "" and time.monotonic() < deadline:
+        time.sleep(0.01)
+    view.offer(T0, q_at(0), _out())
+    t = time.monotonic()
+    view.close()
+    assert time.monotonic() - t < 4.0
+    assert "opening the Rerun sink" in view.stats.disabled and "Connection" in view.stats.disabled
+    assert view.stats.logged == 0
+
+
+def test_connects_to_a_grpc_viewer_endpoint():
+    """With a Rerun gRPC server listening (the SDK's serve_grpc, as a viewer's proxy), the view connects
+    and logs every tick that is >= 1/30 s apart, without disabling itself."""
+    import socket
+    s = socket.socket()
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+    s.close()
+    server = rr.RecordingStream("test-server")
+    uri = server.serve_grpc(grpc_port=port)
+    view = LiveView(uri, GEOM)
+    out = _out()
+    for i in range(60):
+        view.offer(T0 + i * 40_000_000, q_at(i * 40), out)  # 25 Hz: none decimated
+        time.sleep(0.002)
+    view.close()
+    st = view.stats
+    assert st.disabled == "" and st.logged == 60 and st.decimated == 0 and st.dropped == 0
+    server.disconnect()
