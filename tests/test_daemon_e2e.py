@@ -417,3 +417,90 @@ def test_export_and_view_of_the_demo(demo, tmp_path):
                        capture_output=True, text=True, timeout=180)
     assert r.returncode == 0, r.stderr[-2000:]
     assert (tmp_path / "demo.rrd").stat().st_size > 10_000
+
+
+def test_replay_reports_the_first_divergence(demo, tmp_path):
+    """A recording whose 100th set-point was altered replays with exit status 1, naming that tick, the
+    joint and the size of the difference."""
+    from mcap.reader import make_reader
+    from mcap.writer import Writer
+
+    _, rec = demo
+    bad = tmp_path / "altered.mcap"
+    with open(rec.path, "rb") as src, open(bad, "wb") as dst:
+        reader = make_reader(src)
+        w = Writer(dst)
+        w.start()
+        schema_ids, channel_ids, n_sp = {}, {}, 0
+        for m in reader.iter_metadata():
+            w.add_metadata(m.name, dict(m.metadata))
+        for schema, channel, message in reader.iter_messages(log_time_order=False):
+            if schema is not None and schema.id not in schema_ids:
+                schema_ids[schema.id] = w.register_schema(schema.name, schema.encoding, schema.data)
+            if channel.id not in channel_ids:
+                channel_ids[channel.id] = w.register_channel(channel.topic, channel.message_encoding,
+                                                             schema_ids.get(channel.schema_id, 0))
+            data = message.data
+            if channel.topic == "/arm/setpoint":
+                n_sp += 1
+                if n_sp == 100:
+                    d = json.loads(data)
+                    d["velocity"][0] += 1e-3
+                    data = json.dumps(d).encode()
+            w.add_message(channel_ids[channel.id], message.log_time, data, message.publish_time)
+        w.finish()
+    r = subprocess.run(ARMBRIDGE + ["replay", str(bad)], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 1, r.stdout + r.stderr
+    assert "DIVERGES at tick 99" in r.stdout and "joint S1" in r.stdout and "0.001" in r.stdout
+
+
+def test_replay_what_if_writes_a_new_recording(demo, tmp_path):
+    """`replay --config` with a slower v_max re-runs the session open loop: a new recording whose
+    set-points differ while the arm was moving, with the new config in its metadata."""
+    _, rec = demo
+    cfg = tmp_path / "slow.toml"
+    cfg.write_text("[synergy.mapping]\nv_max = 0.05\n")
+    r = subprocess.run(ARMBRIDGE + ["replay", str(rec.path), "--config", str(cfg), "--out", str(tmp_path / "w")],
+                       capture_output=True, text=True, timeout=180)
+    assert r.returncode == 0, r.stdout + r.stderr
+    new = recordings(tmp_path / "w")
+    assert len(new) == 1
+    w = read_recording(new[0])
+    assert "v_max = 0.05" in w.metadata["armbridge"]["config_toml"]
+    old_v = np.array(rec.field("/arm/setpoint", "velocity").tolist())
+    new_v = np.array(w.field("/arm/setpoint", "velocity").tolist())
+    assert new_v.shape == old_v.shape
+    moving = np.abs(old_v[:, 1]) > 1e-3
+    assert moving.sum() > 100
+    assert np.all(np.abs(new_v[moving, 1]) < np.abs(old_v[moving, 1]) + 1e-12)
+
+
+def test_replay_feeds_the_patient_stream_to_a_live_link(demo):
+    """`replay --to udp://...` acts as the transducer board: the recorded samples arrive in order, with
+    their channels, buttons and selector, at the recorded pace times 1/rate."""
+    from drivers.link import open_link
+
+    _, rec = demo
+    with open_link("udp://127.0.0.1:0?listen=1", heartbeat=False, name="rx") as link:
+        port = link.address[1]
+        p = subprocess.Popen(ARMBRIDGE + ["replay", str(rec.path), "--to", f"udp://127.0.0.1:{port}",
+                                          "--rate", "4"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                             text=True)
+        got = []
+        while True:
+            rx = link.recv(timeout=0.5)
+            if rx is None:
+                if p.poll() is not None:
+                    break
+                continue
+            if rx.msg.get_type() == "ARM_TRANSDUCER":
+                got.append((time.monotonic(), list(rx.msg.channels), rx.msg.buttons, rx.msg.selector))
+        out, err = p.communicate(timeout=10)
+    assert p.returncode == 0, out + err
+    sig = rec.topics["/patient/signals"]
+    assert len(got) >= 0.95 * len(sig)
+    recorded = [d["raw"] for _, d in sig]
+    assert [g[1] for g in got[:50]] == recorded[:50]
+    span_rec = (sig[-1][0] - sig[0][0]) / 1e9
+    span = got[-1][0] - got[0][0]
+    assert span == pytest.approx(span_rec / 4, rel=0.25)
