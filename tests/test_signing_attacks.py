@@ -236,6 +236,22 @@ def test_signature_is_checked_before_the_timestamp_unlike_the_generated_codec():
     assert [ours.check(f) for f in genuine] == [simsig.ACCEPTED] * 3
     assert ours.check(genuine[1]) == simsig.REPLAYED
     assert ours.check(_setpoint(9, S1_V).pack(_attacker(None))) == simsig.UNSIGNED
+    # a correctly signed recording of another stream (link_id 0, sysid 1, compid 190), two minutes old
+    old = _attacker(KEY, signing_timestamp_now() - 120 * 100_000)
+    old.srcComponent = 190
+    stale = _setpoint(10, S1_V).pack(old)
+    assert stale[6] == 190 and ours.check(stale) == simsig.REPLAYED
+    assert (0, 1, 190) not in ours.stream_timestamps
+
+
+def test_the_simulators_signing_is_its_own_code():
+    """firmware_sim (with its signing) loads neither drivers.signing nor drivers.link nor bridge/."""
+    import sys
+    code = ("import sys, firmware_sim, firmware_sim.signing, firmware_sim.cli; "
+            "bad = [m for m in sys.modules if m.startswith('bridge') or m in ('drivers.link', 'drivers.signing')]; "
+            "assert not bad, bad")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
 
 
 def test_set_point_command_and_param_set_can_never_be_allowed_unsigned():
