@@ -317,8 +317,20 @@ def _default(value: Any) -> Any:
     raise TypeError(f"cannot record a value of type {type(value).__name__} as JSON")
 
 
+try:  # orjson: ~5x faster encoding on the recorder thread (which shares the GIL with the loop)
+    import orjson as _orjson
+    _ORJSON_OPTS = _orjson.OPT_SERIALIZE_NUMPY | _orjson.OPT_NON_STR_KEYS
+except ImportError:  # pragma: no cover - orjson is a dependency; stdlib json is the fallback
+    _orjson = None
+
+
 def encode(message: dict) -> bytes:
     """A typed topic's message as compact JSON bytes; NaN and ±inf become null, never the NaN token."""
+    if _orjson is not None:
+        try:
+            return _orjson.dumps(message, default=_default, option=_ORJSON_OPTS)  # non-finite -> null
+        except (TypeError, _orjson.JSONEncodeError):
+            pass  # e.g. an integer beyond 64 bits: the stdlib path below decides
     try:
         text = json.dumps(message, separators=(",", ":"), allow_nan=False, default=_default)
     except ValueError:  # a non-finite number somewhere: the slow, careful path
