@@ -24,8 +24,8 @@ from firmware_sim.scenarios import calibration_scenario, get_scenario
 
 ARMBRIDGE = [sys.executable, "-m", "bridge.cli", "calibrate"]
 REPO = Path(__file__).resolve().parents[1]
-# short phases for the scripted board (the scenario leads calibrate's phases by 0.3 s of margin)
-QUIET_S, EXC_S = 1.0, 1.5
+# short phases for the scripted board (the scenario leads calibrate's phases by 0.15 s of margin)
+QUIET_S, EXC_S = 0.6, 1.0
 NEUTRAL, FULL, SIGMA = 30000.0, 12000.0, 20.0
 
 
@@ -41,7 +41,7 @@ class ScriptedBoard(threading.Thread):
         self.path = os.ttyname(slave)
         self._slave = slave
         self.scale, self.stuck, self.period = scale, set(stuck), 1.0 / rate_hz
-        self.scenario = calibration_scenario(QUIET_S + 0.3, EXC_S)
+        self.scenario = calibration_scenario(QUIET_S + 0.15, EXC_S)
         self.stop = threading.Event()
         self.sent = 0
 
@@ -79,9 +79,19 @@ class ScriptedBoard(threading.Thread):
 
 
 def run_calibrate(link: str, *args: str, timeout: float = 60) -> subprocess.CompletedProcess:
+    """`armbridge calibrate` as a child process (stdin not a TTY: the phases run on a timer)."""
     return subprocess.run(ARMBRIDGE + ["--link", link, "--quiet-s", str(QUIET_S), "--excursion-s", str(EXC_S),
                                        *args], stdin=subprocess.DEVNULL, capture_output=True, text=True,
                           timeout=timeout, cwd=REPO)
+
+
+def calibrate_in_process(capsys, link: str, *args: str) -> subprocess.CompletedProcess:
+    """The same command through bridge.calibrate.cli in this process (saves the interpreter start-up;
+    pytest's stdin is not a TTY, so the phases run on a timer)."""
+    from bridge.calibrate import cli
+    rc = cli(["--link", link, "--quiet-s", str(QUIET_S), "--excursion-s", str(EXC_S), *args])
+    out = capsys.readouterr()
+    return subprocess.CompletedProcess([], rc, out.out, out.err)
 
 
 @pytest.fixture
@@ -124,14 +134,14 @@ def test_recovers_a_non_default_neutral_and_full_scale_and_writes_a_loadable_con
     assert load_config(src).synergy.mapping.ch0.neutral == 32768.0  # --out leaves the source alone
 
 
-def test_write_edits_in_place_and_keeps_a_backup(board_factory, tmp_path):
+def test_write_edits_in_place_and_keeps_a_backup(board_factory, tmp_path, capsys):
     """--write replaces the file's values in place, keeps the old file as FILE.bak byte for byte, and
     keeps the file's comments."""
     board = board_factory(scale=(8000.0, 12000.0, 12000.0, 0.0))
     cfg_path = tmp_path / "rig.toml"
     original = "# my rig\n[synergy.mapping]\nchannel_u1 = 0  # shoulder\n\n[synergy.mapping.ch0]\nneutral = 1.0  # old\n"
     cfg_path.write_text(original)
-    r = run_calibrate(board.path, "--config", str(cfg_path), "--write", "--yes")
+    r = calibrate_in_process(capsys, board.path, "--config", str(cfg_path), "--write", "--yes")
     assert r.returncode == 0, r.stderr
     assert (tmp_path / "rig.toml.bak").read_text() == original
     text = cfg_path.read_text()
@@ -140,36 +150,36 @@ def test_write_edits_in_place_and_keeps_a_backup(board_factory, tmp_path):
     assert abs(ch0.neutral - NEUTRAL) < 5 and abs(ch0.full_scale - 8000.0) < 80
 
 
-def test_a_channel_that_does_not_move_is_rejected_and_nothing_is_written(board_factory, tmp_path):
+def test_a_channel_that_does_not_move_is_rejected_and_nothing_is_written(board_factory, tmp_path, capsys):
     """A mapped channel stuck at neutral: exit 1, the reason names the channel and 'not moving', the
     others are still shown, and no file is written."""
     board = board_factory(stuck=(1,))
     out = tmp_path / "x.toml"
-    r = run_calibrate(board.path, "--out", str(out))
+    r = calibrate_in_process(capsys, board.path, "--out", str(out))
     assert r.returncode == 1
     assert "channel 1: not moving" in r.stderr and "nothing written" in r.stderr
     assert "REJECTED" in r.stdout and " ok" in r.stdout
     assert not out.exists()
 
 
-def test_a_channel_railed_at_the_adc_limits_is_rejected(board_factory, tmp_path):
+def test_a_channel_railed_at_the_adc_limits_is_rejected(board_factory, tmp_path, capsys):
     """A channel whose excursion hits the rails (gain too high / broken wire): exit 1, 'saturated at the
     rails'."""
     board = board_factory(scale=(FULL, FULL, 60000.0, FULL))
-    r = run_calibrate(board.path, "--out", str(tmp_path / "x.toml"))
+    r = calibrate_in_process(capsys, board.path, "--out", str(tmp_path / "x.toml"))
     assert r.returncode == 1
     assert "channel 2: saturated at the rails" in r.stderr
     assert not (tmp_path / "x.toml").exists()
 
 
-def test_no_samples_is_a_clear_error(tmp_path):
+def test_no_samples_is_a_clear_error(tmp_path, capsys):
     """A link on which no transducer board speaks: exit 1 with 'no samples' after --wait-s."""
     master, slave = os.openpty()
     tty.setraw(master)
     tty.setraw(slave)
     try:
         t0 = time.monotonic()
-        r = run_calibrate(os.ttyname(slave), "--wait-s", "0.5", "--out", str(tmp_path / "x.toml"))
+        r = calibrate_in_process(capsys, os.ttyname(slave), "--wait-s", "0.5", "--out", str(tmp_path / "x.toml"))
         assert r.returncode == 1 and "no samples" in r.stderr
         assert time.monotonic() - t0 < 30
     finally:
