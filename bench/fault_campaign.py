@@ -310,9 +310,11 @@ def check(res: RunResult, out: Path, sim_log: str, daemon_log: str) -> None:
     sp_v = np.array([[0.0 if x is None else x for x in d["velocity"]] for _, d in sp])
     sp_zero = np.array([bool(d["zero"]) for _, d in sp])
 
-    # injected while ACTIVE: the set-point answering the first state at or after t_f was live
+    # injected while ACTIVE: the last set-point before t_f was live (not the first after: a disconnect or
+    # a total drop leaves no state, hence no set-point, until the daemon has already faulted)
     after = np.nonzero(sp_dev >= t_f)[0]
-    if len(after) and sp_zero[after[0]]:
+    before = np.nonzero(sp_dev < t_f)[0]
+    if not len(before) or sp_zero[before[-1]]:
         reasons = [d["reason"] for _, d in states if d["event"] == "fault"]
         res.violations.append(f"not ACTIVE when the fault was applied (spurious FAULT before it?): {reasons}")
     fault_ts = [t for t, d in states if d["event"] == "fault"]
