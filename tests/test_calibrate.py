@@ -33,7 +33,7 @@ class ScriptedBoard(threading.Thread):
     """A transducer board (1, 158) on the master side of a PTY: raw = neutral + u·full + N(0, sigma),
     u from calibration_scenario; its clock starts when the host is first heard, as the simulator's."""
 
-    def __init__(self, *, scale=(FULL, FULL, FULL, FULL), stuck=(), rate_hz=500.0):
+    def __init__(self, *, scale=(FULL, FULL, FULL, FULL), stuck=(), rate_hz=500.0, driver=None):
         super().__init__(daemon=True)
         self.master, slave = os.openpty()
         tty.setraw(self.master)
@@ -42,6 +42,7 @@ class ScriptedBoard(threading.Thread):
         self._slave = slave
         self.scale, self.stuck, self.period = scale, set(stuck), 1.0 / rate_hz
         self.scenario = calibration_scenario(QUIET_S + 0.15, EXC_S)
+        self.driver = driver or (lambda t: list(self.scenario.at(t)[:3]) + [0.0])  # t (s) -> 4 u's
         self.stop = threading.Event()
         self.sent = 0
 
@@ -61,7 +62,7 @@ class ScriptedBoard(threading.Thread):
                 except OSError:
                     return
             t = time.monotonic() - t0
-            u = list(self.scenario.at(t)[:3]) + [0.0]
+            u = self.driver(t)
             raw = [int(np.clip(round(NEUTRAL + (0.0 if i in self.stuck else u[i]) * self.scale[i]
                                                      + rng.normal(0, SIGMA)), 0, 65535)) for i in range(4)]
             try:
@@ -232,3 +233,51 @@ def test_against_the_simulator_calibration_scenario(tmp_path):
         c = m.channels()[ch]
         assert abs(c.neutral - 32768) < 10, (ch, c)
         assert abs(c.full_scale - 16384) < 0.02 * 16384, (ch, c)
+
+
+def test_interactive_waits_for_enter_and_discards_what_came_before(board_factory, tmp_path):
+    """stdin a TTY: each phase starts only after Enter, and samples queued while the prompt waited are
+    discarded. The board shows u = 0.5 on every channel until the first Enter (an operator who has not
+    settled), then rest, then a sine on each channel only after that channel's Enter: neutral and full
+    scale still come out right (a leak of the pre-prompt samples would shift neutral by ~6000 counts)."""
+    phase = {"k": -1, "t0": 0.0}
+
+    def driver(t):
+        u = [0.5] * 4 if phase["k"] == -1 else [0.0] * 4
+        if phase["k"] >= 0 and phase["k"] < 3:
+            u[phase["k"]] = float(np.sin(2 * np.pi * (time.monotonic() - phase["t0"]) / 0.5))
+        return u
+
+    board = board_factory(driver=driver)
+    out = tmp_path / "i.toml"
+    master, slave = os.openpty()
+    proc = subprocess.Popen(ARMBRIDGE + ["--link", board.path, "--quiet-s", str(QUIET_S), "--excursion-s",
+                                         str(EXC_S), "--out", str(out)], stdin=slave, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, cwd=REPO)
+    os.close(slave)
+    seen = b""
+    try:
+        for k in range(-1, 3):  # -1: the neutral hold's prompt, 0..2: the channels'
+            deadline = time.monotonic() + 60
+            while seen.count(b"Press Enter") < k + 2:
+                assert time.monotonic() < deadline, seen
+                if select.select([proc.stdout], [], [], 0.2)[0]:
+                    chunk = os.read(proc.stdout.fileno(), 4096)
+                    assert chunk, seen
+                    seen += chunk
+            time.sleep(0.4)  # the operator reads the prompt; the board keeps streaming
+            phase["t0"] = time.monotonic()
+            phase["k"] = -2 if k == -1 else k  # -2: at rest for the hold; k: sweep channel k
+            os.write(master, b"\n")
+        rc = proc.wait(60)
+        seen += proc.stdout.read()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        os.close(master)
+    assert rc == 0, proc.stderr.read().decode()
+    m = load_config(out).synergy.mapping
+    for ch in (0, 1, 2):
+        c = m.channels()[ch]
+        assert abs(c.neutral - NEUTRAL) < 5, (ch, c)
+        assert abs(c.full_scale - FULL) < 0.01 * FULL, (ch, c)
