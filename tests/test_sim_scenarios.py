@@ -18,8 +18,9 @@ def test_builtin_names():
     assert {"reach", "feeding", "tremor", "modes", "demo"} <= set(scenario_names())
 
 
-@pytest.mark.parametrize("name", scenario_names())
+@pytest.mark.parametrize("name", [n for n in scenario_names() if n != "calibration"])
 def test_every_scenario_arms_at_neutral_first(name):
+    # (the calibration scenario never arms: `armbridge calibrate` drives no motion)
     """Each scenario starts neutral with the selector at STOP and presses ARM for ~0.5 s after ~1 s, at
     neutral, before any movement signal."""
     sc = get_scenario(name)
