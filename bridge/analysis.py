@@ -18,6 +18,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+from types import SimpleNamespace
 import math
 import os
 import sys
@@ -50,34 +51,17 @@ HIST_MAX_US = 5000.0
 DEFAULT_SPEED_THRESHOLD = 0.01  # m/s: below it the wrist velocity direction is noise
 
 
-def _fk_private(q: np.ndarray, a: float, l: float) -> tuple[np.ndarray, np.ndarray]:
-    """Wrist position (m) and unit hand direction in (Oxyz)_0 for q (n, 5), following the chain
-    R_z(gs) a R_y(bs) a R_x(as) a R_z(-ge/2) l R_z(ge) l R_z(gw); hand = the final x axis."""
-    gs, bs, al, ge, gw = (q[:, i] for i in range(5))
-    R = 2 * a + 2 * l * np.cos(ge / 2)
-    rho = a + np.cos(bs) * R
-    wrist = np.stack([np.cos(gs) * rho, np.sin(gs) * rho, -np.sin(bs) * R], axis=1)
-    psi = ge / 2 + gw  # the net rotation about the arm-plane normal after R_x(alpha_s)
-    hx, hy, hz = np.cos(psi), np.cos(al) * np.sin(psi), np.sin(al) * np.sin(psi)
-    cb, sb = np.cos(bs), np.sin(bs)
-    hx, hz = cb * hx + sb * hz, -sb * hx + cb * hz  # R_y(beta_s)
-    cg, sg = np.cos(gs), np.sin(gs)
-    hand = np.stack([cg * hx - sg * hy, sg * hx + cg * hy, hz], axis=1)  # R_z(gamma_s)
-    return wrist, hand
-
-
 def forward_kinematics(q: np.ndarray, a: float, l: float) -> tuple[np.ndarray, np.ndarray]:
-    """Wrist position (m) and unit hand direction for q (n, 5): bridge.synergy.geometry's closed forms
-    (one source of truth for the arm) when that module is present, else the private copy above."""
-    try:
-        from bridge.synergy.geometry import ArmGeometry, hand_direction, wrist_position
-    except ImportError:
-        return _fk_private(q, a, l)
+    """Wrist position (m) and unit hand direction for q (n, 5), from bridge.synergy's closed forms (one
+    source of truth for the arm). A recorded geometry the synergy level rejects (a < 0, l <= 0) is still
+    analysed with the same formulas, which do not depend on those checks."""
+    from bridge.synergy.geometry import ArmGeometry, hand_direction, wrist_position
+
     try:
         geom = ArmGeometry(a=a, l=l)
-    except (TypeError, ValueError) as err:  # geometry the synergy module rejects: still analyse
-        log.warning("geometry a=%r l=%r rejected by bridge.synergy (%s); using the private FK", a, l, err)
-        return _fk_private(q, a, l)
+    except (TypeError, ValueError) as err:
+        log.warning("recorded geometry a=%r l=%r is not a valid arm (%s): analysed as recorded", a, l, err)
+        geom = SimpleNamespace(a=float(a), l=float(l))
     return wrist_position(q, geom), hand_direction(q)
 
 

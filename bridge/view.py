@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+from types import SimpleNamespace
 import sys
 import time
 from pathlib import Path
@@ -34,38 +35,13 @@ SLOTS = ("S1", "S2", "S3", "E", "W", "S4")
 HAND_LENGTH_M = 0.1
 
 
-def _rz(t):
-    c, s, z, o = np.cos(t), np.sin(t), np.zeros_like(t), np.ones_like(t)
-    return np.stack([np.stack([c, -s, z], -1), np.stack([s, c, z], -1), np.stack([z, z, o], -1)], -2)
-
-
-def _ry(t):
-    c, s, z, o = np.cos(t), np.sin(t), np.zeros_like(t), np.ones_like(t)
-    return np.stack([np.stack([c, z, s], -1), np.stack([z, o, z], -1), np.stack([-s, z, c], -1)], -2)
-
-
-def _rx(t):
-    c, s, z, o = np.cos(t), np.sin(t), np.zeros_like(t), np.ones_like(t)
-    return np.stack([np.stack([o, z, z], -1), np.stack([z, c, -s], -1), np.stack([z, s, c], -1)], -2)
-
-
 def chain_points(q: np.ndarray, a: float, l: float) -> np.ndarray:
-    """(n, 7, 3) points S1, S2, S3, S4, elbow, wrist, hand tip following the chain in paper-notes.md."""
-    gs, bs, al, ge, gw = (q[:, i] for i in range(5))
-    x = np.array([1.0, 0.0, 0.0])
-    r1 = _rz(gs)
-    p1 = np.zeros((len(q), 3))
-    p2 = p1 + a * (r1 @ x)
-    r2 = r1 @ _ry(bs)
-    p3 = p2 + a * (r2 @ x)
-    r3 = r2 @ _rx(al)
-    p4 = p3 + a * (r3 @ x)
-    r4 = r3 @ _rz(-ge / 2)
-    pe = p4 + l * (r4 @ x)
-    r5 = r4 @ _rz(ge)
-    pw = pe + l * (r5 @ x)
-    hand = (r5 @ _rz(gw)) @ x
-    return np.stack([p1, p2, p3, p4, pe, pw, pw + HAND_LENGTH_M * hand], 1)
+    """(n, 7, 3) points S1, S2, S3, S4, elbow, wrist, hand tip, from bridge.synergy's forward kinematics."""
+    from bridge.synergy.geometry import frames
+
+    pos, rot = frames(q, SimpleNamespace(a=float(a), l=float(l)))
+    tip = pos[:, 5] + HAND_LENGTH_M * rot[:, 6, :, 0]
+    return np.concatenate([pos[:, :6], tip[:, None, :]], axis=1)
 
 
 def _every(n: int, t_ns: np.ndarray, rate_hz: float) -> np.ndarray:
