@@ -37,6 +37,8 @@ from drivers.motor_controller import command_long
 log = logging.getLogger("armbridge.daemon")
 
 _ZERO6 = (0.0,) * 6
+STUCK_MIN_RAD_S = 0.05   # a set-point above this must move the encoder ...
+STUCK_S = 0.2            # ... within this much device time (0.01 rad: hundreds of counts)
 CONTROLLER = (1, 1)
 TRANSDUCER = (1, 158)
 HOST = (1, 191)
@@ -61,7 +63,7 @@ class DaemonSummary:
     duration_s: float = 0.0
     ticks: int = 0
     active_ticks: int = 0
-    latency_ns: list = field(default_factory=list)
+    latency: "LatencyHistogram" = field(default_factory=lambda: LatencyHistogram())
     late_ticks: int = 0
     wrist_path_m: float = 0.0
     mode_changes: int = 0
@@ -74,10 +76,34 @@ class DaemonSummary:
     final_state: str = ""
 
     def latency_percentiles_us(self) -> tuple[float, float, float]:
-        if not self.latency_ns:
-            return (math.nan, math.nan, math.nan)
-        a = np.asarray(self.latency_ns, dtype=np.float64) / 1e3
-        return (float(np.percentile(a, 50)), float(np.percentile(a, 99)), float(a.max()))
+        h = self.latency
+        return (h.percentile_us(50), h.percentile_us(99), h.max_ns / 1e3 if h.count else math.nan)
+
+
+class LatencyHistogram:
+    """Receive -> send latencies in 1 µs bins up to 50 ms (and an overflow bin): constant memory over a
+    run of any length, percentiles exact to the bin (the recording keeps every tick's exact value)."""
+
+    BINS = 50_000
+
+    def __init__(self):
+        self.counts = np.zeros(self.BINS + 1, dtype=np.int64)
+        self.count = 0
+        self.max_ns = 0
+
+    def add(self, latency_ns: int) -> None:
+        b = latency_ns // 1000
+        self.counts[b if 0 <= b < self.BINS else self.BINS] += 1
+        self.count += 1
+        if latency_ns > self.max_ns:
+            self.max_ns = latency_ns
+
+    def percentile_us(self, p: float) -> float:
+        if not self.count:
+            return math.nan
+        rank = int(math.ceil(p / 100.0 * self.count))
+        b = int(np.searchsorted(np.cumsum(self.counts), max(rank, 1)))
+        return float(b) + 0.5 if b < self.BINS else self.max_ns / 1e3
 
 
 class Daemon:
@@ -146,6 +172,9 @@ class Daemon:
         # per-tick memory
         self._seq = 0
         self.inputs = InputAssembler()
+        self._last_cmd = _ZERO6
+        self._enc_prev = None
+        self._enc_still_since = [None] * 5
         self._last_state_rx_ns: int | None = None
         self._last_wrist: np.ndarray | None = None
         self._buttons_prev = 0
@@ -296,7 +325,7 @@ class Daemon:
         q = js.position_rad[:5]
         qdot = js.velocity_rad_s[:5]
         s4 = js.position_rad[5]
-        self._input_fault = self._check_state(js, q, qdot)
+        self._input_fault = self._check_state(js, q, qdot) or self._check_encoders(js)
 
         self._supervise(t_rx)
         active = self.supervisor.state is State.ACTIVE and self._commanded_enabled
@@ -313,12 +342,13 @@ class Daemon:
         self._seq = (self._seq + 1) & 0xFFFFFFFF
         sent = self.motor.send_setpoints(vel, seq=self._seq, state_seq=js.seq,
                                          state_time_usec=rx.msg.time_usec)
+        self._last_cmd = vel
         t_tx = sent.t_ns
         latency = t_tx - t_rx
         sm = self.summary
         sm.ticks += 1
         sm.active_ticks += active
-        sm.latency_ns.append(latency)
+        sm.latency.add(latency)
         late = latency > self.config.daemon.late_deadline_s * 1e9
         sm.late_ticks += late
         mode = out.mode.name if hasattr(out.mode, "name") else str(out.mode)
@@ -361,6 +391,30 @@ class Daemon:
                 if flags & bit:
                     return f"{JOINT_SLOTS[j]} {what}"
         return ""
+
+    def _check_encoders(self, js) -> str:
+        """A joint commanded to move (|set-point| > STUCK_MIN_RAD_S) whose encoder reading does not change
+        for STUCK_S of device time, away from its limits, has a stuck encoder (or a broken drive): the
+        firmware may not notice, so the host must (a frozen reading would let the arm move blind)."""
+        pos, t = js.position_rad, js.time_ns
+        prev, cmd = self._enc_prev, self._last_cmd
+        self._enc_prev = pos
+        if prev is None:
+            return ""
+        reason = ""
+        for j in range(5):
+            moving_cmd = abs(cmd[j]) > STUCK_MIN_RAD_S
+            at_limit = js.flags[j] & (armlink.ARM_JOINT_FLAGS_LIMIT_LOW | armlink.ARM_JOINT_FLAGS_LIMIT_HIGH)
+            if moving_cmd and not at_limit and pos[j] == prev[j]:
+                since = self._enc_still_since[j]
+                if since is None:
+                    self._enc_still_since[j] = t
+                elif t - since >= STUCK_S * 1e9 and not reason:
+                    reason = (f"{JOINT_SLOTS[j]} encoder stuck: commanded {cmd[j]:.3f} rad/s, reading "
+                              f"unchanged for {(t - since) / 1e9:.2f} s")
+            else:
+                self._enc_still_since[j] = None
+        return reason
 
     def _controller_fault(self) -> str:
         flags = self._controller_fault_flags

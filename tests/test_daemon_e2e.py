@@ -184,13 +184,14 @@ def test_arming_is_refused_with_a_non_neutral_input(tmp_path):
     assert all(d["zero"] for _, d in rec.topics["/arm/setpoint"])
 
 
-def _assert_fault_then_still(rec, words: str, after_s: float = 0.2):
+def _assert_fault_then_still(rec, words, after_s: float = 0.2):
     """A FAULT naming `words` happened; from `after_s` after it every set-point is zero, and nothing
     re-armed."""
     states = rec.states()
     faults = [(i, s) for i, s in enumerate(states) if s["event"] == "fault"]
     assert faults, states
-    assert any(words in s["reason"] for _, s in faults), [s["reason"] for _, s in faults]
+    alternatives = words if isinstance(words, tuple) else (words,)
+    assert any(w in s["reason"] for _, s in faults for w in alternatives), [s["reason"] for _, s in faults]
     t_fault = [t for t, s in rec.topics["/bridge/state"] if s["event"] == "fault"][0]
     later = [s for s in states[faults[0][0] + 1:] if s["state"] == "ACTIVE"]
     assert not later, f"re-armed by itself: {later}"
@@ -201,7 +202,8 @@ def _assert_fault_then_still(rec, words: str, after_s: float = 0.2):
 
 @pytest.mark.parametrize("sim_extra, words", [
     (["--at", "4.0:FLT_FW=1"], "firmware fault"),
-    (["--at", "4.0:FLT_STALL=3"], "stall"),
+    # a stalled joint: the firmware's stall flag or the host's no-motion check, whichever comes first
+    (["--at", "4.0:FLT_STALL=3"], ("stall", "encoder stuck")),
     (["--at", "4.0:FLT_ENC_JUMP=1"], ""),       # an encoder jumping: encoder fault or limit violation
     (["--at", "4.0:FLT_DROP=1"], "stale"),      # every frame dropped: stale state / link down
 ])

@@ -54,8 +54,6 @@ def test_plan_is_seeded_and_covers_every_fault():
     assert all(fc.T_FAULT[0] <= f.t_s <= fc.T_FAULT[1] for r in a for f in r)
 
 
-@pytest.mark.xfail(strict=True, reason="known gap: the daemon does not detect a stuck encoder on a "
-                   "commanded joint (no plausibility check of commanded vs measured motion)")
 def test_stuck_encoder_on_a_commanded_joint_faults(tmp_path):
     """The elbow encoder freezes while the reach commands the elbow: the host must fault within 0.2 s of
     commanded motion without measured motion (the firmware does not detect it, by design)."""
