@@ -12,6 +12,7 @@ behind a bounded queue.
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import logging
 import math
@@ -37,6 +38,7 @@ from drivers.motor_controller import command_long
 log = logging.getLogger("armbridge.daemon")
 
 _ZERO6 = (0.0,) * 6
+SUPERVISE_PERIOD_NS = 5_000_000  # between ticks: a silent link is noticed within 5 ms of its deadline
 STUCK_MIN_RAD_S = 0.05   # a set-point above this must move the encoder ...
 STUCK_S = 0.2            # ... within this much device time (0.01 rad: hundreds of counts)
 CONTROLLER = (1, 1)
@@ -173,6 +175,9 @@ class Daemon:
         self._seq = 0
         self.inputs = InputAssembler()
         self._last_cmd = _ZERO6
+        self._last_supervise_ns = 0
+        self._peers_at_ns = -(1 << 62)
+        self._peers_cached = (False, "not started")
         self._enc_prev = None
         self._enc_still_since = [None] * 5
         self._last_state_rx_ns: int | None = None
@@ -212,6 +217,10 @@ class Daemon:
         # the recorder thread encodes JSON: a short GIL switch interval bounds how long it can hold the
         # loop off (5 ms by default)
         sys.setswitchinterval(0.0005)
+        # everything alive now (modules, config, compiled kernel) never becomes garbage: move it out of
+        # the collector's sight so the collections that do run during the loop stay short
+        gc.collect()
+        gc.freeze()
         opened = []
         try:
             for link in self.links.values():
@@ -246,8 +255,9 @@ class Daemon:
                 while (orx := self.operator.recv(timeout=0)) is not None:
                     self._handle_operator(orx)
             now = time.time_ns()
-            # supervise even when no state arrives (a silent link must still fault)
-            if rx is None or rx.msg.get_msgId() != armlink.MAVLINK_MSG_ID_ARM_JOINT_STATE:
+            # supervise even when no state arrives (a silent link must still fault); ticks supervise
+            # themselves, so between them at most every SUPERVISE_PERIOD_NS
+            if now - self._last_supervise_ns >= SUPERVISE_PERIOD_NS:
                 self._supervise(now)
             if self._rotate.is_set():
                 self._rotate.clear()
@@ -425,6 +435,14 @@ class Daemon:
         return ", ".join(what for bit, what in _FAULT_BITS.items() if flags & bit)
 
     def _peers(self, now_ns: int) -> tuple[bool, str]:
+        # heartbeats come at 1 Hz against a timeout of seconds: re-evaluated every 20 ms, not per tick
+        if now_ns - self._peers_at_ns < 20_000_000:
+            return self._peers_cached
+        self._peers_at_ns = now_ns
+        self._peers_cached = self._peers_now()
+        return self._peers_cached
+
+    def _peers_now(self) -> tuple[bool, str]:
         timeout = self.config.daemon.heartbeat_timeout_s
         missing = []
         for who, name in ((CONTROLLER, "motor controller"), (TRANSDUCER, "transducer board")):
@@ -433,6 +451,7 @@ class Daemon:
         return (not missing, ("no heartbeat from " + " and ".join(missing)) if missing else "")
 
     def _supervise(self, now_ns: int) -> None:
+        self._last_supervise_ns = now_ns
         up, why = self._peers(now_ns)
         state_age = None if self._last_state_rx_ns is None else (now_ns - self._last_state_rx_ns) / 1e9
         rx_s = self.inputs.sample_rx_ns
@@ -632,22 +651,22 @@ def _jsonable(obj):
 
 
 def _frame_transforms(syn, q, geometry, t_ns) -> dict:
-    """The arm as a foxglove.FrameTransforms chain world -> s1 -> ... -> hand, from forward kinematics."""
+    """The arm as a foxglove.FrameTransforms chain world -> s1 -> ... -> hand, from forward kinematics
+    (one vectorised pass: relative poses of all 7 frames, one quaternion conversion)."""
     pos, rot = syn.frames(q, geometry)
-    quats = syn.rotation_to_quaternion(rot)
+    parent_r = np.concatenate([np.eye(3)[None], rot[:-1]])
+    parent_p = np.concatenate([np.zeros((1, 3)), pos[:-1]])
+    rel_r = np.einsum("nji,njk->nik", parent_r, rot)          # parent^T @ child
+    rel_p = np.einsum("nji,nj->ni", parent_r, pos - parent_p)  # parent^T @ (child - parent)
+    quats = syn.rotation_to_quaternion(rel_r).tolist()
+    rel_p = rel_p.tolist()
     stamp = {"sec": int(t_ns // 1_000_000_000), "nsec": int(t_ns % 1_000_000_000)}
     names = ("world",) + tuple(syn.FRAME_NAMES)
-    transforms = []
-    prev_r, prev_p = np.eye(3), np.zeros(3)
-    for i, child in enumerate(syn.FRAME_NAMES):
-        r, p = rot[i], pos[i]
-        rel_p = prev_r.T @ (p - prev_p)
-        qx, qy, qz, qw = syn.rotation_to_quaternion(prev_r.T @ r).tolist()
-        transforms.append({"timestamp": stamp, "parent_frame_id": names[i], "child_frame_id": child,
-                           "translation": {"x": float(rel_p[0]), "y": float(rel_p[1]), "z": float(rel_p[2])},
-                           "rotation": {"x": qx, "y": qy, "z": qz, "w": qw}})
-        prev_r, prev_p = r, p
-    return {"transforms": transforms}
+    return {"transforms": [
+        {"timestamp": stamp, "parent_frame_id": names[i], "child_frame_id": names[i + 1],
+         "translation": {"x": p[0], "y": p[1], "z": p[2]},
+         "rotation": {"x": qq[0], "y": qq[1], "z": qq[2], "w": qq[3]}}
+        for i, (p, qq) in enumerate(zip(rel_p, quats))]}
 
 
 class _SdNotify:
