@@ -418,7 +418,30 @@ def test_export_and_view_of_the_demo(demo, tmp_path):
     r = subprocess.run(ARMBRIDGE + ["view", str(rec.path), "--save", str(tmp_path / "demo.rrd")],
                        capture_output=True, text=True, timeout=180)
     assert r.returncode == 0, r.stderr[-2000:]
-    assert (tmp_path / "demo.rrd").stat().st_size > 10_000
+    import rerun as rr
+    paths = set(rr.chunk.RrdReader(tmp_path / "demo.rrd").stream().collect().schema().entity_paths())
+    assert {"/arm/links", "/arm/wrist_path", "/arm/hand", "/signals/v_w", "/joints/gamma_e",
+            "/timing/latency_us"} <= paths, paths
+
+
+def test_a_truncated_demo_recording_is_analysed_as_far_as_readable(demo, tmp_path):
+    """The demo's file cut at 60 %: analyze names the damage on stderr, exits 1 and still reports the
+    ticks before the cut; recover then gives a valid file with those ticks."""
+    _, rec = demo
+    data = rec.path.read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[: int(len(data) * 0.6)])
+    r = subprocess.run(ARMBRIDGE + ["analyze", str(cut), "--json"], capture_output=True, text=True, timeout=180)
+    assert r.returncode == 1, r.stdout + r.stderr
+    assert str(cut) in r.stderr
+    a = json.loads(r.stdout.splitlines()[0])
+    n = len(rec.topics["/arm/joint_state"])
+    assert 0.3 * n < a["ticks"] < n
+    fixed = tmp_path / "fixed.mcap"
+    r = subprocess.run(ARMBRIDGE + ["recover", str(cut), "-o", str(fixed)], capture_output=True, text=True,
+                       timeout=60)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert len(read_recording(fixed).topics["/arm/joint_state"]) >= a["ticks"] - 600
 
 
 def test_replay_reports_the_first_divergence(demo, tmp_path):
