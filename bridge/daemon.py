@@ -305,8 +305,10 @@ class Daemon:
         if msg.command != armlink.MAV_CMD_COMPONENT_ARM_DISARM:
             result = armlink.MAV_RESULT_UNSUPPORTED
         elif msg.param1 >= 0.5:
-            if "command" in self.config.daemon.sources:
-                self.supervisor.request_arm("command")
+            # param3 = 1 marks `armbridge arm` (source "cli"); any other sender is a ground station
+            source = "cli" if msg.param3 == 1.0 else "command"
+            if source in self.config.daemon.sources:
+                self.supervisor.request_arm(source)
                 result = armlink.MAV_RESULT_ACCEPTED  # accepted for evaluation; /bridge/state tells
             else:
                 result = armlink.MAV_RESULT_DENIED

@@ -27,8 +27,9 @@ def send_arm_command(url: str, arm: bool, timeout_s: float = 2.0) -> tuple[int |
 
     texts: list[str] = []
     with open_link(url, source_system=255, source_component=190, heartbeat=False, name="operator") as link:
+        # param3 = 1: "from the armbridge CLI", so [daemon] sources can allow ground stations but not a shell
         cmd = armlink.MAVLink_command_long_message(DAEMON[0], DAEMON[1], armlink.MAV_CMD_COMPONENT_ARM_DISARM,
-                                                   0, 1.0 if arm else 0.0, 0, 0, 0, 0, 0, 0)
+                                                   0, 1.0 if arm else 0.0, 0, 1.0, 0, 0, 0, 0)
         link.send(cmd)
         result = None
         deadline = time.monotonic() + timeout_s

@@ -356,7 +356,8 @@ def test_operator_arms_and_disarms_over_command_long(tmp_path):
     states = read_recording(recordings(out)[0]).states()
     seq = [(s["previous"], s["state"]) for s in states if s["event"] == "transition"]
     assert ("DISARMED", "ACTIVE") in seq and ("ACTIVE", "DISARMED") in seq
-    assert any("operator" in s["reason"] or "command" in s["reason"] for s in states if s["state"] == "ACTIVE")
+    # `armbridge arm` marks itself (param3 = 1): the arm source is "cli", which [daemon] sources can forbid
+    assert any(s["reason"] == "armed by cli" for s in states if s["state"] == "ACTIVE"), states
 
 
 def test_sighup_rotates_the_recording(tmp_path):
