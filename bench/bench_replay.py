@@ -25,8 +25,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from bridge import synergy as syn  # noqa: E402
-from bridge.recording import load_session  # noqa: E402
-from bridge.replay import _config_for, reconstruct_ticks, replay  # noqa: E402
+from bridge.replay import replay  # noqa: E402
 
 
 def main() -> int:

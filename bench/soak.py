@@ -147,7 +147,7 @@ def main(argv=None) -> int:
     proc = psutil.Process(d.pid)
     samples = []  # (wall s, rss bytes, fds, parts)
     t0 = time.monotonic()
-    stop_re = re.compile(rf"\(scenario\): STATUS_HZ = 10 \(scheduled\)")
+    stop_re = re.compile(r"\(scenario\): STATUS_HZ = 10 \(scheduled\)")
     stopped_by = "duration"
     try:
         next_sample = t0

@@ -8,7 +8,6 @@ loaded CI machine does not fault them by accident; the fault tests then trigger 
 from __future__ import annotations
 
 import json
-import os
 import signal
 import subprocess
 import time

@@ -23,12 +23,12 @@ import time
 from pathlib import Path
 
 import pytest
-from hypothesis import HealthCheck, assume, given, note, seed, settings
+from hypothesis import HealthCheck, given, note, seed, settings
 from hypothesis import strategies as st
 
 from drivers import armlink as al
 from drivers.link import open_link
-from drivers.signing import NEVER_UNSIGNED, SigningConfig, signing_timestamp_now
+from drivers.signing import SigningConfig
 
 # --- budget -----------------------------------------------------------------------------------------
 
