@@ -123,7 +123,7 @@ def main(argv=None) -> int:
     cfg.write_text(CONFIG.format(rotate_s=args.rotate_seconds, rotate_b=args.rotate_bytes))
     link = work / "arm-tty"
     sim_cmd = ARMBRIDGE + ["sim", "--pty", "--link-path", str(link), "--scenario", str(scen),
-                           "--rate", str(args.rate), "--seed", "1"]
+                           "--rate", str(args.rate), "--seed", "1", "-v"]  # -v: the final stats line
     if not realtime:
         # the firmware watchdog relaxed as in tests/e2e.py: a loaded machine can hold the daemon off for
         # tens of ms, which lockstep turns into device time after --lockstep-timeout
