@@ -20,6 +20,21 @@ from drivers.link import Link, LinkInitializationError, _TransportLost
 WRITE_TIMEOUT_S = 0.1   # how long send() may block on a full output buffer before dropping the frame
 
 
+def write_all(fd: int, data: bytes, timeout_s: float) -> int:
+    """Write `data` to a non-blocking descriptor, waiting up to `timeout_s` each time it is full.
+    Returns the bytes written: len(data), or fewer when the reader stopped draining (shared with serial)."""
+    view = memoryview(data)
+    while view:
+        try:
+            n = os.write(fd, view)
+        except BlockingIOError:
+            if not select.select([], [fd], [], timeout_s)[1]:
+                break
+            continue
+        view = view[n:]
+    return len(data) - len(view)
+
+
 class FdLink(Link):
     reconnectable = False
 
@@ -59,14 +74,8 @@ class FdLink(Link):
         return data
 
     def _write(self, data: bytes) -> bool:
-        view = memoryview(data)
-        while view:
-            try:
-                n = os.write(self._fd, view)
-            except BlockingIOError:
-                if not select.select([], [self._fd], [], WRITE_TIMEOUT_S)[1]:
-                    self._ratelog(logging.WARNING, "fd-tx", "%s: peer not reading, frame dropped", self.name)
-                    return False
-                continue
-            view = view[n:]
+        written = write_all(self._fd, data, WRITE_TIMEOUT_S)
+        if written < len(data):
+            self._ratelog(logging.WARNING, "fd-tx", "%s: peer not reading, frame dropped", self.name)
+            return False
         return True

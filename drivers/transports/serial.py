@@ -24,11 +24,11 @@ from __future__ import annotations
 
 import logging
 import os
-import select
 
 import serial as pyserial
 
 from drivers.link import Link, LinkInitializationError, _TransportLost
+from drivers.transports.fd import write_all
 
 logger = logging.getLogger(__name__)
 
@@ -125,21 +125,13 @@ class SerialLink(Link):
         return data
 
     def _write(self, data: bytes) -> bool:
-        view = memoryview(data)
-        while view:
-            try:
-                n = os.write(self._fd, view)
-            except BlockingIOError:
-                _, w, _ = select.select([], [self._fd], [], WRITE_TIMEOUT_S)
-                if not w:
-                    # The device is not draining (flow control, a stalled peer): drop this frame, do not
-                    # call the link down; an unplug shows up as EIO instead.
-                    self._ratelog(logging.WARNING, "serial-tx", "%s: output buffer full for %.1f s, frame "
-                                  "dropped%s", self.name, WRITE_TIMEOUT_S,
-                                  " (partly written)" if len(view) < len(data) else "")
-                    return False
-                continue
-            view = view[n:]
+        written = write_all(self._fd, data, WRITE_TIMEOUT_S)
+        if written < len(data):
+            # The device is not draining (flow control, a stalled peer): drop this frame, do not call the
+            # link down; an unplug shows up as EIO instead.
+            self._ratelog(logging.WARNING, "serial-tx", "%s: output buffer full for %.1f s, frame dropped%s",
+                          self.name, WRITE_TIMEOUT_S, " (partly written)" if written else "")
+            return False
         return True
 
     def _health(self) -> str | None:
