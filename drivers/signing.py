@@ -30,7 +30,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from drivers import armlink
+from drivers import armlink, codec
 
 logger = logging.getLogger(__name__)
 
@@ -41,12 +41,9 @@ DEFAULT_ALLOW_UNSIGNED = frozenset({"HEARTBEAT"})
 #: Never accepted unsigned while signing is on: a forged set-point moves the arm.
 NEVER_UNSIGNED = frozenset({"ARM_SETPOINT"})
 
-# Kinds of rejected input, attached as `_kind` to the MAVLink_bad_data the codec returns.
-KIND_NOISE = "noise"          # bytes before any start marker
-KIND_FRAME = "frame"          # bad CRC, bad length, bad flags: not a frame after all
-KIND_UNKNOWN = "unknown"      # a message id the dialect does not know (its CRC cannot be checked)
-KIND_SIGNATURE = "signature"  # signed, but the signature is wrong or the timestamp is a replay
-KIND_UNSIGNED = "unsigned"    # unsigned, and this message type must be signed
+# Kinds of rejected input (drivers.codec tags each MAVLink_bad_data with one), re-exported here.
+KIND_NOISE, KIND_FRAME, KIND_UNKNOWN = codec.KIND_NOISE, codec.KIND_FRAME, codec.KIND_UNKNOWN
+KIND_SIGNATURE, KIND_UNSIGNED = codec.KIND_SIGNATURE, codec.KIND_UNSIGNED
 
 
 class SigningError(Exception):
@@ -146,58 +143,15 @@ class SigningConfig:
         return frozenset(_message_id(n) for n in self.allow_unsigned)
 
 
-_crc = armlink.mcrf4xx  # fastcrc (a pymavlink dependency); None -> generated decode only
-_V2_HEADER = struct.Struct("<xBxBBBBHB")
-_plans: dict[int, tuple | None] = {}
-_MISSING = object()
 
 
-def _plan(msg_id: int):
-    """Per message type: class, unpacker, size, field extraction plan, crc_extra byte (cached)."""
-    try:
-        return _plans[msg_id]
-    except KeyError:
-        pass
-    msgtype = armlink.mavlink_map.get(msg_id)
-    if msgtype is None:
-        _plans[msg_id] = None
-        return None
-    unpacker = msgtype.unpacker
-    zero = unpacker.unpack(bytes(unpacker.size))
-    fields = []
-    for order in msgtype.orders:
-        length = msgtype.lengths[order]
-        tip = sum(msgtype.lengths[:order])
-        if isinstance(zero[tip], bytes):
-            fields.append((tip, -1))          # char array: one bytes value, NULs stripped
-        elif length == 1:
-            fields.append((tip, 0))
-        else:
-            fields.append((tip, tip + length))
-    # decode() copies the attributes a freshly constructed message has and fills the fields with a small
-    # generated function, instead of running the generated constructor (a third of the decode time).
-    exprs = []
-    for name, (a, b) in zip(msgtype.fieldnames, fields):
-        value = f"t[{a}]" if b == 0 else f"t[{a}].rstrip(b'\\x00')" if b < 0 else f"list(t[{a}:{b}])"
-        exprs.append(f"{name!r}: {value}")
-    fill = eval(f"lambda t: {{{', '.join(exprs)}}}")  # noqa: S307 - built from the dialect's own field table
-    # Char fields get converted by the constructors (bytes -> str, with a raw copy): those types keep them.
-    template = None if any(b < 0 for _, b in fields) else msgtype(*fill(zero).values()).__dict__
-    plan = (msgtype, unpacker, unpacker.size, fill, bytes([msgtype.crc_extra]), template)
-    _plans[msg_id] = plan
-    return plan
-
-
-class ArmlinkMAVLink(armlink.MAVLink):
-    """The generated codec with signature-first verification and frame re-synchronisation.
-
-    Always parses robustly: bad input comes back from `parse_buffer` as MAVLink_bad_data items carrying
-    `_kind` (one of the KIND_* names) instead of raising.
-    """
+class ArmlinkMAVLink(codec.FastMAVLink):
+    """The fast codec (drivers.codec: robust parsing, bad input tagged with `_kind`) with signature-first
+    verification. With a key set, every frame goes through the generated decoder, which calls
+    `check_signature` below."""
 
     def __init__(self, file=None, srcSystem: int = 0, srcComponent: int = 0) -> None:
         super().__init__(file, srcSystem, srcComponent)
-        self.robust_parsing = True
         self._allowed_unsigned: frozenset[int] = frozenset()
         self._last_signature_failed = False
 
@@ -242,154 +196,6 @@ class ArmlinkMAVLink(armlink.MAVLink):
         self._last_signature_failed = False
         return True
 
-    # --- fast path -----------------------------------------------------------------------------------
-    # pymavlink's generic framing and decode cost ~25 µs per frame in pure Python, which is most of a 1 kHz
-    # loop's budget on a small CPU. parse_buffer below frames whole buffers with bytes.find/slicing, and
-    # decode() takes a precomputed per-message plan for unsigned MAVLink 2 frames; everything else
-    # (signed frames, signing on, MAVLink 1, unknown ids) goes through the generated decode unchanged.
-    # tests/test_link_conformance.py checks both give identical messages for every dialect message.
-
-    def parse_buffer(self, s):
-        """Decode every complete frame in the buffered bytes + `s`; bad input comes back as tagged
-        MAVLink_bad_data (see the class docstring). None when nothing completed."""
-        buf = self.buf
-        if self.buf_index:
-            del buf[: self.buf_index]
-            self.buf_index = 0
-        buf.extend(s)
-        self.total_bytes_received += len(s)
-        fast = self._fast if self.signing.secret_key is None and _crc is not None else None
-        out = []
-        i, n = 0, len(buf)
-        while i < n:
-            b = buf[i]
-            if b != 0xFD and b != 0xFE:
-                j2, j1 = buf.find(b"\xfd", i), buf.find(b"\xfe", i)
-                j = n if j1 < 0 and j2 < 0 else (j2 if j1 < 0 else j1 if j2 < 0 else min(j1, j2))
-                bad = armlink.MAVLink_bad_data(buf[i:j], "Bad prefix")
-                bad._kind = KIND_NOISE
-                out.append(bad)
-                i = j
-                continue
-            if n - i < 3:
-                break
-            if b == 0xFD:
-                flen = buf[i + 1] + 12 + (armlink.MAVLINK_SIGNATURE_BLOCK_LEN if buf[i + 2] & 1 else 0)
-            else:
-                flen = buf[i + 1] + 8
-            if n - i < flen:
-                break
-            mbuf = buf[i:i + flen]
-            i += flen
-            m = fast(mbuf) if fast is not None else None
-            if m is None:
-                m = self._decode_tagged(mbuf)
-                kind = getattr(m, "_kind", None)
-                if kind == KIND_FRAME or kind == KIND_UNKNOWN:
-                    i -= flen - 1  # the start byte was noise: rescan from the byte after it
-                    out.append(m)
-                    continue
-            self.total_packets_received += 1
-            out.append(m)
-        del buf[:i]
-        self.expected_length = armlink.HEADER_LEN_V1 + 2
-        return out or None
-
-    def _decode_tagged(self, mbuf: bytearray):
-        try:
-            if mbuf[0] == 0xFD and mbuf[2] & ~armlink.MAVLINK_IFLAG_SIGNED:
-                raise armlink.MAVError(f"invalid incompat_flags 0x{mbuf[2]:x}")
-            m = self.decode(mbuf)
-        except armlink.MAVError as err:
-            bad = armlink.MAVLink_bad_data(mbuf, err.message)
-            self.total_receive_errors += 1
-            if err.message.startswith("Invalid signature"):
-                bad._kind = KIND_SIGNATURE if mbuf[0] == 0xFD and mbuf[2] & 1 else KIND_UNSIGNED
-                self._last_signature_failed = False
-            else:
-                bad._kind = KIND_FRAME
-            return bad
-        except Exception as err:  # whatever the generated code trips over, bad input must not raise
-            bad = armlink.MAVLink_bad_data(mbuf, f"undecodable frame: {err!r}")
-            bad._kind = KIND_FRAME
-            self.total_receive_errors += 1
-            return bad
-        if isinstance(m, armlink.MAVLink_unknown):
-            msg_id = mbuf[7] | mbuf[8] << 8 | mbuf[9] << 16 if mbuf[0] == 0xFD else mbuf[5]
-            bad = armlink.MAVLink_bad_data(mbuf, f"unknown message id {msg_id}")
-            bad._kind = KIND_UNKNOWN
-            return bad
-        return m
-
-    def decode(self, msgbuf: bytearray):
-        m = self._fast(msgbuf) if self.signing.secret_key is None and _crc is not None else None
-        return m if m is not None else super().decode(msgbuf)
-
-    @staticmethod
-    def _fast(msgbuf: bytearray):
-        """An unsigned MAVLink 2 frame of a known type without char fields, decoded; None for anything
-        else or anything wrong with it (the generated decoder then says what)."""
-        if msgbuf[0] != 0xFD or msgbuf[2]:
-            return None
-        mlen, compat, seq, sysid, compid, lo, hi = _V2_HEADER.unpack_from(msgbuf)
-        msg_id = lo | hi << 16
-        plan = _plans.get(msg_id, _MISSING)
-        if plan is _MISSING:
-            plan = _plan(msg_id)
-        if plan is None:
-            return None
-        msgtype, unpacker, size, fill, crc_extra, template = plan
-        if template is None or mlen != len(msgbuf) - 12:
-            return None
-        mv = memoryview(msgbuf)
-        crc = msgbuf[-2] | msgbuf[-1] << 8
-        if _crc(crc_extra, _crc(mv[1:-2], 0xFFFF)) != crc:
-            return None
-        if mlen == size:
-            t = unpacker.unpack_from(msgbuf, 10)
-        else:
-            payload = bytes(mv[10:-2])
-            t = unpacker.unpack((payload + bytes(size - mlen)) if mlen < size else payload[:size])
-        mv.release()
-        d = template.copy()
-        d.update(fill(t))
-        d["_msgbuf"] = msgbuf
-        d["_payload"] = msgbuf[6:-2]
-        d["_crc"] = crc
-        d["_header"] = armlink.MAVLink_header(msg_id, 0, compat, mlen, seq, sysid, compid)
-        m = object.__new__(msgtype)
-        m.__dict__ = d
-        return m
-
-    def parse_char(self, c):
-        m = super().parse_char(c)
-        if m is None:
-            return None
-        if isinstance(m, armlink.MAVLink_bad_data):
-            reason = str(m.reason)
-            if reason == "Bad prefix":
-                m._kind = KIND_NOISE
-                return m
-            if reason.startswith("Invalid signature"):
-                signed = len(m.data) > 2 and bool(m.data[0] == armlink.PROTOCOL_MARKER_V2
-                                                  and m.data[2] & armlink.MAVLINK_IFLAG_SIGNED)
-                m._kind = KIND_SIGNATURE if signed else KIND_UNSIGNED
-                self._last_signature_failed = False
-                return m
-            m._kind = KIND_FRAME
-        elif isinstance(m, armlink.MAVLink_unknown):
-            d = m.data
-            msg_id = d[7] | d[8] << 8 | d[9] << 16 if len(d) >= 10 and d[0] == armlink.PROTOCOL_MARKER_V2 else -1
-            m = armlink.MAVLink_bad_data(d, f"unknown message id {msg_id}")
-            m._kind = KIND_UNKNOWN
-        else:
-            return m
-        # Not a frame after all: the start byte was noise. Rescan from the byte after it, so a valid
-        # frame that the bogus length swallowed is still found.
-        self.buf = bytearray(m.data[1:]) + self.buf[self.buf_index:]
-        self.buf_index = 0
-        self.expected_length = armlink.HEADER_LEN_V1 + 2
-        return m
 
 
 def cli(argv: list[str], prog: str) -> int:

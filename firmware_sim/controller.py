@@ -19,20 +19,17 @@ import logging
 import math
 
 from drivers import armlink as al
+from firmware_sim import dynamics as dyn
 from firmware_sim.faults import JUMP_COUNTS, JUMP_PERIOD_FRAMES, FaultInjector
 from firmware_sim.params import SLOTS, ParamError, ParamTable
 from firmware_sim.plant import N_JOINTS, S4, Encoders, Plant, PlantParams, gravity_torques
-from firmware_sim.regulator import PIRegulator
 
 log = logging.getLogger(__name__)
 
 SYSID = 1
 COMPID = 1  # MAV_COMP_ID_AUTOPILOT1
 
-#: A joint counts as stalled when commanded faster than this but moving slower than STALL_V for STALL_S.
-STALL_REF = 0.05    # rad/s
-STALL_V = 0.005     # rad/s
-STALL_S = 0.2       # s
+STALL_REF, STALL_V, STALL_S = dyn.STALL_REF, dyn.STALL_V, dyn.STALL_S  # rad/s, rad/s, s
 WD_REST_V = 0.01   # rad/s
 WD_HOLD_S = 0.05   # s
 PARAMS_PER_PERIOD = 2  # PARAM_VALUE frames trickled per stream period while answering a list request
@@ -57,9 +54,18 @@ class MotorController:
         self.s4_actuated = s4_actuated
         pp = plant_params or PlantParams()
         pp.s4_actuated = s4_actuated
-        self.plant = Plant(pp, q0, self._slot_params("PMIN"), self._slot_params("PMAX"))
         self.encoders = Encoders(counts_per_rev, gear_ratio)
-        self.regs = [PIRegulator(params[f"KP_{s}"], params[f"KI_{s}"], params[f"TMAX_{s}"]) for s in SLOTS]
+        # The regulators and the plant run in firmware_sim.dynamics, one compiled call per period; _x is
+        # their state, _prm their parameters.
+        self._x = dyn.new_state()
+        self._prm = dyn.new_params(pp)
+        self._prm_version = -1
+        self._sync_params()
+        # The plant's state is the first rows of the kernel's (its q, qd, at_low, at_high read it).
+        self.plant = Plant(pp, q0, self._slot_params("PMIN"), self._slot_params("PMAX"), state=self._x[:4])
+        self._bits = dyn.new_bits()  # per joint: limit, saturation and stall flag bits
+        self._bits[:] = [(_F_LOW if lo else 0) | (_F_HIGH if hi else 0)
+                         for lo, hi in zip(self.plant.at_low, self.plant.at_high)]
         self.state = DISABLED
         self.fault_flags = 0
         self.rejected_setpoints = 0
@@ -74,11 +80,12 @@ class MotorController:
         self._wd_hold_s = 0.0
         self.joint_flags = [0] * N_JOINTS
         self.state_seq = 0
-        self._stall_s = [0.0] * N_JOINTS
         self._stuck_counts: list[int | None] = [None] * N_JOINTS
+        self._any_stuck = False
+        self._enc_key: tuple | None = None
+        self._enc_lim: list[float] = []
         self._prev_reported: list[int] | None = None
         self._param_queue: list[int] = []
-        self._sat = [False] * N_JOINTS
 
     # -- helpers -------------------------------------------------------------------------------------
     _cache_version = -1
@@ -97,20 +104,34 @@ class MotorController:
         return N_JOINTS if self.s4_actuated else N_JOINTS - 1
 
     def _sync_params(self) -> None:
-        for i, s in enumerate(SLOTS):
-            r = self.regs[i]
-            r.kp, r.ki, r.tmax = self.params[f"KP_{s}"], self.params[f"KI_{s}"], self.params[f"TMAX_{s}"]
-        self.plant.pmin = self._slot_params("PMIN")
-        self.plant.pmax = self._slot_params("PMAX")
+        """Gains, torque limits, joint limits and ramp rates into the kernel's parameters; on every
+        parameter change (PARAM_SET, a scheduled --at, a fault switch), checked once per period."""
+        self._prm_version = self.params.version
+        prm = self._prm
+        for row, prefix in ((dyn.KP, "KP"), (dyn.KI, "KI"), (dyn.TMAX, "TMAX"), (dyn.PMIN, "PMIN"),
+                            (dyn.PMAX, "PMAX"), (dyn.AMAX, "AMAX")):
+            prm[row] = self._slot_params(prefix)
+        if hasattr(self, "plant"):
+            self.plant.pmin, self.plant.pmax = self._slot_params("PMIN"), self._slot_params("PMAX")
+
+    def gains(self) -> dict[str, list[float]]:
+        """The gains and torque limits the regulators run with now, per slot: KP, KI, TMAX."""
+        return {"KP": self._prm[dyn.KP].tolist(), "KI": self._prm[dyn.KI].tolist(),
+                "TMAX": self._prm[dyn.TMAX].tolist()}
+
+    def _preload(self) -> None:
+        """Zero the regulators with the integral term at the gravity-holding torque (PIRegulator.reset)."""
+        grav = gravity_torques(self.plant.q, self.plant.p)
+        ki = self._prm[dyn.KI]
+        self._x[dyn.INTEG] = [g / k if k > 0 else 0.0 for g, k in zip(grav, ki.tolist())]
+        self._x[dyn.SAT] = 0.0
 
     def _ack(self, command: int, result: int, msg) -> object:
         return al.MAVLink_command_ack_message(command, result, 0, 0, msg.get_srcSystem(), msg.get_srcComponent())
 
     def _enable(self, now_us: int) -> None:
         self.state = ENABLED
-        grav = gravity_torques(self.plant.q, self.plant.p)
-        for i, r in enumerate(self.regs):
-            r.reset(preload_torque=grav[i])  # brake release without a sag: start at the holding torque
+        self._preload()  # brake release without a sag: start at the holding torque
         self.v_ref = [0.0] * N_JOINTS
         self.setpoint = [0.0] * N_JOINTS
         self.last_setpoint_us = now_us
@@ -121,9 +142,7 @@ class MotorController:
     def _release_brake(self) -> None:
         self.wd_brake = False
         self._wd_hold_s = 0.0
-        grav = gravity_torques(self.plant.q, self.plant.p)
-        for i, r in enumerate(self.regs):
-            r.reset(preload_torque=grav[i])
+        self._preload()
 
     def _torque_off(self, state: int, fault_bit: int) -> None:
         self.state = state
@@ -264,46 +283,38 @@ class MotorController:
         stall = f.stall
         if stall >= 0:
             f.count("stall_periods")
-        plant, regs, q, qd = self.plant, self.regs, self.plant.q, self.plant.qd
-        sat = [False] * N_JOINTS
-        amax = self._slot_params("AMAX") if self.watchdog else None
-        tau = [0.0] * N_JOINTS
-        for _ in range(n_sub):
-            if running:
-                if amax is not None:
-                    for i in range(n):
-                        r, step = self.v_ref[i], amax[i] * dt
-                        self.v_ref[i] = 0.0 if abs(r) <= step else r - math.copysign(step, r)
-                for i in range(n):
-                    blocked = -1 if plant.at_low[i] else (1 if plant.at_high[i] else 0)
-                    tau[i] = regs[i].update(self.v_ref[i], qd[i], dt, blocked)
-                    sat[i] = sat[i] or regs[i].saturated
-            plant.step(dt, tau, brake=not running, stalled=stall)
-        self._sat = sat
-        # Stall detection: commanded to move, output not moving, not on a hard stop.
-        for i in range(n):
-            if (running and abs(self.v_ref[i]) > STALL_REF and abs(qd[i]) < STALL_V
-                    and not plant.at_low[i] and not plant.at_high[i]):
-                self._stall_s[i] += period_s
-            else:
-                self._stall_s[i] = 0.0
-        if any(s >= STALL_S for s in self._stall_s):
+        if self.params.version != self._prm_version:
+            self._sync_params()
+        x = self._x
+        x[dyn.VREF] = self.v_ref
+        stalled = dyn.advance_period(x, self._prm, n_sub, dt, running, self.watchdog, stall, self.s4_actuated,
+                                     self._bits)
+        if self.watchdog:
+            self.v_ref = x[dyn.VREF].tolist()
+        if stalled:
             self.fault_flags |= al.ARM_FAULT_STALL
+
+    @property
+    def stall_s(self) -> list[float]:
+        """Seconds each joint has been stalled (commanded to move, not moving, not on a stop)."""
+        return self._x[dyn.STALL].tolist()
 
     def joint_state(self, now_us: int, period_s: float):
         """Sample the encoders (with encoder faults applied) and build ARM_JOINT_STATE."""
         f = self.faults
-        counts, vel = self.encoders.sample(self.plant.q, period_s)
+        counts, vel = self.encoders.sample(self._x[dyn.Q].tolist(), period_s)
         stuck, jump = f.enc_stuck, f.enc_jump
-        for i in range(N_JOINTS):
-            if i == stuck:
-                if self._stuck_counts[i] is None:
-                    self._stuck_counts[i] = self._prev_reported[i] if self._prev_reported else counts[i]
-                counts[i] = self._stuck_counts[i]
-                vel[i] = 0.0
-                f.count("enc_stuck_frames")
-            else:
-                self._stuck_counts[i] = None
+        if stuck >= 0 or self._any_stuck:
+            self._any_stuck = stuck >= 0
+            for i in range(N_JOINTS):
+                if i == stuck:
+                    if self._stuck_counts[i] is None:
+                        self._stuck_counts[i] = self._prev_reported[i] if self._prev_reported else counts[i]
+                    counts[i] = self._stuck_counts[i]
+                    vel[i] = 0.0
+                    f.count("enc_stuck_frames")
+                else:
+                    self._stuck_counts[i] = None
         if jump >= 0:
             phase = (self.state_seq // JUMP_PERIOD_FRAMES) % 2
             counts[jump] += JUMP_COUNTS * phase
@@ -313,26 +324,26 @@ class MotorController:
         # Plausibility: a change bigger than twice the speed limit allows is an encoder fault.
         prev = self._prev_reported
         self._prev_reported = counts
-        k = self.encoders.counts_per_rad
-        vmax = self._slot_params("VMAX")
         if prev is not None:
-            lim = 2.0 * period_s * k
-            enc_bad = [abs(c - q) > lim * v + 2 for c, q, v in zip(counts, prev, vmax)]
+            key = (self.params.version, period_s)
+            if key != self._enc_key:  # thresholds in counts, cached until a parameter or the period changes
+                self._enc_key = key
+                lim = 2.0 * period_s * self.encoders.counts_per_rad
+                self._enc_lim = [lim * v + 2 for v in self._slot_params("VMAX")]
+            enc_bad = [abs(c - q) > t for c, q, t in zip(counts, prev, self._enc_lim)]
         else:
             enc_bad = [False] * N_JOINTS
         if True in enc_bad:
             self.fault_flags |= al.ARM_FAULT_ENCODER
         n = self._n_active()
-        p = self.plant
         common = ((_F_ENABLED if self.state == ENABLED else 0) | (_F_WATCHDOG if self.watchdog else 0))
-        flags = [(common if i < n else 0)
-                 | (_F_LOW if p.at_low[i] else 0) | (_F_HIGH if p.at_high[i] else 0)
-                 | (_F_SAT if self._sat[i] else 0) | (_F_STALLED if self._stall_s[i] >= STALL_S else 0)
-                 | (_F_ENC if enc_bad[i] else 0)
-                 for i in range(N_JOINTS)]
+        bits = self._bits.tolist()
+        flags = [b | common for b in bits[:n]] + bits[n:]
+        if True in enc_bad:
+            flags = [b | (_F_ENC if bad else 0) for b, bad in zip(flags, enc_bad)]
         self.joint_flags = flags
-        msg = al.MAVLink_arm_joint_state_message(now_us, self.setpoint_time_usec, counts,
-                                                 [float(v) for v in vel], self.state_seq & 0xFFFFFFFF,
+        msg = al.MAVLink_arm_joint_state_message(now_us, self.setpoint_time_usec, counts, vel,
+                                                 self.state_seq & 0xFFFFFFFF,
                                                  self.setpoint_seq, flags)
         self.state_seq += 1
         return msg
@@ -356,8 +367,11 @@ class MotorController:
         return al.MAVLink_heartbeat_message(al.MAV_TYPE_GENERIC, al.MAV_AUTOPILOT_INVALID, base,
                                             self.state, status, 3)
 
-    def pending_params(self) -> list:
+    def pending_params(self, limit: int = PARAMS_PER_PERIOD) -> list:
+        """The next PARAM_VALUE frames of a list request, at most `limit` (the link's room this period)."""
+        if not self._param_queue:
+            return []
         out = []
-        for _ in range(min(PARAMS_PER_PERIOD, len(self._param_queue))):
+        for _ in range(min(limit, len(self._param_queue))):
             out.append(self._param_value(self.params.name_at(self._param_queue.pop(0))))
         return out

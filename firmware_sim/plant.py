@@ -1,6 +1,7 @@
 """The arm's mechanics per joint: inertia, viscous and Coulomb friction, gravity, hard stops; encoders.
 
-Pure computation, no I/O. Slots follow drivers.dialect.JOINT_SLOTS (0 S1 gamma_s, 1 S2 beta_s,
+Pure computation, no I/O; the laws are compiled (numba) so the simulator's period kernel
+(firmware_sim.dynamics) runs the very same code. Slots follow drivers.dialect.JOINT_SLOTS (0 S1 gamma_s, 1 S2 beta_s,
 2 S3 alpha_s, 3 E gamma_e, 4 W gamma_w, 5 S4). SI units: rad, rad/s, N*m, kg*m^2.
 
 Gravity: the body frame (Oxyz)_0 has z up (z_ow = -sin(beta_s)*R, so beta_s > 0 lowers the wrist, and
@@ -14,6 +15,9 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+
+import numpy as np
+from numba import njit
 
 A_PHALANX = 0.05   # m, shoulder phalanx length a
 L_SEGMENT = 0.30   # m, upper arm and forearm length l
@@ -37,8 +41,10 @@ class PlantParams:
     s4_actuated: bool = False
 
 
-def gravity_torques(q: list[float], p: PlantParams) -> list[float]:
-    """Gravity load torque per slot (N*m) at configuration q (slots 0..4): g * sum(m * dz/dq).
+@njit(cache=True)
+def gravity_into(q, me, mw, mh, out):
+    """Gravity load torque per slot (N*m) at configuration q (slots 0..4) into `out`: g * sum(m * dz/dq),
+    for point masses me, mw, mh (kg) at the elbow, wrist and hand.
 
     Positive load opposes a positive motor torque. Analytic partials of the point masses' heights:
       z_e = -(2a + l c) sin(b) - l s sin(al) cos(b)            (c, s = cos, sin of gamma_e/2)
@@ -52,7 +58,6 @@ def gravity_torques(q: list[float], p: PlantParams) -> list[float]:
     c, s = math.cos(0.5 * ge), math.sin(0.5 * ge)
     psi = 0.5 * ge + gw
     sp, cp = math.sin(psi), math.cos(psi)
-    me, mw, mh = p.mass_elbow, p.mass_wrist, p.mass_hand
     dzw_b = -(2 * a + 2 * l * c) * cb
     dze_b = -(2 * a + l * c) * cb + l * s * sa * sb
     dzh_b = dzw_b + h * (-cp * cb - sp * sa * sb)
@@ -62,81 +67,123 @@ def gravity_torques(q: list[float], p: PlantParams) -> list[float]:
     dze_e = 0.5 * l * s * sb - 0.5 * l * c * sa * cb
     dzh_w = h * (sp * sb + cp * sa * cb)
     dzh_e = dzw_e + 0.5 * dzh_w
-    return [
-        0.0,
-        G * (me * dze_b + mw * dzw_b + mh * dzh_b),
-        G * (me * dze_a + mh * dzh_a),
-        G * (me * dze_e + mw * dzw_e + mh * dzh_e),
-        G * (mh * dzh_w),
-        0.0,
-    ]
+    out[0] = 0.0
+    out[1] = G * (me * dze_b + mw * dzw_b + mh * dzh_b)
+    out[2] = G * (me * dze_a + mh * dzh_a)
+    out[3] = G * (me * dze_e + mw * dzw_e + mh * dzh_e)
+    out[4] = G * (mh * dzh_w)
+    out[5] = 0.0
+
+
+def gravity_torques(q, p: PlantParams) -> list[float]:
+    """Gravity load torque per slot (N*m) at configuration q (rad, slots 0..4; see gravity_into)."""
+    qa = np.zeros(N_JOINTS)
+    qa[:5] = list(q)[:5]
+    out = np.zeros(N_JOINTS)
+    gravity_into(qa, float(p.mass_elbow), float(p.mass_wrist), float(p.mass_hand), out)
+    return out.tolist()
+
+
+@njit(cache=True)
+def plant_step(q, qd, low, high, tau, grav, inertia, viscous, coulomb, pmin, pmax, dt, brake, stalled, n,
+               s4_actuated):
+    """Advance dt seconds (semi-implicit Euler) under motor torques `tau` and gravity load `grav` (N*m),
+    in place on the first n joints; low/high are the hard-stop flags (1.0/0.0). `brake` holds every
+    joint; `stalled` is a joint blocked mid-range (fault injection) or -1."""
+    for i in range(n):
+        if brake or i == stalled:
+            qd[i] = 0.0
+            continue
+        v = qd[i]
+        net = tau[i] - grav[i] - viscous[i] * v
+        fc = coulomb[i]
+        if v == 0.0:
+            if -fc <= net <= fc:   # stiction holds
+                continue
+            net -= fc if net > 0 else -fc
+        else:
+            net -= fc if v > 0 else -fc
+        v_new = v + net / inertia[i] * dt
+        if v != 0.0 and v * v_new < 0.0:  # friction brought it to rest within the step
+            v_new = 0.0
+        x = q[i] + v_new * dt
+        lo, hi = pmin[i], pmax[i]
+        low[i] = 1.0 if x <= lo else 0.0
+        high[i] = 1.0 if x >= hi else 0.0
+        if x <= lo:
+            x = lo
+            if v_new < 0.0:
+                v_new = 0.0
+        elif x >= hi:
+            x = hi
+            if v_new > 0.0:
+                v_new = 0.0
+        q[i] = x
+        qd[i] = v_new
+    if not s4_actuated:
+        q[S4] = -0.5 * q[E]
+        qd[S4] = -0.5 * qd[E]
+
+
+# rows of a plant state array (shape (4, N_JOINTS)); firmware_sim.dynamics keeps the same rows first
+Q, QD, AT_LOW, AT_HIGH = range(4)
 
 
 class Plant:
-    """Joint positions and velocities, integrated with semi-implicit Euler at the regulator rate."""
+    """Joint positions and velocities, integrated with semi-implicit Euler at the regulator rate.
 
-    def __init__(self, params: PlantParams, q0: list[float], pmin: list[float], pmax: list[float]):
+    The state lives in a float64 array `state` (rows Q, QD, AT_LOW, AT_HIGH; pass one to share it, as
+    the motor controller does with its kernel state); q, qd, at_low, at_high read it as lists.
+    """
+
+    def __init__(self, params: PlantParams, q0: list[float], pmin: list[float], pmax: list[float],
+                 state: np.ndarray | None = None):
         self.p = params
-        self.q = [float(x) for x in q0] + [0.0] * (N_JOINTS - len(q0))
-        self.qd = [0.0] * N_JOINTS
+        self.state = np.zeros((4, N_JOINTS)) if state is None else state
         self.pmin = list(pmin)
         self.pmax = list(pmax)
-        self.at_low = [False] * N_JOINTS
-        self.at_high = [False] * N_JOINTS
-        self.q[S4] = -0.5 * self.q[E]  # also the start of an actuated S4: the coupled posture
-        self._clamp_all()
-
-    def _clamp_all(self) -> None:
+        q = [float(x) for x in q0] + [0.0] * (N_JOINTS - len(q0))
+        q[S4] = -0.5 * q[E]  # also the start of an actuated S4: the coupled posture
+        st = self.state
+        st[:] = 0.0
         for i in range(N_JOINTS):
-            if self.q[i] <= self.pmin[i]:
-                self.q[i] = self.pmin[i]
-                self.at_low[i] = True
-            elif self.q[i] >= self.pmax[i]:
-                self.q[i] = self.pmax[i]
-                self.at_high[i] = True
+            if q[i] <= self.pmin[i]:
+                q[i], st[AT_LOW, i] = self.pmin[i], 1.0
+            elif q[i] >= self.pmax[i]:
+                q[i], st[AT_HIGH, i] = self.pmax[i], 1.0
+        st[Q] = q
+        self._grav = np.zeros(N_JOINTS)
+
+    @property
+    def q(self) -> list[float]:
+        return self.state[Q].tolist()
+
+    @property
+    def qd(self) -> list[float]:
+        return self.state[QD].tolist()
+
+    @property
+    def at_low(self) -> list[bool]:
+        return (self.state[AT_LOW] != 0.0).tolist()
+
+    @property
+    def at_high(self) -> list[bool]:
+        return (self.state[AT_HIGH] != 0.0).tolist()
 
     def step(self, dt: float, tau: list[float], brake: bool, stalled: int = -1) -> None:
         """Advance dt seconds under motor torques `tau` (N*m). `brake` holds every joint (velocity 0).
 
         `stalled` is a joint index whose output is blocked mid-range (fault injection), or -1.
         """
-        p = self.p
-        q, qd = self.q, self.qd
+        p, st, grav = self.p, self.state, self._grav
         n = N_JOINTS if p.s4_actuated else N_JOINTS - 1
-        grav = gravity_torques(q, p) if not brake else None
-        for i in range(n):
-            if brake or i == stalled:
-                qd[i] = 0.0
-                continue
-            v = qd[i]
-            net = tau[i] - grav[i] - p.viscous[i] * v
-            fc = p.coulomb[i]
-            if v == 0.0:
-                if -fc <= net <= fc:   # stiction holds
-                    continue
-                net -= fc if net > 0 else -fc
-            else:
-                net -= fc if v > 0 else -fc
-            v_new = v + net / p.inertia[i] * dt
-            if v != 0.0 and v * v_new < 0.0:  # friction brought it to rest within the step
-                v_new = 0.0
-            x = q[i] + v_new * dt
-            lo, hi = self.pmin[i], self.pmax[i]
-            self.at_low[i] = x <= lo
-            self.at_high[i] = x >= hi
-            if x <= lo:
-                x = lo
-                if v_new < 0.0:
-                    v_new = 0.0
-            elif x >= hi:
-                x = hi
-                if v_new > 0.0:
-                    v_new = 0.0
-            q[i] = x
-            qd[i] = v_new
-        if not p.s4_actuated:
-            q[S4] = -0.5 * q[E]
-            qd[S4] = -0.5 * qd[E]
+        if not brake:
+            gravity_into(st[Q], float(p.mass_elbow), float(p.mass_wrist), float(p.mass_hand), grav)
+        plant_step(st[Q], st[QD], st[AT_LOW], st[AT_HIGH], np.asarray(tau, dtype=np.float64), grav,
+                   np.asarray(p.inertia, dtype=np.float64), np.asarray(p.viscous, dtype=np.float64),
+                   np.asarray(p.coulomb, dtype=np.float64), np.asarray(self.pmin, dtype=np.float64),
+                   np.asarray(self.pmax, dtype=np.float64), float(dt), bool(brake), int(stalled), n,
+                   bool(p.s4_actuated))
 
 
 class Encoders:

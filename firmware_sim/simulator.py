@@ -33,6 +33,7 @@ from collections import Counter, deque
 from dataclasses import dataclass, field
 
 from drivers import armlink as al
+from drivers import codec
 from firmware_sim import controller as ctl
 from firmware_sim import signing as sig
 from firmware_sim import transducer as trd
@@ -125,8 +126,8 @@ class Simulator:
         self.transport: Transport = make_transport(cfg.transport, cfg.link_path, cfg.port)
         self._mav_ctl = al.MAVLink(None, ctl.SYSID, ctl.COMPID)
         self._mav_trd = al.MAVLink(None, trd.SYSID, trd.COMPID)
-        self._parser = al.MAVLink(None, 1, 0)  # decodes without a key: self.verifier checks signatures
-        self._parser.robust_parsing = True
+        # decodes without a key (self.verifier checks signatures); robust: bad input comes back tagged
+        self._parser = codec.FastMAVLink(None, 1, 0)
         self.verifier: sig.SignatureVerifier | None = None
         if cfg.signing_key is not None:
             self.verifier = sig.SignatureVerifier(cfg.signing_key, cfg.signing_allow_unsigned)
@@ -255,7 +256,7 @@ class Simulator:
             # pymavlink adds 1 per frame; keep the signing clock at or after wall time (also in lockstep),
             # so the host never sees this stream as a minute in the past after a restart.
             mav.signing.timestamp = max(mav.signing.timestamp, sig.timestamp_now())
-        frame = msg.pack(mav)
+        frame = codec.pack(msg, mav)
         mav.seq = (mav.seq + 1) % 256
         self.stats["frames_generated"] += 1
         if not self._up:  # no line: the bytes go nowhere
@@ -341,8 +342,7 @@ class Simulator:
         except Exception as err:  # a codec corner case must not take the firmware down
             self.stats["rx_bad"] += 1
             log.warning("undecodable input (%s): %d bytes discarded", err, len(data))
-            self._parser = al.MAVLink(None, 1, 0)
-            self._parser.robust_parsing = True
+            self._parser = codec.FastMAVLink(None, 1, 0)
             return []
         good = []
         verifier = self.verifier
@@ -477,7 +477,9 @@ class Simulator:
         if self._tick_index % self._trans_every == 0:
             t_scn = (t_us - (self._scenario_t0_us or 0)) / 1e6
             self._send(self._mav_trd, self.board.sample(t_scn, t_us))
-        for pv in c.pending_params():
+        # A parameter list is trickled only while the transmit queue has room: like firmware, it waits
+        # for the line instead of losing a PARAM_VALUE to the overflow (the stream frames come first).
+        for pv in c.pending_params(0 if self._txq_bytes > self._txq_cap // 2 else ctl.PARAMS_PER_PERIOD):
             self._send(self._mav_ctl, pv)
         if t_us >= self._next_status_us:
             self._next_status_us = t_us + self._status_us
@@ -520,52 +522,55 @@ class Simulator:
 
     # -- lockstep -------------------------------------------------------------------------------------
     def _run_lockstep(self) -> None:
-        cfg = self.config
         self._ready.set()
-        wall_hb = time.monotonic()
-        last_advance = time.monotonic()
+        self._wall_hb = time.monotonic()
+        self._last_advance = time.monotonic()
         while not self._stop.is_set():
-            self._timed_faults(self._now())
-            if not self._up:  # disconnected: device time runs at the wall-clock pace
-                _, period_s, _ = self._period()
-                time.sleep(period_s)
-                self._tick()
-                last_advance = time.monotonic()
-                continue
-            if not self._gate:
-                w = time.monotonic()
-                if w >= wall_hb:
-                    wall_hb = w + 1.0
-                    self._send(self._mav_ctl, self.controller.heartbeat(), faults=False)
-                    self._send(self._mav_trd, self.board.heartbeat(), faults=False)
-                self._flush(self._now())
-                fds = self.transport.fds()
-                if fds:
-                    select.select(fds, [], [], 0.05)
-                msgs = self._read(self._now(), paced=False)
-                if self._gate:  # the host is there: first state frame at the current device time
-                    self._first_frame()
-                    last_advance = time.monotonic()
-                if msgs and self._dispatch(msgs, lockstep=True):
-                    last_advance = time.monotonic()
-                self._flush(self._now())  # replies (acks, params) go out now, not with the next tick
-                continue
-            timeout = last_advance + cfg.lockstep_timeout_s - time.monotonic()
-            if timeout > 0:
-                # Waits are capped so stop() is honoured promptly whatever the lockstep timeout.
-                fds = self.transport.fds()
-                wait = min(timeout, 0.05)
-                r = select.select(fds, [], [], wait)[0] if fds else time.sleep(wait)
-                if r:
-                    msgs = self._read(self._now(), paced=False)
-                    if msgs and self._dispatch(msgs, lockstep=True):
-                        last_advance = time.monotonic()
-                    self._flush(self._now())
-                continue
-            self.stats["lockstep_timeouts"] += 1
+            self._lockstep_once()
+
+    def _lockstep_once(self) -> None:
+        """One pass of the lockstep loop: wait (at most 50 ms) for input, act on it."""
+        self._timed_faults(self._now())
+        if not self._up:  # disconnected: device time runs at the wall-clock pace
+            _, period_s, _ = self._period()
+            time.sleep(period_s)
             self._tick()
+            self._last_advance = time.monotonic()
+            return
+        if not self._gate:
+            w = time.monotonic()
+            if w >= self._wall_hb:
+                self._wall_hb = w + 1.0
+                self._send(self._mav_ctl, self.controller.heartbeat(), faults=False)
+                self._send(self._mav_trd, self.board.heartbeat(), faults=False)
             self._flush(self._now())
-            last_advance = time.monotonic()
+            fds = self.transport.fds()
+            if fds:
+                select.select(fds, [], [], 0.05)
+            msgs = self._read(self._now(), paced=False)
+            if self._gate:  # the host is there: first state frame at the current device time
+                self._first_frame()
+                self._last_advance = time.monotonic()
+            if msgs and self._dispatch(msgs, lockstep=True):
+                self._last_advance = time.monotonic()
+            self._flush(self._now())  # replies (acks, params) go out now, not with the next tick
+            return
+        timeout = self._last_advance + self.config.lockstep_timeout_s - time.monotonic()
+        if timeout > 0:
+            # Waits are capped so stop() is honoured promptly whatever the lockstep timeout.
+            fds = self.transport.fds()
+            wait = min(timeout, 0.05)
+            r = select.select(fds, [], [], wait)[0] if fds else time.sleep(wait)
+            if r:
+                msgs = self._read(self._now(), paced=False)
+                if msgs and self._dispatch(msgs, lockstep=True):
+                    self._last_advance = time.monotonic()
+                self._flush(self._now())
+            return
+        self.stats["lockstep_timeouts"] += 1
+        self._tick()
+        self._flush(self._now())
+        self._last_advance = time.monotonic()
 
     def _first_frame(self) -> None:
         c = self.controller

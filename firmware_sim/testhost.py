@@ -1,4 +1,5 @@
-"""A minimal scripted host for tests and benchmarks, written directly on drivers.armlink.
+"""A minimal scripted host for tests and benchmarks, written directly on the codec (drivers.armlink and
+its fast path drivers.codec).
 
 It opens the simulator's device itself (a PTY path, `udp://HOST:PORT` or `tcp://HOST:PORT`) without
 drivers.link, so the simulator's tests exercise the simulator and nothing of the host's link layer.
@@ -14,6 +15,7 @@ import time
 import tty
 
 from drivers import armlink as al
+from drivers import codec
 
 HOST_SYSID, HOST_COMPID = 1, 191
 
@@ -25,8 +27,7 @@ class HostGone(OSError):
 class ScriptedHost:
     def __init__(self, device: str, sysid: int = HOST_SYSID, compid: int = HOST_COMPID):
         self.device = device
-        self.mav = al.MAVLink(None, sysid, compid)
-        self.mav.robust_parsing = True
+        self.mav = codec.FastMAVLink(None, sysid, compid)
         self.sock = None
         self.fd = None
         if device.startswith("udp://") or device.startswith("tcp://"):
@@ -78,7 +79,7 @@ class ScriptedHost:
             self.sock.send(data)
 
     def send(self, msg) -> bytes:
-        raw = msg.pack(self.mav)
+        raw = codec.pack(msg, self.mav)
         self.mav.seq = (self.mav.seq + 1) % 256
         self.write(raw)
         return raw

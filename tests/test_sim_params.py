@@ -69,7 +69,7 @@ def test_list_get_set_round_trip(gcs):
     m.param_set_send("KP_S1", 55.5)
     pv = _param_value(m, "KP_S1")
     assert pv is not None and pv.param_value == pytest.approx(55.5)
-    assert sim.controller.regs[0].kp == pytest.approx(55.5)
+    assert sim.controller.gains()["KP"][0] == pytest.approx(55.5)
 
     m.param_set_send("WD_TIMEOUT_MS", -5.0)  # below its minimum
     pv = _param_value(m, "WD_TIMEOUT_MS")

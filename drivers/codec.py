@@ -1,0 +1,285 @@
+"""A fast path through the generated armlink codec: framing, decoding and encoding of MAVLink 2.
+
+pymavlink's generic framing, decode and pack cost ~25 µs per frame each in pure Python: most of a 1 kHz
+loop's budget on a small CPU, and most of the simulator's time per lockstep period. This module does the
+same work with bytes.find/slicing, precomputed per-message plans and fastcrc (a pymavlink dependency),
+and falls back to the generated code for everything it does not handle (signed frames, a signing key
+set, MAVLink 1, unknown ids, char fields on encode). tests/test_codec.py and
+tests/test_link_conformance.py check that both give byte-identical frames and identical messages for
+every message of the dialect.
+
+It is protocol code, like drivers/armlink.py: the host's links (drivers.signing.ArmlinkMAVLink builds
+on `FastMAVLink`) and the firmware simulator both use it. Signature policy is not here: that stays
+separate on each side on purpose (drivers/signing.py, firmware_sim/signing.py).
+
+    mav = FastMAVLink(None, srcSystem, srcComponent)
+    msgs = mav.parse_buffer(data)     # messages and tagged MAVLink_bad_data (m._kind: KIND_*)
+    frame = pack(msg, mav)            # == msg.pack(mav), bytes
+"""
+
+from __future__ import annotations
+
+import struct
+
+from drivers import armlink
+
+# Kinds of rejected input, attached as `_kind` to the MAVLink_bad_data the codec returns.
+KIND_NOISE = "noise"          # bytes before any start marker
+KIND_FRAME = "frame"          # bad CRC, bad length, bad flags: not a frame after all
+KIND_UNKNOWN = "unknown"      # a message id the dialect does not know (its CRC cannot be checked)
+KIND_SIGNATURE = "signature"  # signed, but the signature is wrong or the timestamp is a replay
+KIND_UNSIGNED = "unsigned"    # unsigned, and this message type must be signed
+
+_crc = armlink.mcrf4xx  # fastcrc (a pymavlink dependency); None -> generated decode only
+_V2_HEADER = struct.Struct("<xBxBBBBHB")
+_plans: dict[int, tuple | None] = {}
+_MISSING = object()
+
+
+def _plan(msg_id: int):
+    """Per message type: class, unpacker, size, field extraction plan, crc_extra byte (cached)."""
+    try:
+        return _plans[msg_id]
+    except KeyError:
+        pass
+    msgtype = armlink.mavlink_map.get(msg_id)
+    if msgtype is None:
+        _plans[msg_id] = None
+        return None
+    unpacker = msgtype.unpacker
+    zero = unpacker.unpack(bytes(unpacker.size))
+    fields = []
+    for order in msgtype.orders:
+        length = msgtype.lengths[order]
+        tip = sum(msgtype.lengths[:order])
+        if isinstance(zero[tip], bytes):
+            fields.append((tip, -1))          # char array: one bytes value, NULs stripped
+        elif length == 1:
+            fields.append((tip, 0))
+        else:
+            fields.append((tip, tip + length))
+    # decode() copies the attributes a freshly constructed message has and fills the fields with a small
+    # generated function, instead of running the generated constructor (a third of the decode time).
+    exprs = []
+    for name, (a, b) in zip(msgtype.fieldnames, fields):
+        value = f"t[{a}]" if b == 0 else f"t[{a}].rstrip(b'\\x00')" if b < 0 else f"list(t[{a}:{b}])"
+        exprs.append(f"{name!r}: {value}")
+    fill = eval(f"lambda t: {{{', '.join(exprs)}}}")  # built from the dialect's own field table
+    # Char fields get converted by the constructors (bytes -> str, with a raw copy): those types keep them.
+    template = None if any(b < 0 for _, b in fields) else msgtype(*fill(zero).values()).__dict__
+    plan = (msgtype, unpacker, unpacker.size, fill, bytes([msgtype.crc_extra]), template)
+    _plans[msg_id] = plan
+    return plan
+
+
+# --- encoding ----------------------------------------------------------------------------------------
+_V2_HEADER_PACK = struct.Struct("<BBBBBBBHB")
+_pack_plans: dict[type, tuple | None] = {}
+
+
+def _pack_plan(msgtype: type):
+    """Per message class: a function building the full-size payload from a message, and the id and
+    crc_extra byte; None for classes this encoder leaves to the generated code (char fields)."""
+    if any(t == "char" for t in msgtype.fieldtypes):
+        _pack_plans[msgtype] = None
+        return None
+    # The same argument list as the generated pack(): wire order, arrays element by element.
+    args = []
+    for name, length in zip(msgtype.ordered_fieldnames, msgtype.array_lengths):  # both in wire order
+        args += [f"m.{name}"] if length == 0 else [f"m.{name}[{k}]" for k in range(length)]
+    build = eval(f"lambda m, _pack=unpacker.pack: _pack({', '.join(args)})",  # noqa: S307
+                 {"unpacker": msgtype.unpacker})
+    plan = (build, msgtype.id, bytes([msgtype.crc_extra]))
+    _pack_plans[msgtype] = plan
+    return plan
+
+
+def pack(msg: armlink.MAVLink_message, mav: armlink.MAVLink) -> bytes:
+    """`msg.pack(mav)` for an unsigned MAVLink 2 frame, byte for byte, in a fraction of the time; the
+    generated pack() when `mav` signs or the message type has char fields. Like pack(), it sets the
+    message's header, buffer, payload and CRC, and does not advance `mav.seq`."""
+    msgtype = type(msg)
+    plan = _pack_plans.get(msgtype, _MISSING)
+    if plan is _MISSING:
+        plan = _pack_plan(msgtype)
+    if plan is None or mav.signing.sign_outgoing or _crc is None:
+        return msg.pack(mav)
+    build, msg_id, crc_extra = plan
+    payload = build(msg)
+    # MAVLink 2 truncates trailing zero bytes, keeping at least one.
+    body = payload.rstrip(b"\x00") or payload[:1]
+    mlen = len(body)
+    header = _V2_HEADER_PACK.pack(253, mlen, 0, 0, mav.seq, mav.srcSystem, mav.srcComponent,
+                                  msg_id & 0xFFFF, msg_id >> 16)
+    frame = header + body
+    crc = _crc(crc_extra, _crc(memoryview(frame)[1:], 0xFFFF))
+    frame += crc.to_bytes(2, "little")
+    msg._header = armlink.MAVLink_header(msg_id, 0, 0, mlen, mav.seq, mav.srcSystem, mav.srcComponent)
+    msg._payload = body
+    msg._crc = crc
+    msg._msgbuf = bytearray(frame)
+    return frame
+
+
+class FastMAVLink(armlink.MAVLink):
+    """The generated codec with fast framing and decoding, robust parsing and frame re-synchronisation.
+
+    Bad input comes back from `parse_buffer` as MAVLink_bad_data items carrying `_kind` (one of the
+    KIND_* names) instead of raising: one item per run of noise bytes, one per broken frame (whose start
+    byte is then treated as noise and the bytes after it rescanned, so a stray start byte in line noise
+    cannot swallow the valid frames after it).
+    """
+
+    def __init__(self, file=None, srcSystem: int = 0, srcComponent: int = 0) -> None:
+        super().__init__(file, srcSystem, srcComponent)
+        self.robust_parsing = True
+        self._last_signature_failed = False
+
+    # --- fast path ------------------------------------------------------------------------------------
+    # pymavlink's generic framing and decode cost ~25 µs per frame in pure Python, which is most of a 1 kHz
+    # loop's budget on a small CPU. parse_buffer below frames whole buffers with bytes.find/slicing, and
+    # decode() takes a precomputed per-message plan for unsigned MAVLink 2 frames; everything else
+    # (signed frames, signing on, MAVLink 1, unknown ids) goes through the generated decode unchanged.
+    # tests/test_link_conformance.py checks both give identical messages for every dialect message.
+
+    def parse_buffer(self, s):
+        """Decode every complete frame in the buffered bytes + `s`; bad input comes back as tagged
+        MAVLink_bad_data (see the class docstring). None when nothing completed."""
+        buf = self.buf
+        if self.buf_index:
+            del buf[: self.buf_index]
+            self.buf_index = 0
+        buf.extend(s)
+        self.total_bytes_received += len(s)
+        fast = self._fast if self.signing.secret_key is None and _crc is not None else None
+        out = []
+        i, n = 0, len(buf)
+        while i < n:
+            b = buf[i]
+            if b != 0xFD and b != 0xFE:
+                j2, j1 = buf.find(b"\xfd", i), buf.find(b"\xfe", i)
+                j = n if j1 < 0 and j2 < 0 else (j2 if j1 < 0 else j1 if j2 < 0 else min(j1, j2))
+                bad = armlink.MAVLink_bad_data(buf[i:j], "Bad prefix")
+                bad._kind = KIND_NOISE
+                out.append(bad)
+                i = j
+                continue
+            if n - i < 3:
+                break
+            if b == 0xFD:
+                flen = buf[i + 1] + 12 + (armlink.MAVLINK_SIGNATURE_BLOCK_LEN if buf[i + 2] & 1 else 0)
+            else:
+                flen = buf[i + 1] + 8
+            if n - i < flen:
+                break
+            mbuf = buf[i:i + flen]
+            i += flen
+            m = fast(mbuf) if fast is not None else None
+            if m is None:
+                m = self._decode_tagged(mbuf)
+                kind = getattr(m, "_kind", None)
+                if kind == KIND_FRAME or kind == KIND_UNKNOWN:
+                    i -= flen - 1  # the start byte was noise: rescan from the byte after it
+                    out.append(m)
+                    continue
+            self.total_packets_received += 1
+            out.append(m)
+        del buf[:i]
+        self.expected_length = armlink.HEADER_LEN_V1 + 2
+        return out or None
+
+    def _decode_tagged(self, mbuf: bytearray):
+        try:
+            if mbuf[0] == 0xFD and mbuf[2] & ~armlink.MAVLINK_IFLAG_SIGNED:
+                raise armlink.MAVError(f"invalid incompat_flags 0x{mbuf[2]:x}")
+            m = self.decode(mbuf)
+        except armlink.MAVError as err:
+            bad = armlink.MAVLink_bad_data(mbuf, err.message)
+            self.total_receive_errors += 1
+            if err.message.startswith("Invalid signature"):
+                bad._kind = KIND_SIGNATURE if mbuf[0] == 0xFD and mbuf[2] & 1 else KIND_UNSIGNED
+                self._last_signature_failed = False
+            else:
+                bad._kind = KIND_FRAME
+            return bad
+        except Exception as err:  # whatever the generated code trips over, bad input must not raise
+            bad = armlink.MAVLink_bad_data(mbuf, f"undecodable frame: {err!r}")
+            bad._kind = KIND_FRAME
+            self.total_receive_errors += 1
+            return bad
+        if isinstance(m, armlink.MAVLink_unknown):
+            msg_id = mbuf[7] | mbuf[8] << 8 | mbuf[9] << 16 if mbuf[0] == 0xFD else mbuf[5]
+            bad = armlink.MAVLink_bad_data(mbuf, f"unknown message id {msg_id}")
+            bad._kind = KIND_UNKNOWN
+            return bad
+        return m
+
+    def decode(self, msgbuf: bytearray):
+        m = self._fast(msgbuf) if self.signing.secret_key is None and _crc is not None else None
+        return m if m is not None else super().decode(msgbuf)
+
+    @staticmethod
+    def _fast(msgbuf: bytearray):
+        """An unsigned MAVLink 2 frame of a known type without char fields, decoded; None for anything
+        else or anything wrong with it (the generated decoder then says what)."""
+        if msgbuf[0] != 0xFD or msgbuf[2]:
+            return None
+        mlen, compat, seq, sysid, compid, lo, hi = _V2_HEADER.unpack_from(msgbuf)
+        msg_id = lo | hi << 16
+        plan = _plans.get(msg_id, _MISSING)
+        if plan is _MISSING:
+            plan = _plan(msg_id)
+        if plan is None:
+            return None
+        msgtype, unpacker, size, fill, crc_extra, template = plan
+        if template is None or mlen != len(msgbuf) - 12:
+            return None
+        mv = memoryview(msgbuf)
+        crc = msgbuf[-2] | msgbuf[-1] << 8
+        if _crc(crc_extra, _crc(mv[1:-2], 0xFFFF)) != crc:
+            return None
+        if mlen == size:
+            t = unpacker.unpack_from(msgbuf, 10)
+        else:
+            payload = bytes(mv[10:-2])
+            t = unpacker.unpack((payload + bytes(size - mlen)) if mlen < size else payload[:size])
+        mv.release()
+        d = template.copy()
+        d.update(fill(t))
+        d["_msgbuf"] = msgbuf
+        d["_payload"] = msgbuf[6:-2]
+        d["_crc"] = crc
+        d["_header"] = armlink.MAVLink_header(msg_id, 0, compat, mlen, seq, sysid, compid)
+        m = object.__new__(msgtype)
+        m.__dict__ = d
+        return m
+
+    def parse_char(self, c):
+        m = super().parse_char(c)
+        if m is None:
+            return None
+        if isinstance(m, armlink.MAVLink_bad_data):
+            reason = str(m.reason)
+            if reason == "Bad prefix":
+                m._kind = KIND_NOISE
+                return m
+            if reason.startswith("Invalid signature"):
+                signed = len(m.data) > 2 and bool(m.data[0] == armlink.PROTOCOL_MARKER_V2
+                                                  and m.data[2] & armlink.MAVLINK_IFLAG_SIGNED)
+                m._kind = KIND_SIGNATURE if signed else KIND_UNSIGNED
+                self._last_signature_failed = False
+                return m
+            m._kind = KIND_FRAME
+        elif isinstance(m, armlink.MAVLink_unknown):
+            d = m.data
+            msg_id = d[7] | d[8] << 8 | d[9] << 16 if len(d) >= 10 and d[0] == armlink.PROTOCOL_MARKER_V2 else -1
+            m = armlink.MAVLink_bad_data(d, f"unknown message id {msg_id}")
+            m._kind = KIND_UNKNOWN
+        else:
+            return m
+        # Not a frame after all: the start byte was noise. Rescan from the byte after it, so a valid
+        # frame that the bogus length swallowed is still found.
+        self.buf = bytearray(m.data[1:]) + self.buf[self.buf_index:]
+        self.buf_index = 0
+        self.expected_length = armlink.HEADER_LEN_V1 + 2
+        return m
