@@ -72,6 +72,19 @@ def _plan(msg_id: int):
     return plan
 
 
+_Header = armlink.MAVLink_header
+_new = object.__new__
+
+
+def _header(msg_id: int, compat: int, mlen: int, seq: int, sysid: int, compid: int) -> armlink.MAVLink_header:
+    """An unsigned v2 MAVLink_header with exactly the attributes its constructor sets, built without
+    running the constructor (a third of a small frame's decode time)."""
+    h = _new(_Header)
+    h.__dict__ = {"mlen": mlen, "seq": seq, "srcSystem": sysid, "srcComponent": compid, "msgId": msg_id,
+                  "incompat_flags": 0, "compat_flags": compat}
+    return h
+
+
 # --- encoding ----------------------------------------------------------------------------------------
 _V2_HEADER_PACK = struct.Struct("<BBBBBBBHB")
 _pack_plans: dict[type, tuple | None] = {}
@@ -114,7 +127,7 @@ def pack(msg: armlink.MAVLink_message, mav: armlink.MAVLink) -> bytes:
     frame = header + body
     crc = _crc(crc_extra, _crc(memoryview(frame)[1:], 0xFFFF))
     frame += crc.to_bytes(2, "little")
-    msg._header = armlink.MAVLink_header(msg_id, 0, 0, mlen, mav.seq, mav.srcSystem, mav.srcComponent)
+    msg._header = _header(msg_id, 0, mlen, mav.seq, mav.srcSystem, mav.srcComponent)
     msg._payload = body
     msg._crc = crc
     msg._msgbuf = bytearray(frame)
@@ -249,7 +262,7 @@ class FastMAVLink(armlink.MAVLink):
         d["_msgbuf"] = msgbuf
         d["_payload"] = msgbuf[6:-2]
         d["_crc"] = crc
-        d["_header"] = armlink.MAVLink_header(msg_id, 0, compat, mlen, seq, sysid, compid)
+        d["_header"] = _header(msg_id, compat, mlen, seq, sysid, compid)
         m = object.__new__(msgtype)
         m.__dict__ = d
         return m

@@ -1,0 +1,83 @@
+"""The codec fast path (drivers.codec) against the generated pymavlink code: byte-identical frames."""
+
+from __future__ import annotations
+
+import random
+
+import pytest
+
+from drivers import armlink as al
+from drivers import codec
+
+
+def _frame(msg_id: int, payload: bytes, seq: int = 0) -> bytes:
+    cls = al.mavlink_map[msg_id]
+    body = payload.rstrip(b"\x00") or payload[:1]
+    header = bytes([0xFD, len(body), 0, 0, seq, 1, 1, msg_id & 0xFF, (msg_id >> 8) & 0xFF, msg_id >> 16])
+    crc = al.x25crc(header[1:] + body)
+    crc.accumulate(bytes([cls.crc_extra]))
+    return header + body + crc.crc.to_bytes(2, "little")
+
+
+def _messages(seed: int):
+    """Every dialect message three times: all-zero payload, random payload, random with zero tail."""
+    rng = random.Random(seed)
+    for msg_id, cls in sorted(al.mavlink_map.items()):
+        size = cls.unpacker.size
+        for payload in (bytes(size), rng.randbytes(size), rng.randbytes(size // 2) + bytes(size - size // 2)):
+            yield al.MAVLink(None).decode(bytearray(_frame(msg_id, payload)))
+
+
+def _state(m) -> tuple:
+    h = m.get_header()
+    return (bytes(m.get_msgbuf()), bytes(m.get_payload()), m.get_crc(),
+            (h.msgId, h.incompat_flags, h.compat_flags, h.mlen, h.seq, h.srcSystem, h.srcComponent))
+
+
+def test_pack_is_byte_identical_to_the_generated_pack_for_every_message():
+    """For every message of the dialect (random field values, all-zero payloads that MAVLink 2 truncates
+    to one byte, several sequence numbers and source ids), codec.pack returns the bytes msg.pack
+    returns and leaves the message with the same header, buffer, payload and CRC."""
+    fast_types = 0
+    for k, msg in enumerate(_messages(11)):
+        mav = al.MAVLink(None, 1 + k % 250, k % 256)
+        mav.seq = (k * 37) % 256
+        want = msg.pack(mav)
+        want_state = _state(msg)
+        got = codec.pack(msg, mav)
+        assert type(got) is bytes and got == want, msg.get_type()
+        assert _state(msg) == want_state, msg.get_type()
+        fast_types += codec._pack_plans.get(type(msg)) is not None
+    # the fast path really ran for the dialect's numeric messages (char fields go to pack())
+    assert fast_types >= 3 * 150
+
+
+def test_pack_falls_back_to_the_generated_code_when_signing():
+    """With signing on the fast path steps aside: the frame is the generated, signed one."""
+    mav = al.MAVLink(None, 1, 1)
+    mav.signing.secret_key = bytes(range(32))
+    mav.signing.sign_outgoing = True
+    mav.signing.link_id = 0
+    mav.signing.timestamp = 1000
+    msg = al.MAVLink_arm_setpoint_message(1, 2, [0.1] * 6, 3, 4, 1, 1)
+    frame = codec.pack(msg, mav)
+    assert frame[2] & al.MAVLINK_IFLAG_SIGNED and len(frame) == 12 + frame[1] + 13
+    ref = al.MAVLink(None)
+    ref.signing.secret_key = bytes(range(32))
+    assert ref.decode(bytearray(frame)).get_type() == "ARM_SETPOINT"
+
+
+@pytest.mark.parametrize("parser", [codec.FastMAVLink, al.MAVLink])
+def test_packed_stream_decodes_back_to_the_same_fields(parser):
+    """A stream of fast-packed frames decodes (fast parser and generated parser alike) to messages whose
+    fields equal what was packed (compared by repr: random payloads contain NaNs)."""
+    mav = al.MAVLink(None, 1, 1)
+    sent = []
+    for k, msg in enumerate(_messages(12)):
+        mav.seq = k % 256
+        sent.append((msg.get_type(), repr(msg.to_dict()), codec.pack(msg, mav)))
+    p = parser(None)
+    p.robust_parsing = True
+    got = p.parse_buffer(b"".join(f for _, _, f in sent))
+    assert [m.get_type() for m in got] == [t for t, _, _ in sent]
+    assert [repr(m.to_dict()) for m in got] == [d for _, d, _ in sent]
