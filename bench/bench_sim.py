@@ -1,12 +1,13 @@
 """Benchmark of the firmware simulator: lockstep real-time factor and paced link throughput.
 
-    .venv/bin/python bench/bench_sim.py [--frames 5000] [--runs 3]
+    .venv/bin/python bench/bench_sim.py [--frames 5000] [--runs 3] [--transports pty,udp,tcp]
 
 1. Lockstep real-time factor: `armbridge sim --lockstep` as its own process, a scripted host in this
    process answering every ARM_JOINT_STATE (500 Hz, 2 regulator steps per period at 1 kHz) with an
-   ARM_SETPOINT. RTF = simulated seconds / wall seconds (target >= 20). Also the same with the simulator
-   in-process (a thread: shares the GIL with the host), and the compute-only bound (regulators + plant +
-   encoders + frame packing, no I/O).
+   ARM_SETPOINT: a strict ping-pong, one frame in flight. RTF = simulated seconds / wall seconds
+   (target >= 20), over the PTY (what the daemon and the tests use) and over UDP and TCP on loopback.
+   Also the same with the simulator in-process (a thread: shares the GIL with the host), and the
+   compute-only bound (regulators + plant + encoders + frame packing, no I/O).
 2. Paced throughput: real-time simulator overloading the line (state + transducer at more than the baud
    allows), host reading; bytes received per second as a fraction of baud/10 (target >= 95 %).
 Medians of `runs` runs are printed.
@@ -66,8 +67,9 @@ def _lockstep_host(dev: str, frames: int, sim_pid: int | None = None, cpu: list 
 _CPU: list = []
 
 
-def lockstep_rtf_process(frames: int) -> float:
-    p, dev = _start_process("--lockstep", "--seed", "1", "--rate", "500")
+def lockstep_rtf_process(frames: int, transport: str = "pty") -> float:
+    where = ["--pty"] if transport == "pty" else [f"--{transport}", "0"]
+    p, dev = _start_process("--lockstep", "--seed", "1", "--rate", "500", *where)
     try:
         return _lockstep_host(dev, frames, p.pid, _CPU)
     finally:
@@ -122,6 +124,7 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--frames", type=int, default=5000)
     ap.add_argument("--runs", type=int, default=3)
+    ap.add_argument("--transports", default="pty,udp,tcp", help="lockstep links to measure (default: %(default)s)")
     a = ap.parse_args()
 
     def med(fn, *args):
@@ -130,13 +133,16 @@ def main() -> int:
 
     m, v = med(compute_only_rtf, a.frames)
     print(f"compute-only bound (regulators+plant+encoders+packing), 500 Hz: RTF median {m:.1f}x  runs {[round(x, 1) for x in v]}")
-    m, v = med(lockstep_rtf_process, a.frames)
-    print(f"lockstep RTF, simulator process + host answering every frame at 500 Hz: median {m:.1f}x "
-          f"(target >= 20x)  runs {[round(x, 1) for x in v]}")
-    sim_cpu = statistics.median(c[0] for c in _CPU) * 1e6
-    host_cpu = statistics.median(c[1] for c in _CPU) * 1e6
-    print(f"  CPU per 500 Hz frame: simulator {sim_cpu:.0f} us, host {host_cpu:.0f} us -> CPU-bound RTF "
-          f"{2000 / (sim_cpu + host_cpu):.1f}x (lockstep is a ping-pong: the two add up, plus scheduling)")
+    print(f"load average before: {' '.join(f'{x:.2f}' for x in os.getloadavg())} ({os.cpu_count()} CPUs)")
+    for transport in a.transports.split(","):
+        _CPU.clear()
+        m, v = med(lockstep_rtf_process, a.frames, transport)
+        print(f"lockstep RTF over {transport}, simulator process + host answering every frame at 500 Hz: "
+              f"median {m:.1f}x (target >= 20x)  runs {[round(x, 1) for x in v]}")
+        sim_cpu = statistics.median(c[0] for c in _CPU) * 1e6
+        host_cpu = statistics.median(c[1] for c in _CPU) * 1e6
+        print(f"  CPU per 500 Hz frame: simulator {sim_cpu:.0f} us, host {host_cpu:.0f} us (lockstep is a "
+              f"ping-pong: the two add up, plus two wake-ups)")
     m, v = med(lockstep_rtf_thread, a.frames)
     print(f"lockstep RTF, simulator thread in the host's process (shared GIL): median {m:.1f}x  runs {[round(x, 1) for x in v]}")
     for baud, rate in ((921600, 2000), (115200, 500)):

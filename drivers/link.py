@@ -38,7 +38,7 @@ import urllib.parse
 from dataclasses import dataclass, field
 from typing import Callable, Iterator
 
-from drivers import armlink
+from drivers import armlink, codec
 from drivers.signing import (KIND_FRAME, KIND_NOISE, KIND_SIGNATURE, KIND_UNKNOWN, KIND_UNSIGNED,
                              ArmlinkMAVLink, SigningConfig, SigningError, signing_timestamp_now)
 
@@ -450,7 +450,7 @@ class Link(abc.ABC):
                 # sender is never "a minute in the past" for its peers.
                 mav.signing.timestamp = max(mav.signing.timestamp, signing_timestamp_now())
             try:
-                raw = msg.pack(mav)
+                raw = codec.pack(msg, mav)  # == msg.pack(mav), faster
             except (struct.error, TypeError, AttributeError) as err:
                 # A caller's bug (a field out of its type's range, a missing field), not a link fault.
                 raise ValueError(f"{self.name}: cannot pack {msg.get_type()}: {err}") from err
