@@ -1,11 +1,14 @@
 """Benchmark of the firmware simulator: lockstep real-time factor and paced link throughput.
 
-    .venv/bin/python bench/bench_sim.py [--frames 5000] [--runs 3] [--transports pty,udp,tcp]
+    .venv/bin/python bench/bench_sim.py [--frames 5000] [--runs 3] [--transports pty,udp,tcp] [--spin-us 300]
 
 1. Lockstep real-time factor: `armbridge sim --lockstep` as its own process, a scripted host in this
    process answering every ARM_JOINT_STATE (500 Hz, 2 regulator steps per period at 1 kHz) with an
    ARM_SETPOINT: a strict ping-pong, one frame in flight. RTF = simulated seconds / wall seconds
    (target >= 20), over the PTY (what the daemon and the tests use) and over UDP and TCP on loopback.
+   Measured twice: both sides sleeping in select between frames, and both polling the link for up to
+   --spin-us first (`armbridge sim --lockstep-spin`, ScriptedHost(spin_s=...)), which saves the two
+   scheduler wake-ups per period at the price of a busy core while waiting.
    Also the same with the simulator in-process (a thread: shares the GIL with the host), and the
    compute-only bound (regulators + plant + encoders + frame packing, no I/O).
 2. Paced throughput: real-time simulator overloading the line (state + transducer at more than the baud
@@ -48,8 +51,9 @@ def _cpu_s(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
-def _lockstep_host(dev: str, frames: int, sim_pid: int | None = None, cpu: list | None = None) -> float:
-    with ScriptedHost(dev) as host:
+def _lockstep_host(dev: str, frames: int, sim_pid: int | None = None, cpu: list | None = None,
+                   spin_s: float = 0.0) -> float:
+    with ScriptedHost(dev, spin_s=spin_s) as host:
         host.heartbeat()
         host.enable(True)
         host.run(50, answer=lambda s: ANSWER)  # warm up
@@ -67,11 +71,11 @@ def _lockstep_host(dev: str, frames: int, sim_pid: int | None = None, cpu: list 
 _CPU: list = []
 
 
-def lockstep_rtf_process(frames: int, transport: str = "pty") -> float:
+def lockstep_rtf_process(frames: int, transport: str = "pty", spin_us: float = 0.0) -> float:
     where = ["--pty"] if transport == "pty" else [f"--{transport}", "0"]
-    p, dev = _start_process("--lockstep", "--seed", "1", "--rate", "500", *where)
+    p, dev = _start_process("--lockstep", "--seed", "1", "--rate", "500", "--lockstep-spin", str(spin_us), *where)
     try:
-        return _lockstep_host(dev, frames, p.pid, _CPU)
+        return _lockstep_host(dev, frames, p.pid, _CPU, spin_us * 1e-6)
     finally:
         p.terminate()
         p.wait(timeout=10)
@@ -125,6 +129,8 @@ def main() -> int:
     ap.add_argument("--frames", type=int, default=5000)
     ap.add_argument("--runs", type=int, default=3)
     ap.add_argument("--transports", default="pty,udp,tcp", help="lockstep links to measure (default: %(default)s)")
+    ap.add_argument("--spin-us", type=float, default=300.0,
+                    help="also measure with both sides polling this long before sleeping (0: skip; default %(default)s)")
     a = ap.parse_args()
 
     def med(fn, *args):
@@ -134,15 +140,16 @@ def main() -> int:
     m, v = med(compute_only_rtf, a.frames)
     print(f"compute-only bound (regulators+plant+encoders+packing), 500 Hz: RTF median {m:.1f}x  runs {[round(x, 1) for x in v]}")
     print(f"load average before: {' '.join(f'{x:.2f}' for x in os.getloadavg())} ({os.cpu_count()} CPUs)")
-    for transport in a.transports.split(","):
-        _CPU.clear()
-        m, v = med(lockstep_rtf_process, a.frames, transport)
-        print(f"lockstep RTF over {transport}, simulator process + host answering every frame at 500 Hz: "
-              f"median {m:.1f}x (target >= 20x)  runs {[round(x, 1) for x in v]}")
-        sim_cpu = statistics.median(c[0] for c in _CPU) * 1e6
-        host_cpu = statistics.median(c[1] for c in _CPU) * 1e6
-        print(f"  CPU per 500 Hz frame: simulator {sim_cpu:.0f} us, host {host_cpu:.0f} us (lockstep is a "
-              f"ping-pong: the two add up, plus two wake-ups)")
+    for spin_us in (0.0, a.spin_us) if a.spin_us > 0 else (0.0,):
+        for transport in a.transports.split(","):
+            _CPU.clear()
+            m, v = med(lockstep_rtf_process, a.frames, transport, spin_us)
+            how = f"both sides polling {spin_us:.0f} us before sleeping" if spin_us else "both sides sleeping in select"
+            print(f"lockstep RTF over {transport} ({how}), simulator process + host answering every frame at "
+                  f"500 Hz: median {m:.1f}x (target >= 20x)  runs {[round(x, 1) for x in v]}")
+            sim_cpu = statistics.median(c[0] for c in _CPU) * 1e6
+            host_cpu = statistics.median(c[1] for c in _CPU) * 1e6
+            print(f"  CPU per 500 Hz frame: simulator {sim_cpu:.0f} us, host {host_cpu:.0f} us")
     m, v = med(lockstep_rtf_thread, a.frames)
     print(f"lockstep RTF, simulator thread in the host's process (shared GIL): median {m:.1f}x  runs {[round(x, 1) for x in v]}")
     for baud, rate in ((921600, 2000), (115200, 500)):

@@ -81,6 +81,9 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
     ap.add_argument("--lockstep", action="store_true", help="advance one period per set-point received")
     ap.add_argument("--lockstep-timeout", type=float, default=0.2, metavar="S",
                     help="lockstep: advance anyway after this much wall time without a set-point")
+    ap.add_argument("--lockstep-spin", type=float, default=0.0, metavar="US",
+                    help="lockstep: poll the link for the next set-point this many microseconds before "
+                         "sleeping in select (faster lockstep, burns CPU while it waits; default 0)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--scenario", default="demo", metavar="NAME|FILE",
                     help=f"built-in ({', '.join(scenario_names())}) or a CSV/JSON file (default demo)")
@@ -122,7 +125,7 @@ def config_from_args(args: argparse.Namespace) -> SimConfig:
     return SimConfig(
         transport=kind, link_path=args.link_path, port=port, baud=args.baud, rate_hz=args.rate,
         transducer_rate_hz=args.transducer_rate, regulator_hz=args.regulator_rate, lockstep=args.lockstep,
-        lockstep_timeout_s=args.lockstep_timeout, seed=args.seed, scenario=args.scenario,
+        lockstep_timeout_s=args.lockstep_timeout, lockstep_spin_s=args.lockstep_spin * 1e-6, seed=args.seed, scenario=args.scenario,
         initial_pose=args.pose, s4_actuated=args.s4_actuated, noise_std=args.noise,
         tremor_amp=args.tremor_amp, tremor_hz=args.tremor_hz, drop_rate=args.drop, corrupt_rate=args.corrupt,
         latency_ms=args.latency_ms, disconnect_at_s=disc_t, disconnect_for_s=disc_d, enc_stuck=args.enc_stuck,

@@ -66,6 +66,7 @@ class SimConfig:
     watchdog_ms: float = 50.0
     lockstep: bool = False
     lockstep_timeout_s: float = 0.2
+    lockstep_spin_s: float = 0.0          # lockstep: poll this long for the set-point before sleeping
     seed: int = 0
     scenario: str | Scenario = "demo"      # built-in name, CSV/JSON path, or a Scenario
     initial_pose: tuple[float, ...] = DEFAULT_POSE
@@ -116,6 +117,8 @@ class Simulator:
         self.config = cfg = config or SimConfig()
         if len(cfg.initial_pose) != 5 or not all(math.isfinite(x) for x in cfg.initial_pose):
             raise ValueError(f"initial_pose must be 5 finite angles (rad), got {cfg.initial_pose!r}")
+        if not 0.0 <= cfg.lockstep_spin_s <= 0.01:  # NaN fails too
+            raise ValueError(f"lockstep_spin_s must be within 0..0.01 s, got {cfg.lockstep_spin_s!r}")
         self.params = ParamTable(cfg.param_overrides())
         self.faults = FaultInjector(self.params, cfg.seed)
         self.scenario = cfg.scenario if isinstance(cfg.scenario, Scenario) else get_scenario(cfg.scenario)
@@ -187,6 +190,10 @@ class Simulator:
 
     def start(self) -> str:
         """Open and run the loop in a background thread; returns the device path."""
+        if self.config.lockstep_spin_s > 0:
+            # a spinning thread would hold the GIL its host thread needs: spin only in a process of its own
+            raise ValueError("lockstep_spin_s needs the simulator in its own process (armbridge sim), "
+                             "not in a thread")
         if not self._up:
             self.open()
         self._thread = threading.Thread(target=self._run_guarded, name="firmware-sim", daemon=True)
@@ -335,6 +342,10 @@ class Simulator:
             return []
         if paced:
             self._in.take(len(data))
+        return self._ingest(data)
+
+    def _ingest(self, data: bytes) -> list:
+        """Decode bytes read from the link: the frames that pass the codec (and the signing policy)."""
         self.stats["rx_bytes"] += len(data)
         self._check_gen()
         try:
@@ -557,20 +568,35 @@ class Simulator:
             return
         timeout = self._last_advance + self.config.lockstep_timeout_s - time.monotonic()
         if timeout > 0:
-            # Waits are capped so stop() is honoured promptly whatever the lockstep timeout.
-            fds = self.transport.fds()
-            wait = min(timeout, 0.05)
-            r = select.select(fds, [], [], wait)[0] if fds else time.sleep(wait)
-            if r:
+            msgs = self._spin(self.config.lockstep_spin_s) if self.config.lockstep_spin_s > 0 else None
+            if msgs is None:
+                # Waits are capped so stop() is honoured promptly whatever the lockstep timeout.
+                fds = self.transport.fds()
+                wait = min(timeout, 0.05)
+                r = select.select(fds, [], [], wait)[0] if fds else time.sleep(wait)
+                if not r:
+                    return
                 msgs = self._read(self._now(), paced=False)
-                if msgs and self._dispatch(msgs, lockstep=True):
-                    self._last_advance = time.monotonic()
-                self._flush(self._now())
+            if msgs and self._dispatch(msgs, lockstep=True):
+                self._last_advance = time.monotonic()
+            self._flush(self._now())
             return
         self.stats["lockstep_timeouts"] += 1
         self._tick()
         self._flush(self._now())
         self._last_advance = time.monotonic()
+
+    def _spin(self, spin_s: float) -> list | None:
+        """Poll the link without sleeping for up to spin_s (a host answering within that is served
+        without two scheduler wake-ups per period); the frames read, or None to go and wait in select."""
+        read, clock = self.transport.read, time.perf_counter
+        t_end = clock() + spin_s
+        while True:
+            data = read(4096)
+            if data:
+                return self._ingest(data)
+            if clock() >= t_end:
+                return None
 
     def _first_frame(self) -> None:
         c = self.controller

@@ -25,8 +25,9 @@ class HostGone(OSError):
 
 
 class ScriptedHost:
-    def __init__(self, device: str, sysid: int = HOST_SYSID, compid: int = HOST_COMPID):
+    def __init__(self, device: str, sysid: int = HOST_SYSID, compid: int = HOST_COMPID, spin_s: float = 0.0):
         self.device = device
+        self.spin_s = spin_s
         self.mav = codec.FastMAVLink(None, sysid, compid)
         self.sock = None
         self.fd = None
@@ -107,9 +108,26 @@ class ScriptedHost:
         self.setpoint_seq += 1
 
     def read_raw(self, timeout: float) -> bytes:
+        """What arrives within `timeout` s (one read). With `spin_s` set, the link is polled that long
+        before sleeping in select (a lockstep peer's answer is then taken without a wake-up)."""
+        if self.spin_s > 0:
+            t_end = time.perf_counter() + min(self.spin_s, timeout)
+            while True:
+                data = self._read_now()
+                if data or time.perf_counter() >= t_end:
+                    break
+            if data:
+                self.rx_bytes += len(data)
+                return data
         r = select.select([self._fileno()], [], [], timeout)[0]
         if not r:
             return b""
+        data = self._read_now()
+        if data:
+            self.rx_bytes += len(data)
+        return data
+
+    def _read_now(self) -> bytes:
         try:
             if self.fd is not None:
                 data = os.read(self.fd, 65536)
@@ -123,7 +141,6 @@ class ScriptedHost:
             raise
         if self.fd is not None and not data:
             raise HostGone(errno.EIO, "device closed")
-        self.rx_bytes += len(data)
         return data
 
     def recv(self, timeout: float = 0.5) -> list:

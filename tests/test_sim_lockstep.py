@@ -8,10 +8,10 @@ from firmware_sim import SimConfig
 from firmware_sim.testhost import connected
 
 
-def _run(seed: int, n: int = 1200) -> tuple[list[bytes], list[bytes]]:
-    """A scripted host that answers every state with set-points computed from the latest transducer
-    sample (so the patient's seeded noise reaches the joints); returns joint-state and transducer payloads."""
-    states, trans = [], []
+def _host_script():
+    """A host that answers every state with set-points computed from the latest transducer sample (so
+    the patient's seeded noise reaches the joints); collects the transducer payloads."""
+    trans = []
     latest = {"raw": [32768] * 4}
 
     def on_msg(m):
@@ -23,6 +23,12 @@ def _run(seed: int, n: int = 1200) -> tuple[list[bytes], list[bytes]]:
         u = [(r - 32768) / 16384 for r in latest["raw"]]
         return [0.2 * u[1], 0.2 * u[2], 0.0, 0.5 * u[0], 0.3 * u[2], 0.0]
 
+    return answer, on_msg, trans
+
+
+def _run(seed: int, n: int = 1200) -> tuple[list[bytes], list[bytes]]:
+    """The scripted host against an in-process simulator; joint-state and transducer payloads."""
+    answer, on_msg, trans = _host_script()
     with connected(SimConfig(lockstep=True, seed=seed, scenario="reach", lockstep_timeout_s=5.0)) as (sim, host):
         host.enable(True)
         got = host.run(n, answer=answer, on_msg=on_msg, timeout=60.0)
@@ -55,3 +61,38 @@ def test_time_advances_one_period_per_setpoint_and_on_timeout():
         assert [b.seq - a.seq for a, b in zip(s, s[1:])] == [1] * 49
         quiet = host.run(3, answer=lambda s: None, timeout=5.0)
         assert len(quiet) == 3 and sim.stats["lockstep_timeouts"] >= 2
+
+
+def test_lockstep_output_does_not_depend_on_how_the_simulator_waits():
+    """`armbridge sim --lockstep --lockstep-spin 300` in its own process (polling for the set-point
+    instead of sleeping) streams byte-identical joint states and transducer samples to the in-process
+    simulator with the same seed; a spinning simulator refuses to run as a thread."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    import pytest
+
+    from firmware_sim import Simulator
+    from firmware_sim.testhost import ScriptedHost
+
+    want_states, want_trans = _run(7, n=600)
+    root = Path(__file__).resolve().parents[1]
+    p = subprocess.Popen([sys.executable, "-m", "bridge.cli", "sim", "--lockstep", "--lockstep-spin", "300",
+                          "--lockstep-timeout", "5", "--seed", "7", "--scenario", "reach"],
+                         stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True, cwd=root)
+    try:
+        line = p.stdout.readline()
+        assert line.startswith("device: "), line
+        answer, on_msg, trans = _host_script()
+        with ScriptedHost(line.split(" ", 1)[1].strip()) as host:
+            host.heartbeat()
+            host.enable(True)
+            got = host.run(600, answer=answer, on_msg=on_msg, timeout=60.0)
+    finally:
+        p.terminate()
+        p.wait(timeout=10)
+    assert [bytes(m.get_payload()) for m in got] == want_states
+    assert trans[:500] == want_trans[:500]
+    with pytest.raises(ValueError, match="own process"):
+        Simulator(SimConfig(lockstep=True, lockstep_spin_s=0.0003)).start()
