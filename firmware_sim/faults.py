@@ -93,6 +93,12 @@ class FaultInjector:
         return frame
 
     @property
+    def link_faults(self) -> bool:
+        """True while a fault acts on outgoing frames (drop, corrupt, added latency)."""
+        self._refresh()
+        return self._drop > 0.0 or self._corrupt > 0.0 or self._latency_s > 0.0
+
+    @property
     def latency_s(self) -> float:
         self._refresh()
         return self._latency_s

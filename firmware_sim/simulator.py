@@ -269,6 +269,9 @@ class Simulator:
         if not self._up:  # no line: the bytes go nowhere
             self.faults.count("frames_lost_in_disconnect")
             return
+        if not self.faults.link_faults:  # the common case, checked once
+            self._enqueue(frame)
+            return
         if faults and self._gate:
             frame = self.faults.outgoing(frame)
             if frame is None:
@@ -403,7 +406,8 @@ class Simulator:
         """Hand messages to the controller; in lockstep, advance one period per set-point."""
         advanced = 0
         for m in msgs:
-            if m.get_type() == "ARM_SETPOINT":
+            setpoint = m.get_type() == "ARM_SETPOINT"
+            if setpoint:
                 self.stats["setpoints"] += 1
             try:
                 replies = self.controller.handle(m, self._t_us)
@@ -414,7 +418,7 @@ class Simulator:
             for reply in replies:
                 self._send(self._mav_ctl, reply)
             self._maybe_status(force=False)
-            if lockstep and m.get_type() == "ARM_SETPOINT":
+            if lockstep and setpoint:
                 self._tick()
                 self._flush(self._now())
                 advanced += 1
