@@ -198,7 +198,7 @@ class Encoders:
 
     def sample(self, q: list[float], period_s: float) -> tuple[list[int], list[float]]:
         k = self.counts_per_rad
-        counts = [int(round(x * k)) for x in q]
+        counts = [round(x * k) for x in q]  # round() of a float is already an int
         prev = self.prev if self.prev is not None else counts
         vel = [(c - p) / period_s for c, p in zip(counts, prev)]
         self.prev = counts

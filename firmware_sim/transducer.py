@@ -48,7 +48,7 @@ class TransducerBoard:
         else:
             tr = tr2 = 0.0
         us = (u1 + noise[0], u2 + tr + noise[1], u3 + tr2 + noise[2], noise[3])
-        raw = [min(65535, max(0, int(round(RAW_ZERO + u * RAW_SCALE)))) for u in us]
+        raw = [min(65535, max(0, round(RAW_ZERO + u * RAW_SCALE))) for u in us]
         msg = al.MAVLink_arm_transducer_message(now_us, raw, self.seq & 0xFFFFFFFF, buttons, selector)
         self.seq += 1
         return msg
