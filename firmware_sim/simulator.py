@@ -140,7 +140,7 @@ class Simulator:
         burst = max(512.0, cfg.baud / 10.0 * 0.005)
         self._out = TokenBucket(cfg.baud, burst)
         self._in = TokenBucket(cfg.baud, burst)
-        self._txq: deque[bytearray] = deque()
+        self._txq: deque[bytes] = deque()
         self._txq_bytes = 0
         self._txq_cap = max(1024, int(cfg.baud / 10.0 * cfg.tx_queue_s)) if cfg.baud > 0 else 1 << 22
         self._delay: deque[tuple[float, bytes]] = deque()
@@ -290,7 +290,7 @@ class Simulator:
                 log.warning("transmit queue full (line rate exceeded): %d frames dropped",
                             self.stats["tx_overflow_frames"])
             return
-        self._txq.append(bytearray(frame))
+        self._txq.append(frame)
         self._txq_bytes += len(frame)
 
     def _flush(self, now: float) -> float:
@@ -303,6 +303,20 @@ class Simulator:
         while txq:
             # Gather the whole frames the line allows now into one write (a PTY write costs ~25 us).
             budget = out.available(now)
+            if self._coalesce and self._txq_bytes <= budget:  # the usual case: the whole queue fits
+                chunk = b"".join(txq)
+                w = self.transport.write(chunk)
+                if w == len(chunk):
+                    out.take(w)
+                    self.stats["tx_bytes"] += w
+                    self.stats["tx_frames"] += len(txq)
+                    self._txq_bytes = 0
+                    txq.clear()
+                    break
+                if w <= 0:
+                    return 0.002  # OS buffer full (host not reading): retry soon
+                self._account_partial(w)
+                return 0.0005
             n_frames, size = 0, 0
             for f in txq:
                 if size + len(f) > budget or (n_frames and not self._coalesce):
@@ -315,21 +329,28 @@ class Simulator:
             w = self.transport.write(chunk)
             if w <= 0:
                 return 0.002  # OS buffer full (host not reading): retry soon
-            out.take(w)
-            self.stats["tx_bytes"] += w
-            self._txq_bytes -= w
-            while w > 0:
-                head = txq[0]
-                if w >= len(head):
-                    w -= len(head)
-                    txq.popleft()
-                    self.stats["tx_frames"] += 1
-                else:
-                    del head[:w]  # a partial write: the rest goes first next time
-                    return 0.0005
+            if self._account_partial(w):
+                return 0.0005
         if self._delay:
             return max(0.0, self._delay[0][0] - now)
         return math.inf
+
+    def _account_partial(self, w: int) -> bool:
+        """Take `w` written bytes off the head of the queue; True if a frame was only partly written."""
+        self._out.take(w)
+        self.stats["tx_bytes"] += w
+        self._txq_bytes -= w
+        txq = self._txq
+        while w > 0:
+            head = txq[0]
+            if w >= len(head):
+                w -= len(head)
+                txq.popleft()
+                self.stats["tx_frames"] += 1
+            else:
+                txq[0] = head[w:]  # a partial write: the rest goes first next time
+                return True
+        return False
 
     def _read(self, now: float, paced: bool) -> list:
         if not self._up:
