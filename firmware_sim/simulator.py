@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import logging
 import math
+import os
 import select
 import threading
 import time
@@ -614,7 +615,7 @@ class Simulator:
     def _spin(self, spin_s: float) -> list | None:
         """Poll the link without sleeping for up to spin_s (a host answering within that is served
         without two scheduler wake-ups per period); the frames read, or None to go and wait in select."""
-        read, clock = self.transport.read, time.perf_counter
+        read, clock, yield_cpu = self.transport.read, time.perf_counter, os.sched_yield
         t_end = clock() + spin_s
         while True:
             data = read(4096)
@@ -622,6 +623,7 @@ class Simulator:
                 return self._ingest(data)
             if clock() >= t_end:
                 return None
+            yield_cpu()  # a polite spin: whatever else is runnable (the host, a kworker) goes first
 
     def _first_frame(self) -> None:
         c = self.controller

@@ -116,6 +116,7 @@ class ScriptedHost:
                 data = self._read_now()
                 if data or time.perf_counter() >= t_end:
                     break
+                os.sched_yield()  # let the peer (or a kworker) run if it shares this CPU
             if data:
                 self.rx_bytes += len(data)
                 return data
