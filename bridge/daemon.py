@@ -5,8 +5,9 @@
 Each ARM_JOINT_STATE frame triggers one synergy step and one ARM_SETPOINT that carries the sequence
 number and device time of the state it answers. The set-point is zero unless the safety supervisor is
 ACTIVE. Every frame in and out goes to the recorder (raw bytes, host times in ns), plus the typed
-topics of logs/README.md. The control loop never waits on disk: the recorder runs on its own thread
-behind a bounded queue.
+topics of logs/README.md. The control loop never waits on disk: the recorder runs in its own process
+(bridge.recorder_process); the loop only appends encoded records to a buffer that it hands to a
+non-blocking pipe once per loop turn.
 """
 
 from __future__ import annotations
@@ -156,8 +157,9 @@ class Daemon:
         self.record = rec_cfg.enabled if record is None else record
         self.recorder = None
         if self.record:
-            from bridge.recorder import Recorder, RecorderConfig
-            self.recorder = Recorder(
+            from bridge.recorder import RecorderConfig
+            from bridge.recorder_process import ProcessRecorder
+            self.recorder = ProcessRecorder(
                 RecorderConfig(out_dir=Path(out_dir or rec_cfg.dir), prefix=prefix,
                                rotate_bytes=rec_cfg.rotate_bytes, rotate_seconds=rec_cfg.rotate_seconds,
                                queue_size=rec_cfg.queue_size, min_free_bytes=rec_cfg.min_free_bytes),
@@ -214,8 +216,8 @@ class Daemon:
         """Run until stop(), a signal, or `duration_s` elapses. Always ends safe and recorded."""
         if hasattr(self.syn, "warmup"):
             self.syn.warmup()
-        # the recorder thread encodes JSON: a short GIL switch interval bounds how long it can hold the
-        # loop off (5 ms by default)
+        # other threads (the recorder's status reader, the live view) may want the GIL: a short switch
+        # interval bounds how long they can hold the loop off (5 ms by default)
         sys.setswitchinterval(0.0005)
         # everything alive now (modules, config, compiled kernel) never becomes garbage: move it out of
         # the collector's sight so the collections that do run during the loop stay short
@@ -266,6 +268,8 @@ class Daemon:
             if now - self._last_stats_ns >= self.config.daemon.stats_period_s * 1e9:
                 self._last_stats_ns = now
                 self._write_stats(now)
+            if self.recorder:
+                self.recorder.flush()  # once per turn: one write() to the recorder process's pipe
             if watchdog_period_ns and now >= next_watchdog_ns:
                 next_watchdog_ns = now + watchdog_period_ns
                 self._notify.send("WATCHDOG=1", f"STATUS={self.supervisor.state.value}")
@@ -516,7 +520,7 @@ class Daemon:
                 log.debug("operator STATUSTEXT failed: %s", err)
 
     def _on_recorder_error(self, err: Exception) -> None:
-        # called on the recorder thread: only flag it; the loop brings the arm to a safe stop
+        # called on the recorder's status thread: only flag it; the loop brings the arm to a safe stop
         self._recorder_failed = str(err)
         log.error("recording stopped: %s", err)
 

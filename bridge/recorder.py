@@ -78,6 +78,21 @@ class DiskFullError(RecorderError):
     """The disk is full (ENOSPC) or its free space fell below `min_free_bytes`."""
 
 
+def check_metadata(metadata: dict, attachments: dict | None) -> tuple[dict, dict]:
+    """Validated copies of a recorder's metadata records and attachments (ValueError if malformed)."""
+    for name, record in metadata.items():
+        if not isinstance(name, str) or not isinstance(record, dict) or not all(
+                isinstance(k, str) and isinstance(v, str) for k, v in record.items()):
+            raise ValueError(f"metadata {name!r} must be a dict[str, str]")
+    checked: dict[str, tuple[str, bytes]] = {}
+    for name, value in (attachments or {}).items():
+        if not (isinstance(value, tuple) and len(value) == 2 and isinstance(value[0], str)
+                and isinstance(value[1], (bytes, bytearray, memoryview))):
+            raise ValueError(f"attachment {name!r} must be (media_type: str, data: bytes)")
+        checked[name] = (value[0], bytes(value[1]))
+    return {name: dict(record) for name, record in metadata.items()}, checked
+
+
 def default_prefix(now: _dt.datetime | None = None) -> str:
     """A UTC timestamp file prefix such as 20261213T201500Z."""
     now = now or _dt.datetime.now(_dt.timezone.utc)
@@ -377,17 +392,7 @@ class Recorder:
                  attachments: dict[str, tuple[str, bytes]] | None = None,
                  on_error: Callable[[Exception], None] | None = None) -> None:
         self.config = config
-        for name, record in metadata.items():
-            if not isinstance(name, str) or not isinstance(record, dict) or not all(
-                    isinstance(k, str) and isinstance(v, str) for k, v in record.items()):
-                raise ValueError(f"metadata {name!r} must be a dict[str, str]")
-        self._metadata = {name: dict(record) for name, record in metadata.items()}
-        self._attachments: dict[str, tuple[str, bytes]] = {}
-        for name, value in (attachments or {}).items():
-            if not (isinstance(value, tuple) and len(value) == 2 and isinstance(value[0], str)
-                    and isinstance(value[1], (bytes, bytearray, memoryview))):
-                raise ValueError(f"attachment {name!r} must be (media_type: str, data: bytes)")
-            self._attachments[name] = (value[0], bytes(value[1]))
+        self._metadata, self._attachments = check_metadata(metadata, attachments)
         self._on_error = on_error
         self._prefix = config.prefix or default_prefix()
         self._started_utc = ""
@@ -415,12 +420,22 @@ class Recorder:
         self._closed = False
         self._last_sync = 0.0
         self._dirty = False
+        self._last_space = self._last_drop_log = 0.0
+        self._dropped_logged = 0
 
     # -- public API ----------------------------------------------------------------------------------
     def start(self) -> "Recorder":
         """Create the first file (errors raise here, in the caller) and start the recorder thread."""
         if self._thread is not None or self._closed:
             raise RecorderError("recorder already started or closed")
+        self._begin()
+        self._thread = threading.Thread(target=self._run, name="armbridge-recorder", daemon=True)
+        self._thread.start()
+        log.info("recording to %s", self._file.path if self._file else None)
+        return self
+
+    def _begin(self) -> None:
+        """Create the log folder and the first file and start accepting; errors raise RecorderError."""
         cfg = self.config
         try:
             cfg.out_dir.mkdir(parents=True, exist_ok=True)
@@ -431,10 +446,6 @@ class Recorder:
         self._rotate_requested = False
         self._open_part()
         self._accepting = True
-        self._thread = threading.Thread(target=self._run, name="armbridge-recorder", daemon=True)
-        self._thread.start()
-        log.info("recording to %s", self._file.path if self._file else None)
-        return self
 
     def write_raw(self, link: str, direction: str, raw: bytes, t_ns: int) -> bool:
         """Queue one MAVLink frame as received ("rx") or sent ("tx") on `link` at host time `t_ns`."""
@@ -453,6 +464,10 @@ class Recorder:
             raise ValueError(f"unknown topic {topic!r}: register its schema in bridge.topics.SCHEMAS")
         return self._put(("j", topic, message, log_time_ns,
                           log_time_ns if publish_time_ns is None else publish_time_ns))
+
+    def flush(self) -> None:
+        """Nothing to do here: the recorder thread takes items straight from the queue. (The
+        process-backed twin, `bridge.recorder_process.ProcessRecorder`, hands its buffer over here.)"""
 
     def rotate(self) -> None:
         """Ask the recorder thread to finish the current file and continue in the next part.
@@ -525,44 +540,58 @@ class Recorder:
             self._fail(err if isinstance(err, Exception) else RecorderError(repr(err)))
 
     def _loop(self) -> None:
-        cfg = self.config
         q = self._queue
-        last_space = last_drop_log = time.monotonic()
-        dropped_logged = 0
+        self._last_space = self._last_drop_log = time.monotonic()
+        self._dropped_logged = 0
         while True:
-            n = 0
-            while q and n < 256:  # small batches, then yield the GIL to the control thread
-                self._handle(q.popleft())
-                n += 1
-                if self._file.chunk_size >= cfg.chunk_bytes:
-                    self._flush_chunk()
-                    if cfg.rotate_bytes is not None and self._file.offset >= cfg.rotate_bytes:
-                        self._rotate_now()
-            f = self._file
-            now = time.monotonic()
-            if f.chunk_messages and (now - f.chunk_opened >= cfg.chunk_seconds or f.chunk_size >= cfg.chunk_bytes):
-                self._flush_chunk()
-            if self._dirty and now - self._last_sync >= 0.5:
-                self._sync()
-            # Size rotation needs a message in the part, or metadata larger than rotate_bytes would
-            # make empty parts forever.
-            if self._rotate_requested or (cfg.rotate_bytes is not None and f.size >= cfg.rotate_bytes
-                                          and f.has_messages) or (
-                    cfg.rotate_seconds is not None and now - self._file_opened >= cfg.rotate_seconds):
-                self._rotate_requested = False
-                self._rotate_now()
-            if now - last_space >= 1.0:
-                last_space = now
-                self._check_space()
-            if self._dropped != dropped_logged and now - last_drop_log >= 1.0:
-                log.warning("recorder dropped %d items in the last %.1f s (queue full or unencodable; "
-                            "%d dropped in total)",
-                            self._dropped - dropped_logged, now - last_drop_log, self._dropped)
-                dropped_logged, last_drop_log = self._dropped, now
+            n = self._drain(256)  # small batches, then yield the GIL to the control thread
+            self._periodic(time.monotonic())
             if self._stopping and not q:
                 break
             time.sleep(0.002 if n == 0 else 0)
-        if self._dropped != dropped_logged:
+        self._end()
+
+    def _drain(self, limit: int) -> int:
+        """Write up to `limit` queued items into the open chunk (closing chunks that grow too big)."""
+        cfg = self.config
+        q = self._queue
+        n = 0
+        while q and n < limit:
+            self._handle(q.popleft())
+            n += 1
+            if self._file.chunk_size >= cfg.chunk_bytes:
+                self._flush_chunk()
+                if cfg.rotate_bytes is not None and self._file.offset >= cfg.rotate_bytes:
+                    self._rotate_now()
+        return n
+
+    def _periodic(self, now: float) -> None:
+        """Age-based chunk flush, fsync, rotation, free-space check and drop logging."""
+        cfg = self.config
+        f = self._file
+        if f.chunk_messages and (now - f.chunk_opened >= cfg.chunk_seconds or f.chunk_size >= cfg.chunk_bytes):
+            self._flush_chunk()
+        if self._dirty and now - self._last_sync >= 0.5:
+            self._sync()
+        # Size rotation needs a message in the part, or metadata larger than rotate_bytes would
+        # make empty parts forever.
+        if self._rotate_requested or (cfg.rotate_bytes is not None and f.size >= cfg.rotate_bytes
+                                      and f.has_messages) or (
+                cfg.rotate_seconds is not None and now - self._file_opened >= cfg.rotate_seconds):
+            self._rotate_requested = False
+            self._rotate_now()
+        if now - self._last_space >= 1.0:
+            self._last_space = now
+            self._check_space()
+        if self._dropped != self._dropped_logged and now - self._last_drop_log >= 1.0:
+            log.warning("recorder dropped %d items in the last %.1f s (queue full or unencodable; "
+                        "%d dropped in total)",
+                        self._dropped - self._dropped_logged, now - self._last_drop_log, self._dropped)
+            self._dropped_logged, self._last_drop_log = self._dropped, now
+
+    def _end(self) -> None:
+        """Log the drop total and finish the file (the queue is drained)."""
+        if self._dropped != self._dropped_logged:
             log.warning("recorder dropped %d items in total", self._dropped)
         self._finish_file()
 
@@ -574,6 +603,8 @@ class Recorder:
                 topic = (topics.MAVLINK_RX_PREFIX if direction == "rx" else topics.MAVLINK_TX_PREFIX) + str(link)
                 log_time = publish_time = _time_ns(t_ns)
                 schema = None
+            elif item[0] == "p":  # pre-encoded (the process recorder): JSON bytes or a raw frame
+                _, topic, data, log_time, publish_time, schema = item
             else:
                 _, topic, message, log_time, publish_time = item
                 log_time, publish_time = _time_ns(log_time), _time_ns(publish_time)
