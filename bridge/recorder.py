@@ -465,7 +465,7 @@ class Recorder:
         return self._put(("j", topic, message, log_time_ns,
                           log_time_ns if publish_time_ns is None else publish_time_ns))
 
-    def flush(self) -> None:
+    def flush(self, period_ns: int = 0) -> None:
         """Nothing to do here: the recorder thread takes items straight from the queue. (The
         process-backed twin, `bridge.recorder_process.ProcessRecorder`, hands its buffer over here.)"""
 

@@ -3,8 +3,8 @@
 `ProcessRecorder` has the API of `bridge.recorder.Recorder` (the daemon uses this one). Its
 `write_raw()` / `write()` run in the caller: a typed topic is JSON-encoded there (orjson, a few µs), and
 each message becomes one small framed record appended to a local buffer. `flush()` (the daemon calls it
-once per loop turn; writes also flush when the buffer passes FLUSH_BYTES) hands the buffer to a pipe
-opened O_NONBLOCK (1 MiB where the kernel allows), so the caller never blocks: when the pipe is full the
+once per loop turn, limited to one write per ms; writes also flush when the buffer passes FLUSH_BYTES)
+hands the buffer to a pipe opened O_NONBLOCK (1 MiB where the kernel allows), so the caller never blocks: when the pipe is full the
 rest stays in the bounded local buffer, and when the estimated backlog (local buffer plus pipe, in
 messages) reaches `queue_size`, new messages are dropped and counted. The recorder process runs the
 threaded recorder's own writer code (`Recorder._drain` / `_periodic` on one thread): chunks, zstd,
@@ -65,7 +65,7 @@ _LEN = struct.Struct("<I")
 OP_MSG, OP_TOPIC, OP_ROTATE, OP_CLOSE = 1, 2, 3, 4
 PIPE_BYTES = 1 << 20  # F_SETPIPE_SZ wish: ~100 ms of 1 kHz recording; the kernel may cap it
 FLUSH_BYTES = 32 * 1024  # a write() also flushes when the buffer reaches this
-FLUSH_PERIOD_NS = 1_000_000  # flush() writes to the pipe at most this often
+FLUSH_PERIOD_NS = 1_000_000  # the daemon's flush period: at most one pipe write per ms
 MEASURE_EVERY = 16  # flushes between two FIONREAD looks at the pipe (for queue_high_water)
 STATUS_PERIOD_S = 0.1
 START_TIMEOUT_S = 60.0  # the child imports mcap and zstandard; a loaded machine is slow
@@ -216,11 +216,12 @@ class ProcessRecorder:
             return self._put(tid, log_time_ns, log_time_ns if publish_time_ns is None else publish_time_ns,
                              data, topic_name=topic)
 
-    def flush(self) -> None:
-        """Hand the buffered records to the recorder process, at most once per FLUSH_PERIOD_NS (never
-        blocks: what the pipe cannot take now stays buffered). Cheap; call it once per loop turn."""
+    def flush(self, period_ns: int = 0) -> None:
+        """Hand the buffered records to the recorder process, unless the last hand-over was less than
+        `period_ns` ago (the daemon calls flush(FLUSH_PERIOD_NS) every loop turn). Never blocks: what
+        the pipe cannot take now stays buffered."""
         now = time.monotonic_ns()
-        if now - self._last_flush_ns >= FLUSH_PERIOD_NS or self._rotate_requested:
+        if now - self._last_flush_ns >= period_ns or self._rotate_requested:
             with self._lock:
                 self._last_flush_ns = now
                 self._flush()
@@ -261,6 +262,9 @@ class ProcessRecorder:
         left = None if deadline is None else max(0.0, deadline - time.monotonic())
         if self._status_thread is not None:
             self._status_thread.join(left)
+        if self._dropped:
+            log.warning("recorder dropped %d items in total (%d in the recorder process)",
+                        self.stats.dropped, self._child.get("dropped", 0))
         try:
             _, status, self._rusage = os.wait4(self._proc.pid, 0 if self._final.is_set() or left is None
                                                else os.WNOHANG)
@@ -386,7 +390,8 @@ class ProcessRecorder:
         self._flushes += 1
         if buf:  # the pipe took less than offered: it is full
             self._pipe_bytes = self._pipe_size
-        elif self._pipe_bytes == self._pipe_size or self._flushes % MEASURE_EVERY == 0:  # an ioctl per flush would cost as much as the write
+        elif self._pipe_bytes == self._pipe_size or self._flushes % MEASURE_EVERY == 0:
+            # not every flush: an ioctl costs about as much as the write
             try:
                 self._pipe_bytes = struct.unpack("i", fcntl.ioctl(fd, _FIONREAD, _FOUR))[0]
             except OSError:
