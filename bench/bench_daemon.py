@@ -4,9 +4,13 @@
 
 For each rate the simulator (`armbridge sim`, 921600 baud, 2 Mbaud at 1 kHz) and the daemon
 (`armbridge run`, recording on) run as separate processes for --seconds. Figures come from the
-daemon's own recording (/bridge/timing: receive -> send latency per tick) and from the daemon's
-rusage (CPU % of one core). Targets at 1 kHz: p99 <= 1 ms, <= 0.1 % late ticks, zero recorder drops,
-daemon <= 50 % of one core.
+daemon's own recording (/bridge/timing: receive -> send latency per tick) and from CPU time (% of one
+core). The daemon records through a separate recorder process, so CPU is reported three ways:
+"ctl %" (the control process alone) and "rec %" (the recorder process), both sampled from /proc over
+the steady part of the run (from 3 s after start to the last sample before exit), and "all %"
+(os.wait4's rusage of the daemon, which includes its waited-for recorder process and the start-up:
+imports, kernel cache load, per second of wall time). The simulator's CPU is not counted. Targets at
+1 kHz: p99 <= 1 ms, <= 0.1 % late ticks, zero recorder drops, daemon <= 50 % of one core.
 """
 
 from __future__ import annotations
@@ -17,6 +21,7 @@ import os
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 
@@ -37,6 +42,65 @@ max_age_s = 0.2
 """
 
 
+CLK = os.sysconf("SC_CLK_TCK")
+
+
+def _cpu_s(pid: int) -> float | None:
+    """utime + stime of one process (all its threads, not its children), s; None once it is gone."""
+    try:
+        with open(f"/proc/{pid}/stat") as fh:
+            f = fh.read().rsplit(")", 1)[1].split()
+        return (int(f[11]) + int(f[12])) / CLK
+    except (OSError, IndexError, ValueError):
+        return None
+
+
+def _children(pid: int) -> list[int]:
+    try:
+        with open(f"/proc/{pid}/task/{pid}/children") as fh:
+            return [int(x) for x in fh.read().split()]
+    except OSError:
+        return []
+
+
+class CpuSampler(threading.Thread):
+    """Samples the CPU time of the daemon and of its recorder child every `period` s."""
+
+    def __init__(self, pid: int, t0: float, warmup_s: float = 3.0, period: float = 0.2) -> None:
+        super().__init__(daemon=True)
+        self.pid, self.t0, self.warmup_s, self.period = pid, t0, warmup_s, period
+        self.first: tuple | None = None
+        self.last: tuple | None = None
+        self.stop = threading.Event()
+
+    def run(self) -> None:
+        while not self.stop.wait(self.period):
+            now = time.monotonic()
+            ctl = _cpu_s(self.pid)
+            if ctl is None:
+                return
+            rec = 0.0
+            for c in _children(self.pid):
+                try:
+                    with open(f"/proc/{c}/cmdline", "rb") as fh:
+                        if b"recorder_process" not in fh.read():
+                            continue
+                except OSError:
+                    continue
+                rec += _cpu_s(c) or 0.0
+            sample = (now, ctl, rec)
+            if now - self.t0 >= self.warmup_s and self.first is None:
+                self.first = sample
+            if self.first is not None:
+                self.last = sample
+
+    def percent(self) -> tuple[float, float]:
+        if self.first is None or self.last is None or self.last[0] - self.first[0] < 1.0:
+            return float("nan"), float("nan")
+        dt = self.last[0] - self.first[0]
+        return ((self.last[1] - self.first[1]) / dt * 100, (self.last[2] - self.first[2]) / dt * 100)
+
+
 def run_once(rate: float, seconds: float, tmp: Path) -> dict:
     baud = 2_000_000 if rate > 500 else 921_600
     tmp.mkdir(parents=True, exist_ok=True)
@@ -47,11 +111,16 @@ def run_once(rate: float, seconds: float, tmp: Path) -> dict:
         cmd = [sys.executable, "-m", "bridge.cli", "run", "--link", sim.device, "--config", str(cfg),
                "--out", str(out), "--duration", str(seconds), "--log-level", "warning"]
         t0 = time.monotonic()
-        p = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+        p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+        sampler = CpuSampler(p.pid, t0)
+        sampler.start()
         _, status, ru = os.wait4(p.pid, 0)
+        sampler.stop.set()
+        sampler.join()
         wall = time.monotonic() - t0
         p.returncode = os.waitstatus_to_exitcode(status)
         err = p.stderr.read().decode()
+        stdout = p.stdout.read().decode()
     files = sorted(out.glob("*.mcap"))
     lat, late, stats = [], 0, {}
     size = sum(f.stat().st_size for f in files)
@@ -71,13 +140,25 @@ def run_once(rate: float, seconds: float, tmp: Path) -> dict:
     span = (t_last - t_first) / 1e9 if lat.size > 1 else float("nan")
     # the daemon's CPU includes start-up (imports, kernel cache load): report it per second of wall time
     cpu = (ru.ru_utime + ru.ru_stime) / wall * 100
+    ctl_cpu, rec_cpu = sampler.percent()
     return {"rate_hz": rate, "baud": baud, "ticks": int(lat.size), "tick_rate_hz": lat.size / span if span else 0,
             "p50_us": float(np.percentile(lat, 50)) if lat.size else float("nan"),
             "p99_us": float(np.percentile(lat, 99)) if lat.size else float("nan"),
             "max_us": float(lat.max()) if lat.size else float("nan"),
-            "late_pct": 100.0 * late / max(1, lat.size), "cpu_pct": cpu,
-            "mcap_bytes_per_s": size / max(span, 1e-9), "recorder_dropped": stats.get("dropped_by_recorder"),
+            "late_pct": 100.0 * late / max(1, lat.size), "cpu_pct": cpu, "ctl_cpu_pct": ctl_cpu,
+            "rec_cpu_pct": rec_cpu,
+            "mcap_bytes_per_s": size / max(span, 1e-9), "recorder_dropped": _recorder_line(stdout)[0] or stats.get("dropped_by_recorder"),
+            "high_water": _recorder_line(stdout)[1],
             "exit": p.returncode, "stderr_tail": err.strip().splitlines()[-3:]}
+
+
+def _recorder_line(stdout: str) -> tuple[str | None, str]:
+    """(dropped, queue high water) from the daemon's exit line "recorder: N dropped, queue high water M"
+    (None, "?") when the daemon does not print it."""
+    for line in reversed(stdout.splitlines()):
+        if line.startswith("recorder:") and "high water" in line:
+            return line.split()[1], line.rsplit(None, 1)[-1]
+    return None, "?"
 
 
 def main() -> int:
@@ -89,14 +170,15 @@ def main() -> int:
     rates = [float(r) for r in args.rates.split(",")]
     print(f"load average at start: {os.getloadavg()}")
     print(f"{'rate':>6} {'baud':>8} {'ticks':>7} {'Hz':>7} {'p50 us':>8} {'p99 us':>8} {'max us':>9} "
-          f"{'late %':>7} {'CPU %':>6} {'MCAP B/s':>10} {'drops':>6}")
+          f"{'late %':>7} {'ctl %':>6} {'rec %':>6} {'sum %':>6} {'all %':>6} {'MCAP B/s':>10} {'drops':>6} {'hw':>6}")
     with tempfile.TemporaryDirectory() as tmp:
         for rate in rates:
             for rep in range(args.reps):
                 r = run_once(rate, args.seconds, Path(tmp) / f"{rep}")
                 print(f"{r['rate_hz']:6.0f} {r['baud']:8d} {r['ticks']:7d} {r['tick_rate_hz']:7.1f} "
                       f"{r['p50_us']:8.0f} {r['p99_us']:8.0f} {r['max_us']:9.0f} {r['late_pct']:7.3f} "
-                      f"{r['cpu_pct']:6.1f} {r['mcap_bytes_per_s']:10.0f} {r['recorder_dropped']!s:>6}"
+                      f"{r['ctl_cpu_pct']:6.1f} {r['rec_cpu_pct']:6.1f} {r['ctl_cpu_pct'] + r['rec_cpu_pct']:6.1f} "
+                      f"{r['cpu_pct']:6.1f} {r['mcap_bytes_per_s']:10.0f} {r['recorder_dropped']!s:>6} {r['high_water']:>6}"
                       + ("" if r["exit"] == 0 else f"  exit {r['exit']}: {r['stderr_tail']}"), flush=True)
     print(f"load average at end: {os.getloadavg()}")
     return 0

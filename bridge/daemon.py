@@ -757,4 +757,6 @@ def cli(argv: list[str], prog: str = "armbridge run") -> int:
     summary = daemon.run(duration_s=args.duration)
     for path in summary.recording:
         print(f"recording: {path}")
+    if summary.recording:
+        print(f"recorder: {summary.recorder_dropped} dropped, queue high water {summary.recorder_high_water}")
     return 0

@@ -116,6 +116,10 @@ class RecorderConfig:
     chunk_seconds: float = 0.5  # max age of an open chunk: bounds what a crash can lose
     chunk_bytes: int = 1 * MiB  # uncompressed chunk size that closes a chunk early
     min_free_bytes: int = 64 * MiB  # stop cleanly before the disk is full
+    # CPU policy of the recorder process (bridge.recorder_process only): "idle" (SCHED_IDLE: runs only
+    # on otherwise idle CPU, never delays the control loop; under sustained full load it falls behind,
+    # then drops, counted), "batch" (SCHED_BATCH at nice 10: a guaranteed share), "normal" (inherited)
+    process_priority: str = "idle"
 
     def __post_init__(self) -> None:
         self.out_dir = Path(self.out_dir)
@@ -129,6 +133,8 @@ class RecorderConfig:
             raise ValueError(f"rotate_bytes must be >= 1 or None, not {self.rotate_bytes}")
         if self.rotate_seconds is not None and not self.rotate_seconds > 0:
             raise ValueError(f"rotate_seconds must be > 0 or None, not {self.rotate_seconds}")
+        if self.process_priority not in ("idle", "batch", "normal"):
+            raise ValueError(f"process_priority must be 'idle', 'batch' or 'normal', not {self.process_priority!r}")
         if self.min_free_bytes < 0:
             raise ValueError(f"min_free_bytes must be >= 0, not {self.min_free_bytes}")
         if self.prefix is not None and (not self.prefix or "/" in self.prefix or self.prefix.startswith(".")):

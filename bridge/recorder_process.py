@@ -31,7 +31,7 @@ already wrote stays in the file, which `armbridge recover` indexes.
 
 from __future__ import annotations
 
-import errno
+import collections
 import fcntl
 import logging
 import os
@@ -66,6 +66,7 @@ OP_MSG, OP_TOPIC, OP_ROTATE, OP_CLOSE = 1, 2, 3, 4
 PIPE_BYTES = 1 << 20  # F_SETPIPE_SZ wish: ~100 ms of 1 kHz recording; the kernel may cap it
 FLUSH_BYTES = 32 * 1024  # a write() also flushes when the buffer reaches this
 FLUSH_PERIOD_NS = 1_000_000  # the daemon's flush period: at most one pipe write per ms
+BACKLOG_BLOCK = 64 * 1024
 MEASURE_EVERY = 16  # flushes between two FIONREAD looks at the pipe (for queue_high_water)
 STATUS_PERIOD_S = 0.1
 START_TIMEOUT_S = 60.0  # the child imports mcap and zstandard; a loaded machine is slow
@@ -94,7 +95,12 @@ class ProcessRecorder:
         self._on_error = on_error
         self._prefix = config.prefix or default_prefix()
         self._lock = threading.Lock()  # the caller side: buffer, topic ids, counters
-        self._buf = bytearray()
+        self._buf = bytearray()  # records not yet offered to the pipe
+        # what the pipe could not take, in blocks of ~BACKLOG_BLOCK: a partial write never moves the
+        # rest of a big buffer (a memmove of megabytes per flush would itself make ticks late)
+        self._backlog: collections.deque[bytearray] = collections.deque()
+        self._backlog_off = 0  # bytes of _backlog[0] already written
+        self._backlog_bytes = 0  # unwritten bytes in _backlog
         self._topic_ids: dict[str, int] = {}
         self._raw_ids: dict[tuple[str, str], int] = {}
         self._accepting = False
@@ -242,7 +248,7 @@ class ProcessRecorder:
             deadline = None if timeout is None else time.monotonic() + timeout
             self._flush()
             self._buf += _REC.pack(OP_CLOSE, 0, 0, 0, 0)
-            while self._buf and self._fd >= 0:
+            while (self._buf or self._backlog) and self._fd >= 0:
                 left = None if deadline is None else deadline - time.monotonic()
                 if left is not None and left <= 0:
                     break
@@ -251,11 +257,10 @@ class ProcessRecorder:
                 except OSError:
                     break
                 self._flush()
-            if self._buf:
-                lost = self._count_records(self._buf)
+            if self._buf or self._backlog:
+                lost = self._discard_unsent()
                 self._dropped += lost
                 log.error("recorder process did not take the last %d messages in time", lost)
-                self._buf.clear()
             if self._fd >= 0:
                 os.close(self._fd)  # EOF: the child finishes even without the CLOSE record
                 self._fd = -1
@@ -329,7 +334,7 @@ class ProcessRecorder:
             self._dropped += 1
             return False
         buf = self._buf
-        if self._enqueued and (len(buf) + self._pipe_bytes) >= self._limit_bytes:
+        if self._enqueued and (len(buf) + self._backlog_bytes + self._pipe_bytes) >= self._limit_bytes:
             self._dropped += 1
             self._log_drops()
             return False
@@ -371,24 +376,47 @@ class ProcessRecorder:
         if fd < 0:
             return
         buf = self._buf
-        if buf:
-            try:
-                n = os.write(fd, buf)
-            except BlockingIOError:
+        backlog = self._backlog
+        try:
+            if buf:
                 n = 0
-            except OSError as err:  # EPIPE: the child is gone; the status thread reports why
-                lost = self._count_records(buf)
-                self._dropped += lost
+                if not backlog:
+                    try:
+                        n = os.write(fd, buf)
+                    except BlockingIOError:
+                        pass
+                if n < len(buf):  # keep order: behind what is already waiting
+                    rest = memoryview(buf)[n:]
+                    if backlog and len(backlog[-1]) < BACKLOG_BLOCK:
+                        backlog[-1] += rest
+                    else:
+                        backlog.append(bytearray(rest))
+                    rest.release()
+                    self._backlog_bytes += len(buf) - n
                 buf.clear()
-                os.close(fd)
-                self._fd = -1
-                self._accepting = False
-                log.error("recorder process pipe closed (%s): %d buffered messages lost", err, lost)
-                return
-            if n:
-                del buf[:n]
+            while backlog:
+                head = backlog[0]
+                with memoryview(head) as view:
+                    try:
+                        n = os.write(fd, view[self._backlog_off:])
+                    except BlockingIOError:
+                        break
+                self._backlog_off += n
+                self._backlog_bytes -= n
+                if self._backlog_off < len(head):
+                    break  # the pipe is full
+                backlog.popleft()
+                self._backlog_off = 0
+        except OSError as err:  # EPIPE: the child is gone; the status thread reports why
+            lost = self._discard_unsent()
+            self._dropped += lost
+            os.close(fd)
+            self._fd = -1
+            self._accepting = False
+            log.error("recorder process pipe closed (%s): %d buffered messages lost", err, lost)
+            return
         self._flushes += 1
-        if buf:  # the pipe took less than offered: it is full
+        if backlog:  # the pipe took less than offered: it is full
             self._pipe_bytes = self._pipe_size
         elif self._pipe_bytes == self._pipe_size or self._flushes % MEASURE_EVERY == 0:
             # not every flush: an ioctl costs about as much as the write
@@ -398,7 +426,7 @@ class ProcessRecorder:
                 self._pipe_bytes = 0
         if self._enqueued:
             per_msg = self._bytes_in / self._enqueued
-            backlog = int((len(buf) + self._pipe_bytes) / per_msg)
+            backlog = int((self._backlog_bytes + self._pipe_bytes) / per_msg)
             if backlog > self._high_water:
                 self._high_water = backlog
             self._limit_bytes = self.config.queue_size * per_msg
@@ -412,6 +440,17 @@ class ProcessRecorder:
                             "unencodable; %d dropped in total)", self._dropped - self._dropped_logged,
                             now - self._last_drop_log, self._dropped)
                 self._dropped_logged, self._last_drop_log = self._dropped, now
+
+    def _discard_unsent(self) -> int:
+        """Drop everything not yet in the pipe; returns the number of messages in it."""
+        parts = [memoryview(b) for b in self._backlog]
+        if parts:
+            parts[0] = parts[0][self._backlog_off:]
+        n = self._count_records(b"".join(parts) + bytes(self._buf))
+        self._backlog.clear()
+        self._backlog_off = self._backlog_bytes = 0
+        self._buf.clear()
+        return n
 
     @staticmethod
     def _count_records(buf) -> int:
@@ -467,7 +506,7 @@ class ProcessRecorder:
                 # the child died: everything not confirmed written is lost
                 lost = self._enqueued - self._child.get("written", 0) - self._child.get("dropped", 0)
                 self._dropped += max(0, lost)
-                self._buf.clear()
+                self._discard_unsent()
         log.error("recording stopped: %s (later writes are dropped)", err)
         if self._on_error is not None:
             try:
@@ -547,6 +586,7 @@ class _Child:
         parent = init["parent"]
         cfg: RecorderConfig = init["config"]
         cfg.prefix = init["prefix"]
+        _set_priority(cfg.process_priority)
         self.rec = rec = Recorder(cfg, init["metadata"], init["attachments"], on_error=self.on_error)
         try:
             rec._begin()
@@ -655,17 +695,18 @@ class _Child:
             rec._fail(err)
 
 
-def _yield_cpu() -> None:
-    """Run at the lowest CPU priority: on a machine with few cores the control loop (and the firmware
-    link) must win every wake-up; the recorder has ~100 ms of pipe and the local buffer to catch up."""
-    how = os.environ.get("ARMBRIDGE_RECORDER_SCHED", "idle")
+def _set_priority(how: str) -> None:
+    """Lower this process's CPU priority (RecorderConfig.process_priority): on a machine with few cores
+    the control loop and the link must win every wake-up; the recorder has the pipe (~1 s of 1 kHz
+    recording) and the parent's backlog (queue_size messages) to catch up."""
     try:
         if how == "idle" and hasattr(os, "SCHED_IDLE"):
             os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
-        elif how == "nice":
-            os.nice(19)
+        elif how == "batch" and hasattr(os, "SCHED_BATCH"):
+            os.sched_setscheduler(0, os.SCHED_BATCH, os.sched_param(0))
+            os.nice(10)
     except OSError as err:
-        log.warning("cannot lower the recorder process's priority: %s", err)
+        log.warning("cannot set the recorder process's CPU priority to %s: %s", how, err)
 
 
 def main(argv: list[str]) -> int:
@@ -674,7 +715,6 @@ def main(argv: list[str]) -> int:
     for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
         signal.signal(sig, signal.SIG_IGN)
     data_fd, status_fd = int(argv[0]), int(argv[1])
-    _yield_cpu()
     return _Child(data_fd, status_fd).run()
 
 

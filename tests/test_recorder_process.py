@@ -318,3 +318,19 @@ def test_daemon_faults_when_the_disk_fills(tmp_path, tiny_tmpfs):
     assert any("recording failed" in f for f in s.faults), s.faults
     assert s.recorder_error and "DiskFullError" in s.recorder_error
     assert len(list(TolerantReader(tiny_tmpfs / "d.mcap"))) > 1000
+
+
+@pytest.mark.parametrize("priority, policy", [("idle", os.SCHED_IDLE), ("batch", os.SCHED_BATCH)])
+def test_the_recorder_process_runs_at_the_configured_cpu_priority(tmp_path, priority, policy):
+    """process_priority "idle" puts the child under SCHED_IDLE (the control loop always wins the CPU),
+    "batch" under SCHED_BATCH at nice 10; the control process keeps its own policy."""
+    rec = make(tmp_path, process_priority=priority).start()
+    try:
+        assert os.sched_getscheduler(rec.pid) == policy
+        assert os.sched_getscheduler(0) == os.SCHED_OTHER
+        if priority == "batch":
+            assert os.getpriority(os.PRIO_PROCESS, rec.pid) == os.getpriority(os.PRIO_PROCESS, 0) + 10
+    finally:
+        rec.close()
+    with pytest.raises(ValueError, match="process_priority"):
+        RecorderConfig(process_priority="realtime")
