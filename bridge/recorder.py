@@ -3,6 +3,9 @@
 A `Recorder` is a listener with its own thread. The control loop calls `write_raw()` / `write()`, which
 only append a small tuple to a bounded queue (never touching disk, never encoding JSON); the recorder
 thread encodes, builds chunks and writes them. The topic contract is `bridge.topics` / `logs/README.md`.
+The daemon uses the process-backed twin, `bridge.recorder_process.ProcessRecorder`, which runs this
+writer code (`_drain`, `_periodic`, `_end`) in a child process so none of it shares the control loop's
+GIL.
 
 Crash safety: the current chunk is closed, written and flushed to the OS at least every
 `chunk_seconds` (0.5 s) and the file is fsync'ed at most ~2/s, so after SIGKILL everything recorded more
@@ -134,7 +137,8 @@ class RecorderConfig:
         if self.rotate_seconds is not None and not self.rotate_seconds > 0:
             raise ValueError(f"rotate_seconds must be > 0 or None, not {self.rotate_seconds}")
         if self.process_priority not in ("idle", "batch", "normal"):
-            raise ValueError(f"process_priority must be 'idle', 'batch' or 'normal', not {self.process_priority!r}")
+            raise ValueError(f"process_priority must be 'idle', 'batch' or 'normal', "
+                             f"not {self.process_priority!r}")
         if self.min_free_bytes < 0:
             raise ValueError(f"min_free_bytes must be >= 0, not {self.min_free_bytes}")
         if self.prefix is not None and (not self.prefix or "/" in self.prefix or self.prefix.startswith(".")):

@@ -1,30 +1,31 @@
 """The MCAP recorder in its own process: the control process only appends bytes to a pipe.
 
-`ProcessRecorder` has the API of `bridge.recorder.Recorder` (the daemon uses this one). Its
-`write_raw()` / `write()` run in the caller: a typed topic is JSON-encoded there (orjson, a few µs), and
-each message becomes one small framed record appended to a local buffer. `flush()` (the daemon calls it
-once per loop turn, limited to one write per ms; writes also flush when the buffer passes FLUSH_BYTES)
-hands the buffer to a pipe opened O_NONBLOCK (1 MiB where the kernel allows), so the caller never blocks: when the pipe is full the
-rest stays in the bounded local buffer, and when the estimated backlog (local buffer plus pipe, in
-messages) reaches `queue_size`, new messages are dropped and counted. The recorder process runs the
-threaded recorder's own writer code (`Recorder._drain` / `_periodic` on one thread): chunks, zstd,
-writes, fsync, rotation, the free-space check and the ENOSPC transactions all happen there, off the
-control process's GIL and heap (why: the recorder thread's Python work held the GIL for up to a switch
-interval at a time, which made ~0.3 % of 1 kHz ticks late).
+`ProcessRecorder` has the API of `bridge.recorder.Recorder`; the daemon uses this one. `write_raw()` and
+`write()` run in the caller: a typed topic is JSON-encoded there (orjson, ~1 µs) and each message
+becomes one small framed record in a local buffer. `flush(period_ns)` (the daemon calls it every loop
+turn with 1 ms) hands the buffer to a pipe opened O_NONBLOCK (1 MiB where the kernel allows); a write
+also flushes once the buffer passes FLUSH_BYTES. The caller never blocks: what the pipe cannot take
+waits in a backlog of blocks, and once the estimated backlog (pipe plus local, in messages) reaches
+`queue_size`, new messages are dropped and counted. The child runs the threaded recorder's own writer
+code (`Recorder._drain` / `_periodic`, on one thread): chunks, zstd, writes, fsync, rotation, the
+free-space check and the ENOSPC transactions, all off the control process's GIL and heap. Why: in the
+daemon, a recorder thread held the GIL for up to a switch interval at a time and its queued messages
+fed the garbage collector; both made ~0.3 % of 1 kHz ticks late.
 
-Wire format, parent -> child, one pipe: records `<BHQQI` (op, topic id, log time ns, publish time ns,
-payload length) followed by the payload. Ops: MSG (a message on a topic id), TOPIC (defines a topic id:
-payload is the topic name, the publish-time field is 1 for a typed JSON topic, 0 for raw MAVLink),
-ROTATE, CLOSE. Before the first record the parent sends one length-prefixed pickle with the config,
-metadata, attachments, prefix and log level. Child -> parent, a second pipe: length-prefixed pickles
-(`started`, `stats` every STATUS_PERIOD_S and after each rotation, `error`, `final`).
+Wire format, parent -> child (one pipe): first one length-prefixed pickle (config, metadata,
+attachments, prefix, log level, parent pid), then records `<BHQQI` (op, topic id, log time ns, publish
+time ns, payload length) each followed by its payload. Ops: MSG (a message on a topic id), TOPIC
+(defines a topic id: the payload is the topic name, the publish-time field 1 for a typed JSON topic, 0
+for raw MAVLink), ROTATE, CLOSE. Child -> parent (a second pipe): length-prefixed pickled dicts
+`started` / `start_failed`, `stats` (every STATUS_PERIOD_S and after each rotation), `error`, `final`.
 
-The child ignores SIGINT, SIGTERM and SIGHUP: the parent alone ends it, over the pipe. On end of file
-(the parent closed it, or died, even by SIGKILL) the child writes everything received, finishes the file
-(summary and index) and exits, so a killed daemon still leaves a valid, indexed recording. It also exits
-when it is re-parented. If the child dies (killed, crashed), the parent sees the status pipe close
-without a `final` record: `error` is set and `on_error` fires (on the status thread); what the child
-already wrote stays in the file, which `armbridge recover` indexes.
+The child ignores SIGINT, SIGTERM and SIGHUP: the parent alone ends it, over the pipe. At end of file
+(the parent closed the pipe, or died, even by SIGKILL) it writes everything received, finishes the file
+(summary and index) and exits, so a killed daemon still leaves a valid, indexed recording; it also
+finishes and exits when it finds itself re-parented. It runs under SCHED_IDLE by default
+(`RecorderConfig.process_priority`). If the child dies, the parent sees the status pipe close without
+`final`: `error` is set and `on_error` fires (on the status thread); what the child wrote stays in the
+file, and `armbridge recover` indexes it.
 
     python -m bridge.recorder_process DATA_FD STATUS_FD    (started by ProcessRecorder only)
 """
