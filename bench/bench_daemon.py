@@ -72,6 +72,7 @@ class CpuSampler(threading.Thread):
         self.first: tuple | None = None
         self.last: tuple | None = None
         self.stop = threading.Event()
+        self.rec_pid: int | None = None
 
     def run(self) -> None:
         while not self.stop.wait(self.period):
@@ -79,15 +80,18 @@ class CpuSampler(threading.Thread):
             ctl = _cpu_s(self.pid)
             if ctl is None:
                 return
-            rec = 0.0
-            for c in _children(self.pid):
-                try:
-                    with open(f"/proc/{c}/cmdline", "rb") as fh:
-                        if b"recorder_process" not in fh.read():
-                            continue
-                except OSError:
-                    continue
-                rec += _cpu_s(c) or 0.0
+            if self.rec_pid is None:
+                for c in _children(self.pid):
+                    try:
+                        with open(f"/proc/{c}/cmdline", "rb") as fh:
+                            if b"recorder_process" in fh.read():
+                                self.rec_pid = c
+                                self.first = None  # measure both over the same window
+                    except OSError:
+                        continue
+            rec = _cpu_s(self.rec_pid) if self.rec_pid is not None else 0.0
+            if rec is None:  # exited first: keep its last reading
+                rec = self.last[2] if self.last else 0.0
             sample = (now, ctl, rec)
             if now - self.t0 >= self.warmup_s and self.first is None:
                 self.first = sample
