@@ -44,7 +44,6 @@ from mcap.records import (
     DataEnd,
     Footer,
     Header,
-    Message,
     MessageIndex,
     Metadata,
     MetadataIndex,
@@ -66,6 +65,7 @@ MCAP_MAGIC = b"\x89MCAP0\r\n"
 LIBRARY = f"armbridge {__version__}"
 PROFILE = ""
 MiB = 1024 * 1024
+_MESSAGE_HEAD = struct.Struct("<BQHIQQ")  # opcode, record length, channel id, sequence, log/publish time
 
 #: All writes to recording files, and free-space checks, go through these; tests replace them to inject
 #: ENOSPC or a nearly full disk.
@@ -230,9 +230,12 @@ class _McapFile:
         else:
             self._chunk_start = min(self._chunk_start, log_time)
             self._chunk_end = max(self._chunk_end, log_time)
-        self._chunk_index.setdefault(channel_id, []).append((log_time, self._chunk.count))
-        Message(channel_id=channel_id, log_time=log_time, data=data, publish_time=publish_time,
-                sequence=sequence & 0xFFFFFFFF).write(self._chunk)
+        chunk = self._chunk
+        self._chunk_index.setdefault(channel_id, []).append((log_time, chunk.count))
+        # the bytes mcap.records.Message.write makes, in one pack instead of seven writes and two seeks
+        chunk.write(_MESSAGE_HEAD.pack(Opcode.MESSAGE, 22 + len(data), channel_id, sequence & 0xFFFFFFFF,
+                                       log_time, publish_time))
+        chunk.write(data)
         self.chunk_messages += 1
 
     # -- writes to disk ------------------------------------------------------------------------------
