@@ -120,6 +120,7 @@ class ProcessRecorder:
         self._limit_bytes = float("inf")  # backlog (bytes) at which messages are dropped
         self._dropped_logged = 0
         self._last_drop_log = 0.0
+        self._last_behind_log = -1e9
         self._fd = -1
         self._proc: subprocess.Popen | None = None
         self._status_fd = -1
@@ -430,6 +431,11 @@ class ProcessRecorder:
             backlog = int((self._backlog_bytes + self._pipe_bytes) / per_msg)
             if backlog > self._high_water:
                 self._high_water = backlog
+            if backlog * 2 > self.config.queue_size and time.monotonic() - self._last_behind_log >= 10.0:
+                self._last_behind_log = time.monotonic()
+                log.warning("the recorder process is %d messages behind (queue_size %d): the CPU is "
+                            "overloaded or the disk slow; drops follow if it does not catch up",
+                            backlog, self.config.queue_size)
             self._limit_bytes = self.config.queue_size * per_msg
         self._log_drops()
 

@@ -160,7 +160,8 @@ def test_start_errors_raise_in_the_caller_and_leave_no_process(tmp_path):
 # ---- back-pressure -----------------------------------------------------------------------------------
 def test_full_pipe_means_counted_drops_never_a_blocked_caller(tmp_path, caplog):
     """With the child stopped (SIGSTOP) the pipe fills: write() keeps returning at once, False once the
-    backlog reaches queue_size; every drop is counted and logged, queue_high_water shows the backlog,
+    backlog reaches queue_size; the backlog and every drop are logged, drops counted, queue_high_water
+    shows the backlog,
     and after SIGCONT exactly the accepted messages are in the file, in order."""
     rec = make(tmp_path, queue_size=10_000).start()
     os.kill(rec.pid, signal.SIGSTOP)
@@ -181,7 +182,7 @@ def test_full_pipe_means_counted_drops_never_a_blocked_caller(tmp_path, caplog):
     assert rec.stats.dropped == results.count(False)
     assert 9000 < rec.stats.queue_high_water < 10_300
     rec.close()
-    assert "recorder dropped" in caplog.text
+    assert "recorder dropped" in caplog.text and "messages behind" in caplog.text
     st = rec.stats
     assert st.written == len(accepted) and st.dropped == 40_000 - len(accepted)
     assert [m.log_time for _, _, m in read_messages(rec.paths[0])] == accepted
