@@ -50,7 +50,6 @@ from typing import Callable
 
 from bridge import topics
 from bridge.recorder import (
-    DiskFullError,
     Recorder,
     RecorderConfig,
     RecorderError,
