@@ -269,7 +269,7 @@ class Daemon:
                 self._last_stats_ns = now
                 self._write_stats(now)
             if self.recorder:
-                self.recorder.flush(1_000_000)  # at most one write() per ms to the recorder's pipe
+                self.recorder.flush(2_000_000)  # at most one write() per 2 ms to the recorder's pipe
             if watchdog_period_ns and now >= next_watchdog_ns:
                 next_watchdog_ns = now + watchdog_period_ns
                 self._notify.send("WATCHDOG=1", f"STATUS={self.supervisor.state.value}")

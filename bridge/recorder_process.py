@@ -3,7 +3,7 @@
 `ProcessRecorder` has the API of `bridge.recorder.Recorder`; the daemon uses this one. `write_raw()` and
 `write()` run in the caller: a typed topic is JSON-encoded there (orjson, ~1 µs) and each message
 becomes one small framed record in a local buffer. `flush(period_ns)` (the daemon calls it every loop
-turn with 1 ms) hands the buffer to a pipe opened O_NONBLOCK (1 MiB where the kernel allows); a write
+turn with 2 ms) hands the buffer to a pipe opened O_NONBLOCK (1 MiB where the kernel allows); a write
 also flushes once the buffer passes FLUSH_BYTES. The caller never blocks: what the pipe cannot take
 waits in a backlog of blocks, and once the estimated backlog (pipe plus local, in messages) reaches
 `queue_size`, new messages are dropped and counted. The child runs the threaded recorder's own writer
@@ -65,7 +65,7 @@ _LEN = struct.Struct("<I")
 OP_MSG, OP_TOPIC, OP_ROTATE, OP_CLOSE = 1, 2, 3, 4
 PIPE_BYTES = 1 << 20  # F_SETPIPE_SZ wish: ~100 ms of 1 kHz recording; the kernel may cap it
 FLUSH_BYTES = 32 * 1024  # a write() also flushes when the buffer reaches this
-FLUSH_PERIOD_NS = 1_000_000  # the daemon's flush period: at most one pipe write per ms
+FLUSH_PERIOD_NS = 2_000_000  # the daemon's flush period: at most one pipe write per 2 ms
 BACKLOG_BLOCK = 64 * 1024
 MEASURE_EVERY = 16  # flushes between two FIONREAD looks at the pipe (for queue_high_water)
 STATUS_PERIOD_S = 0.1
