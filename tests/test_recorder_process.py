@@ -281,9 +281,9 @@ def test_disk_full_in_the_child_calls_on_error_in_the_parent(tmp_path, tiny_tmpf
     and `error`, later writes are dropped, and the file is readable up to the last complete chunk."""
     errors = []
     rec = make(tmp_path, out_dir=tiny_tmpfs, prefix="full", chunk_bytes=64_000, on_error=errors.append).start()
-    i = 0
+    i = refused = 0
     while rec.error is None and i < 100_000:
-        rec.write_raw("arm", "rx", os.urandom(200), i)
+        refused += not rec.write_raw("arm", "rx", os.urandom(200), i)  # the error may land mid-loop
         i += 1
         if i % 500 == 0:
             rec.flush()
@@ -293,7 +293,7 @@ def test_disk_full_in_the_child_calls_on_error_in_the_parent(tmp_path, tiny_tmpf
     assert isinstance(rec.error, DiskFullError) and len(errors) == 1 and errors[0] is rec.error
     assert rec.write_raw("arm", "rx", b"x", 0) is False
     written = rec.stats.written
-    assert written > 1000 and rec.stats.dropped == rec.stats.enqueued - written + 1
+    assert written > 1000 and rec.stats.dropped == rec.stats.enqueued - written + refused + 1
     assert [m.log_time for _, _, m in TolerantReader(rec.paths[0])] == list(range(written))
 
 
