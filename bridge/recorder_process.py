@@ -27,7 +27,8 @@ finishes and exits when it finds itself re-parented. It runs under SCHED_IDLE by
 `final`: `error` is set and `on_error` fires (on the status thread); what the child wrote stays in the
 file, and `armbridge recover` indexes it.
 
-    python -m bridge.recorder_process DATA_FD STATUS_FD    (started by ProcessRecorder only)
+    python -c "...; bridge.recorder_process.main(argv)" PACKAGE_ROOT DATA_FD STATUS_FD
+    (started by ProcessRecorder only, with this package's root first on sys.path)
 """
 
 from __future__ import annotations
@@ -73,6 +74,11 @@ START_TIMEOUT_S = 60.0  # the child imports mcap and zstandard; a loaded machine
 _F_SETPIPE_SZ = getattr(fcntl, "F_SETPIPE_SZ", 1031)
 _FIONREAD = termios.FIONREAD
 _FOUR = b"\0\0\0\0"
+# The child must run this very code, whatever its working directory holds (`python -m` would put the
+# cwd first on sys.path: another checkout there would answer the import).
+_PACKAGE_ROOT = str(Path(__file__).resolve().parents[1])
+_CHILD_MAIN = ("import sys; sys.path.insert(0, sys.argv[1]); from bridge.recorder_process import main; "
+               "raise SystemExit(main(sys.argv[2:]))")
 
 
 class ProcessRecorder:
@@ -149,7 +155,7 @@ class ProcessRecorder:
             except OSError as err:  # above /proc/sys/fs/pipe-max-size: the default 64 KiB will do
                 log.debug("pipe size %d refused (%s)", PIPE_BYTES, err)
             self._proc = subprocess.Popen(
-                [sys.executable, "-m", "bridge.recorder_process", str(data_r), str(status_w)],
+                [sys.executable, "-c", _CHILD_MAIN, _PACKAGE_ROOT, str(data_r), str(status_w)],
                 pass_fds=(data_r, status_w), stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
                 close_fds=True)
         except OSError as err:

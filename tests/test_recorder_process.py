@@ -335,3 +335,16 @@ def test_the_recorder_process_runs_at_the_configured_cpu_priority(tmp_path, prio
         rec.close()
     with pytest.raises(ValueError, match="process_priority"):
         RecorderConfig(process_priority="realtime")
+
+
+def test_the_child_runs_this_code_whatever_the_working_directory_holds(tmp_path, monkeypatch):
+    """Started from a folder holding another `bridge` package (another checkout), the recorder process
+    still imports this one and records."""
+    decoy = tmp_path / "elsewhere"
+    (decoy / "bridge").mkdir(parents=True)
+    (decoy / "bridge" / "__init__.py").write_text("raise ImportError('the wrong checkout')\n")
+    monkeypatch.chdir(decoy)
+    rec = make(tmp_path).start()
+    rec.write(topics.BRIDGE_TIMING, 1, timing(1))
+    rec.close()
+    assert rec.error is None and [m.log_time for _, _, m in read_messages(rec.paths[0])] == [1]
