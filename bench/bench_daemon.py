@@ -105,12 +105,12 @@ class CpuSampler(threading.Thread):
         return ((self.last[1] - self.first[1]) / dt * 100, (self.last[2] - self.first[2]) / dt * 100)
 
 
-def run_once(rate: float, seconds: float, tmp: Path) -> dict:
+def run_once(rate: float, seconds: float, tmp: Path, realtime_priority: int = 0) -> dict:
     baud = 2_000_000 if rate > 500 else 921_600
     tmp.mkdir(parents=True, exist_ok=True)
     out = tmp / f"r{int(rate)}"
     cfg = tmp / "bench.toml"
-    cfg.write_text(CONFIG)
+    cfg.write_text(CONFIG.replace("[daemon]\n", f"[daemon]\nrealtime_priority = {realtime_priority}\n", 1))
     with SimulatorProcess(scenario="tremor", rate_hz=rate, baud=baud, seed=3) as sim:
         cmd = [sys.executable, "-m", "bridge.cli", "run", "--link", sim.device, "--config", str(cfg),
                "--out", str(out), "--duration", str(seconds), "--log-level", "warning"]
@@ -152,8 +152,16 @@ def run_once(rate: float, seconds: float, tmp: Path) -> dict:
             "late_pct": 100.0 * late / max(1, lat.size), "cpu_pct": cpu, "ctl_cpu_pct": ctl_cpu,
             "rec_cpu_pct": rec_cpu,
             "mcap_bytes_per_s": size / max(span, 1e-9), "recorder_dropped": _recorder_line(stdout)[0] or stats.get("dropped_by_recorder"),
-            "high_water": _recorder_line(stdout)[1],
+            "high_water": _recorder_line(stdout)[1], "coalesced": _coalesced(stdout),
             "exit": p.returncode, "stderr_tail": err.strip().splitlines()[-3:]}
+
+
+def _coalesced(stdout: str) -> str:
+    """Stale joint states the daemon skipped (newer one in the same read), from its "ticks:" exit line."""
+    for line in reversed(stdout.splitlines()):
+        if line.startswith("ticks:") and "coalesced " in line:
+            return line.split("coalesced ")[1].split()[0]
+    return "?"
 
 
 def _recorder_line(stdout: str) -> tuple[str | None, str]:
@@ -170,19 +178,23 @@ def main() -> int:
     ap.add_argument("--seconds", type=float, default=20.0)
     ap.add_argument("--rates", default="250,500,1000")
     ap.add_argument("--reps", type=int, default=1)
+    ap.add_argument("--realtime-priority", default="0",
+                    help="[daemon] realtime_priority values to run, comma-separated (0: normal scheduling; "
+                         "e.g. 0,50 measures both; SCHED_FIFO needs root or RLIMIT_RTPRIO)")
     args = ap.parse_args()
     rates = [float(r) for r in args.rates.split(",")]
+    prios = [int(x) for x in args.realtime_priority.split(",")]
     print(f"load average at start: {os.getloadavg()}")
-    print(f"{'rate':>6} {'baud':>8} {'ticks':>7} {'Hz':>7} {'p50 us':>8} {'p99 us':>8} {'max us':>9} "
-          f"{'late %':>7} {'ctl %':>6} {'rec %':>6} {'sum %':>6} {'all %':>6} {'MCAP B/s':>10} {'drops':>6} {'hw':>6}")
+    print(f"{'fifo':>4} {'rate':>6} {'baud':>8} {'ticks':>7} {'Hz':>7} {'p50 us':>8} {'p99 us':>8} {'max us':>9} "
+          f"{'late %':>7} {'ctl %':>6} {'rec %':>6} {'sum %':>6} {'all %':>6} {'MCAP B/s':>10} {'drops':>6} {'hw':>6} {'coal':>5}")
     with tempfile.TemporaryDirectory() as tmp:
         for rate in rates:
-            for rep in range(args.reps):
-                r = run_once(rate, args.seconds, Path(tmp) / f"{rep}")
-                print(f"{r['rate_hz']:6.0f} {r['baud']:8d} {r['ticks']:7d} {r['tick_rate_hz']:7.1f} "
+            for prio, rep in [(p, k) for k in range(args.reps) for p in prios]:
+                r = run_once(rate, args.seconds, Path(tmp) / f"{rep}-{prio}", prio)
+                print(f"{prio:4d} {r['rate_hz']:6.0f} {r['baud']:8d} {r['ticks']:7d} {r['tick_rate_hz']:7.1f} "
                       f"{r['p50_us']:8.0f} {r['p99_us']:8.0f} {r['max_us']:9.0f} {r['late_pct']:7.3f} "
                       f"{r['ctl_cpu_pct']:6.1f} {r['rec_cpu_pct']:6.1f} {r['ctl_cpu_pct'] + r['rec_cpu_pct']:6.1f} "
-                      f"{r['cpu_pct']:6.1f} {r['mcap_bytes_per_s']:10.0f} {r['recorder_dropped']!s:>6} {r['high_water']:>6}"
+                      f"{r['cpu_pct']:6.1f} {r['mcap_bytes_per_s']:10.0f} {r['recorder_dropped']!s:>6} {r['high_water']:>6} {r['coalesced']:>5}"
                       + ("" if r["exit"] == 0 else f"  exit {r['exit']}: {r['stderr_tail']}"), flush=True)
     print(f"load average at end: {os.getloadavg()}")
     return 0

@@ -58,6 +58,9 @@ class DaemonConfig:
                         doc="arm-request sources accepted: button, command (COMMAND_LONG), cli")
     stats_period_s: float = _f(1.0, unit="s", min=0.1, max=60.0, doc="period of /link/stats records")
     tf_rate_hz: float = _f(50.0, unit="Hz", min=0.0, max=1000.0, doc="rate of the /tf 3D pose topic")
+    realtime_priority: int = _f(0, min=0, max=99,
+                                doc="SCHED_FIFO priority of the control loop, 1..99 (0: normal scheduling); "
+                                    "needs root or CAP_SYS_NICE, else a warning and normal scheduling")
 
 
 @dataclass(frozen=True)
@@ -71,6 +74,9 @@ class RecordingConfig:
     queue_size: int = _f(65536, min=256, max=2**24, doc="recorder queue length (items)")
     min_free_bytes: int = _f(64 * 1024 * 1024, unit="bytes", min=0, max=2**50,
                              doc="stop recording (and stop the arm) below this much free disk")
+    process_priority: str = _f("idle", choices=("idle", "batch", "normal"),
+                               doc="CPU policy of the recorder process: idle (SCHED_IDLE, only spare CPU), "
+                                   "batch (SCHED_BATCH, nice 10) or normal")
 
 
 @dataclass(frozen=True)

@@ -68,6 +68,7 @@ class DaemonSummary:
     active_ticks: int = 0
     latency: "LatencyHistogram" = field(default_factory=lambda: LatencyHistogram())
     late_ticks: int = 0
+    coalesced_states: int = 0  # joint states skipped because a newer one was already queued
     wrist_path_m: float = 0.0
     mode_changes: int = 0
     transitions: list = field(default_factory=list)  # (state, previous, event, reason)
@@ -162,7 +163,8 @@ class Daemon:
             self.recorder = ProcessRecorder(
                 RecorderConfig(out_dir=Path(out_dir or rec_cfg.dir), prefix=prefix,
                                rotate_bytes=rec_cfg.rotate_bytes, rotate_seconds=rec_cfg.rotate_seconds,
-                               queue_size=rec_cfg.queue_size, min_free_bytes=rec_cfg.min_free_bytes),
+                               queue_size=rec_cfg.queue_size, min_free_bytes=rec_cfg.min_free_bytes,
+                               process_priority=rec_cfg.process_priority),
                 metadata=self._metadata(),
                 attachments=({"config.toml": ("application/toml", config.text.encode())}
                              if config.text else None),
@@ -234,11 +236,31 @@ class Daemon:
             if self.recorder:
                 self.recorder.start()
             self._t0_ns = time.time_ns()
+            self._realtime(self.config.daemon.realtime_priority)
             self._notify.send("READY=1", f"STATUS=armbridge {__version__}: {self.supervisor.state.value}")
             self._loop(duration_s)
         finally:
             self._shutdown(opened)
         return self.summary
+
+    @staticmethod
+    def _realtime(priority: int) -> None:
+        """Run this (the control) thread under SCHED_FIFO at `priority`, as ros2_control's update loop
+        does: a frame that arrives while another process holds the CPU is then served at once instead of
+        after that process's time slice. SCHED_RESET_ON_FORK: threads and processes started from here
+        (the recorder's, the live view's) get normal scheduling. The loop sleeps between frames, and the
+        kernel's RT throttling (sched_rt_runtime_us) still bounds it if it ever spun."""
+        if priority <= 0:
+            return
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO | getattr(os, "SCHED_RESET_ON_FORK", 0),
+                                  os.sched_param(priority))
+        except (OSError, AttributeError) as err:
+            log.warning("[daemon] realtime_priority = %d: cannot switch the control loop to SCHED_FIFO (%s); "
+                        "running with normal scheduling (needs root or CAP_SYS_NICE, e.g. systemd's "
+                        "CPUSchedulingPolicy=fifo or AmbientCapabilities=CAP_SYS_NICE)", priority, err)
+            return
+        log.info("control loop runs SCHED_FIFO, priority %d", priority)
 
     # -- the loop --------------------------------------------------------------------------------
     def _loop(self, duration_s: float | None) -> None:
@@ -283,6 +305,11 @@ class Daemon:
         mid = msg.get_msgId()
         src = (msg.get_srcSystem(), msg.get_srcComponent())
         if mid == armlink.MAVLINK_MSG_ID_ARM_JOINT_STATE and src == CONTROLLER:
+            if link_name == "arm" and newer_state_queued(self.arm_link.queued()):
+                # Several states came in one read (the controller or this loop was held up): act on
+                # the newest only, as a servo loop must; the stale ones are recorded raw, and counted.
+                self.summary.coalesced_states += 1
+                return
             self._tick(rx)
         elif mid == armlink.MAVLINK_MSG_ID_ARM_TRANSDUCER and src == TRANSDUCER:
             self._on_sample(rx)
@@ -656,6 +683,17 @@ def _jsonable(obj):
     return str(obj)
 
 
+def newer_state_queued(queued) -> bool:
+    """True if a controller ARM_JOINT_STATE is among `queued` (frames of the same read, not yet handled).
+    The daemon then skips the state in hand; bridge.replay applies the same rule to a recording."""
+    for q in queued:
+        m = q.msg
+        if m.get_msgId() == armlink.MAVLINK_MSG_ID_ARM_JOINT_STATE and \
+                (m.get_srcSystem(), m.get_srcComponent()) == CONTROLLER:
+            return True
+    return False
+
+
 def _frame_transforms(syn, q, geometry, t_ns) -> dict:
     """The arm as a foxglove.FrameTransforms chain world -> s1 -> ... -> hand, from forward kinematics
     (one vectorised pass: relative poses of all 7 frames, one quaternion conversion)."""
@@ -759,4 +797,6 @@ def cli(argv: list[str], prog: str = "armbridge run") -> int:
         print(f"recording: {path}")
     if summary.recording:
         print(f"recorder: {summary.recorder_dropped} dropped, queue high water {summary.recorder_high_water}")
+    print(f"ticks: {summary.ticks}, late {summary.late_ticks}, coalesced {summary.coalesced_states} "
+          f"(stale joint states skipped: a newer one had arrived in the same read)")
     return 0

@@ -84,6 +84,8 @@ def reconstruct_ticks(session, config, syn) -> Ticks:
                             "sample_age_s", "selector")}
     seqs, rxs = [], []
     ok = bad = 0
+    skip = coalesced_states(session)
+    n_state = -1
     for t_ns, link, direction, data in session.iter_raw():
         if direction != "rx" or link == "operator":
             continue
@@ -107,6 +109,10 @@ def reconstruct_ticks(session, config, syn) -> Ticks:
             if mid == armlink.MAVLINK_MSG_ID_ARM_TRANSDUCER and src == TRANSDUCER:
                 asm.on_sample(decode_sample(msg), t_ns)
             elif mid == armlink.MAVLINK_MSG_ID_ARM_JOINT_STATE and src == CONTROLLER:
+                if link == "arm":
+                    n_state += 1
+                    if n_state in skip:
+                        continue  # the daemon skipped it too (a newer state came in the same read)
                 js = decode_joint_state(msg, cal)
                 inp = asm.on_state(syn, js, t_ns, active=False)
                 rows["dt_s"].append(inp.dt_s)
@@ -130,6 +136,19 @@ def reconstruct_ticks(session, config, syn) -> Ticks:
     }
     return Ticks(batch=batch, state_seq=np.asarray(seqs, dtype=np.int64), rx_ns=np.asarray(rxs, dtype=np.int64),
                  q=batch["q_measured"], frames_decoded=ok, frames_bad=bad)
+
+
+def coalesced_states(session) -> set[int]:
+    """Indices (in receive order) of the controller joint states on the arm link that the daemon did not
+    act on: a newer one had arrived in the same read (bridge.daemon.newer_state_queued). Frames of one
+    read carry the same receive time, so that is the test here: a state whose next state has its t_ns."""
+    times = []
+    for t_ns, link, direction, data in session.iter_raw():
+        if direction == "rx" and link == "arm" and len(data) >= 10 and data[0] == 0xFD \
+                and (data[7] | data[8] << 8 | data[9] << 16) == armlink.MAVLINK_MSG_ID_ARM_JOINT_STATE \
+                and (data[5], data[6]) == CONTROLLER:
+            times.append(t_ns)
+    return {i for i in range(len(times) - 1) if times[i + 1] == times[i]}
 
 
 def replay(path_or_paths, config_path: str | None = None) -> tuple[ReplayResult, object, object, Ticks]:

@@ -413,6 +413,11 @@ class Link(abc.ABC):
         """Frames decoded and queued, returned by the next recv() calls without waiting."""
         return len(self._rx)
 
+    def queued(self) -> tuple[Received, ...]:
+        """The frames `pending` counts, oldest first (a snapshot; recv() still returns them). They all came
+        in one read, so they carry the same receive time."""
+        return tuple(self._rx)
+
     @property
     def is_open(self) -> bool:
         return self._is_open

@@ -529,3 +529,31 @@ def test_replay_feeds_the_patient_stream_to_a_live_link(demo):
     span_rec = (sig[-1][0] - sig[0][0]) / 1e9
     span = got[-1][0] - got[0][0]
     assert span == pytest.approx(span_rec / 4, rel=0.25)
+
+
+def test_a_burst_of_states_is_answered_once_and_replays_bit_exact(tmp_path):
+    """The simulator is frozen (SIGSTOP) for 60 ms three times: it then sends the periods it owes in a
+    burst, the daemon acts on the newest state of each read and skips the stale ones (counted as
+    coalesced, still recorded raw), and `armbridge replay` applies the same rule: bit-identical."""
+    out = tmp_path / "logs"
+    with SimulatorProcess(scenario="reach", rate_hz=500, baud=921600, seed=1, extra=SIM_RELAXED) as sim:
+        d = DaemonProcess(sim.device, out, write_config(tmp_path), ["--duration", "6"]).start()
+        assert wait_for(lambda: recordings(out) and recordings(out)[0].stat().st_size > 20000, 30)
+        for _ in range(3):
+            time.sleep(0.5)
+            sim.proc.send_signal(signal.SIGSTOP)
+            time.sleep(0.06)
+            sim.proc.send_signal(signal.SIGCONT)
+        assert d.wait(30) == 0, d.log[-2000:]
+        stdout = d.proc.stdout.read()
+    line = next(ln for ln in stdout.splitlines() if ln.startswith("ticks:"))
+    ticks = int(line.split()[1].rstrip(","))
+    coalesced = int(line.split("coalesced ")[1].split()[0])
+    assert coalesced >= 3, line
+    rec = read_recording(recordings(out)[0])
+    assert len(rec.topics["/arm/joint_state"]) == ticks  # one typed record per tick acted on
+    assert rec.raw_counts["/mavlink/rx/arm"] > ticks + coalesced  # every frame recorded raw, skipped too
+    r = subprocess.run(ARMBRIDGE + ["replay", str(recordings(out)[0])], capture_output=True, text=True,
+                       timeout=120)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "bit-identical" in r.stdout
