@@ -53,14 +53,17 @@ def test_pty_lockstep_process(sig, tmp_path):
 
 
 def test_udp_process():
-    """`armbridge sim --udp 0` announces udp://127.0.0.1:PORT and streams to the host that spoke."""
-    p, dev = _start("--udp", "0")
+    """`armbridge sim --udp 0` announces udp://127.0.0.1:PORT and streams to the host that spoke, every
+    state in order. (Unpaced: on a loaded machine a stalled simulator catches up in a burst, and a paced
+    line would rightly drop what overflows its 50 ms queue; that is test_sim_link's subject, not this.)"""
+    p, dev = _start("--udp", "0", "--baud", "0")
     try:
         assert dev.startswith("udp://127.0.0.1:")
         with ScriptedHost(dev) as host:
             host.heartbeat()
             s = host.run(50, timeout=10)
-            assert len(s) == 50 and all(b.seq == a.seq + 1 for a, b in zip(s, s[1:]))
+            seqs = [m.seq for m in s]
+            assert len(s) == 50 and seqs == list(range(seqs[0], seqs[0] + 50)), seqs
     finally:
         p.terminate()
         p.communicate(timeout=10)
