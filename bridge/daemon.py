@@ -159,7 +159,8 @@ class Daemon:
         self.recorder = None
         if self.record:
             from bridge.recorder import RecorderConfig
-            from bridge.recorder_process import ProcessRecorder
+            from bridge.recorder_process import FLUSH_PERIOD_NS, ProcessRecorder
+            self._flush_period_ns = FLUSH_PERIOD_NS
             self.recorder = ProcessRecorder(
                 RecorderConfig(out_dir=Path(out_dir or rec_cfg.dir), prefix=prefix,
                                rotate_bytes=rec_cfg.rotate_bytes, rotate_seconds=rec_cfg.rotate_seconds,
@@ -291,7 +292,7 @@ class Daemon:
                 self._last_stats_ns = now
                 self._write_stats(now)
             if self.recorder:
-                self.recorder.flush(2_000_000)  # at most one write() per 2 ms to the recorder's pipe
+                self.recorder.flush(self._flush_period_ns)  # at most one pipe write() per 2 ms
             if watchdog_period_ns and now >= next_watchdog_ns:
                 next_watchdog_ns = now + watchdog_period_ns
                 self._notify.send("WATCHDOG=1", f"STATUS={self.supervisor.state.value}")
@@ -305,7 +306,7 @@ class Daemon:
         mid = msg.get_msgId()
         src = (msg.get_srcSystem(), msg.get_srcComponent())
         if mid == armlink.MAVLINK_MSG_ID_ARM_JOINT_STATE and src == CONTROLLER:
-            if link_name == "arm" and newer_state_queued(self.arm_link.queued()):
+            if link_name == "arm" and self.arm_link.pending and newer_state_queued(self.arm_link.queued()):
                 # Several states came in one read (the controller or this loop was held up): act on
                 # the newest only, as a servo loop must; the stale ones are recorded raw, and counted.
                 self.summary.coalesced_states += 1

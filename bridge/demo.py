@@ -140,7 +140,7 @@ def _print_summary(s) -> None:
     print()
     print("armbridge demo summary")
     print(f"  duration        {s.duration_s:.1f} s")
-    print(f"  ticks           {s.ticks} ({s.active_ticks} active)")
+    print(f"  ticks           {s.ticks} ({s.active_ticks} active; {s.coalesced_states} stale states skipped)")
     print(f"  latency         p50 {p50:.0f} us, p99 {p99:.0f} us, max {pmax:.0f} us; "
           f"late ticks {s.late_ticks}")
     print(f"  wrist path      {s.wrist_path_m:.3f} m")

@@ -29,7 +29,6 @@ log = logging.getLogger(__name__)
 SYSID = 1
 COMPID = 1  # MAV_COMP_ID_AUTOPILOT1
 
-STALL_REF, STALL_V, STALL_S = dyn.STALL_REF, dyn.STALL_V, dyn.STALL_S  # rad/s, rad/s, s
 WD_REST_V = 0.01   # rad/s
 WD_HOLD_S = 0.05   # s
 PARAMS_PER_PERIOD = 2  # PARAM_VALUE frames trickled per stream period while answering a list request
@@ -58,11 +57,11 @@ class MotorController:
         # The regulators and the plant run in firmware_sim.dynamics, one compiled call per period; _x is
         # their state, _prm their parameters.
         self._x = dyn.new_state()
+        # The plant's state is the first rows of the kernel's (its q, qd, at_low, at_high read it).
+        self.plant = Plant(pp, q0, self._slot_params("PMIN"), self._slot_params("PMAX"), state=self._x[:4])
         self._prm = dyn.new_params(pp)
         self._prm_version = -1
         self._sync_params()
-        # The plant's state is the first rows of the kernel's (its q, qd, at_low, at_high read it).
-        self.plant = Plant(pp, q0, self._slot_params("PMIN"), self._slot_params("PMAX"), state=self._x[:4])
         self._bits = dyn.new_bits()  # per joint: limit, saturation and stall flag bits
         self._bits[:] = [(_F_LOW if lo else 0) | (_F_HIGH if hi else 0)
                          for lo, hi in zip(self.plant.at_low, self.plant.at_high)]
@@ -111,8 +110,7 @@ class MotorController:
         for row, prefix in ((dyn.KP, "KP"), (dyn.KI, "KI"), (dyn.TMAX, "TMAX"), (dyn.PMIN, "PMIN"),
                             (dyn.PMAX, "PMAX"), (dyn.AMAX, "AMAX")):
             prm[row] = self._slot_params(prefix)
-        if hasattr(self, "plant"):
-            self.plant.pmin, self.plant.pmax = self._slot_params("PMIN"), self._slot_params("PMAX")
+        self.plant.pmin, self.plant.pmax = self._slot_params("PMIN"), self._slot_params("PMAX")
 
     def gains(self) -> dict[str, list[float]]:
         """The gains and torque limits the regulators run with now, per slot: KP, KI, TMAX."""

@@ -118,15 +118,9 @@ class ScriptedHost:
                     break
                 os.sched_yield()  # let the peer (or a kworker) run if it shares this CPU
             if data:
-                self.rx_bytes += len(data)
                 return data
         r = select.select([self._fileno()], [], [], timeout)[0]
-        if not r:
-            return b""
-        data = self._read_now()
-        if data:
-            self.rx_bytes += len(data)
-        return data
+        return self._read_now() if r else b""
 
     def _read_now(self) -> bytes:
         try:
@@ -142,6 +136,7 @@ class ScriptedHost:
             raise
         if self.fd is not None and not data:
             raise HostGone(errno.EIO, "device closed")
+        self.rx_bytes += len(data)
         return data
 
     def recv(self, timeout: float = 0.5) -> list:
