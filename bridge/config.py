@@ -56,6 +56,26 @@ class DaemonConfig:
                                        doc="measured position beyond a limit by more than this -> FAULT")
     sources: tuple = _f(("button", "command", "cli"),
                         doc="arm-request sources accepted: button, command (COMMAND_LONG), cli")
+    device_time_jump_s: float = _f(0.05, unit="s", min=0.001, max=10.0,
+                                   doc="a device time running ahead of the host clock by more than this "
+                                       "is a jump: the frame is not fresh")
+    stream_restart_frames: int = _f(5, min=2, max=1000,
+                                    doc="consecutive self-consistent frames after an anomaly that start a "
+                                        "new stream baseline (a rebooted device); FAULT while ACTIVE")
+    velocity_tolerance_factor: float = _f(2.0, min=1.0, max=20.0,
+                                          doc="a measured |velocity| above this times the joint's vel_max "
+                                              "(+ 0.5 rad/s) is implausible -> FAULT")
+    direction_window_s: float = _f(0.15, unit="s", min=0.02, max=2.0,
+                                   doc="commanded and measured joint displacement are compared over this")
+    direction_min_rad: float = _f(0.02, unit="rad", min=0.001, max=1.0,
+                                  doc="a joint commanded at least this far in a window that moved the "
+                                      "other way by half as much -> FAULT (sign/gear mismatch)")
+    disable_confirm_s: float = _f(0.5, unit="s", min=0.05, max=10.0,
+                                  doc="the controller must confirm a disable within this; else an alarm "
+                                      "(disable repeated every 0.1 s, zero set-points continue)")
+    operator_command_rate_hz: float = _f(20.0, unit="Hz", min=1.0, max=1000.0,
+                                         doc="COMMAND_LONG acted on per second per link (burst as many); "
+                                             "beyond it counted and dropped, except disarm (stop wins)")
     stats_period_s: float = _f(1.0, unit="s", min=0.1, max=60.0, doc="period of /link/stats records")
     tf_rate_hz: float = _f(50.0, unit="Hz", min=0.0, max=1000.0, doc="rate of the /tf 3D pose topic")
     realtime_priority: int = _f(0, min=0, max=99,

@@ -29,8 +29,11 @@ from pathlib import Path
 import numpy as np
 
 from bridge import __version__
+from bridge.clock import Clock
 from bridge.config import Config, ConfigError, load_config
 from bridge.inputs import InputAssembler
+from bridge.monitor import (FRESH, RESTART, DriveGuard, JointPlausibility, PlausibilityLimits, StreamFreshness,
+                            describe, instant_neutral, newer_by_content)
 from bridge.safety import Observation, State, Supervisor, Transition
 from drivers import armlink
 from drivers.dialect import JOINT_SLOTS, dialect_hash
@@ -40,8 +43,9 @@ log = logging.getLogger("armbridge.daemon")
 
 _ZERO6 = (0.0,) * 6
 SUPERVISE_PERIOD_NS = 5_000_000  # between ticks: a silent link is noticed within 5 ms of its deadline
-STUCK_MIN_RAD_S = 0.05   # a set-point above this must move the encoder ...
-STUCK_S = 0.2            # ... within this much device time (0.01 rad: hundreds of counts)
+#: Frames taken from a non-control link per loop turn: a flood on one link cannot hold the tick off
+#: (what it does not take waits in the OS buffer, where the kernel drops it when full).
+OTHER_LINK_FRAMES_PER_TURN = 8
 CONTROLLER = (1, 1)
 TRANSDUCER = (1, 158)
 HOST = (1, 191)
@@ -57,6 +61,9 @@ _JOINT_FAULT_BITS = {
     armlink.ARM_JOINT_FLAGS_ENCODER_FAULT: "encoder fault",
     armlink.ARM_JOINT_FLAGS_STALLED: "stalled",
 }
+_CONTROLLER_STATE_NAMES = {getattr(armlink, n): n[len("ARM_CONTROLLER_STATE_"):]
+                           for n in dir(armlink) if n.startswith("ARM_CONTROLLER_STATE_") and
+                           isinstance(getattr(armlink, n), int) and not n.endswith("_ENUM_END")}
 
 
 @dataclass
@@ -69,6 +76,8 @@ class DaemonSummary:
     latency: "LatencyHistogram" = field(default_factory=lambda: LatencyHistogram())
     late_ticks: int = 0
     coalesced_states: int = 0  # joint states skipped because a newer one was already queued
+    stale_rejects: dict = field(default_factory=dict)  # stream -> {verdict: count} (bridge.monitor)
+    rate_limited: int = 0      # operator commands dropped by the per-link rate limit
     wrist_path_m: float = 0.0
     mode_changes: int = 0
     transitions: list = field(default_factory=list)  # (state, previous, event, reason)
@@ -115,13 +124,15 @@ class Daemon:
 
     def __init__(self, config: Config, link_urls: list[str], *, operator_url: str = "",
                  record: bool | None = None, out_dir: str | Path | None = None, prefix: str | None = None,
-                 rerun: str | None = None):
+                 rerun: str | None = None, clock: Clock | None = None):
         from bridge import synergy
         from drivers.link import open_link
         from drivers.motor_controller import EncoderCalibration, MotorController
         from drivers.transducer_board import TransducerBoard
 
         self.config = config
+        # every deadline and age on the monotonic clock; the wall clock is read once, as a label
+        self.clock = clock or Clock()
         self.syn = synergy
         self.syn_config = config.synergy
         self.syn_state = synergy.SynergyState.initial()
@@ -141,16 +152,30 @@ class Daemon:
         self.links = {}
         for name, url in zip(names, link_urls):
             self.links[name] = open_link(url, source_system=HOST[0], source_component=HOST[1],
-                                         signing=signing, name=name)
+                                         signing=signing, name=name, clock_ns=self.clock.host_ns)
         self.operator = None
         if operator_url:
             self.operator = open_link(operator_url, source_system=HOST[0], source_component=HOST[1],
-                                      heartbeat=True, name="operator")
+                                      heartbeat=True, name="operator", clock_ns=self.clock.host_ns)
         self.arm_link = self.links["arm"]
         cal = [EncoderCalibration(**asdict(config.encoders[n])) for n in JOINT_SLOTS]
-        lims = config.synergy.geometry.limits.by_slot()[:5]
-        self._pos_lo = tuple(lim.pos_min for lim in lims)
-        self._pos_hi = tuple(lim.pos_max for lim in lims)
+        dc = config.daemon
+        lims = config.synergy.geometry.limits.by_slot()
+        self.plausibility = JointPlausibility(PlausibilityLimits(
+            pos_lo=tuple(lim.pos_min for lim in lims[:5]), pos_hi=tuple(lim.pos_max for lim in lims[:5]),
+            vel_max=tuple(lim.vel_max for lim in lims), position_tolerance_rad=dc.position_tolerance_rad,
+            velocity_factor=dc.velocity_tolerance_factor, direction_window_s=dc.direction_window_s,
+            direction_min_rad=dc.direction_min_rad), fault_bits=_JOINT_FAULT_BITS)
+        fresh = dict(max_jump_s=dc.device_time_jump_s, restart_frames=dc.stream_restart_frames)
+        self.fresh_state = StreamFreshness("joint state", **fresh)
+        self.fresh_sample = StreamFreshness("transducer", **fresh)
+        self.drive = DriveGuard(confirm_s=dc.disable_confirm_s)
+        mapping = config.synergy.mapping
+        self._neutral_channels = (mapping.channel_u1, mapping.channel_u2, mapping.channel_u3)
+        self._neutral_cals = mapping.channels()
+        self._cmd_budget: dict[str, list] = {}  # link -> [tokens, last refill ns]
+        self._stale_by_link: dict[str, int] = {}
+        self._rate_limited: dict[str, int] = {}
         self.motor = MotorController(self.arm_link, cal, target=CONTROLLER)
         self.board = TransducerBoard(self.arm_link, source=TRANSDUCER)
 
@@ -183,21 +208,18 @@ class Daemon:
         self._last_supervise_ns = 0
         self._peers_at_ns = -(1 << 62)
         self._peers_cached = (False, "not started")
-        self._enc_prev = None
-        self._enc_still_since = [None] * 5
-        self._last_state_rx_ns: int | None = None
         self._last_wrist: np.ndarray | None = None
         self._buttons_prev = 0
+        self._stop_held = False
         self._controller_state = None
         self._controller_fault_flags = 0
-        self._controller_enabled = False
         self._input_fault = ""
         self._neutral = False
+        self._sample_neutral = False   # the latest fresh sample's own values at neutral (no filter)
         self._mode = None
         self._stop_request = ""
         self._last_stats_ns = 0
         self._last_tf_ns = 0
-        self._commanded_enabled = False
         self._last_out = None
         self._t0_ns = 0
         self._notify = _SdNotify()
@@ -236,7 +258,7 @@ class Daemon:
                 opened.append(self.operator)
             if self.recorder:
                 self.recorder.start()
-            self._t0_ns = time.time_ns()
+            self._t0_ns = self.clock.host_ns()
             self._realtime(self.config.daemon.realtime_priority)
             self._notify.send("READY=1", f"STATUS=armbridge {__version__}: {self.supervisor.state.value}")
             self._loop(duration_s)
@@ -269,17 +291,28 @@ class Daemon:
         others = [l for n, l in self.links.items() if l is not self.arm_link]
         watchdog_period_ns = self._notify.watchdog_period_ns
         next_watchdog_ns = 0
+        arm = self.arm_link
         while not self._stop.is_set():
-            rx = self.arm_link.recv(timeout=0.005)
+            rx = arm.recv(timeout=0.005)
             if rx is not None:
                 self._handle(rx, "arm")
+                # the rest of the same read, but bounded: a flood of frames cannot starve the loop
+                for _ in range(4 * OTHER_LINK_FRAMES_PER_TURN):
+                    if not arm.pending:
+                        break
+                    self._handle(arm.recv(timeout=0), "arm")
+            # bounded work per turn on every other link (a flood waits in its OS buffer, not in the loop)
             for other in others:
-                while (orx := other.recv(timeout=0)) is not None:
+                for _ in range(OTHER_LINK_FRAMES_PER_TURN):
+                    if (orx := other.recv(timeout=0)) is None:
+                        break
                     self._handle(orx, other.name)
             if self.operator is not None:
-                while (orx := self.operator.recv(timeout=0)) is not None:
+                for _ in range(OTHER_LINK_FRAMES_PER_TURN):
+                    if (orx := self.operator.recv(timeout=0)) is None:
+                        break
                     self._handle_operator(orx)
-            now = time.time_ns()
+            now = self.clock.host_ns()
             # supervise even when no state arrives (a silent link must still fault); ticks supervise
             # themselves, so between them at most every SUPERVISE_PERIOD_NS
             if now - self._last_supervise_ns >= SUPERVISE_PERIOD_NS:
@@ -306,37 +339,87 @@ class Daemon:
         mid = msg.get_msgId()
         src = (msg.get_srcSystem(), msg.get_srcComponent())
         if mid == armlink.MAVLINK_MSG_ID_ARM_JOINT_STATE and src == CONTROLLER:
-            if link_name == "arm" and self.arm_link.pending and newer_state_queued(self.arm_link.queued()):
+            verdict = self.fresh_state.judge(msg.seq, msg.time_usec * 1000, rx.t_ns)
+            if verdict != FRESH and not self._on_unfresh(self.fresh_state, verdict, msg.seq, rx.t_ns, link_name):
+                return
+            if link_name == "arm" and self.arm_link.pending and \
+                    newer_state_queued(self.arm_link.queued(), msg.seq, msg.time_usec):
                 # Several states came in one read (the controller or this loop was held up): act on
                 # the newest only, as a servo loop must; the stale ones are recorded raw, and counted.
                 self.summary.coalesced_states += 1
                 return
             self._tick(rx)
         elif mid == armlink.MAVLINK_MSG_ID_ARM_TRANSDUCER and src == TRANSDUCER:
-            self._on_sample(rx)
+            self._on_sample(rx, link_name)
         elif mid == armlink.MAVLINK_MSG_ID_ARM_CONTROLLER_STATUS and src == CONTROLLER:
             self._controller_state = msg.state
             self._controller_fault_flags = msg.fault_flags
-            self._controller_enabled = msg.state == armlink.ARM_CONTROLLER_STATE_ENABLED
+            self._on_drive_report(msg.state, rx.t_ns)
         elif mid == armlink.MAVLINK_MSG_ID_HEARTBEAT and src == CONTROLLER:
-            self._controller_enabled = msg.custom_mode == armlink.ARM_CONTROLLER_STATE_ENABLED
+            self._on_drive_report(msg.custom_mode, rx.t_ns)
         elif mid == armlink.MAVLINK_MSG_ID_COMMAND_LONG:
-            self._handle_command(msg, self.links.get(link_name))
+            self._handle_command(msg, self.links.get(link_name), link_name, rx.t_ns)
         elif mid == armlink.MAVLINK_MSG_ID_STATUSTEXT:
             log.info("%s/%s says: %s", *src, msg.text)
+
+    def _on_drive_report(self, state: int, now_ns: int) -> None:
+        self.drive.on_report(state == armlink.ARM_CONTROLLER_STATE_ENABLED,
+                             _CONTROLLER_STATE_NAMES.get(state, str(state)), now_ns)
+
+    def _on_unfresh(self, stream: StreamFreshness, verdict: str, seq: int, now_ns: int, link_name: str) -> bool:
+        """A sample that is not fresh by content: counted and logged, never acted on. A restarted stream
+        (RESTART) is acted on, but is a fault while ACTIVE: the device rebooted or someone else speaks for
+        it. Returns whether to use the sample."""
+        counts = self.summary.stale_rejects.setdefault(stream.name, {})
+        counts[verdict] = counts.get(verdict, 0) + 1
+        if verdict != RESTART:
+            self._stale_by_link[link_name] = self._stale_by_link.get(link_name, 0) + 1
+        text = describe(stream.name, verdict, seq, stream.last_seq)
+        n = sum(counts.values())
+        if n <= 10 or n % 1000 == 0:
+            log.warning("%s (%d not fresh so far)", text, n)
+        if verdict == RESTART:
+            if self.supervisor.state is State.ACTIVE:
+                self._fault_now(text, now_ns)
+            return True
+        return False
 
     def _handle_operator(self, rx) -> None:
         if self.recorder:
             self.recorder.write_raw("operator", "rx", rx.raw, rx.t_ns)
         if rx.msg.get_msgId() == armlink.MAVLINK_MSG_ID_COMMAND_LONG:
-            self._handle_command(rx.msg, self.operator)
+            self._handle_command(rx.msg, self.operator, "operator", rx.t_ns)
 
-    def _handle_command(self, msg, link) -> None:
+    def _command_allowed(self, link_name: str, now_ns: int) -> bool:
+        """A token bucket per link: `operator_command_rate_hz` commands per second, as many in a burst."""
+        rate = self.config.daemon.operator_command_rate_hz
+        b = self._cmd_budget.get(link_name)
+        if b is None:
+            b = self._cmd_budget[link_name] = [rate, now_ns]
+        b[0] = min(rate, b[0] + (now_ns - b[1]) * 1e-9 * rate)
+        b[1] = now_ns
+        if b[0] >= 1.0:
+            b[0] -= 1.0
+            return True
+        self.summary.rate_limited += 1
+        self._rate_limited[link_name] = self._rate_limited.get(link_name, 0) + 1
+        return False
+
+    def _handle_command(self, msg, link, link_name: str = "", now_ns: int = 0) -> None:
         if (msg.target_system, msg.target_component) not in (HOST, (HOST[0], 0), (0, 0)):
             return
-        if msg.command != armlink.MAV_CMD_COMPONENT_ARM_DISARM:
+        is_disarm = msg.command == armlink.MAV_CMD_COMPONENT_ARM_DISARM and not msg.param1 >= 0.5
+        if is_disarm:
+            # stop wins over everything: never rate-limited (it only sets a flag), acked within the budget
+            self._stop_request = "operator command"
+            if not self._command_allowed(link_name, now_ns):
+                return
+            result = armlink.MAV_RESULT_ACCEPTED
+        elif not self._command_allowed(link_name, now_ns):
+            return
+        elif msg.command != armlink.MAV_CMD_COMPONENT_ARM_DISARM:
             result = armlink.MAV_RESULT_UNSUPPORTED
-        elif msg.param1 >= 0.5:
+        else:
             # param3 = 1 marks `armbridge arm` (source "cli"); any other sender is a ground station
             source = "cli" if msg.param3 == 1.0 else "command"
             if source in self.config.daemon.sources:
@@ -344,35 +427,47 @@ class Daemon:
                 result = armlink.MAV_RESULT_ACCEPTED  # accepted for evaluation; /bridge/state tells
             else:
                 result = armlink.MAV_RESULT_DENIED
-        else:
-            self._stop_request = "operator command"
-            result = armlink.MAV_RESULT_ACCEPTED
         if link is not None:
             ack = armlink.MAVLink_command_ack_message(msg.command, result, 0, 0,
                                                       msg.get_srcSystem(), msg.get_srcComponent())
             self._send(link, ack)
 
-    def _on_sample(self, rx) -> None:
-        s = self.board.decode_sample(rx.msg)
+    def _on_sample(self, rx, link_name: str) -> None:
+        msg = rx.msg
+        s = self.board.decode_sample(msg)
+        # stop wins over everything: a STOP bit counts even in a sample that is not fresh
+        stop_held = bool(s.buttons & armlink.ARM_BUTTONS_STOP)
+        if stop_held:
+            self._stop_held = True
+            if not self._buttons_prev & armlink.ARM_BUTTONS_STOP:
+                self._stop_request = "patient stop button"
+        verdict = self.fresh_sample.judge(s.seq, s.time_ns, rx.t_ns)
+        if verdict != FRESH and not self._on_unfresh(self.fresh_sample, verdict, s.seq, rx.t_ns, link_name):
+            return
         self.inputs.on_sample(s, rx.t_ns)
+        self._stop_held = stop_held
+        self._sample_neutral = instant_neutral([float(c) for c in s.channels], self._neutral_channels,
+                                               self._neutral_cals, self.config.daemon.neutral_tolerance)
         pressed = s.buttons & ~self._buttons_prev
         self._buttons_prev = s.buttons
         if pressed & armlink.ARM_BUTTONS_ARM:
             self.request_arm("button")
-        if pressed & armlink.ARM_BUTTONS_STOP:
-            self._stop_request = "patient stop button"
+            # judged now, on the very sample that carries the press (with its STOP bit, its values)
+            self._supervise(rx.t_ns)
 
     def _tick(self, rx) -> None:
         js = self.motor.decode_state(rx.msg)
         t_rx = rx.t_ns
-        self._last_state_rx_ns = t_rx
         q = js.position_rad[:5]
         qdot = js.velocity_rad_s[:5]
         s4 = js.position_rad[5]
-        self._input_fault = self._check_state(js, q, qdot) or self._check_encoders(js)
+        self._input_fault = self.plausibility.check(js.position_rad, js.velocity_rad_s, js.flags, js.time_ns,
+                                                    self._last_cmd)
 
         self._supervise(t_rx)
-        active = self.supervisor.state is State.ACTIVE and self._commanded_enabled
+        active = self.supervisor.state is State.ACTIVE and self.drive.want is True
+        if not active:
+            self.plausibility.reset_window()
         sample = self.inputs.sample
         inputs = self.inputs.on_state(self.syn, js, t_rx, active)
         out, self.syn_state = self.syn.step(self.syn_config, self.syn_state, inputs)
@@ -419,47 +514,6 @@ class Daemon:
         rho = g.a + math.cos(bs) * big_r
         return (math.cos(gs) * rho, math.sin(gs) * rho, -math.sin(bs) * big_r)
 
-    def _check_state(self, js, q, qdot) -> str:
-        isfinite = math.isfinite
-        if not (all(isfinite(x) for x in q) and all(isfinite(x) for x in qdot)
-                and isfinite(js.position_rad[5])):
-            return "non-finite joint state"
-        tol = self.config.daemon.position_tolerance_rad
-        lo, hi = self._pos_lo, self._pos_hi
-        for j in range(5):
-            if q[j] < lo[j] - tol or q[j] > hi[j] + tol:
-                return (f"limit violation: {JOINT_SLOTS[j]} at {q[j]:.3f} rad outside "
-                        f"[{lo[j]:.3f}, {hi[j]:.3f}]")
-        for j, flags in enumerate(js.flags):
-            for bit, what in _JOINT_FAULT_BITS.items():
-                if flags & bit:
-                    return f"{JOINT_SLOTS[j]} {what}"
-        return ""
-
-    def _check_encoders(self, js) -> str:
-        """A joint commanded to move (|set-point| > STUCK_MIN_RAD_S) whose encoder reading does not change
-        for STUCK_S of device time, away from its limits, has a stuck encoder (or a broken drive): the
-        firmware may not notice, so the host must (a frozen reading would let the arm move blind)."""
-        pos, t = js.position_rad, js.time_ns
-        prev, cmd = self._enc_prev, self._last_cmd
-        self._enc_prev = pos
-        if prev is None:
-            return ""
-        reason = ""
-        for j in range(5):
-            moving_cmd = abs(cmd[j]) > STUCK_MIN_RAD_S
-            at_limit = js.flags[j] & (armlink.ARM_JOINT_FLAGS_LIMIT_LOW | armlink.ARM_JOINT_FLAGS_LIMIT_HIGH)
-            if moving_cmd and not at_limit and pos[j] == prev[j]:
-                since = self._enc_still_since[j]
-                if since is None:
-                    self._enc_still_since[j] = t
-                elif t - since >= STUCK_S * 1e9 and not reason:
-                    reason = (f"{JOINT_SLOTS[j]} encoder stuck: commanded {cmd[j]:.3f} rad/s, reading "
-                              f"unchanged for {(t - since) / 1e9:.2f} s")
-            else:
-                self._enc_still_since[j] = None
-        return reason
-
     def _controller_fault(self) -> str:
         flags = self._controller_fault_flags
         if self._controller_state in (armlink.ARM_CONTROLLER_STATE_ESTOP, armlink.ARM_CONTROLLER_STATE_FAULT) \
@@ -487,34 +541,32 @@ class Daemon:
     def _supervise(self, now_ns: int) -> None:
         self._last_supervise_ns = now_ns
         up, why = self._peers(now_ns)
-        state_age = None if self._last_state_rx_ns is None else (now_ns - self._last_state_rx_ns) / 1e9
-        rx_s = self.inputs.sample_rx_ns
-        sample_age = None if rx_s is None else (now_ns - rx_s) / 1e9
-        obs = Observation(now_ns=now_ns, peers_up=up, peers_reason=why, state_age_s=state_age,
-                          transducer_age_s=sample_age, controller_enabled=self._controller_enabled,
+        self._sync_enable(now_ns)  # drive reports first: the observation sees the confirmed state
+        drive = self.drive
+        obs = Observation(now_ns=now_ns, peers_up=up, peers_reason=why,
+                          state_age_s=self.fresh_state.age_s(now_ns),
+                          transducer_age_s=self.fresh_sample.age_s(now_ns),
+                          controller_enabled=drive.confirmed_enabled,
                           controller_fault=self._controller_fault(), input_fault=self._input_fault,
-                          neutral=self._neutral, stop_request=self._stop_request)
+                          neutral=self._neutral and self._sample_neutral, stop_request=self._stop_request,
+                          stop_held=self._stop_held, drive_disabled=drive.confirmed_disabled,
+                          drive_alarm=drive.alarm)
         self._stop_request = ""
         for t in self.supervisor.update(obs):
             self._on_transition(t)
-        self._sync_enable()
+        self._sync_enable(now_ns)
 
     def _fault_now(self, reason: str, now_ns: int) -> None:
         for t in self.supervisor.force_fault(reason, now_ns):
             self._on_transition(t)
-        self._sync_enable()
+        self._sync_enable(now_ns)
 
-    def _sync_enable(self) -> None:
-        want = self.supervisor.want_enabled
-        if want != self._commanded_enabled:
-            if want:
-                # a latched fault in the controller is cleared by disable, then enable
-                self._send_command(0.0)
-                self._send_command(1.0)
-                self._controller_enabled = False
-            else:
-                self._send_command(0.0)
-            self._commanded_enabled = want
+    def _sync_enable(self, now_ns: int) -> None:
+        """Enable/disable commands from bridge.monitor.DriveGuard: disable at start-up and on every disarm
+        or fault, repeated until the controller confirms it; disable then enable on arming (a latched
+        controller fault is cleared by disable)."""
+        for cmd in self.drive.update(self.supervisor.want_enabled, now_ns):
+            self._send_command(1.0 if cmd == "enable" else 0.0)
 
     def _send_command(self, enable: float) -> None:
         """MAV_CMD_COMPONENT_ARM_DISARM to the motor controller (param1 1 enable, 0 disable)."""
@@ -531,13 +583,16 @@ class Daemon:
     def _on_transition(self, t: Transition) -> None:
         sm = self.summary
         sm.transitions.append((t.state.value, t.previous.value, t.event, t.reason))
-        level = logging.WARNING if t.event in ("fault", "arm_refused") else logging.INFO
+        level = {"fault": logging.WARNING, "arm_refused": logging.WARNING, "alarm": logging.ERROR}.get(
+            t.event, logging.INFO)
         log.log(level, "%s -> %s (%s): %s", t.previous.value, t.state.value, t.event, t.reason)
         if t.event == "fault":
             sm.faults.append(t.reason)
         if self.recorder:
+            # the reserved lane: a transition is never dropped, whatever the backlog (a flood, a slow disk)
             self.recorder.write("/bridge/state", t.now_ns, {
-                "state": t.state.value, "previous": t.previous.value, "event": t.event, "reason": t.reason})
+                "state": t.state.value, "previous": t.previous.value, "event": t.event, "reason": t.reason},
+                critical=True)
         self._notify.send(f"STATUS={t.state.value}: {t.reason}")
         if self.operator is not None:  # operator tools see the verdict (STATUSTEXT carries 50 chars)
             sev = armlink.MAV_SEVERITY_WARNING if t.event != "transition" else armlink.MAV_SEVERITY_INFO
@@ -597,7 +652,8 @@ class Daemon:
             d = {"link": name, "up": bool(link.is_up()), "bytes_in": st.bytes_in, "bytes_out": st.bytes_out,
                  "frames_in": st.frames_in, "frames_out": st.frames_out, "crc_errors": st.crc_errors,
                  "seq_gaps": st.seq_gaps, "signature_rejects": st.signature_rejects,
-                 "reconnects": st.reconnects, "dropped_by_recorder": dropped}
+                 "reconnects": st.reconnects, "dropped_by_recorder": dropped,
+                 "stale_rejects": self._stale_by_link.get(name, 0), "rate_limited": self._rate_limited.get(name, 0)}
             if rec:
                 rec.write("/link/stats", now_ns, d)
         if rec and self._recorder_failed:
@@ -609,7 +665,7 @@ class Daemon:
         limits = cfg.synergy.geometry.limits
         return {
             "armbridge": {"version": __version__, "dialect_hash": dialect_hash(),
-                          "started_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+                          "started_utc": self.clock.utc_label(),
                           "config_toml": cfg.text or "", "config_source": cfg.source,
                           "calibration": json.dumps(_jsonable(getattr(cfg.synergy, "mapping", None)))},
             "geometry": {"a": repr(float(geo.a)), "l": repr(float(geo.l)),
@@ -631,8 +687,7 @@ class Daemon:
                     except Exception as err:
                         log.warning("zero set-point at shutdown failed: %s", err)
                 self._send_command(0.0)
-                self._commanded_enabled = False
-            for t in self.supervisor.disarm("daemon stopping", time.time_ns()):
+            for t in self.supervisor.disarm("daemon stopping", self.clock.host_ns()):
                 self._on_transition(t)
         finally:
             for link in opened:
@@ -643,7 +698,7 @@ class Daemon:
             if self.live_view is not None:
                 self.live_view.close()
             sm = self.summary
-            sm.duration_s = (time.time_ns() - self._t0_ns) / 1e9 if self._t0_ns else 0.0
+            sm.duration_s = (self.clock.host_ns() - self._t0_ns) / 1e9 if self._t0_ns else 0.0
             sm.final_state = self.supervisor.state.value
             if self.recorder:
                 try:
@@ -684,13 +739,15 @@ def _jsonable(obj):
     return str(obj)
 
 
-def newer_state_queued(queued) -> bool:
-    """True if a controller ARM_JOINT_STATE is among `queued` (frames of the same read, not yet handled).
-    The daemon then skips the state in hand; bridge.replay applies the same rule to a recording."""
+def newer_state_queued(queued, seq: int, time_usec: int) -> bool:
+    """True if a controller ARM_JOINT_STATE newer by content than (seq, time_usec) is among `queued`
+    (frames of the same read, not yet handled): the daemon then skips the state in hand. A repeated or
+    older frame queued behind it does not count. bridge.replay applies the same rule to a recording."""
     for q in queued:
         m = q.msg
         if m.get_msgId() == armlink.MAVLINK_MSG_ID_ARM_JOINT_STATE and \
-                (m.get_srcSystem(), m.get_srcComponent()) == CONTROLLER:
+                (m.get_srcSystem(), m.get_srcComponent()) == CONTROLLER and \
+                newer_by_content(seq, time_usec, m.seq, m.time_usec):
             return True
     return False
 

@@ -470,13 +470,15 @@ class Recorder:
             raw = bytes(raw)  # a bytearray could change under us before the recorder thread reads it
         return self._put(("r", link, direction, raw, t_ns))
 
-    def write(self, topic: str, log_time_ns: int, message: dict, publish_time_ns: int | None = None) -> bool:
+    def write(self, topic: str, log_time_ns: int, message: dict, publish_time_ns: int | None = None,
+              critical: bool = False) -> bool:
         """Queue one typed-topic message (a JSON-able dict, see bridge.topics); `topic` must be in
-        `topics.SCHEMAS` (ValueError otherwise: a programming error, raised here in the caller)."""
+        `topics.SCHEMAS` (ValueError otherwise: a programming error, raised here in the caller).
+        critical: the reserved lane (safety transitions): queued even when the queue is full."""
         if topic not in topics.SCHEMAS:
             raise ValueError(f"unknown topic {topic!r}: register its schema in bridge.topics.SCHEMAS")
         return self._put(("j", topic, message, log_time_ns,
-                          log_time_ns if publish_time_ns is None else publish_time_ns))
+                          log_time_ns if publish_time_ns is None else publish_time_ns), critical)
 
     def flush(self, period_ns: int = 0) -> None:
         """Nothing to do here: the recorder thread takes items straight from the queue. (The
@@ -533,10 +535,10 @@ class Recorder:
             rejected=self._rejected)
 
     # -- caller side ---------------------------------------------------------------------------------
-    def _put(self, item: tuple) -> bool:
+    def _put(self, item: tuple, critical: bool = False) -> bool:
         with self._lock:
             q = self._queue
-            if not self._accepting or len(q) >= self.config.queue_size:
+            if not self._accepting or (len(q) >= self.config.queue_size and not critical):
                 self._dropped += 1
                 return False
             q.append(item)

@@ -205,9 +205,12 @@ class ProcessRecorder:
                 tid = self._raw_ids[(direction, link)] = self._define(topic, 0)
             return self._put(tid, t_ns, t_ns, raw, topic_name=f"{direction} {link}")
 
-    def write(self, topic: str, log_time_ns: int, message: dict, publish_time_ns: int | None = None) -> bool:
+    def write(self, topic: str, log_time_ns: int, message: dict, publish_time_ns: int | None = None,
+              critical: bool = False) -> bool:
         """Encode one typed-topic message (a JSON-able dict, see bridge.topics) and buffer it; `topic`
-        must be in `topics.SCHEMAS` (ValueError otherwise: a programming error, raised here)."""
+        must be in `topics.SCHEMAS` (ValueError otherwise: a programming error, raised here).
+        critical: the reserved lane (safety transitions): buffered even past the backlog limit, so a
+        flood or a slow disk can delay it but never drop it while the recorder runs."""
         tid = self._topic_ids.get(topic)
         if tid is None:
             if topic not in topics.SCHEMAS:
@@ -227,7 +230,7 @@ class ProcessRecorder:
             return False
         with self._lock:
             return self._put(tid, log_time_ns, log_time_ns if publish_time_ns is None else publish_time_ns,
-                             data, topic_name=topic)
+                             data, topic_name=topic, critical=critical)
 
     def flush(self, period_ns: int = 0) -> None:
         """Hand the buffered records to the recorder process, unless the last hand-over was less than
@@ -336,12 +339,13 @@ class ProcessRecorder:
         self._buf += name
         return tid
 
-    def _put(self, tid: int, log_time, publish_time, data, topic_name: str) -> bool:
+    def _put(self, tid: int, log_time, publish_time, data, topic_name: str, critical: bool = False) -> bool:
         if not self._accepting:
             self._dropped += 1
             return False
         buf = self._buf
-        if self._enqueued and (len(buf) + self._backlog_bytes + self._pipe_bytes) >= self._limit_bytes:
+        if self._enqueued and not critical and \
+                (len(buf) + self._backlog_bytes + self._pipe_bytes) >= self._limit_bytes:
             self._dropped += 1
             self._log_drops()
             return False

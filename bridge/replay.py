@@ -29,6 +29,8 @@ import numpy as np
 from drivers import armlink
 from drivers.dialect import JOINT_SLOTS
 
+_STATE_PARSER = armlink.MAVLink(None, 0, 0)  # decodes single recorded frames (coalesced_states)
+
 log = logging.getLogger("armbridge.replay")
 
 CONTROLLER = (1, 1)
@@ -77,15 +79,21 @@ def reconstruct_ticks(session, config, syn) -> Ticks:
     from drivers.motor_controller import EncoderCalibration, decode_joint_state
     from drivers.transducer_board import decode_transducer as decode_sample
 
+    from bridge.monitor import FRESH, RESTART, StreamFreshness
+
     cal = [EncoderCalibration(**asdict(config.encoders[n])) for n in JOINT_SLOTS]
     parsers: dict[str, armlink.MAVLink] = {}
     asm = InputAssembler()
+    # the daemon's freshness rule, over the same frames and host times: only fresh samples are used
+    dc = config.daemon
+    fresh = dict(max_jump_s=dc.device_time_jump_s, restart_frames=dc.stream_restart_frames)
+    fresh_state, fresh_sample = StreamFreshness("joint state", **fresh), StreamFreshness("transducer", **fresh)
+    usable = (FRESH, RESTART)
     rows = {k: [] for k in ("dt_s", "q_measured", "qdot_measured", "s4_measured", "raw_channels",
                             "sample_age_s", "selector")}
     seqs, rxs = [], []
     ok = bad = 0
     skip = coalesced_states(session)
-    n_state = -1
     for t_ns, link, direction, data in session.iter_raw():
         if direction != "rx" or link == "operator":
             continue
@@ -107,12 +115,14 @@ def reconstruct_ticks(session, config, syn) -> Ticks:
             src = (msg.get_srcSystem(), msg.get_srcComponent())
             mid = msg.get_msgId()
             if mid == armlink.MAVLINK_MSG_ID_ARM_TRANSDUCER and src == TRANSDUCER:
-                asm.on_sample(decode_sample(msg), t_ns)
+                smp = decode_sample(msg)
+                if fresh_sample.judge(smp.seq, smp.time_ns, t_ns) in usable:
+                    asm.on_sample(smp, t_ns)
             elif mid == armlink.MAVLINK_MSG_ID_ARM_JOINT_STATE and src == CONTROLLER:
-                if link == "arm":
-                    n_state += 1
-                    if n_state in skip:
-                        continue  # the daemon skipped it too (a newer state came in the same read)
+                if fresh_state.judge(msg.seq, msg.time_usec * 1000, t_ns) not in usable:
+                    continue  # not fresh by content: the daemon did not act on it either
+                if link == "arm" and (t_ns, msg.seq) in skip:
+                    continue  # the daemon skipped it too (a newer state came in the same read)
                 js = decode_joint_state(msg, cal)
                 inp = asm.on_state(syn, js, t_ns, active=False)
                 rows["dt_s"].append(inp.dt_s)
@@ -138,17 +148,31 @@ def reconstruct_ticks(session, config, syn) -> Ticks:
                  q=batch["q_measured"], frames_decoded=ok, frames_bad=bad)
 
 
-def coalesced_states(session) -> set[int]:
-    """Indices (in receive order) of the controller joint states on the arm link that the daemon did not
-    act on: a newer one had arrived in the same read (bridge.daemon.newer_state_queued). Frames of one
-    read carry the same receive time, so that is the test here: a state whose next state has its t_ns."""
-    times = []
+def coalesced_states(session) -> set[tuple[int, int]]:
+    """(receive time, seq) of the controller joint states on the arm link that the daemon did not act on:
+    a newer one by content had arrived in the same read (bridge.daemon.newer_state_queued). Frames of
+    one read carry the same receive time, so that is the test here."""
+    from bridge.monitor import newer_by_content
+
+    states = []  # (t_ns, seq, time_usec) of every controller state on the arm link
     for t_ns, link, direction, data in session.iter_raw():
         if direction == "rx" and link == "arm" and len(data) >= 10 and data[0] == 0xFD \
                 and (data[7] | data[8] << 8 | data[9] << 16) == armlink.MAVLINK_MSG_ID_ARM_JOINT_STATE \
                 and (data[5], data[6]) == CONTROLLER:
-            times.append(t_ns)
-    return {i for i in range(len(times) - 1) if times[i + 1] == times[i]}
+            try:
+                m = _STATE_PARSER.decode(bytearray(data))
+            except Exception:  # an undecodable frame is no state: reconstruct_ticks skips it as well
+                continue
+            states.append((t_ns, m.seq, m.time_usec))
+    skip = set()
+    for k, (t, seq, tu) in enumerate(states):
+        j = k + 1
+        while j < len(states) and states[j][0] == t:
+            if newer_by_content(seq, tu, states[j][1], states[j][2]):
+                skip.add((t, seq))
+                break
+            j += 1
+    return skip
 
 
 def replay(path_or_paths, config_path: str | None = None) -> tuple[ReplayResult, object, object, Ticks]:

@@ -1,14 +1,17 @@
 """The daemon's safety state machine, pure: observations in, transitions out.
 
-    DISCONNECTED --peers' heartbeats fresh, joint state arriving--> DISARMED
-    DISARMED --arm request, inputs at neutral for the hold, no fault--> ACTIVE
+    DISCONNECTED --peers' heartbeats fresh, joint state arriving, drive confirmed disabled--> DISARMED
+    DISARMED --arm request, inputs at neutral for the hold and in the request's own sample, no stop
+               pressed or requested, no fault--> ACTIVE
     ACTIVE --stale state/transducer, link down, firmware fault, bad input, limit--> FAULT
     ACTIVE --patient stop / operator disarm--> DISARMED
     FAULT --operator re-arm (same checks as arming)--> ACTIVE     (never by itself)
     DISARMED --peers lost--> DISCONNECTED
 
 The arm moves only in ACTIVE. The daemon turns `want_enabled` into enable/disable commands and sends
-zero set-points in every other state. Kept free of I/O and clocks so every path is testable alone.
+zero set-points in every other state. Stop wins: a stop (patient button, held or pressed, e-stop,
+operator disarm) in the same observation as an arm request refuses the request, in every state. Kept
+free of I/O and clocks so every path is testable alone (times are the daemon's monotonic host ns).
 """
 
 from __future__ import annotations
@@ -40,6 +43,9 @@ class Observation:
     input_fault: str = ""          # non-finite input, limit violation, ... "" when none
     neutral: bool = False          # transducer inputs at neutral now
     stop_request: str = ""         # patient stop / operator disarm source, "" when none
+    stop_held: bool = False        # the patient's STOP button is held in the latest sample
+    drive_disabled: bool = True    # the controller has confirmed it is disabled (after our disable)
+    drive_alarm: str = ""          # a disable the controller has not confirmed in time, "" when none
 
 
 @dataclass(frozen=True)
@@ -60,6 +66,7 @@ class Supervisor:
     active_since_ns: int | None = None
     _pending_arm: str = ""
     faults: list = field(default_factory=list)  # every Transition into FAULT, in order
+    _alarm: str = ""
 
     @property
     def want_enabled(self) -> bool:
@@ -77,9 +84,20 @@ class Supervisor:
         else:
             self.neutral_since_ns = None
         arm, self._pending_arm = self._pending_arm, ""
+        stop = obs.stop_request or ("patient stop button held" if obs.stop_held else "")
+        if arm and stop and self.state is not State.ACTIVE:
+            # stop wins over arm in every state and every ordering within one observation
+            out.append(Transition(self.state, self.state, "arm_refused",
+                                  f"arm request ({arm}) refused: {stop}", obs.now_ns))
+            arm = ""
+        if obs.drive_alarm != self._alarm:
+            self._alarm = obs.drive_alarm
+            if obs.drive_alarm:
+                self.reason = obs.drive_alarm
+                out.append(Transition(self.state, self.state, "alarm", obs.drive_alarm, obs.now_ns))
 
         if self.state is State.DISCONNECTED:
-            if obs.peers_up and self._fresh(obs.state_age_s, self.config.stale_state_s):
+            if obs.peers_up and self._fresh(obs.state_age_s, self.config.stale_state_s) and obs.drive_disabled:
                 self._go(State.DISARMED, "transition", "links up, peers heard", obs, out)
             elif arm:
                 out.append(Transition(State.DISCONNECTED, State.DISCONNECTED, "arm_refused",
@@ -98,8 +116,8 @@ class Supervisor:
             fault = self._active_fault(obs)
             if fault:
                 self._go(State.FAULT, "fault", fault, obs, out)
-            elif obs.stop_request:
-                self._go(State.DISARMED, "transition", f"disarmed by {obs.stop_request}", obs, out)
+            elif stop:
+                self._go(State.DISARMED, "transition", f"disarmed by {stop}", obs, out)
         elif self.state is State.FAULT:
             if arm:
                 refusal = self._arm_refusal(obs)
@@ -143,6 +161,8 @@ class Supervisor:
             return f"controller fault: {obs.controller_fault}"
         if obs.input_fault:
             return obs.input_fault
+        if obs.drive_alarm:
+            return obs.drive_alarm
         if self.neutral_since_ns is None:
             return "transducer inputs not at neutral"
         held = (obs.now_ns - self.neutral_since_ns) / 1e9

@@ -173,14 +173,15 @@ SYNERGY_STATUS_SCHEMA = _obj("armbridge.SynergyStatus", "The artificial synergy 
 BRIDGE_STATE_SCHEMA = _obj("armbridge.BridgeState", "Bridge state machine transitions (only on change)", {
     "state": _str("new state", BRIDGE_STATES),
     "previous": _str("previous state"),
-    "event": _str("what happened", ["transition", "fault", "arm_refused"]),
+    "event": _str("what happened (alarm: a safety condition without a state change, e.g. an unconfirmed "
+                  "drive disable)", ["transition", "fault", "arm_refused", "alarm"]),
     "reason": _str("why"),
 })
 
 BRIDGE_TIMING_SCHEMA = _obj("armbridge.BridgeTiming", "Receive-to-send latency of one control tick", {
     "state_seq": _int("seq of the joint state that started the tick"),
-    "rx_ns": _int("host receive time of the joint state (time.time_ns()), ns"),
-    "tx_ns": _int("host send time of the set-point (time.time_ns()), ns"),
+    "rx_ns": _int("host receive time of the joint state (monotonic host clock labelled as UTC, ns)"),
+    "tx_ns": _int("host send time of the set-point (monotonic host clock labelled as UTC, ns)"),
     "latency_ns": _int("tx_ns - rx_ns, ns"),
     "late": _bool("latency above the configured deadline (default 1 ms)"),
 })
@@ -197,6 +198,9 @@ LINK_STATS_SCHEMA = _obj("armbridge.LinkStats", "Link counters, 1 Hz per link (c
     "signature_rejects": _int("frames rejected by MAVLink 2 signing"),
     "reconnects": _int("times the link was re-opened"),
     "dropped_by_recorder": _int("recorder queue overflows (items not recorded)"),
+    "stale_rejects": _int("device frames not acted on: not fresh by content (repeated or backwards seq, "
+                          "device time frozen, backwards or jumping)"),
+    "rate_limited": _int("frames read but not acted on because this link exceeded its command rate"),
 })
 
 # The foxglove JSON schema, verbatim in substance (foxglove/schemas, jsonschema/FrameTransforms.json), so

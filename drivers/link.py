@@ -76,8 +76,8 @@ class LinkTimeoutError(LinkError):
 
 @dataclass(frozen=True)
 class Received:
-    """One decoded frame. raw: exactly the frame's bytes on the wire; t_ns: host time.time_ns() of the
-    read that completed it."""
+    """One decoded frame. raw: exactly the frame's bytes on the wire; t_ns: host time (the link's clock,
+    time.time_ns() unless the owner gave one) of the read that completed it."""
 
     msg: armlink.MAVLink_message
     raw: bytes
@@ -86,7 +86,7 @@ class Received:
 
 @dataclass(frozen=True)
 class Sent:
-    """One packed frame. raw: the bytes as sent; t_ns: host time.time_ns() just before the write;
+    """One packed frame. raw: the bytes as sent; t_ns: host time (the link's clock) just before the write;
     written: False when the link was down (or had no peer yet) and the frame was dropped."""
 
     raw: bytes
@@ -96,7 +96,7 @@ class Sent:
 
 @dataclass(frozen=True)
 class PeerInfo:
-    """What the link knows about one (sysid, compid) it has heard from. Times are time.time_ns()."""
+    """What the link knows about one (sysid, compid) it has heard from. Times are the link's clock (time.time_ns() by default)."""
 
     sysid: int
     compid: int
@@ -130,7 +130,7 @@ class LinkStats:
     link_down_events: int = 0
     reconnects: int = 0
     seq_gaps_by_component: dict = field(default_factory=dict)   # (sysid, compid) -> gaps
-    last_heard_ns: dict = field(default_factory=dict)           # (sysid, compid) -> time.time_ns()
+    last_heard_ns: dict = field(default_factory=dict)           # (sysid, compid) -> the link's clock, ns
     connected: bool = False          # the transport is open (not the same as is_up())
 
 
@@ -286,8 +286,12 @@ class Link(abc.ABC):
                  signing: SigningConfig | str | os.PathLike | None = None,
                  heartbeat: bool | Callable[[], armlink.MAVLink_message] = True,
                  name: str | None = None, reconnect_min_s: float = RECONNECT_MIN_S,
-                 reconnect_max_s: float = RECONNECT_MAX_S) -> None:
+                 reconnect_max_s: float = RECONNECT_MAX_S,
+                 clock_ns: Callable[[], int] | None = None) -> None:
         self.url = url
+        # host time stamped on frames in and out (Received.t_ns, Sent.t_ns); the daemon passes its
+        # monotonic bridge.clock.Clock.host_ns so a wall-clock step cannot age or freshen a frame
+        self._clock_ns: Callable[[], int] = clock_ns or time.time_ns
         self.name = name or url
         self._parsed = parse_url(url, self.url_options)
         if not (0 <= source_system <= 255 and 0 <= source_component <= 255):
@@ -441,7 +445,7 @@ class Link(abc.ABC):
         if not self._is_open:
             raise LinkOperationError(f"{self.name}: send on a closed link")
         with self._lock:
-            t_ns = time.time_ns()
+            t_ns = self._clock_ns()
             ok = self._write_guarded(bytes(data))
             if ok:
                 self._c["bytes_out"] += len(data)
@@ -460,7 +464,7 @@ class Link(abc.ABC):
                 # A caller's bug (a field out of its type's range, a missing field), not a link fault.
                 raise ValueError(f"{self.name}: cannot pack {msg.get_type()}: {err}") from err
             mav.seq = (mav.seq + 1) % 256
-            t_ns = time.time_ns()
+            t_ns = self._clock_ns()
             ok = self._write_guarded(raw)
             if ok:
                 self._c["bytes_out"] += len(raw)
@@ -573,7 +577,7 @@ class Link(abc.ABC):
             self._lost(f"read failed: {_describe(err)}")
             return
         if data:
-            self._feed(data, time.time_ns())
+            self._feed(data, self._clock_ns())
 
     def _feed(self, data: bytes, t_ns: int) -> None:
         """Decode bytes; accepted frames go to the receive queue, everything else to the counters."""

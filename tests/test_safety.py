@@ -135,3 +135,59 @@ def test_force_fault_from_any_state():
     out = sup.force_fault("recording failed: disk full", 5)
     assert sup.state is State.FAULT and out[0].reason.startswith("recording failed")
     assert sup.force_fault("again", 6) == []
+
+
+def _fault(sup):
+    sup.update(healthy(500 * MS, state_age_s=1.0))
+    assert sup.state is State.FAULT
+    return sup
+
+
+@pytest.mark.parametrize("make", [connected, lambda: _fault(armed())], ids=["DISARMED", "FAULT"])
+@pytest.mark.parametrize("stop", [dict(stop_request="operator command"), dict(stop_held=True)],
+                         ids=["stop_request", "stop_held"])
+def test_stop_wins_over_an_arm_request_in_the_same_observation(make, stop):
+    """Arm and stop in one observation, in every state that could arm: refused, stays put."""
+    sup = make()
+    before = sup.state
+    sup.update(healthy(900 * MS))
+    sup.request_arm("button")
+    out = sup.update(healthy(901 * MS, **stop))
+    assert sup.state is before
+    assert [t.event for t in out] == ["arm_refused"] and "refused" in out[0].reason
+
+
+def test_a_stop_cancels_a_pending_arm_whatever_the_order_within_the_observation():
+    """The request arrives first, the stop second (both before the next update): stop wins."""
+    sup = connected()
+    sup.update(healthy(400 * MS))
+    sup.request_arm("cli")
+    sup.update(healthy(401 * MS, stop_request="patient stop button"))
+    assert sup.state is State.DISARMED
+    sup.update(healthy(402 * MS))
+    assert sup.state is State.DISARMED, "the cancelled request must not be judged later"
+
+
+def test_a_held_stop_disarms_an_active_arm():
+    sup = armed()
+    sup.update(healthy(402 * MS, stop_held=True))
+    assert sup.state is State.DISARMED
+
+
+def test_disarmed_needs_the_drive_confirmed_disabled():
+    """Heartbeats and state alone do not make DISARMED while the controller is not confirmed disabled."""
+    sup = Supervisor(DaemonConfig())
+    sup.update(healthy(0, drive_disabled=False))
+    assert sup.state is State.DISCONNECTED
+    sup.update(healthy(1, drive_disabled=True))
+    assert sup.state is State.DISARMED
+
+
+def test_an_unconfirmed_disable_is_an_alarm_and_refuses_arming():
+    sup = connected()
+    out = sup.update(healthy(400 * MS, drive_alarm="controller not confirmed disabled 0.50 s after disable"))
+    assert [t.event for t in out] == ["alarm"] and sup.reason.startswith("controller not confirmed")
+    assert sup.update(healthy(401 * MS, drive_alarm=sup.reason)) == []  # said once, not every update
+    sup.request_arm("button")
+    out = sup.update(healthy(402 * MS, drive_alarm="controller not confirmed disabled 0.50 s after disable"))
+    assert sup.state is State.DISARMED and out[-1].event == "arm_refused"
