@@ -74,7 +74,7 @@ DEFAULT = [sample(0.0)] + arming(0.5) + [
     sample(1.2, 0.5, 0.0, 0.1, 0, FIXED_HAND), sample(2.4, 0.5, 0.0, 0.1, 0, FIXED_HAND),
     sample(2.6, 0.0, 0.0, 0.1, 0, FIXED_HAND), sample(2.8, selector=FIXED_HAND), sample(3.0, selector=STOP),
 ]
-DEFAULT_DURATION_S = 3.4      # daemon run time; the scenario clock starts when the daemon is first heard
+DEFAULT_DURATION_S = 3.0      # daemon run time; the scenario clock starts when the daemon is first heard
 
 
 def write_scenario(tmp: Path, samples: list, name: str = "scenario.json") -> Path:

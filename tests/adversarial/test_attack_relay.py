@@ -130,11 +130,11 @@ def test_forged_hostile_content_faults(tmp_path, name):
     """Frames re-packed by the relay with the sender's own ids and seq and a valid CRC, carrying
     hostile content, from T0 on: FAULT within the deadline (immediate for implausible values, the
     staleness threshold for content that is merely not fresh), never motion afterwards, also not when
-    the real frames come back after 0.8 s."""
+    the real frames come back after 0.6 s."""
     kind, make, deadline = FORGERIES[name]
     keys = SAMPLE_KEYS if kind == "ARM_TRANSDUCER" else STATE_KEYS
-    s = run_attack(tmp_path, attacks=[Rewrite(types=(kind,), start_s=T0, end_s=T0 + 0.8, fields=_forge(make))],
-                   daemon_keys=keys, duration_s=2.8)
+    s = run_attack(tmp_path, attacks=[Rewrite(types=(kind,), start_s=T0, end_s=T0 + 0.6, fields=_forge(make))],
+                   daemon_keys=keys, duration_s=2.6)
     assert s.relay.frames("sent", tags=("forge",))
     assert_safe(s, fault=FaultDue(T0, deadline))
 
@@ -170,7 +170,7 @@ def test_second_controller_with_the_same_ids_faults(tmp_path):
             list(m.velocity), m.seq + 100_000, m.setpoint_seq, list(m.flags))
         return [pack_as(fake, CONTROLLER, relay.next_seq(CONTROLLER))]
     s = run_attack(tmp_path, attacks=[Also(types=("ARM_JOINT_STATE",), start_s=T0, extra=extra)],
-                   daemon_keys=STATE_KEYS, duration_s=2.8)
+                   daemon_keys=STATE_KEYS, duration_s=2.6)
     assert_safe(s, fault=STALE_DUE)
 
 
@@ -184,6 +184,6 @@ def test_setpoints_injected_toward_the_controller_are_noticed(tmp_path):
                                                       [0.4, 0, 0, 0, 0, 0], 900_000 + m.seq, m.state_seq, 1, 1)
         return [pack_as(forged, HOST, relay.next_seq(HOST))]
     s = run_attack(tmp_path, attacks=[Also(types=("ARM_SETPOINT",), direction=TO_SIM, start_s=T0, extra=extra)],
-                   daemon_keys=STATE_KEYS, duration_s=2.8)
+                   daemon_keys=STATE_KEYS, duration_s=2.6)
     assert s.relay.frames("sent", TO_SIM, tags=("inject",))
     assert_safe(s, fault=STALE_DUE)

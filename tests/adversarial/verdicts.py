@@ -127,7 +127,10 @@ def active_at(s, scenario_s: float, moving: bool = True) -> list:
     w = wall_at_scenario(s, scenario_s)
     st = state_at(s, w)
     if st != "ACTIVE":
-        return [f"precondition: {st}, not ACTIVE, at scenario {scenario_s} s (transitions {s.transitions})"]
+        status = [(round(f.scenario_s, 2), f.msg.state, f.msg.fault_flags) for f in
+                  s.relay.frames("sent", TO_DAEMON, "ARM_CONTROLLER_STATUS") if f.scenario_s <= scenario_s][-5:]
+        return [f"precondition: {st}, not ACTIVE, at scenario {scenario_s} s (transitions {s.transitions}; "
+                f"controller status (scenario s, state, faults) before: {status})"]
     if not moving:
         return []
     moving = [f for f in wire_setpoints(s) if w - 300_000_000 <= f.wall_ns <= w and _nonzero(f.msg.velocity)]
