@@ -32,8 +32,8 @@ from bridge import __version__
 from bridge.clock import Clock
 from bridge.config import Config, ConfigError, load_config
 from bridge.inputs import InputAssembler
-from bridge.monitor import (FRESH, RESTART, DriveGuard, JointPlausibility, PlausibilityLimits, StreamFreshness,
-                            describe, instant_neutral, newer_by_content)
+from bridge.monitor import (FRESH, RESTART, DriveGuard, JointPlausibility, PlausibilityLimits, SetpointEcho,
+                            StreamFreshness, describe, instant_neutral)
 from bridge.safety import Observation, State, Supervisor, Transition
 from drivers import armlink
 from drivers.dialect import JOINT_SLOTS, dialect_hash
@@ -167,9 +167,10 @@ class Daemon:
             velocity_factor=dc.velocity_tolerance_factor, direction_window_s=dc.direction_window_s,
             direction_min_rad=dc.direction_min_rad), fault_bits=_JOINT_FAULT_BITS)
         fresh = dict(max_jump_s=dc.device_time_jump_s, restart_frames=dc.stream_restart_frames)
-        self.fresh_state = StreamFreshness("joint state", **fresh)
-        self.fresh_sample = StreamFreshness("transducer", **fresh)
+        self.fresh_state = StreamFreshness("joint state", persist_s=dc.stale_state_s, **fresh)
+        self.fresh_sample = StreamFreshness("transducer", persist_s=dc.stale_transducer_s, **fresh)
         self.drive = DriveGuard(confirm_s=dc.disable_confirm_s)
+        self.setpoint_echo = SetpointEcho()
         mapping = config.synergy.mapping
         self._neutral_channels = (mapping.channel_u1, mapping.channel_u2, mapping.channel_u3)
         self._neutral_cals = mapping.channels()
@@ -342,8 +343,12 @@ class Daemon:
             verdict = self.fresh_state.judge(msg.seq, msg.time_usec * 1000, rx.t_ns)
             if verdict != FRESH and not self._on_unfresh(self.fresh_state, verdict, msg.seq, rx.t_ns, link_name):
                 return
+            if link_name == "arm" and self.arm_link.pending and stop_queued(self.arm_link.queued()):
+                # stop wins: a STOP later in the same read counts before this state's tick
+                self._stop_held = True
+                self._stop_request = self._stop_request or "patient stop button"
             if link_name == "arm" and self.arm_link.pending and \
-                    newer_state_queued(self.arm_link.queued(), msg.seq, msg.time_usec):
+                    newer_state_queued(self.arm_link.queued(), self.fresh_state):
                 # Several states came in one read (the controller or this loop was held up): act on
                 # the newest only, as a servo loop must; the stale ones are recorded raw, and counted.
                 self.summary.coalesced_states += 1
@@ -382,6 +387,10 @@ class Daemon:
             if self.supervisor.state is State.ACTIVE:
                 self._fault_now(text, now_ns)
             return True
+        persistent = stream.persistent_s(now_ns)
+        if persistent >= stream.persist_s and self.supervisor.state is State.ACTIVE:
+            self._fault_now(f"{stream.name}: frames not fresh for {persistent:.2f} s ({text}): a second "
+                            "sender with the device's ids, or a relay replaying old frames?", now_ns)
         return False
 
     def _handle_operator(self, rx) -> None:
@@ -453,7 +462,7 @@ class Daemon:
         if pressed & armlink.ARM_BUTTONS_ARM:
             self.request_arm("button")
             # judged now, on the very sample that carries the press (with its STOP bit, its values)
-            self._supervise(rx.t_ns)
+            self._supervise(self.clock.host_ns())
 
     def _tick(self, rx) -> None:
         js = self.motor.decode_state(rx.msg)
@@ -461,8 +470,9 @@ class Daemon:
         q = js.position_rad[:5]
         qdot = js.velocity_rad_s[:5]
         s4 = js.position_rad[5]
-        self._input_fault = self.plausibility.check(js.position_rad, js.velocity_rad_s, js.flags, js.time_ns,
-                                                    self._last_cmd)
+        self._input_fault = (self.plausibility.check(js.position_rad, js.velocity_rad_s, js.flags, js.time_ns,
+                                                     self._last_cmd)
+                             or self.setpoint_echo.check(js.setpoint_seq, self._seq))
 
         self._supervise(t_rx)
         active = self.supervisor.state is State.ACTIVE and self.drive.want is True
@@ -739,15 +749,26 @@ def _jsonable(obj):
     return str(obj)
 
 
-def newer_state_queued(queued, seq: int, time_usec: int) -> bool:
-    """True if a controller ARM_JOINT_STATE newer by content than (seq, time_usec) is among `queued`
-    (frames of the same read, not yet handled): the daemon then skips the state in hand. A repeated or
-    older frame queued behind it does not count. bridge.replay applies the same rule to a recording."""
+def stop_queued(queued) -> bool:
+    """True if a transducer sample with the STOP button among `queued` (the rest of the same read)."""
+    for q in queued:
+        m = q.msg
+        if m.get_msgId() == armlink.MAVLINK_MSG_ID_ARM_TRANSDUCER and m.buttons & armlink.ARM_BUTTONS_STOP \
+                and (m.get_srcSystem(), m.get_srcComponent()) == TRANSDUCER:
+            return True
+    return False
+
+
+def newer_state_queued(queued, fresh: StreamFreshness) -> bool:
+    """True if a controller ARM_JOINT_STATE that would be fresh (bridge.monitor.StreamFreshness.peek,
+    against the state in hand) is among `queued` (frames of the same read, not yet handled): the daemon
+    then skips the state in hand. A repeated, older or implausibly "newer" frame queued behind it does
+    not count. bridge.replay applies the same rule to a recording."""
     for q in queued:
         m = q.msg
         if m.get_msgId() == armlink.MAVLINK_MSG_ID_ARM_JOINT_STATE and \
                 (m.get_srcSystem(), m.get_srcComponent()) == CONTROLLER and \
-                newer_by_content(seq, time_usec, m.seq, m.time_usec):
+                fresh.peek(m.seq, m.time_usec * 1000, q.t_ns):
             return True
     return False
 

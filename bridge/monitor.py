@@ -57,6 +57,7 @@ class StreamFreshness:
     max_jump_s: float = 0.05
     drift_ppm: float = 200.0
     restart_frames: int = 5
+    persist_s: float = 0.1             # anomalies recurring for this long are a fault of their own
     counts: dict = field(default_factory=lambda: {k: 0 for k in (*ANOMALIES, RESTART, "fresh")})
     last_seq: int | None = None
     last_dev_ns: int | None = None
@@ -64,12 +65,36 @@ class StreamFreshness:
     _offset_ns: int | None = None      # max over samples of (device - host) time, decaying slowly
     _offset_host_ns: int = 0
     _cand: list = field(default_factory=list)   # (seq, dev_ns, host_ns) of a candidate new stream
+    _run_start_ns: int | None = None   # first anomaly of the current run (no persist_s-long clean gap)
+    _last_anomaly_ns: int | None = None
 
     def judge(self, seq: int, dev_ns: int, host_ns: int) -> str:
         """The verdict on one sample (FRESH, RESTART or an anomaly); counts it."""
         verdict = self._judge(int(seq), int(dev_ns), int(host_ns))
         self.counts["fresh" if verdict == FRESH else verdict] += 1
+        if verdict != FRESH:
+            if self._last_anomaly_ns is None or host_ns - self._last_anomaly_ns > self.persist_s * 1e9:
+                self._run_start_ns = host_ns
+            self._last_anomaly_ns = host_ns
         return verdict
+
+    def peek(self, seq: int, dev_ns: int, host_ns: int) -> bool:
+        """Would this sample be fresh now? (No state change, nothing counted.) The daemon skips a joint
+        state for a newer one queued behind it only if that one would be fresh: a forged "newer" frame
+        (seq ahead, device time years ahead) must not suppress the real one."""
+        if self.last_seq is None:
+            return True
+        return self._anomaly(int(seq), int(dev_ns), int(host_ns), self.last_seq, self.last_dev_ns,
+                             self.last_fresh_host_ns) == FRESH
+
+    def persistent_s(self, now_host_ns: int) -> float:
+        """How long anomalies have kept recurring (no clean gap of persist_s between them), 0 if they
+        stopped: a second sender with the same ids, or a relay mixing old frames into the live ones,
+        leaves the stream fresh now and then; the daemon faults when this passes the staleness bound."""
+        last = self._last_anomaly_ns
+        if last is None or now_host_ns - last > self.persist_s * 1e9:
+            return 0.0
+        return (last - self._run_start_ns) / 1e9
 
     def _judge(self, seq: int, dev_ns: int, host_ns: int) -> str:
         if self.last_seq is None:
@@ -353,9 +378,24 @@ def instant_neutral(raw_channels: Sequence[float], channels: Sequence[int], cali
     return True
 
 
-def newer_by_content(seq: int, dev_ns: int, other_seq: int, other_dev_ns: int) -> bool:
-    """True if (other_seq, other_dev_ns) is a later sample of the same stream than (seq, dev_ns): seq
-    ahead (mod 2**32, by less than half the range) and device time ahead. The daemon skips a joint state
-    only for a queued newer one by this rule, and bridge.replay applies the same rule to a recording."""
-    d = (int(other_seq) - int(seq)) % _U32
-    return 0 < d < _U32 // 2 and other_dev_ns > dev_ns
+@dataclass
+class SetpointEcho:
+    """ARM_JOINT_STATE.setpoint_seq says which set-point the controller applied. The daemon's seqs count
+    up from 1, so once the controller has echoed one of ours, an echo ahead of the last seq the daemon
+    sent is one it never sent: another sender drives the arm (a second host, a relay injecting
+    set-points). Before that, an echo ahead is the previous daemon's and proves nothing. (A forger that
+    picks seqs behind ours is not caught here: on a rig, signing is what keeps third parties out.)"""
+
+    confirmed: bool = False
+
+    def check(self, echoed: int, last_sent: int) -> str:
+        if last_sent <= 0 or echoed == 0:
+            return ""
+        ahead = (int(echoed) - int(last_sent)) % _U32
+        if not 0 < ahead < _U32 // 2:
+            self.confirmed = True
+            return ""
+        if not self.confirmed:
+            return ""
+        return (f"the controller applied set-point seq {echoed}, which this daemon never sent (last sent "
+                f"{last_sent}): another sender is driving the arm")

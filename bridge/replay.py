@@ -29,7 +29,6 @@ import numpy as np
 from drivers import armlink
 from drivers.dialect import JOINT_SLOTS
 
-_STATE_PARSER = armlink.MAVLink(None, 0, 0)  # decodes single recorded frames (coalesced_states)
 
 log = logging.getLogger("armbridge.replay")
 
@@ -93,7 +92,7 @@ def reconstruct_ticks(session, config, syn) -> Ticks:
                             "sample_age_s", "selector")}
     seqs, rxs = [], []
     ok = bad = 0
-    skip = coalesced_states(session)
+    frames = []  # (t_ns, link, msg) of every decodable rx frame, in receive order
     for t_ns, link, direction, data in session.iter_raw():
         if direction != "rx" or link == "operator":
             continue
@@ -112,28 +111,30 @@ def reconstruct_ticks(session, config, syn) -> Ticks:
                 bad += 1
                 continue
             ok += 1
-            src = (msg.get_srcSystem(), msg.get_srcComponent())
-            mid = msg.get_msgId()
-            if mid == armlink.MAVLINK_MSG_ID_ARM_TRANSDUCER and src == TRANSDUCER:
-                smp = decode_sample(msg)
-                if fresh_sample.judge(smp.seq, smp.time_ns, t_ns) in usable:
-                    asm.on_sample(smp, t_ns)
-            elif mid == armlink.MAVLINK_MSG_ID_ARM_JOINT_STATE and src == CONTROLLER:
-                if fresh_state.judge(msg.seq, msg.time_usec * 1000, t_ns) not in usable:
-                    continue  # not fresh by content: the daemon did not act on it either
-                if link == "arm" and (t_ns, msg.seq) in skip:
-                    continue  # the daemon skipped it too (a newer state came in the same read)
-                js = decode_joint_state(msg, cal)
-                inp = asm.on_state(syn, js, t_ns, active=False)
-                rows["dt_s"].append(inp.dt_s)
-                rows["q_measured"].append(inp.q_measured)
-                rows["qdot_measured"].append(inp.qdot_measured)
-                rows["s4_measured"].append(inp.s4_measured)
-                rows["raw_channels"].append(inp.raw_channels)
-                rows["sample_age_s"].append(inp.sample_age_s)
-                rows["selector"].append(inp.selector)
-                seqs.append(js.seq)
-                rxs.append(t_ns)
+            frames.append((t_ns, link, msg))
+    for i, (t_ns, link, msg) in enumerate(frames):
+        src = (msg.get_srcSystem(), msg.get_srcComponent())
+        mid = msg.get_msgId()
+        if mid == armlink.MAVLINK_MSG_ID_ARM_TRANSDUCER and src == TRANSDUCER:
+            smp = decode_sample(msg)
+            if fresh_sample.judge(smp.seq, smp.time_ns, t_ns) in usable:
+                asm.on_sample(smp, t_ns)
+        elif mid == armlink.MAVLINK_MSG_ID_ARM_JOINT_STATE and src == CONTROLLER:
+            if fresh_state.judge(msg.seq, msg.time_usec * 1000, t_ns) not in usable:
+                continue  # not fresh by content: the daemon did not act on it either
+            if link == "arm" and _newer_state_in_read(frames, i, fresh_state):
+                continue  # the daemon skipped it too (a newer state came in the same read)
+            js = decode_joint_state(msg, cal)
+            inp = asm.on_state(syn, js, t_ns, active=False)
+            rows["dt_s"].append(inp.dt_s)
+            rows["q_measured"].append(inp.q_measured)
+            rows["qdot_measured"].append(inp.qdot_measured)
+            rows["s4_measured"].append(inp.s4_measured)
+            rows["raw_channels"].append(inp.raw_channels)
+            rows["sample_age_s"].append(inp.sample_age_s)
+            rows["selector"].append(inp.selector)
+            seqs.append(js.seq)
+            rxs.append(t_ns)
     n = len(seqs)
     batch = {
         "dt_s": np.asarray(rows["dt_s"], dtype=np.float64),
@@ -148,31 +149,19 @@ def reconstruct_ticks(session, config, syn) -> Ticks:
                  q=batch["q_measured"], frames_decoded=ok, frames_bad=bad)
 
 
-def coalesced_states(session) -> set[tuple[int, int]]:
-    """(receive time, seq) of the controller joint states on the arm link that the daemon did not act on:
-    a newer one by content had arrived in the same read (bridge.daemon.newer_state_queued). Frames of
-    one read carry the same receive time, so that is the test here."""
-    from bridge.monitor import newer_by_content
-
-    states = []  # (t_ns, seq, time_usec) of every controller state on the arm link
-    for t_ns, link, direction, data in session.iter_raw():
-        if direction == "rx" and link == "arm" and len(data) >= 10 and data[0] == 0xFD \
-                and (data[7] | data[8] << 8 | data[9] << 16) == armlink.MAVLINK_MSG_ID_ARM_JOINT_STATE \
-                and (data[5], data[6]) == CONTROLLER:
-            try:
-                m = _STATE_PARSER.decode(bytearray(data))
-            except Exception:  # an undecodable frame is no state: reconstruct_ticks skips it as well
-                continue
-            states.append((t_ns, m.seq, m.time_usec))
-    skip = set()
-    for k, (t, seq, tu) in enumerate(states):
-        j = k + 1
-        while j < len(states) and states[j][0] == t:
-            if newer_by_content(seq, tu, states[j][1], states[j][2]):
-                skip.add((t, seq))
-                break
-            j += 1
-    return skip
+def _newer_state_in_read(frames, i: int, fresh) -> bool:
+    """The daemon's rule (bridge.daemon.newer_state_queued) on a recording: frames of one read on the arm
+    link carry the same receive time; the state at `i` was skipped if a later one of its read would
+    have been fresh."""
+    t_ns = frames[i][0]
+    for t, link, m in frames[i + 1:]:
+        if t != t_ns:
+            return False
+        if link == "arm" and m.get_msgId() == armlink.MAVLINK_MSG_ID_ARM_JOINT_STATE and \
+                (m.get_srcSystem(), m.get_srcComponent()) == CONTROLLER and \
+                fresh.peek(m.seq, m.time_usec * 1000, t):
+            return True
+    return False
 
 
 def replay(path_or_paths, config_path: str | None = None) -> tuple[ReplayResult, object, object, Ticks]:

@@ -9,8 +9,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from bridge.monitor import (FRESH, REPEAT, RESTART, SEQ_BACK, TIME_BACK, TIME_FROZEN, TIME_JUMP, DriveGuard,
-                            JointPlausibility, PlausibilityLimits, StreamFreshness, instant_neutral,
-                            newer_by_content)
+                            JointPlausibility, PlausibilityLimits, SetpointEcho, StreamFreshness,
+                            instant_neutral)
 from bridge.synergy import ChannelCalibration
 from drivers import armlink
 
@@ -107,10 +107,30 @@ def test_interleaved_replays_never_restart_the_stream():
 def test_seq_wraps_around_2_32(seq, step):
     f = StreamFreshness("s")
     f.judge(seq, 10 * MS, 10 * MS)
+    assert f.peek((seq + step) % 2**32, 10 * MS + P, 10 * MS + P)
+    assert not f.peek(seq, 10 * MS + P, 10 * MS + P)
+    assert not f.peek((seq + step) % 2**32, 10 * MS, 10 * MS + P)
     assert f.judge((seq + step) % 2**32, 10 * MS + P, 10 * MS + P) == FRESH
-    assert newer_by_content(seq, 1, (seq + step) % 2**32, 2)
-    assert not newer_by_content(seq, 1, seq, 2)
-    assert not newer_by_content(seq, 2, (seq + step) % 2**32, 2)
+
+
+def test_peek_rejects_a_forged_newer_frame_and_changes_nothing():
+    """A frame "newer" by seq whose device time is years ahead would not be fresh: a queued forgery
+    cannot make the daemon skip the real state before it."""
+    f = StreamFreshness("s")
+    f.judge(5, 10 * MS, 10 * MS)
+    counts = dict(f.counts)
+    assert not f.peek(6, 10 * MS + 10**18, 10 * MS + P)
+    assert f.peek(6, 10 * MS + P, 10 * MS + P)
+    assert f.counts == counts and f.last_seq == 5
+
+
+def test_a_foreign_setpoint_echo_is_noticed_once_ours_were_applied():
+    e = SetpointEcho()
+    assert e.check(123456, 10) == ""            # the previous daemon's seq, before ours are applied
+    assert e.check(9, 10) == "" and e.confirmed
+    assert e.check(9, 5000) == ""               # an old one of ours (a disabled controller applies none)
+    assert "never sent" in e.check(900_010, 5001)
+    assert e.check(2**32 - 3, 5) == ""          # our own seq across the 2**32 wrap
 
 
 # -- plausibility ---------------------------------------------------------------------------------
@@ -269,3 +289,19 @@ def test_an_enabled_joint_at_rest_under_a_command_is_a_stuck_encoder_but_one_at_
         flags = [flag] * 6
         reasons = [jp.check(Q, [0.0] * 6, flags, (i + 1) * P, [0.0, 0.0, 0.0, 0.3, 0.0, 0.0]) for i in range(200)]
         assert any(r.startswith("E encoder stuck") for r in reasons) is want
+
+
+def test_anomalies_that_keep_recurring_are_measured_and_a_clean_gap_ends_them():
+    """A second sender interleaving its own frames keeps the stream fresh now and then; the recurring
+    anomalies are what persistent_s measures (the daemon faults past the staleness bound)."""
+    f = StreamFreshness("s", persist_s=0.1)
+    live = _stream(200, seq0=1000, dev0=500 * MS, host0=600 * MS)
+    other = _stream(200, seq0=990, dev0=480 * MS, host0=600 * MS)
+    for (s, d, h), (so, do, _) in zip(live, other):
+        f.judge(s, d, h)
+        f.judge(so, do, h + 1)
+    h_end = live[-1][2]
+    assert f.persistent_s(h_end) == pytest.approx(0.398, abs=0.003)
+    for s, d, h in _stream(100, seq0=1200, dev0=900 * MS, host0=h_end + P):
+        f.judge(s, d, h)
+    assert f.persistent_s(h_end + 101 * P) == 0.0

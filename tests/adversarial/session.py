@@ -165,10 +165,11 @@ class SteppedClock:
         self.steps.append((time.time_ns(), self.wall_offset_ns, self.mono_offset_ns))
 
     def real_wall(self, label_ns: int) -> int:
-        """The real wall time of a recorded label written with this clock's wall_ns (or with the real
-        wall clock: a recorder that ignored the injected clock)."""
+        """The real wall time of a recorded label. bridge.clock.Clock labels host times with the monotonic
+        clock offset by one wall reading at start-up, so a wall step never moves a label and a monotonic
+        step moves every later one: undo the monotonic offset in effect."""
         ends = [s[0] for s in self.steps[1:]] + [1 << 62]
-        for (start, off, _), end in zip(self.steps, ends):
+        for (start, _, off), end in zip(self.steps, ends):
             if start <= label_ns - off < end + 50_000_000:
                 return label_ns - off
         return label_ns
