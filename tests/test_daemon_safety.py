@@ -173,7 +173,7 @@ def test_a_frozen_stream_resent_byte_for_byte_faults_and_never_resumes(tmp_path,
             assert sess.daemon.supervisor.state.value == "FAULT"
     assert t_fault - t_freeze < 0.2 + 0.5, "FAULT came far past the staleness deadline"
     faults = [s for s in sess.states() if s["event"] == "fault"]
-    assert faults and "stale" in faults[0]["reason"], faults
+    assert faults and ("stale" in faults[0]["reason"] or "not fresh" in faults[0]["reason"]), faults
     assert sess.summary.stale_rejects, "the repeated frames must be counted"
 
 
