@@ -23,14 +23,16 @@ def _inp(raw, age=0.002, dt=0.01, sel=1, active=True, q=Q):
 
 
 def test_default_mapping_follows_the_interface_convention():
-    """raw = 32768 + u·16384 gives u back; v_w = 0.15·max(u1, 0), phi = u2·π/2, theta = u3·π/2."""
+    """raw = 32768 + u·16384 gives u back; v_w = 0.15·max(u1, 0) less the rest deadband (v_w_rest, rescaled
+    to keep full scale), phi = u2·π/2, theta = u3·π/2."""
     cfg = SynergyConfig.default()
     out, _ = step(cfg, SynergyState.initial(), _inp(raw_from_u(0.8, -0.5, 0.25)))
     cal = cfg.mapping.ch0
     assert out.signal_valid and out.reason == ""
     d = 0.8 * 16384
     assert out.u[0] == pytest.approx((d - cal.deadband) / (cal.full_scale - cal.deadband), rel=1e-12)
-    assert out.v_w == pytest.approx(0.15 * out.u[0], rel=1e-12)
+    rest = cfg.mapping.v_w_rest
+    assert out.v_w == pytest.approx((0.15 * out.u[0] - rest) * 0.15 / (0.15 - rest), rel=1e-12)
     assert out.phi == pytest.approx(out.u[1] * math.pi / 2, rel=1e-12)
     assert out.theta == pytest.approx(out.u[2] * math.pi / 2, rel=1e-12)
     assert out.u[1] < 0 and out.u[2] > 0

@@ -11,9 +11,10 @@ C_CH = 27            # + 8*channel + CH_* below, raw channels 0..3
 CH_NEUTRAL, CH_DEADBAND, CH_FULL, CH_GAIN, CH_CUTOFF, CH_SAT, CH_VMIN, CH_VMAX = range(8)
 C_MAP_U = 59         # + k: raw channel of u(k+1)
 C_V_MAX, C_SIGNED, C_PHI_C, C_PHI_R, C_TH_C, C_TH_R, C_MAX_AGE = range(62, 69)
-C_KP_OR, C_KP_S4, C_BLEND = 69, 70, 71
+C_KP_OR, C_KP_S4, C_BLEND_M = 69, 70, 71   # C_BLEND_M: gains.blend_per_m (rad/m)
 C_POS_MARGIN, C_EDGE_MIN, C_EDGE_MARGIN, C_X1_EPS, C_RHO_MIN, C_DT_MAX = range(72, 78)
-N_CFG = 78
+C_V_REST = 78        # mapping.v_w_rest (m/s)
+N_CFG = 79
 
 # ---- inputs -----------------------------------------------------------------------------------------
 I_DT = 0
@@ -34,7 +35,12 @@ S_TGT_G = 23
 S_LP_DT = 24         # low-pass coefficient cache: dt it was computed for,
 S_LP_FC = 25         # 3 cutoffs (Hz) it was computed for,
 S_LP_A = 28          # 3 coefficients
-N_STATE = 31
+S_WSPEED = 31        # |commanded wrist velocity| of the previous tick (m/s): the wrist travel that
+                     # corrections (entry offset, kp feedback) may advance with
+S_HOLD = 32          # 1 while alpha_s, gamma_w are held because the wrist is at rest (v_w = 0)
+N_STATE = 33
+# S_TGT_A/S_TGT_G hold C1's continuous solution, NOT clamped to the S3/W window (the reference is):
+# the next tick continues from it, so C1 never changes branch or wraps by itself.
 
 # ---- outputs ----------------------------------------------------------------------------------------
 O_CMD = 0            # 6
@@ -49,7 +55,7 @@ N_OUT = 27
 
 # ---- reason codes -----------------------------------------------------------------------------------
 R_OK, R_INACTIVE, R_DT, R_STATE, R_STALE, R_AGE, R_RAW_NAN, R_RAW_RANGE, R_SELECTOR, R_STOP, \
-    R_ALPHA_UNDEF, R_WRIST_RANGE, R_NONFINITE, R_RHO = range(14)
+    R_ALPHA_UNDEF, R_WRIST_RANGE, R_NONFINITE, R_RHO, R_S3_WINDOW, R_W_WINDOW, R_HOLD = range(17)
 REASONS = (
     "",
     "inactive: output zero, memory re-latches on activation",
@@ -65,4 +71,9 @@ REASONS = (
     "hand direction outside the wrist range: alpha_s/gamma_w reference clamped",
     "converter result non-finite: output zero",
     "wrist near the s1 axis (rho < rho_min): wrist motion stopped",
+    "S3 (alpha_s) at the edge of its window on C1's present branch: the wrist slows to a stop "
+    "(C1 never changes branch by itself)",
+    "W (gamma_w) at the edge of its window on C1's present branch: the wrist slows to a stop "
+    "(C1 never changes branch by itself)",
+    "wrist at rest (v_w = 0): hand direction undefined, alpha_s and gamma_w held",
 )

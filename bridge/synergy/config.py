@@ -62,8 +62,9 @@ def _pack(cfg: SynergyConfig) -> np.ndarray:
         v[L.C_MAP_U + k] = int(ch)
     v[L.C_V_MAX], v[L.C_SIGNED] = m.v_max, float(m.signed_speed)
     v[L.C_PHI_C], v[L.C_PHI_R], v[L.C_TH_C], v[L.C_TH_R] = m.phi_center, m.phi_range, m.theta_center, m.theta_range
-    v[L.C_MAX_AGE] = m.max_age_s
-    v[L.C_KP_OR], v[L.C_KP_S4], v[L.C_BLEND] = cfg.gains.kp_orientation, cfg.gains.kp_s4, cfg.gains.blend_rate
+    v[L.C_MAX_AGE], v[L.C_V_REST] = m.max_age_s, m.v_w_rest
+    gn = cfg.gains
+    v[L.C_KP_OR], v[L.C_KP_S4], v[L.C_BLEND_M] = gn.kp_orientation, gn.kp_s4, gn.blend_per_m
     mg = cfg.margins
     v[L.C_POS_MARGIN], v[L.C_EDGE_MIN], v[L.C_EDGE_MARGIN] = mg.position_margin, mg.edge_gamma_e_min, mg.edge_margin
     v[L.C_X1_EPS], v[L.C_RHO_MIN], v[L.C_DT_MAX] = mg.x1_eps, mg.rho_min, mg.dt_max_s

@@ -116,8 +116,10 @@ def c1_branch_scalar(gs, bs, ge, phi, theta, alpha_now, gamma_w_now, alpha_held,
 
 
 @njit(cache=True)
-def c1_branch_from_x(x1, y1, z1, ge, alpha_now, gamma_w_now, alpha_held, a_lo, a_hi, w_lo, w_hi, x1_eps):
-    """`c1_branch_scalar` from the shoulder-frame direction (x1, y1, z1) of Eq. B.2."""
+def c1_select_from_x(x1, y1, z1, ge, alpha_now, gamma_w_now, alpha_held, a_lo, a_hi, w_lo, w_hi, x1_eps):
+    """The entry choice of `c1_branch_from_x`, unclamped: (alpha_s, gamma_w, branch, undefined, violation).
+
+    violation = how far (rad, summed over S3 and W) the chosen pair lies outside the window."""
     x1 = min(1.0, max(-1.0, x1))
     undefined = abs(x1) > 1.0 - x1_eps
     ac = math.acos(x1)
@@ -135,14 +137,68 @@ def c1_branch_from_x(x1, y1, z1, ge, alpha_now, gamma_w_now, alpha_held, a_lo, a
     d0 = abs(a0 - alpha_now) + abs(g0 - gamma_w_now)
     d1 = abs(a1 - alpha_now) + abs(g1 - gamma_w_now)
     if v0 < v1 or (v0 == v1 and d0 <= d1):
-        al, gw, br, viol = a0, g0, 0, v0
-    else:
-        al, gw, br, viol = a1, g1, 1, v1
+        return a0, g0, 0, undefined, v0
+    return a1, g1, 1, undefined, v1
+
+
+@njit(cache=True)
+def c1_branch_from_x(x1, y1, z1, ge, alpha_now, gamma_w_now, alpha_held, a_lo, a_hi, w_lo, w_hi, x1_eps):
+    """`c1_branch_scalar` from the shoulder-frame direction (x1, y1, z1) of Eq. B.2."""
+    al, gw, br, undefined, viol = c1_select_from_x(x1, y1, z1, ge, alpha_now, gamma_w_now, alpha_held,
+                                                   a_lo, a_hi, w_lo, w_hi, x1_eps)
     clamped = viol > 0.0
     if clamped:
         al = min(a_hi, max(a_lo, al))
         gw = min(w_hi, max(w_lo, gw))
     return al, gw, br, undefined, clamped
+
+
+@njit(cache=True)
+def c1_continuous_from_x(x1, y1, z1, ge, alpha_prev, gamma_w_prev, x1_eps):
+    """C1 continued from the previous solution: (alpha_s, gamma_w, branch, undefined), never clamped.
+
+    The candidate nearest (|Δalpha| + |Δgamma_w|) the previous solution, alpha unwrapped to the
+    2π-equivalent nearest alpha_prev: the joint limits take no part, so the solution never changes
+    branch or wraps by itself (the caller handles the window). On the shoulder-to-wrist axis alpha_prev
+    is held; passing through the axis, the nearest candidate is the other branch, as continuity wants.
+    """
+    x1 = min(1.0, max(-1.0, x1))
+    undefined = abs(x1) > 1.0 - x1_eps
+    ac = math.acos(x1)
+    if undefined:
+        a0 = alpha_prev
+        a1 = alpha_prev
+    else:
+        a0 = nearest_equivalent(math.atan2(z1, y1), alpha_prev)
+        a1 = nearest_equivalent(math.atan2(z1, y1) + math.pi, alpha_prev)
+    g0 = ac - 0.5 * ge
+    g1 = -ac - 0.5 * ge
+    if abs(a0 - alpha_prev) + abs(g0 - gamma_w_prev) <= abs(a1 - alpha_prev) + abs(g1 - gamma_w_prev):
+        return a0, g0, 0, undefined
+    return a1, g1, 1, undefined
+
+
+@njit(cache=True)
+def c1_rates_from_x(x1, y1, z1, cd, sd, ct, cb, sb, branch, gs_dot, bs_dot, ge_dot):
+    """(alpha_s_dot, gamma_w_dot) rad/s that the wrist joint rates cause with the direction held fixed.
+
+    d/dt of C1 along gamma_s, beta_s, gamma_e at constant (phi, theta): (x1, y1, z1) of Eq. B.2 with
+    cd, sd = cos, sin(phi - gamma_s), ct = cos(theta), cb, sb = cos, sin(beta_s); branch 0 or 1.
+    dx1 = cb sd ct dgs - z1 dbs, dy1 = -cd ct dgs, dz1 = sb sd ct dgs + x1 dbs;
+    dalpha = (y1 dz1 - z1 dy1) / (y1² + z1²), dgamma_w = ∓dx1 / sqrt(y1² + z1²) - dge/2.
+    On the axis (y1² + z1² ~ 0) alpha is held: its rate is 0, gamma_w keeps only -dge/2.
+    """
+    dx1 = cb * sd * ct * gs_dot - z1 * bs_dot
+    dy1 = -cd * ct * gs_dot
+    dz1 = sb * sd * ct * gs_dot + x1 * bs_dot
+    n2 = y1 * y1 + z1 * z1
+    if n2 < 1e-12:
+        return 0.0, -0.5 * ge_dot
+    da = (y1 * dz1 - z1 * dy1) / n2
+    dac = -dx1 / math.sqrt(n2)
+    if branch == 0:
+        return da, dac - 0.5 * ge_dot
+    return da, -dac - 0.5 * ge_dot
 
 
 # ---- vectorised public API ---------------------------------------------------------------------------

@@ -4,13 +4,16 @@
 Deterministic: no fastmath, no parallelism, no clock. Layout of the vectors: _layout.py.
 
 Order of one tick (docs/synergy.md has the why):
- 1. signals: validity (age, finite, range), deadband/gain/saturation, low-pass -> u, v_w, phi, theta
+ 1. signals: validity (age, finite, range), deadband/gain/saturation, low-pass -> u, v_w (rest = 0), phi,
+    theta
  2. gates: inactive / bad dt / non-finite measured state -> zero output
  3. switching network: mode from the selector; on entering a mode latch memory from the measured state
  4. bad signal -> zero output (memory kept, reference re-initialised from the measured state later)
  5. C0 at the measured q; ONE scale factor s from velocity, position and workspace-edge limits
- 6. C1 (branch-aware) or memory -> alpha_s, gamma_w references; entry offset blended out;
-    velocity set-point = reference rate (finite difference) + kp·error
+ 6. C1 chosen on entry, continued afterwards (never a branch change by itself); the alpha_s/gamma_w rates
+    the wrist command causes bound s (vel_max, S3/W window: the wrist stops at the edge); references:
+    measured on entry, held while v_w = 0, else C1 + offset (the offset shrinking with wrist travel),
+    moving at most vel_max; set-point = reference rate + kp·error (capped by wrist travel)
  7. acceleration: the wrist group moves from the previous command toward s·C0 by one factor k;
     alpha_s, gamma_w, S4 slew per joint; hard position guard; velocity clip
 """
@@ -23,24 +26,26 @@ import numpy as np
 from numba import njit
 
 from bridge.synergy._layout import (
-    C_A, C_BLEND, C_CH, C_DT_MAX, C_EDGE_MARGIN, C_EDGE_MIN, C_KP_OR, C_KP_S4, C_L, C_LIM, C_MAP_U,
-    C_MAX_AGE, C_PHI_C, C_PHI_R, C_POS_MARGIN, C_RHO_MIN, C_S4_ACT, C_SIGNED, C_TH_C, C_TH_R, C_V_MAX,
+    C_A, C_BLEND_M, C_CH, C_DT_MAX, C_EDGE_MARGIN, C_EDGE_MIN, C_KP_OR, C_KP_S4, C_L, C_LIM, C_MAP_U,
+    C_MAX_AGE, C_PHI_C, C_PHI_R, C_POS_MARGIN, C_RHO_MIN, C_S4_ACT, C_SIGNED, C_TH_C, C_TH_R, C_V_MAX, C_V_REST,
     C_X1_EPS, CH_CUTOFF, CH_DEADBAND, CH_FULL, CH_GAIN, CH_NEUTRAL, CH_SAT, CH_VMAX, CH_VMIN, I_ACTIVE,
     I_AGE, I_DT, I_Q, I_QD, I_RAW, I_S4, I_SEL, N_OUT, O_CMD, O_LIMIT, O_MEM_ALPHA, O_MEM_GAMMA,
     O_MEM_PHI, O_MEM_THETA, O_MODE, O_PHI, O_REASON, O_REASON_ARG, O_REF_A, O_REF_G, O_SCALE, O_THETA,
     O_U, O_VALID, O_VW, O_WV, R_AGE, R_ALPHA_UNDEF, R_DT, R_INACTIVE, R_NONFINITE, R_OK, R_RAW_NAN,
-    R_RAW_RANGE, R_RHO, R_SELECTOR, R_STALE, R_STATE, R_STOP, R_WRIST_RANGE, S_FILT, S_LATCHED,
+    R_RAW_RANGE, R_RHO, R_SELECTOR, R_STALE, R_STATE, R_STOP, R_WRIST_RANGE, R_HOLD, R_S3_WINDOW, R_W_WINDOW, S_FILT, S_LATCHED,
     S_MEM_ALPHA, S_MEM_GAMMA, S_MEM_PHI, S_MEM_THETA, S_MODE, S_OFF_A, S_OFF_G, S_PREV, S_PRIMED,
-    S_REF_A, S_REF_G, S_REF_VALID, S_TGT_A, S_TGT_G, S_WAS_ACTIVE, S_LP_DT, S_LP_FC, S_LP_A,
+    S_REF_A, S_REF_G, S_REF_VALID, S_TGT_A, S_TGT_G, S_WAS_ACTIVE, S_LP_DT, S_LP_FC, S_LP_A, S_WSPEED,
+    S_HOLD,
 )
-from bridge.synergy.converters import c0_from_trig, c1_branch_from_x, shoulder_direction_from_trig, \
-    shoulder_direction_scalar
+from bridge.synergy.converters import c0_from_trig, c1_continuous_from_x, c1_rates_from_x, c1_select_from_x, \
+    shoulder_direction_from_trig
 from bridge.synergy.limits import (
-    ALPHA_UNDEFINED, INACTIVE, JOINT_ACCELERATION, JOINT_POSITION, JOINT_VELOCITY, NONE, SIGNAL_INVALID,
+    ALPHA_UNDEFINED, INACTIVE, JOINT_ACCELERATION, JOINT_POSITION, JOINT_VELOCITY, NONE, ORIENTATION_LIMIT,
+    SIGNAL_INVALID,
     STATE_INVALID, STOP, WORKSPACE_EDGE, WRIST_RANGE, clamp_position_step, edge_factor, position_factor,
     slew, velocity_factor,
 )
-from bridge.synergy.signals import lowpass_alpha, normalise_scalar
+from bridge.synergy.signals import lowpass_alpha, normalise_scalar, rest_deadband
 from bridge.synergy.switching import blend_toward_zero, hand_angles_scalar, selector_to_mode
 
 M_STOP, M_TANGENTIAL, M_TRANSLATORY, M_FIXED = 0, 1, 2, 3
@@ -58,6 +63,8 @@ def _zero_out(st, out, limit, reason, arg):
     for j in range(6):
         out[O_CMD + j] = 0.0
         st[S_PREV + j] = 0.0
+    st[S_WSPEED] = 0.0
+    st[S_HOLD] = 0.0
     for j in range(3):
         out[O_WV + j] = 0.0
     out[O_SCALE] = 0.0
@@ -148,6 +155,8 @@ def tick(cfg, st, inp, out):
             v_w = cfg[C_V_MAX] * u1
         else:
             v_w = cfg[C_V_MAX] * max(u1, 0.0)
+        # rest is exactly 0: the low-pass's tail after a release and what arming calls neutral move nothing
+        v_w = rest_deadband(v_w, cfg[C_V_REST], cfg[C_V_MAX])
         phi = cfg[C_PHI_C] + u2 * cfg[C_PHI_R]
         theta = min(HALF_PI, max(-HALF_PI, cfg[C_TH_C] + u3 * cfg[C_TH_R]))
         out[O_VALID] = 1.0
@@ -240,7 +249,12 @@ def tick(cfg, st, inp, out):
     ta = nan
     tg = nan
     und = False
+    br = 0
     clamped = False
+    hold = False
+    or_reason = R_OK
+    corr_max = 0.0   # STOP: no correction (the set-points only decelerate)
+    st[S_HOLD] = 0.0
 
     if mode == M_STOP:
         limit = STOP
@@ -297,48 +311,92 @@ def tick(cfg, st, inp, out):
 
         # ---- 6. orientation references ------------------------------------------------------------------
         ref_valid = st[S_REF_VALID] != 0.0
+        # The wrist at rest: the hand direction is undefined (tangential) or constant (translatory),
+        # so the memory element holds alpha_s, gamma_w: at neutral nothing moves, in any type.
+        hold = v_w == 0.0
+        # Corrections (entry offset, kp feedback) advance only with the wrist's travel: stopping the
+        # signal stops all motion. The previous command's wrist speed is this tick's travel rate.
+        corr_max = cfg[C_BLEND_M] * st[S_WSPEED]
+        a_lo = _lim(cfg, 2, 0)
+        a_hi = _lim(cfg, 2, 1)
+        w_lo = _lim(cfg, 4, 0)
+        w_hi = _lim(cfg, 4, 1)
+        ra = 0.0
+        rg = 0.0
         if mode == M_FIXED:
-            ta = st[S_MEM_ALPHA]
-            tg = st[S_MEM_GAMMA]
+            tu_a = st[S_MEM_ALPHA]
+            tu_g = st[S_MEM_GAMMA]
         else:
             if mode == M_TANGENTIAL:
-                x1, y1, z1 = shoulder_direction_from_trig(cd, sd, cth, sth, cbs, sbs)
+                xd, xs, xct, xst = cd, sd, cth, sth
             else:
-                x1, y1, z1 = shoulder_direction_scalar(gs, bs, st[S_MEM_PHI], st[S_MEM_THETA])
-            # continuity with the previous target once running, with the measured state on entry
-            near_a = st[S_TGT_A] if ref_valid else al
-            near_g = st[S_TGT_G] if ref_valid else gw
-            ta, tg, br, und, clamped = c1_branch_from_x(
-                x1, y1, z1, ge, near_a, near_g, near_a,
-                _lim(cfg, 2, 0), _lim(cfg, 2, 1), _lim(cfg, 4, 0), _lim(cfg, 4, 1), cfg[C_X1_EPS])
+                dm = st[S_MEM_PHI] - gs
+                xd, xs = math.cos(dm), math.sin(dm)
+                xct, xst = math.cos(st[S_MEM_THETA]), math.sin(st[S_MEM_THETA])
+            x1, y1, z1 = shoulder_direction_from_trig(xd, xs, xct, xst, cbs, sbs)
+            if ref_valid:
+                # continuity with C1's previous solution only: never a branch change or a wrap
+                tu_a, tu_g, br, und = c1_continuous_from_x(x1, y1, z1, ge, st[S_TGT_A], st[S_TGT_G],
+                                                           cfg[C_X1_EPS])
+            else:
+                # entry: the branch inside the window, nearer the measured state (the offset absorbs it)
+                tu_a, tu_g, br, und, _v = c1_select_from_x(x1, y1, z1, ge, al, gw, al, a_lo, a_hi, w_lo,
+                                                           w_hi, cfg[C_X1_EPS])
+            # the orientation rates the wrist command causes: they must stay within the joints'
+            # speed, and C1's solution must not be carried out of the S3/W window
+            ra, rg = c1_rates_from_x(x1, y1, z1, xd, xs, xct, cbs, sbs, br, t0, t1, t3)
+            if und:
+                ra = 0.0
+        ta = min(a_hi, max(a_lo, tu_a))
+        tg = min(w_hi, max(w_lo, tu_g))
+        clamped = (ta != tu_a or tg != tu_g) and not hold   # held: C1's target is not followed
+        und = und and not hold
+        or_reason = R_OK
+        if ra != 0.0 or rg != 0.0:
+            # factors relative to the command s·C0 these rates come from (both scale with it)
+            fv = min(velocity_factor(ra, _lim(cfg, 2, 2)), velocity_factor(rg, _lim(cfg, 4, 2)))
+            fa = position_factor(ta, ra, a_lo, a_hi, pos_margin, dt, _lim(cfg, 2, 3), _lim(cfg, 2, 2))
+            fw = position_factor(tg, rg, w_lo, w_hi, pos_margin, dt, _lim(cfg, 4, 3), _lim(cfg, 4, 2))
+            f = min(fv, fa, fw)
+            if f < 1.0:
+                t0 *= f
+                t1 *= f
+                t3 *= f
+                s *= f
+                if fv <= min(fa, fw):
+                    limit = JOINT_VELOCITY
+                else:
+                    limit = ORIENTATION_LIMIT
+                    or_reason = R_S3_WINDOW if fa <= fw else R_W_WINDOW
         if not ref_valid:
-            off_a = al - ta
-            off_g = gw - tg
+            # entry: the reference starts at the measured state, bit for bit
+            ref_a = al
+            ref_g = gw
             prev_a = al
             prev_g = gw
+            off_a = al - ta
+            off_g = gw - tg
             st[S_REF_VALID] = 1.0
         else:
-            step_b = cfg[C_BLEND] * dt
-            off_a = blend_toward_zero(st[S_OFF_A], step_b)
-            off_g = blend_toward_zero(st[S_OFF_G], step_b)
             prev_a = st[S_REF_A]
             prev_g = st[S_REF_G]
-        ref_a = ta + off_a
-        ref_g = tg + off_g
+            if hold:
+                ref_a = prev_a
+                ref_g = prev_g
+                off_a = prev_a - ta   # leaving the hold continues from the held value
+                off_g = prev_g - tg
+            else:
+                step_b = cfg[C_BLEND_M] * st[S_WSPEED] * dt
+                off_a = blend_toward_zero(st[S_OFF_A], step_b)
+                off_g = blend_toward_zero(st[S_OFF_G], step_b)
+                # a reference moves at most at its joint's vel_max: it never jumps
+                sa = _lim(cfg, 2, 2) * dt
+                sg = _lim(cfg, 4, 2) * dt
+                ref_a = slew(prev_a, min(a_hi, max(a_lo, ta + off_a)), sa)
+                ref_g = slew(prev_g, min(w_hi, max(w_lo, tg + off_g)), sg)
         kp = cfg[C_KP_OR]
-        t2 = (ref_a - prev_a) / dt + kp * (ref_a - al)
-        t4 = (ref_g - prev_g) / dt + kp * (ref_g - gw)
-        # The orientation joints follow the wrist: when alpha_s or gamma_w would exceed its velocity
-        # limit, the wrist velocity is scaled by the same factor (direction kept), so the hand keeps
-        # up with its reference instead of lagging behind a saturated joint.
-        fo = min(velocity_factor(t2, _lim(cfg, 2, 2)), velocity_factor(t4, _lim(cfg, 4, 2)))
-        if fo < 1.0:
-            t0 *= fo
-            t1 *= fo
-            t3 *= fo
-            if fo * s < s:
-                s *= fo
-                limit = JOINT_VELOCITY
+        t2 = (ref_a - prev_a) / dt + min(corr_max, max(-corr_max, kp * (ref_a - al)))
+        t4 = (ref_g - prev_g) / dt + min(corr_max, max(-corr_max, kp * (ref_g - gw)))
         t2 *= velocity_factor(t2, _lim(cfg, 2, 2))
         t2 *= position_factor(al, t2, _lim(cfg, 2, 0), _lim(cfg, 2, 1), pos_margin, dt, _lim(cfg, 2, 3),
                                  _lim(cfg, 2, 2))
@@ -349,10 +407,15 @@ def tick(cfg, st, inp, out):
         st[S_OFF_G] = off_g
         st[S_REF_A] = ref_a
         st[S_REF_G] = ref_g
-        st[S_TGT_A] = ta
-        st[S_TGT_G] = tg
+        st[S_TGT_A] = tu_a
+        st[S_TGT_G] = tu_g
         out[O_REF_A] = ref_a
         out[O_REF_G] = ref_g
+        if hold:
+            st[S_HOLD] = 1.0
+            if mode != M_FIXED:   # the memory element M holds alpha_s, gamma_w
+                out[O_MEM_ALPHA] = ref_a
+                out[O_MEM_GAMMA] = ref_g
 
     # ---- 7. acceleration, hard position guard, velocity clip --------------------------------------------
     p0 = st[S_PREV]
@@ -403,7 +466,7 @@ def tick(cfg, st, inp, out):
     c4v = slew(st[S_PREV + 4], t4, _lim(cfg, 4, 3) * dt)
     c4v = clamp_position_step(gw, c4v, _lim(cfg, 4, 0), _lim(cfg, 4, 1), dt)
     if s4_act:
-        t5 = -0.5 * c3v + cfg[C_KP_S4] * (-0.5 * ge - s4_pos)
+        t5 = -0.5 * c3v + min(corr_max, max(-corr_max, cfg[C_KP_S4] * (-0.5 * ge - s4_pos)))
         c5v = slew(st[S_PREV + 5], t5, _lim(cfg, 5, 3) * dt)
         c5v = clamp_position_step(s4_pos, c5v, _lim(cfg, 5, 0), _lim(cfg, 5, 1), dt)
     else:
@@ -454,7 +517,11 @@ def tick(cfg, st, inp, out):
     elif limit == NONE and clamped:
         limit = WRIST_RANGE
     if reason == R_OK:
-        if und:
+        if or_reason != R_OK and limit == ORIENTATION_LIMIT:
+            reason = or_reason
+        elif hold:
+            reason = R_HOLD
+        elif und:
             reason = R_ALPHA_UNDEF
         elif clamped:
             reason = R_WRIST_RANGE
@@ -462,6 +529,7 @@ def tick(cfg, st, inp, out):
     out[O_REASON] = reason
     for j in range(6):
         st[S_PREV + j] = out[O_CMD + j]
+    st[S_WSPEED] = math.sqrt(wx * wx + wy * wy + wz * wz)
 
 
 @njit(cache=True)

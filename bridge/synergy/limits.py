@@ -26,9 +26,10 @@ LIMIT_NAMES = (
     "state_invalid",       # non-finite measured state or bad dt: zero output
     "inactive",            # not active (not armed): zero output
     "stop",                # movement type STOP: decelerating to rest
+    "orientation_limit",   # C1's continuous alpha_s/gamma_w at the S3/W window edge: the wrist slows
 )
 NONE, JOINT_VELOCITY, JOINT_ACCELERATION, JOINT_POSITION, WORKSPACE_EDGE, ALPHA_UNDEFINED, \
-    WRIST_RANGE, SIGNAL_INVALID, STATE_INVALID, INACTIVE, STOP = range(len(LIMIT_NAMES))
+    WRIST_RANGE, SIGNAL_INVALID, STATE_INVALID, INACTIVE, STOP, ORIENTATION_LIMIT = range(len(LIMIT_NAMES))
 
 
 def _m(default, unit, lo, hi, doc):

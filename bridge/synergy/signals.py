@@ -54,10 +54,19 @@ class SignalMapping:
     theta_center: float = _m(0.0, "rad", -math.pi / 2, math.pi / 2, "theta at u3 = 0 (theta > 0 points down)")
     theta_range: float = _m(math.pi / 2, "rad", 0.0, math.pi / 2, "theta - theta_center at u3 = 1")
     max_age_s: float = _m(0.05, "s", 0.0, 5.0, "a sample older than this is stale: zero speed")
+    v_w_rest: float = _m(0.012, "m/s", 0.0, 1.0,
+                         "|v_w| at or below this is rest: v_w = 0 (a deadband continuous at its edge, "
+                         "full scale kept) and alpha_s, gamma_w are held; keep >= v_max x "
+                         "daemon.neutral_tolerance so what arming calls neutral never moves the arm")
     ch0: ChannelCalibration = field(default_factory=ChannelCalibration)
     ch1: ChannelCalibration = field(default_factory=ChannelCalibration)
     ch2: ChannelCalibration = field(default_factory=ChannelCalibration)
     ch3: ChannelCalibration = field(default_factory=ChannelCalibration)
+
+    def __post_init__(self):
+        if self.v_max > 0.0 and self.v_w_rest >= self.v_max:
+            raise ValueError(f"v_w_rest ({self.v_w_rest} m/s) must be < v_max ({self.v_max} m/s), "
+                             f"or the wrist would never move")
 
     def channels(self) -> tuple[ChannelCalibration, ...]:
         """Calibrations of raw channels 0..3."""
@@ -102,6 +111,15 @@ def normalise_scalar(raw, neutral, deadband, full_scale, gain, saturation):
         return 0.0
     u = math.copysign((ad - deadband) / (full_scale - deadband), d) * gain
     return min(saturation, max(-saturation, u))
+
+
+@njit(cache=True)
+def rest_deadband(v_w, v_rest, v_max):
+    """v_w (m/s) with |v_w| <= v_rest as rest (0), rescaled beyond so v_max stays v_max (continuous)."""
+    av = abs(v_w)
+    if av <= v_rest:
+        return 0.0
+    return math.copysign((av - v_rest) * v_max / (v_max - v_rest), v_w)
 
 
 @njit(cache=True)

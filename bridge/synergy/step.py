@@ -72,10 +72,14 @@ class SynergyState:
 
         def g(i, ok):
             return float(v[i]) if latched and ok else None
-        return {"phi": g(L.S_MEM_PHI, m == MovementType.TRANSLATORY),
-                "theta": g(L.S_MEM_THETA, m == MovementType.TRANSLATORY),
-                "alpha_s": g(L.S_MEM_ALPHA, m == MovementType.FIXED_HAND),
-                "gamma_w": g(L.S_MEM_GAMMA, m == MovementType.FIXED_HAND)}
+        mem = {"phi": g(L.S_MEM_PHI, m == MovementType.TRANSLATORY),
+               "theta": g(L.S_MEM_THETA, m == MovementType.TRANSLATORY),
+               "alpha_s": g(L.S_MEM_ALPHA, m == MovementType.FIXED_HAND),
+               "gamma_w": g(L.S_MEM_GAMMA, m == MovementType.FIXED_HAND)}
+        if v[L.S_HOLD] and m in (MovementType.TANGENTIAL, MovementType.TRANSLATORY):
+            # the wrist at rest: the memory element holds the references
+            mem["alpha_s"], mem["gamma_w"] = float(v[L.S_REF_A]), float(v[L.S_REF_G])
+        return mem
 
     @property
     def previous_command(self) -> tuple[float, ...]:
