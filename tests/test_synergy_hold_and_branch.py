@@ -129,7 +129,8 @@ def test_leaving_the_hold_is_bumpless_and_the_offset_shrinks_with_travel():
     q0 = np.array([0.1, -0.2, 0.9, 1.7, -0.5])
     run = simulate(CFG, q0, lambda t: (0.0 if t < 0.2 else 0.5, 0.0, 0.0), lambda t: 1, t_end=1.2, dt=DT)
     ref = np.array([[o.references["alpha_s"], o.references["gamma_w"]] for o in run["outputs"]])
-    np.testing.assert_array_equal(ref[:int(0.2 / DT) + 1], np.broadcast_to(q0[[2, 4]], (int(0.2 / DT) + 1, 2)))
+    n0 = int(0.2 / DT) + 1
+    np.testing.assert_array_equal(ref[:n0], np.broadcast_to(q0[[2, 4]], (n0, 2)))
     assert np.all(np.abs(np.diff(ref, axis=0)) <= VMAX[[2, 4]] * DT + 1e-12)
     # the offset to C1 shrank while the wrist travelled
     want0 = c1_branch(q0, 0.0, 0.0, CFG.geometry)[0]
@@ -242,8 +243,8 @@ def test_v_w_rest_is_validated_against_v_max():
 
 
 def test_what_arming_calls_neutral_is_rest():
-    """u1 held just inside the daemon's neutral tolerance (0.08): v_w = 0, nothing moves; just above the deadband
-    v_w grows from 0 continuously, and full u1 still gives v_max."""
+    """u1 held just inside the daemon's neutral tolerance (0.08): v_w = 0, nothing moves; just above the
+    rest deadband v_w grows from 0 continuously, and full u1 still gives v_max."""
     rng = np.random.default_rng(1)
     cal = CFG.mapping.ch0
 

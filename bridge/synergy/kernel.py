@@ -27,22 +27,22 @@ from numba import njit
 
 from bridge.synergy._layout import (
     C_A, C_BLEND_M, C_CH, C_DT_MAX, C_EDGE_MARGIN, C_EDGE_MIN, C_KP_OR, C_KP_S4, C_L, C_LIM, C_MAP_U,
-    C_MAX_AGE, C_PHI_C, C_PHI_R, C_POS_MARGIN, C_RHO_MIN, C_S4_ACT, C_SIGNED, C_TH_C, C_TH_R, C_V_MAX, C_V_REST,
-    C_X1_EPS, CH_CUTOFF, CH_DEADBAND, CH_FULL, CH_GAIN, CH_NEUTRAL, CH_SAT, CH_VMAX, CH_VMIN, I_ACTIVE,
-    I_AGE, I_DT, I_Q, I_QD, I_RAW, I_S4, I_SEL, N_OUT, O_CMD, O_LIMIT, O_MEM_ALPHA, O_MEM_GAMMA,
+    C_MAX_AGE, C_PHI_C, C_PHI_R, C_POS_MARGIN, C_RHO_MIN, C_S4_ACT, C_SIGNED, C_TH_C, C_TH_R, C_V_MAX,
+    C_V_REST, C_X1_EPS, CH_CUTOFF, CH_DEADBAND, CH_FULL, CH_GAIN, CH_NEUTRAL, CH_SAT, CH_VMAX, CH_VMIN,
+    I_ACTIVE, I_AGE, I_DT, I_Q, I_QD, I_RAW, I_S4, I_SEL, N_OUT, O_CMD, O_LIMIT, O_MEM_ALPHA, O_MEM_GAMMA,
     O_MEM_PHI, O_MEM_THETA, O_MODE, O_PHI, O_REASON, O_REASON_ARG, O_REF_A, O_REF_G, O_SCALE, O_THETA,
-    O_U, O_VALID, O_VW, O_WV, R_AGE, R_ALPHA_UNDEF, R_DT, R_INACTIVE, R_NONFINITE, R_OK, R_RAW_NAN,
-    R_RAW_RANGE, R_RHO, R_SELECTOR, R_STALE, R_STATE, R_STOP, R_WRIST_RANGE, R_HOLD, R_S3_WINDOW, R_W_WINDOW, S_FILT, S_LATCHED,
-    S_MEM_ALPHA, S_MEM_GAMMA, S_MEM_PHI, S_MEM_THETA, S_MODE, S_OFF_A, S_OFF_G, S_PREV, S_PRIMED,
-    S_REF_A, S_REF_G, S_REF_VALID, S_TGT_A, S_TGT_G, S_WAS_ACTIVE, S_LP_DT, S_LP_FC, S_LP_A, S_WSPEED,
-    S_HOLD,
+    O_U, O_VALID, O_VW, O_WV, R_AGE, R_ALPHA_UNDEF, R_DT, R_HOLD, R_INACTIVE, R_NONFINITE, R_OK,
+    R_RAW_NAN, R_RAW_RANGE, R_RHO, R_S3_WINDOW, R_SELECTOR, R_STALE, R_STATE, R_STOP, R_W_WINDOW,
+    R_WRIST_RANGE, S_FILT, S_HOLD, S_LATCHED, S_LP_A, S_LP_DT, S_LP_FC, S_MEM_ALPHA, S_MEM_GAMMA,
+    S_MEM_PHI, S_MEM_THETA, S_MODE, S_OFF_A, S_OFF_G, S_PREV, S_PRIMED, S_REF_A, S_REF_G, S_REF_VALID,
+    S_TGT_A, S_TGT_G, S_WAS_ACTIVE, S_WSPEED,
 )
-from bridge.synergy.converters import c0_from_trig, c1_continuous_from_x, c1_rates_from_x, c1_select_from_x, \
-    shoulder_direction_from_trig
+from bridge.synergy.converters import (
+    c0_from_trig, c1_continuous_from_x, c1_rates_from_x, c1_select_from_x, shoulder_direction_from_trig,
+)
 from bridge.synergy.limits import (
     ALPHA_UNDEFINED, INACTIVE, JOINT_ACCELERATION, JOINT_POSITION, JOINT_VELOCITY, NONE, ORIENTATION_LIMIT,
-    SIGNAL_INVALID,
-    STATE_INVALID, STOP, WORKSPACE_EDGE, WRIST_RANGE, clamp_position_step, edge_factor, position_factor,
+    SIGNAL_INVALID, STATE_INVALID, STOP, WORKSPACE_EDGE, WRIST_RANGE, clamp_position_step, edge_factor, position_factor,
     slew, velocity_factor,
 )
 from bridge.synergy.signals import lowpass_alpha, normalise_scalar, rest_deadband

@@ -10,8 +10,8 @@ Memory latches from the MEASURED state on entering a type (translatory: the hand
 direction from the encoders; fixed: the measured alpha_s, gamma_w), so a switch never jumps. Tangential
 has no memory, but its reference starts at the measured alpha_s, gamma_w too: the offset to C1's value
 is blended out in proportion to the wrist's travel (`blend_per_m`), never by elapsed time alone.
-While the wrist is at rest (v_w = 0; `mapping.v_w_rest`) the hand direction is undefined: a memory element holds
-alpha_s, gamma_w in every type, so nothing moves at neutral.
+While the wrist is at rest (v_w = 0; `mapping.v_w_rest`) the hand direction is undefined: a memory
+element holds alpha_s, gamma_w in every type, so nothing moves at neutral.
 """
 
 from __future__ import annotations
@@ -44,7 +44,7 @@ class Gains:
                                "alpha_s/gamma_w set-point = reference rate + kp·(reference - measured)")
     kp_s4: float = _m(8.0, "1/s", 0.0, 200.0,
                       "actuated S4: set-point = -gamma_e_dot/2 + kp_s4·(-gamma_e/2 - S4 measured)")
-    blend_per_m: float = _m(10.0, "rad/m", 0.0, 1000.0,
+    blend_per_m: float = _m(20.0, "rad/m", 0.0, 1000.0,
                             "a reference's offset to C1 (entry, hold) shrinks by this per metre of wrist "
                             "travel; kp corrections are capped at blend_per_m x wrist speed")
 
