@@ -55,12 +55,33 @@ class DaemonConfig:
     position_tolerance_rad: float = _f(0.02, unit="rad", min=0.0, max=0.5,
                                        doc="measured position beyond a limit by more than this -> FAULT")
     sources: tuple = _f(("button", "command", "cli"),
-                        doc="arm-request sources accepted: button, command (COMMAND_LONG), cli")
+                        doc="arm-request sources accepted: button (the patient's), command (a sender in "
+                            "[commands] command_senders), cli (a sender in [commands] cli_senders)")
     stats_period_s: float = _f(1.0, unit="s", min=0.1, max=60.0, doc="period of /link/stats records")
     tf_rate_hz: float = _f(50.0, unit="Hz", min=0.0, max=1000.0, doc="rate of the /tf 3D pose topic")
     realtime_priority: int = _f(0, min=0, max=99,
                                 doc="SCHED_FIFO priority of the control loop, 1..99 (0: normal scheduling); "
                                     "needs root or CAP_SYS_NICE, else a warning and normal scheduling")
+
+
+#: The (sysid, compid) `armbridge arm` sends as (MAV_COMP_ID_USER1: not a ground station's 190, so the daemon
+#: can tell the two apart by their ids).
+CLI_SENDER = (255, 25)
+#: Links a COMMAND_LONG may arrive on, by the daemon's names for them.
+COMMAND_LINKS = ("operator", "arm", "transducer")
+
+
+@dataclass(frozen=True)
+class CommandsConfig:
+    """Who may command the daemon: the link a COMMAND_LONG arrived on and its sender's ids (signed, when
+    signing is on) decide; nothing inside the command does. bridge.authority applies it."""
+
+    links: tuple = _f(("operator",), doc="links on which an arm request is obeyed (operator, arm, transducer); "
+                                         "from any other link it is refused, counted and logged")
+    cli_senders: tuple = _f((CLI_SENDER,), doc="[sysid, compid] pairs whose arm requests are source 'cli' "
+                                               "(`armbridge arm` sends as 255, 25)")
+    command_senders: tuple = _f(((255, 190),), doc="[sysid, compid] pairs whose arm requests are source "
+                                                    "'command' (a ground station: 255, 190)")
 
 
 @dataclass(frozen=True)
@@ -101,6 +122,7 @@ def _encoders_default() -> dict:
 class Config:
     links: LinksConfig = field(default_factory=LinksConfig)
     daemon: DaemonConfig = field(default_factory=DaemonConfig)
+    commands: CommandsConfig = field(default_factory=CommandsConfig)
     recording: RecordingConfig = field(default_factory=RecordingConfig)
     signing: SigningConfig = field(default_factory=SigningConfig)
     encoders: dict = field(default_factory=_encoders_default)  # slot name -> EncoderConfig
@@ -130,12 +152,72 @@ def load_config(path: str | Path | None) -> Config:
     return from_mapping(data, source=str(p), text=text)
 
 
+@dataclass(frozen=True)
+class RunPlan:
+    """What `armbridge run` will use, checked before anything opens (see validate_for_run)."""
+
+    links: tuple          # ((name, url), ...): "arm" first, then "transducer", "link2", ...
+    operator_url: str     # "" for none
+    signing: Any          # drivers.signing.SigningConfig, or None when signing is off
+    warnings: tuple       # things that are allowed but probably not meant, one line each
+
+
+def validate_for_run(config: Config, link_urls: list[str], operator_url: str = "") -> RunPlan:
+    """Everything `run` checks before it opens anything, for `run` (Daemon.__init__) and `--check-config`
+    alike, so the two cannot disagree: at least one link; each URL through its link handler's own parsing
+    (scheme, declared options and their values); the signing key file (exists, regular file, mode 0600,
+    size, followed through symlinks) loaded by the code the links use. Raises ConfigError naming the key
+    (`rig.toml: [signing] key_file: ...`, `--link: ...`); returns the plan, with warnings."""
+    from drivers.link import LinkError, check_url
+    from drivers.signing import SigningConfig, SigningError
+
+    src = config.source or "<config>"
+    if not link_urls:
+        raise ConfigError(f"{src}: [links] arm: no link: give --link URL or [links] arm in the config")
+    names = ["arm", "transducer"] + [f"link{i}" for i in range(2, len(link_urls))]
+    from_config = {"arm": config.links.arm, "transducer": config.links.transducer}
+    links = tuple(zip(names, link_urls))
+    checks = [(f"{src}: [links] {name}" if from_config.get(name) == url else "--link", url) for name, url in links]
+    if operator_url:
+        checks.append((f"{src}: [links] operator" if operator_url == config.links.operator else "--operator",
+                       operator_url))
+    for where, url in checks:
+        try:
+            check_url(url)
+        except LinkError as err:
+            raise ConfigError(f"{where}: {err}") from err
+    signing = None
+    if config.signing.key_file:
+        try:
+            signing = SigningConfig.from_key_file(config.signing.key_file,
+                                                  allow_unsigned=set(config.signing.allow_unsigned))
+        except SigningError as err:
+            raise ConfigError(f"{src}: [signing] key_file: {err}") from err
+    return RunPlan(links=links, operator_url=operator_url, signing=signing,
+                   warnings=tuple(_authority_warnings(config, operator_url, signing is not None)))
+
+
+def _authority_warnings(config: Config, operator_url: str, signed: bool) -> list[str]:
+    out = []
+    cmd, sources = config.commands, config.daemon.sources
+    for source, key in (("cli", "cli_senders"), ("command", "command_senders")):
+        if source in sources and not getattr(cmd, key):
+            out.append(f"[daemon] sources allows {source!r} but [commands] {key} is empty: no sender has it")
+    if operator_url and "operator" in cmd.links and not signed:
+        from drivers.link import parse_url
+        host = parse_url(operator_url).netloc.rpartition(":")[0].strip("[]")
+        if host not in ("127.0.0.1", "localhost", "::1", ""):
+            out.append(f"the operator link {operator_url} is not on loopback and signing is off: anyone who "
+                       "can reach it and claims a listed sender's ids can arm")
+    return out
+
+
 def from_mapping(data: dict, source: str = "<config>", text: str = "") -> Config:
     from bridge.synergy import SynergyConfig  # the synergy level owns its own option set
 
     if not isinstance(data, dict):
         raise ConfigError(f"{source}: the top level must be a table")
-    known = {"links", "daemon", "recording", "signing", "encoders", "synergy"}
+    known = {"links", "daemon", "commands", "recording", "signing", "encoders", "synergy"}
     _reject_unknown(data, known, source, "")
     links = build(LinksConfig, data.get("links", {}), source, "links")
     daemon = build(DaemonConfig, data.get("daemon", {}), source, "daemon")
@@ -143,6 +225,7 @@ def from_mapping(data: dict, source: str = "<config>", text: str = "") -> Config
         if not isinstance(s, str) or s not in ("button", "command", "cli"):
             raise ConfigError(f"{source}: [daemon] sources: unknown source {s!r} "
                               "(choose from 'button', 'command', 'cli')")
+    commands = _check_commands(build(CommandsConfig, data.get("commands", {}), source, "commands"), source)
     recording = build(RecordingConfig, data.get("recording", {}), source, "recording")
     signing = build(SigningConfig, data.get("signing", {}), source, "signing")
     _check_message_names(signing.allow_unsigned, source)
@@ -154,8 +237,24 @@ def from_mapping(data: dict, source: str = "<config>", text: str = "") -> Config
                 for name in JOINT_SLOTS}
     synergy = build(SynergyConfig, data.get("synergy", {}), source, "synergy",
                     default=SynergyConfig.default())
-    return Config(links=links, daemon=daemon, recording=recording, signing=signing,
+    return Config(links=links, daemon=daemon, commands=commands, recording=recording, signing=signing,
                   encoders=encoders, synergy=synergy, source=source, text=text)
+
+
+#: Never accepted unsigned while signing is on, whatever `[signing] allow_unsigned` says: every message
+#: whose content the daemon or its operator tools act on. Unsigned frames of other types still drive
+#: nothing in the daemon (it uses them for liveness only); this makes a config that asks otherwise an error.
+NEVER_UNSIGNED = {
+    "ARM_SETPOINT": "set-points move the arm",
+    "ARM_JOINT_STATE": "joint state drives every tick and the freshness and plausibility checks",
+    "ARM_TRANSDUCER": "the patient's signals and arm/stop buttons drive the arm",
+    "ARM_CONTROLLER_STATUS": "the controller's enable and fault state drives arming and FAULT",
+    "COMMAND_LONG": "commands arm and disarm",
+    "COMMAND_INT": "commands arm and disarm",
+    "COMMAND_ACK": "acknowledgements confirm enable/disable and operator commands",
+    "PARAM_VALUE": "parameters read back are checked against the calibration",
+    "PARAM_SET": "parameters change how the arm moves",
+}
 
 
 def _check_message_names(names, source: str) -> None:
@@ -165,10 +264,36 @@ def _check_message_names(names, source: str) -> None:
         key = f"[signing] allow_unsigned[{i}]"
         if not isinstance(name, str):
             raise ConfigError(f"{source}: {key}: expected a message name, got {name!r}")
-        if f"MAVLINK_MSG_ID_{name}" not in vars(armlink):
+        if f"MAVLINK_MSG_ID_{name.upper()}" not in vars(armlink):
             raise ConfigError(f"{source}: {key}: unknown message {name!r}")
-        if name == "ARM_SETPOINT":
-            raise ConfigError(f"{source}: {key}: set-points are never accepted unsigned while signing is on")
+        why = NEVER_UNSIGNED.get(name.upper())
+        if why:
+            raise ConfigError(f"{source}: {key}: {name.upper()} is never accepted unsigned while signing is "
+                              f"on ({why})")
+
+
+def _check_commands(cmd: CommandsConfig, source: str) -> CommandsConfig:
+    """Link names known, senders [sysid, compid] pairs of 1..255, no sender in both lists; as tuples."""
+    for i, name in enumerate(cmd.links):
+        if name not in COMMAND_LINKS:
+            raise ConfigError(f"{source}: [commands] links[{i}]: unknown link {name!r} "
+                              f"(choose from {', '.join(map(repr, COMMAND_LINKS))})")
+    lists = {}
+    for key in ("cli_senders", "command_senders"):
+        out = []
+        for i, pair in enumerate(getattr(cmd, key)):
+            if (not isinstance(pair, (list, tuple)) or len(pair) != 2
+                    or not all(isinstance(v, int) and not isinstance(v, bool) and 1 <= v <= 255 for v in pair)):
+                raise ConfigError(f"{source}: [commands] {key}[{i}]: expected [sysid, compid], each 1..255, "
+                                  f"got {pair!r}")
+            out.append(tuple(pair))
+        lists[key] = tuple(out)
+    both = set(lists["cli_senders"]) & set(lists["command_senders"])
+    if both:
+        sysid, compid = sorted(both)[0]
+        raise ConfigError(f"{source}: [commands] sender [{sysid}, {compid}] is in both cli_senders and "
+                          "command_senders: its arm source would be ambiguous")
+    return dataclasses.replace(cmd, links=tuple(cmd.links), **lists)
 
 
 def _reject_unknown(data: dict, known: set, source: str, section: str) -> None:

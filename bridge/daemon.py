@@ -29,11 +29,13 @@ from pathlib import Path
 import numpy as np
 
 from bridge import __version__
-from bridge.config import Config, ConfigError, load_config
+from bridge.authority import command_source, trusted
+from bridge.config import Config, ConfigError, load_config, validate_for_run
 from bridge.inputs import InputAssembler
 from bridge.safety import Observation, State, Supervisor, Transition
 from drivers import armlink
 from drivers.dialect import JOINT_SLOTS, dialect_hash
+from drivers.link import RateLimitedLog
 from drivers.motor_controller import command_long
 
 log = logging.getLogger("armbridge.daemon")
@@ -78,6 +80,8 @@ class DaemonSummary:
     recorder_high_water: int = 0
     recorder_error: str | None = None
     final_state: str = ""
+    commands_refused: int = 0    # COMMAND_LONGs to the daemon refused (not an operator, source not allowed)
+    unsigned_ignored: int = 0    # unsigned frames let through for liveness while signing is on: drove nothing
 
     def latency_percentiles_us(self) -> tuple[float, float, float]:
         h = self.latency
@@ -130,22 +134,20 @@ class Daemon:
         self._stop = threading.Event()
         self._rotate = threading.Event()
 
-        signing = None
-        if config.signing.key_file:
-            from drivers.signing import SigningConfig as LinkSigning
-            signing = LinkSigning.from_key_file(config.signing.key_file,
-                                                allow_unsigned=set(config.signing.allow_unsigned))
-        if not link_urls:
-            raise ConfigError("no link: give --link URL or [links] arm in the config")
-        names = ["arm", "transducer"] + [f"link{i}" for i in range(2, len(link_urls))]
+        # the same checks as `run --check-config`, before anything opens
+        plan = validate_for_run(config, link_urls, operator_url)
+        for w in plan.warnings:
+            log.warning("%s", w)
+        self._signing = plan.signing
         self.links = {}
-        for name, url in zip(names, link_urls):
+        for name, url in plan.links:
             self.links[name] = open_link(url, source_system=HOST[0], source_component=HOST[1],
-                                         signing=signing, name=name)
+                                         signing=plan.signing, name=name)
         self.operator = None
-        if operator_url:
-            self.operator = open_link(operator_url, source_system=HOST[0], source_component=HOST[1],
-                                      heartbeat=True, name="operator")
+        if plan.operator_url:
+            # signed like every other link: commands authenticate by their signature (bridge.authority)
+            self.operator = open_link(plan.operator_url, source_system=HOST[0], source_component=HOST[1],
+                                      signing=plan.signing, heartbeat=True, name="operator")
         self.arm_link = self.links["arm"]
         cal = [EncoderCalibration(**asdict(config.encoders[n])) for n in JOINT_SLOTS]
         lims = config.synergy.geometry.limits.by_slot()[:5]
@@ -201,6 +203,7 @@ class Daemon:
         self._last_out = None
         self._t0_ns = 0
         self._notify = _SdNotify()
+        self._cmdlog = RateLimitedLog(log)  # one line per kind of refusal per 5 s: a flood cannot flood the log
 
     # -- public ----------------------------------------------------------------------------------
     def stop(self) -> None:
@@ -209,7 +212,10 @@ class Daemon:
     def rotate(self) -> None:
         self._rotate.set()
 
-    def request_arm(self, source: str = "cli") -> None:
+    def request_arm(self, source: str) -> None:
+        """An arm request from `source` (button, command, cli), judged at the next supervision if
+        `[daemon] sources` allows it. Callers establish the source; commands get theirs from
+        bridge.authority, never from the command itself."""
         if source in self.config.daemon.sources:
             self.supervisor.request_arm(source)
         else:
@@ -303,6 +309,11 @@ class Daemon:
         msg = rx.msg
         if self.recorder:
             self.recorder.write_raw(link_name, "rx", rx.raw, rx.t_ns)
+        if not trusted(self._signing is not None, rx.signed):
+            # unsigned while signing is on (a HEARTBEAT, allow_unsigned): the link counted it for liveness
+            # (is_up); it drives nothing here, e.g. not the controller's enabled state
+            self.summary.unsigned_ignored += 1
+            return
         mid = msg.get_msgId()
         src = (msg.get_srcSystem(), msg.get_srcComponent())
         if mid == armlink.MAVLINK_MSG_ID_ARM_JOINT_STATE and src == CONTROLLER:
@@ -321,35 +332,52 @@ class Daemon:
         elif mid == armlink.MAVLINK_MSG_ID_HEARTBEAT and src == CONTROLLER:
             self._controller_enabled = msg.custom_mode == armlink.ARM_CONTROLLER_STATE_ENABLED
         elif mid == armlink.MAVLINK_MSG_ID_COMMAND_LONG:
-            self._handle_command(msg, self.links.get(link_name))
+            self._handle_command(rx, self.links[link_name])
         elif mid == armlink.MAVLINK_MSG_ID_STATUSTEXT:
             log.info("%s/%s says: %s", *src, msg.text)
 
     def _handle_operator(self, rx) -> None:
         if self.recorder:
             self.recorder.write_raw("operator", "rx", rx.raw, rx.t_ns)
+        if not trusted(self._signing is not None, rx.signed):
+            self.summary.unsigned_ignored += 1
+            return
         if rx.msg.get_msgId() == armlink.MAVLINK_MSG_ID_COMMAND_LONG:
-            self._handle_command(rx.msg, self.operator)
+            self._handle_command(rx, self.operator)
 
-    def _handle_command(self, msg, link) -> None:
+    def _handle_command(self, rx, link) -> None:
+        """A COMMAND_LONG to the daemon, from a trusted frame (signed when signing is on). Its authority is
+        the link it came on and its sender's ids (bridge.authority), never a field it carries. A disarm is
+        obeyed from any sender (stop wins; docs/daemon.md says why), an arm request only from an operator
+        whose source [daemon] sources allows. Refusals are counted and logged; the reply goes only on links
+        configured for commands (on a device link it would take the set-points' bandwidth)."""
+        msg = rx.msg
         if (msg.target_system, msg.target_component) not in (HOST, (HOST[0], 0), (0, 0)):
             return
+        sender = (msg.get_srcSystem(), msg.get_srcComponent())
+        source, why = command_source(self.config.commands, link.name, sender)
+        who = f"{sender[0]}/{sender[1]} on the {link.name} link"
         if msg.command != armlink.MAV_CMD_COMPONENT_ARM_DISARM:
-            result = armlink.MAV_RESULT_UNSUPPORTED
-        elif msg.param1 >= 0.5:
-            # param3 = 1 marks `armbridge arm` (source "cli"); any other sender is a ground station
-            source = "cli" if msg.param3 == 1.0 else "command"
-            if source in self.config.daemon.sources:
-                self.supervisor.request_arm(source)
-                result = armlink.MAV_RESULT_ACCEPTED  # accepted for evaluation; /bridge/state tells
-            else:
-                result = armlink.MAV_RESULT_DENIED
-        else:
-            self._stop_request = "operator command"
+            result = armlink.MAV_RESULT_UNSUPPORTED if source else armlink.MAV_RESULT_DENIED
+        elif msg.param1 != 1.0:
+            # 0 disarms; any other value (2, -1, NaN) is no arm request either: stop wins over a malformed one
+            if source is None:
+                self._cmdlog(logging.WARNING, "stop", "disarm from %s obeyed although it may not arm (%s)",
+                             who, why)
+            self._stop_request = "operator command" if source else f"stop from {who}"
             result = armlink.MAV_RESULT_ACCEPTED
-        if link is not None:
-            ack = armlink.MAVLink_command_ack_message(msg.command, result, 0, 0,
-                                                      msg.get_srcSystem(), msg.get_srcComponent())
+        elif source in self.config.daemon.sources:
+            self.supervisor.request_arm(source)
+            result = armlink.MAV_RESULT_ACCEPTED  # accepted for evaluation; /bridge/state tells
+        else:
+            why = why or f"arm source {source!r} not allowed by [daemon] sources"
+            result = armlink.MAV_RESULT_DENIED
+        if result == armlink.MAV_RESULT_DENIED:
+            self.summary.commands_refused += 1
+            self._cmdlog(logging.WARNING, f"refused:{link.name}", "command %d from %s refused: %s",
+                         msg.command, who, why)
+        if link is self.operator or link.name in self.config.commands.links:
+            ack = armlink.MAVLink_command_ack_message(msg.command, result, 0, 0, *sender)
             self._send(link, ack)
 
     def _on_sample(self, rx) -> None:
@@ -782,12 +810,21 @@ def cli(argv: list[str], prog: str = "armbridge run") -> int:
     except ConfigError as err:
         print(f"{prog}: {err}", file=sys.stderr)
         return 2
+    urls = args.link or [u for u in (config.links.arm, config.links.transducer) if u]
+    operator_url = args.operator or config.links.operator
     if args.check_config:
+        # the very checks Daemon() makes before it opens anything (bridge.config.validate_for_run)
+        try:
+            plan = validate_for_run(config, urls, operator_url)
+        except ConfigError as err:
+            print(f"{prog}: {err}", file=sys.stderr)
+            return 2
+        for w in plan.warnings:
+            print(f"{config.source}: warning: {w}")
         print(f"{config.source}: OK")
         return 0
-    urls = args.link or [u for u in (config.links.arm, config.links.transducer) if u]
     try:
-        daemon = Daemon(config, urls, operator_url=args.operator or config.links.operator,
+        daemon = Daemon(config, urls, operator_url=operator_url,
                         record=False if args.no_record else None, out_dir=args.out, rerun=args.rerun)
     except Exception as err:  # bad URL, unreadable key file, ...: a clear error, no traceback
         print(f"{prog}: {err}", file=sys.stderr)
@@ -800,4 +837,5 @@ def cli(argv: list[str], prog: str = "armbridge run") -> int:
         print(f"recorder: {summary.recorder_dropped} dropped, queue high water {summary.recorder_high_water}")
     print(f"ticks: {summary.ticks}, late {summary.late_ticks}, coalesced {summary.coalesced_states} "
           f"(stale joint states skipped: a newer one had arrived in the same read)")
+    print(f"commands refused: {summary.commands_refused}, unsigned frames ignored: {summary.unsigned_ignored}")
     return 0

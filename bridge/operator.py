@@ -1,11 +1,16 @@
 """Operator commands to a running daemon: `armbridge arm` and `armbridge disarm`.
 
-    armbridge arm    [--to udp://127.0.0.1:14560] [--timeout S]
-    armbridge disarm [--to udp://127.0.0.1:14560]
+    armbridge arm    [--to udp://127.0.0.1:14560] [--config rig.toml | --key-file KEY] [--timeout S]
+    armbridge disarm [--to udp://127.0.0.1:14560] [--config rig.toml | --key-file KEY]
 
 Sends COMMAND_LONG MAV_CMD_COMPONENT_ARM_DISARM to the daemon (sysid 1, compid 191) on its operator
 link (`armbridge run --operator udp://127.0.0.1:14560?listen=1`), waits for the COMMAND_ACK and prints
 the daemon's STATUSTEXT replies (the outcome of the arming checks). Any ground station can do the same.
+
+The CLI authenticates like any other operator: it sends as sysid 255, compid 25 (`--sysid`, `--compid`),
+which the daemon's `[commands] cli_senders` names as the arm source "cli", and it signs with the rig's key
+when it has one (`--key-file`, or `[signing] key_file` of `--config`, whose `[links] operator` also gives
+the default `--to`). A daemon with signing on ignores unsigned commands; only a signed COMMAND_ACK counts.
 """
 
 from __future__ import annotations
@@ -13,7 +18,9 @@ from __future__ import annotations
 import argparse
 import sys
 import time
+import urllib.parse
 
+from bridge.config import CLI_SENDER
 from drivers import armlink
 
 DEFAULT_URL = "udp://127.0.0.1:14560"
@@ -21,25 +28,31 @@ DAEMON = (1, 191)
 RESULTS = {v: k for k, v in vars(armlink).items() if k.startswith("MAV_RESULT_") and isinstance(v, int)}
 
 
-def send_arm_command(url: str, arm: bool, timeout_s: float = 2.0) -> tuple[int | None, list[str]]:
-    """Send an arm (or disarm) request; return the ACK result (None on timeout) and status texts."""
+def send_arm_command(url: str, arm: bool, timeout_s: float = 2.0, *, signing=None,
+                     sender: tuple[int, int] = CLI_SENDER) -> tuple[int | None, list[str]]:
+    """Send an arm (or disarm) request as `sender`, signed with `signing` (a drivers.signing.SigningConfig)
+    if given; return the daemon's ACK result (None on timeout) and its status texts."""
     from drivers.link import open_link
 
     texts: list[str] = []
-    with open_link(url, source_system=255, source_component=190, heartbeat=False, name="operator") as link:
-        # param3 = 1: "from the armbridge CLI", so [daemon] sources can allow ground stations but not a shell
+    with open_link(url, source_system=sender[0], source_component=sender[1], signing=signing,
+                   heartbeat=False, name="operator") as link:
+        # param3 carries nothing: the daemon knows the sender by its link, ids and signature
         cmd = armlink.MAVLink_command_long_message(DAEMON[0], DAEMON[1], armlink.MAV_CMD_COMPONENT_ARM_DISARM,
-                                                   0, 1.0 if arm else 0.0, 0, 1.0, 0, 0, 0, 0)
+                                                   0, 1.0 if arm else 0.0, 0, 0, 0, 0, 0, 0)
         link.send(cmd)
         result = None
         deadline = time.monotonic() + timeout_s
         settle = None
         while time.monotonic() < (settle or deadline):
             rx = link.recv(timeout=0.05)
-            if rx is None:
+            if rx is None or (rx.msg.get_srcSystem(), rx.msg.get_srcComponent()) != DAEMON:
                 continue
+            if signing is not None and not rx.signed:
+                continue  # with a key, only the daemon's signed replies count
             m = rx.msg
-            if m.get_type() == "COMMAND_ACK" and m.command == armlink.MAV_CMD_COMPONENT_ARM_DISARM:
+            if m.get_type() == "COMMAND_ACK" and m.command == armlink.MAV_CMD_COMPONENT_ARM_DISARM \
+                    and result is None and (m.target_system, m.target_component) == tuple(sender):
                 result = m.result
                 settle = time.monotonic() + 0.5  # collect the daemon's verdict texts
             elif m.get_type() == "STATUSTEXT":
@@ -47,22 +60,53 @@ def send_arm_command(url: str, arm: bool, timeout_s: float = 2.0) -> tuple[int |
         return result, texts
 
 
+def _client_url(operator_url: str) -> str:
+    """The daemon's operator URL as a client reaches it: the same address without `listen`."""
+    u = urllib.parse.urlsplit(operator_url)
+    query = [(k, v) for k, v in urllib.parse.parse_qsl(u.query, keep_blank_values=True) if k != "listen"]
+    return urllib.parse.urlunsplit(u._replace(query=urllib.parse.urlencode(query)))
+
+
 def cli(argv: list[str], prog: str = "armbridge arm") -> int:
     arm = not prog.endswith("disarm")
     ap = argparse.ArgumentParser(prog=prog, description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--to", default=DEFAULT_URL, metavar="URL", help=f"daemon's operator link (default {DEFAULT_URL})")
+    ap.add_argument("--to", metavar="URL",
+                    help=f"daemon's operator link (default: [links] operator of --config, else {DEFAULT_URL})")
+    ap.add_argument("--config", metavar="FILE", help="the daemon's TOML config: its signing key and operator link")
+    ap.add_argument("--key-file", metavar="PATH", help="sign with this key (default: [signing] key_file of --config)")
+    ap.add_argument("--sysid", type=int, default=CLI_SENDER[0], help=f"sender sysid (default {CLI_SENDER[0]})")
+    ap.add_argument("--compid", type=int, default=CLI_SENDER[1], help=f"sender compid (default {CLI_SENDER[1]})")
     ap.add_argument("--timeout", type=float, default=2.0, metavar="S", help="wait this long for the ACK")
     args = ap.parse_args(argv)
     try:
-        result, texts = send_arm_command(args.to, arm, args.timeout)
+        url, signing = _target(args)
+        result, texts = send_arm_command(url, arm, args.timeout, signing=signing, sender=(args.sysid, args.compid))
     except Exception as err:
         print(f"{prog}: {err}", file=sys.stderr)
         return 2
     for t in texts:
         print(f"daemon: {t}")
     if result is None:
-        print(f"{prog}: no COMMAND_ACK from the daemon at {args.to} within {args.timeout:g} s", file=sys.stderr)
+        print(f"{prog}: no COMMAND_ACK from the daemon at {url} within {args.timeout:g} s"
+              + ("" if signing else " (unsigned: a daemon with signing on ignores it; --key-file)"), file=sys.stderr)
         return 1
     print(f"{prog}: {RESULTS.get(result, result)}")
     return 0 if result == armlink.MAV_RESULT_ACCEPTED else 1
+
+
+def _target(args) -> tuple[str, object]:
+    from drivers.signing import SigningConfig
+
+    key_file, operator_url, allow = args.key_file, "", None
+    if args.config:
+        from bridge.config import load_config
+        config = load_config(args.config)
+        key_file = key_file or config.signing.key_file
+        operator_url = config.links.operator
+        allow = set(config.signing.allow_unsigned)
+    url = args.to or (_client_url(operator_url) if operator_url else DEFAULT_URL)
+    signing = None
+    if key_file:
+        signing = SigningConfig.from_key_file(key_file, **({} if allow is None else {"allow_unsigned": allow}))
+    return url, signing

@@ -3,7 +3,7 @@
     from drivers.link import open_link
     with open_link("serial:///dev/ttyUSB0?baud=921600", source_system=1, source_component=191) as link:
         link.send(msg)                    # -> Sent(raw, t_ns, written)
-        rx = link.recv(timeout=0.01)      # -> Received(msg, raw, t_ns) or None
+        rx = link.recv(timeout=0.01)      # -> Received(msg, raw, t_ns, signed) or None
         link.stats, link.is_up(), link.peers
 
 Design (python-can style): `Link` is a small abstract class; each URL scheme has one handler module in
@@ -82,6 +82,10 @@ class Received:
     msg: armlink.MAVLink_message
     raw: bytes
     t_ns: int
+    # True only when the link has a key and this frame's signature (and timestamp) verified against it;
+    # an unsigned frame the policy let through (allow_unsigned) is False, and so is every frame of a link
+    # without signing. Whoever acts on a frame decides what an unverified one may do (the daemon: liveness).
+    signed: bool = False
 
 
 @dataclass(frozen=True)
@@ -224,6 +228,12 @@ def open_link(url: str, **kwargs) -> "Link":
     return cls(url, **kwargs)
 
 
+def check_url(url: str) -> None:
+    """Raise LinkInitializationError where `open_link(url)` would: the scheme, and the handler's own parsing
+    of the URL and its declared options (the very constructor the link is made with). Opens nothing."""
+    open_link(url, heartbeat=False)
+
+
 # --- rate-limited logging ---------------------------------------------------------------------------
 
 class _RateLimitedLog:
@@ -245,6 +255,9 @@ class _RateLimitedLog:
             fmt += " (%d similar suppressed)"
             args = (*args, n)
         self._log.log(level, fmt, *args)
+
+
+RateLimitedLog = _RateLimitedLog  # for other parts that log per bad input (the daemon's refused commands)
 
 
 class _TransportLost(Exception):
@@ -612,7 +625,8 @@ class Link(abc.ABC):
             peer.last_heartbeat_ns = t_ns
             peer.last_heartbeat_mono = peer.last_heard_mono
             peer.heartbeat = m
-        self._rx.append(Received(m, bytes(m.get_msgbuf()), t_ns))
+        # _signed: set by the generated decoder when check_signature passed (never without a key)
+        self._rx.append(Received(m, bytes(m.get_msgbuf()), t_ns, bool(getattr(m, "_signed", False))))
 
     def _reject(self, m: armlink.MAVLink_bad_data, kind: str) -> None:
         c = self._c

@@ -56,23 +56,34 @@ def signing_timestamp_now() -> int:
 
 
 def load_key(path: str | os.PathLike) -> bytes:
-    """Read a 32-byte secret key (raw, or 64 hex digits) from a file only its owner can read."""
+    """Read a 32-byte secret key (raw, or 64 hex digits) from a regular file only its owner can read.
+
+    A symlink is followed: the checks apply to the file it points to, which the messages name. The file
+    is checked before it is opened (a FIFO or a device is never opened) and again on the open descriptor
+    (so a file swapped in between is refused), and at most a few hundred bytes are read."""
     p = Path(path)
+    shown = str(p)
+    if p.is_symlink():
+        shown = f"{p} (a symlink to {os.path.realpath(p)})"
     try:
         st = p.stat()
     except OSError as err:
-        raise SigningError(f"signing key file {p}: cannot stat: {err.strerror or err}") from err
-    if not stat.S_ISREG(st.st_mode):
-        raise SigningError(f"signing key file {p}: not a regular file")
-    mode = stat.S_IMODE(st.st_mode)
-    if mode & 0o077:
-        raise SigningError(
-            f"signing key file {p} has mode {mode:04o}: it must not be readable by group or others "
-            f"(run: chmod 600 {p})")
+        raise SigningError(f"signing key file {shown}: cannot stat: {err.strerror or err}") from err
+    _check_key_file(st, shown, p)
     try:
-        data = p.read_bytes()
+        fd = os.open(p, os.O_RDONLY | os.O_CLOEXEC | os.O_NOCTTY | os.O_NONBLOCK)
     except OSError as err:
-        raise SigningError(f"signing key file {p}: cannot read: {err.strerror or err}") from err
+        raise SigningError(f"signing key file {shown}: cannot read: {err.strerror or err}") from err
+    try:
+        fst = os.fstat(fd)
+        if (fst.st_dev, fst.st_ino) != (st.st_dev, st.st_ino):
+            raise SigningError(f"signing key file {shown}: replaced while being read")
+        _check_key_file(fst, shown, p)
+        data = os.read(fd, _KEY_FILE_MAX + 1)
+    except OSError as err:
+        raise SigningError(f"signing key file {shown}: cannot read: {err.strerror or err}") from err
+    finally:
+        os.close(fd)
     if len(data) == KEY_LEN:
         return data
     text = data.strip()
@@ -81,8 +92,28 @@ def load_key(path: str | os.PathLike) -> bytes:
             return bytes.fromhex(text.decode("ascii"))
         except (UnicodeDecodeError, ValueError):
             pass
-    raise SigningError(f"signing key file {p}: expected {KEY_LEN} raw bytes or {2 * KEY_LEN} hex digits, "
+    raise SigningError(f"signing key file {shown}: expected {KEY_LEN} raw bytes or {2 * KEY_LEN} hex digits, "
                        f"got {len(data)} bytes")
+
+
+#: A key file is 32 bytes or 64 hex digits (and a little whitespace): anything larger is not a key.
+_KEY_FILE_MAX = 256
+
+
+def _check_key_file(st: os.stat_result, shown: str, p: Path) -> None:
+    if not stat.S_ISREG(st.st_mode):
+        kind = "a directory" if stat.S_ISDIR(st.st_mode) else "a FIFO" if stat.S_ISFIFO(st.st_mode) else \
+            "a device" if stat.S_ISCHR(st.st_mode) or stat.S_ISBLK(st.st_mode) else \
+            "a socket" if stat.S_ISSOCK(st.st_mode) else "not a file"
+        raise SigningError(f"signing key file {shown}: not a regular file ({kind})")
+    mode = stat.S_IMODE(st.st_mode)
+    if mode & 0o077:
+        raise SigningError(
+            f"signing key file {shown} has mode {mode:04o}: it must not be readable by group or others "
+            f"(run: chmod 600 {p})")
+    if st.st_size > _KEY_FILE_MAX:
+        raise SigningError(f"signing key file {shown}: {st.st_size} bytes, too large for a key "
+                           f"({KEY_LEN} raw bytes or {2 * KEY_LEN} hex digits)")
 
 
 def write_key(path: str | os.PathLike, key: bytes | None = None, overwrite: bool = False) -> bytes:
