@@ -163,8 +163,8 @@ def test_strangers_and_the_cli_ids_cannot_arm_when_sources_exclude_them(tmp_path
     """[daemon] sources = [button, command] (the CLI may not arm). Defect on 8161f93: the source was
     param3's ("cli" iff param3 == 1), so a stranger sysid, or the CLI leaving param3 at 0, armed the rig.
     Now a sender outside [commands] is DENIED and never arms, nor does the CLI's (255, 25) with any param3;
-    a listed ground station still arms (the rig was armable all along), and a disarm from the stranger
-    is obeyed (stop wins: docs/daemon.md)."""
+    a listed ground station still arms (the rig was armable all along), but only with param1 exactly 1
+    (on 8161f93 param1 >= 0.5 armed), and a disarm from the stranger is obeyed (stop wins: docs/daemon.md)."""
     port = _free_udp_port()
     out = tmp_path / "logs"
     cfg = write_config(tmp_path, base=RELAXED_CONFIG.replace("[daemon]\n", '[daemon]\nsources = ["button", "command"]\n'))
@@ -186,6 +186,11 @@ def test_strangers_and_the_cli_ids_cannot_arm_when_sources_exclude_them(tmp_path
                 armed_early = "-> ACTIVE" in d.log
                 assert not armed_early, f"armed by a sender that may not arm: {acks}\n{d.log[-1500:]}"
                 assert acks == {k: al.MAV_RESULT_DENIED for k in acks}, acks
+                # only param1 == 1 arms: 2 (or NaN) from a real operator is a malformed request, taken as a stop
+                assert wire.command(port, GROUND_STATION, param1=2.0) == al.MAV_RESULT_ACCEPTED
+                assert wire.command(port, GROUND_STATION, param1=float("nan")) == al.MAV_RESULT_ACCEPTED
+                time.sleep(0.5)
+                assert "-> ACTIVE" not in d.log, d.log[-1500:]
                 assert wire.command(port, STRANGER, param1=0.0) == al.MAV_RESULT_ACCEPTED  # a stop: obeyed
                 assert wire.command(port, GROUND_STATION) == al.MAV_RESULT_ACCEPTED
                 assert wait_for(lambda: "DISARMED -> ACTIVE" in d.log, 10), d.log[-2000:]

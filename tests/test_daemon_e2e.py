@@ -355,7 +355,8 @@ def test_operator_arms_and_disarms_over_command_long(tmp_path):
     states = read_recording(recordings(out)[0]).states()
     seq = [(s["previous"], s["state"]) for s in states if s["event"] == "transition"]
     assert ("DISARMED", "ACTIVE") in seq and ("ACTIVE", "DISARMED") in seq
-    # `armbridge arm` marks itself (param3 = 1): the arm source is "cli", which [daemon] sources can forbid
+    # `armbridge arm` sends as 255/25, [commands] cli_senders by default: the arm source is "cli", which
+    # [daemon] sources can forbid (tests/test_authority.py)
     assert any(s["reason"] == "armed by cli" for s in states if s["state"] == "ACTIVE"), states
 
 
