@@ -9,6 +9,7 @@ written on the wire, outcomes read from the recording (`mcap` reader), the daemo
 
 from __future__ import annotations
 
+import gc
 import json
 import os
 import socket
@@ -136,6 +137,7 @@ def in_process_daemon(tmp: Path, link_url: str, extra_toml: str = "", operator_p
     config = from_mapping(tomllib.loads(text), source="test.toml", text=text)
     op = f"udp://127.0.0.1:{operator_port}?listen=1" if operator_port else ""
     daemon = Daemon(config, [link_url], operator_url=op, out_dir=tmp / "logs")
+    switch = sys.getswitchinterval()
     t = threading.Thread(target=daemon.run, kwargs={"duration_s": duration_s}, daemon=True)
     t.start()
     try:
@@ -145,6 +147,9 @@ def in_process_daemon(tmp: Path, link_url: str, extra_toml: str = "", operator_p
         daemon.stop()
         t.join(30)
         assert not t.is_alive(), "the daemon did not stop"
+        # run() tunes the process for its loop; give the rest of the test session its defaults back
+        sys.setswitchinterval(switch)
+        gc.unfreeze()
     daemon.recording = read_recording(recordings(tmp / "logs")[0])
 
 
@@ -227,7 +232,7 @@ def test_command_long_on_the_arm_link_cannot_arm(tmp_path):
             sent = [wire.send(arm_port, _command_long(), GROUND_STATION) for _ in range(5)]
             time.sleep(1.0)
             assert d.supervisor.state.value == "DISARMED", d.summary.transitions
-            assert d.summary.commands_refused == 5
+            assert wait_for(lambda: d.summary.commands_refused == 5, 10), d.summary.commands_refused
             assert wire.command(port, GROUND_STATION) == al.MAV_RESULT_ACCEPTED
             assert wait_for(lambda: d.supervisor.state.value == "ACTIVE", 10), d.summary.transitions
     finally:
