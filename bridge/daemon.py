@@ -324,7 +324,7 @@ class Daemon:
             # supervise even when no state arrives (a silent link must still fault); ticks supervise
             # themselves, so between them at most every SUPERVISE_PERIOD_NS
             if now - self._last_supervise_ns >= SUPERVISE_PERIOD_NS:
-                self._supervise(now)
+                self._supervise()
             if self._rotate.is_set():
                 self._rotate.clear()
                 if self.recorder:
@@ -397,12 +397,12 @@ class Daemon:
             log.warning("%s (%d not fresh so far)", text, n)
         if verdict == RESTART:
             if self.supervisor.state is State.ACTIVE:
-                self._fault_now(text, now_ns)
+                self._fault_now(text)
             return True
         persistent = stream.persistent_s(now_ns)
         if persistent >= stream.persist_s and self.supervisor.state is State.ACTIVE:
             self._fault_now(f"{stream.name}: frames not fresh for {persistent:.2f} s ({text}): a second "
-                            "sender with the device's ids, or a relay replaying old frames?", now_ns)
+                            "sender with the device's ids, or a relay replaying old frames?")
         return False
 
     def _handle_operator(self, rx) -> None:
@@ -490,7 +490,7 @@ class Daemon:
         if pressed & armlink.ARM_BUTTONS_ARM:
             self.request_arm("button")
             # judged now, on the very sample that carries the press (with its STOP bit, its values)
-            self._supervise(self.clock.host_ns())
+            self._supervise()
 
     def _tick(self, rx) -> None:
         js = self.motor.decode_state(rx.msg)
@@ -502,7 +502,7 @@ class Daemon:
                                                      self._last_cmd)
                              or self.setpoint_echo.check(js.setpoint_seq, self._seq))
 
-        self._supervise(t_rx)
+        self._supervise()
         active = self.supervisor.state is State.ACTIVE and self.drive.want is True
         if not active:
             self.plausibility.reset_window()
@@ -514,7 +514,7 @@ class Daemon:
         vel = out.qdot_cmd if active else _ZERO6
         if not all(math.isfinite(v) for v in vel):  # never send a non-finite set-point
             vel = _ZERO6
-            self._fault_now("synergy produced a non-finite set-point", t_rx)
+            self._fault_now("synergy produced a non-finite set-point")
             active = False
         self._seq = (self._seq + 1) & 0xFFFFFFFF
         sent = self.motor.send_setpoints(vel, seq=self._seq, state_seq=js.seq,
@@ -576,7 +576,10 @@ class Daemon:
                 missing.append(name)
         return (not missing, ("no heartbeat from " + " and ".join(missing)) if missing else "")
 
-    def _supervise(self, now_ns: int) -> None:
+    def _supervise(self) -> None:
+        # decisions are stamped when they are made (not with the receive time of the frame that caused
+        # them): a transition recorded before a set-point that was sent ahead of it would misstate both
+        now_ns = self.clock.host_ns()
         self._last_supervise_ns = now_ns
         up, why = self._peers(now_ns)
         self._sync_enable(now_ns)  # drive reports first: the observation sees the confirmed state
@@ -594,7 +597,8 @@ class Daemon:
             self._on_transition(t)
         self._sync_enable(now_ns)
 
-    def _fault_now(self, reason: str, now_ns: int) -> None:
+    def _fault_now(self, reason: str) -> None:
+        now_ns = self.clock.host_ns()
         for t in self.supervisor.force_fault(reason, now_ns):
             self._on_transition(t)
         self._sync_enable(now_ns)
@@ -650,13 +654,13 @@ class Daemon:
         rec = self.recorder
         t_rx = rx.t_ns
         if self._recorder_failed:
-            self._fault_now(f"recording failed: {self._recorder_failed}", t_rx)
+            self._fault_now(f"recording failed: {self._recorder_failed}")
         rec.write_raw("arm", "tx", sent.raw, sent.t_ns)
         dev = js.time_ns
         rec.write("/arm/joint_state", t_rx, {
             "seq": js.seq, "t_device_ns": dev, "position": list(q), "velocity": list(qdot),
             "s4_position": s4, "s4_velocity": float(js.velocity_rad_s[5]),
-            "flags": list(js.flags), "setpoint_seq": js.setpoint_seq}, publish_time_ns=dev)
+            "flags": list(js.flags), "setpoint_seq": js.setpoint_seq}, publish_time_ns=_stamp(dev, t_rx))
         rec.write("/arm/setpoint", sent.t_ns, {
             "seq": self._seq, "state_seq": js.seq, "velocity": list(vel), "zero": not active})
         if sample is not None:
@@ -666,7 +670,7 @@ class Daemon:
                 "theta": float(out.theta), "buttons": sample.buttons,
                 "selector": SELECTOR_NAMES.get(sample.selector, str(sample.selector)),
                 "valid": bool(out.signal_valid), "reason": "" if out.signal_valid else out.reason},
-                publish_time_ns=sample.time_ns)
+                publish_time_ns=_stamp(sample.time_ns, t_rx))
         mem = out.memory or {}
         ref = out.references or {}
         rec.write("/synergy/status", t_rx, {
@@ -695,7 +699,7 @@ class Daemon:
             if rec:
                 rec.write("/link/stats", now_ns, d)
         if rec and self._recorder_failed:
-            self._fault_now(f"recording failed: {self._recorder_failed}", now_ns)
+            self._fault_now(f"recording failed: {self._recorder_failed}")
 
     def _metadata(self) -> dict:
         cfg = self.config
@@ -748,6 +752,12 @@ class Daemon:
                 sm.recorder_dropped = st.dropped
                 sm.recorder_high_water = st.queue_high_water
                 sm.recorder_error = st.error
+
+
+def _stamp(device_ns: int, host_ns: int) -> int:
+    """MCAP publish time: the device time when it fits an MCAP timestamp, else the host time (a device
+    time of 2**64 ns or more, forged or broken, must not cost the record: the value stays in its JSON)."""
+    return device_ns if 0 <= device_ns < 1 << 63 else host_ns
 
 
 def _num(x):

@@ -287,12 +287,17 @@ def test_an_operator_flood_neither_stalls_the_loop_nor_delays_stop(tmp_path):
             rig.send_transducer = False  # a FAULT in the middle of the flood
             time.sleep(0.6)
             t1 = rig.now()
-            took = sess.stop()
+            sess.daemon.stop()
+            # the safe stop, judged on the wire: the daemon's final disable within 100 ms of the request
+            assert _wait(lambda: rig.disables(t1) > 0, 5.0), "no disable on the wire after stop()"
+            took = min(t for t, c, p in rig.commands if t >= t1 and c == al.MAV_CMD_COMPONENT_ARM_DISARM
+                       and p < 0.5) - t1
+            sess.stop()
             stop_flood.set()
             th.join()
     sp = [s[0] for s in rig.setpoints if t0 <= s[0] <= t1]
     gaps = sorted(b - a for a, b in zip(sp, sp[1:]))
     assert len(sp) > 0.5 * (t1 - t0) / rig.period_s, f"{len(sp)} set-points in {t1 - t0:.2f} s of flood"
     assert gaps[-1] < 0.1, f"the loop stalled for {gaps[-1] * 1e3:.0f} ms under the flood"
-    assert took < 0.5, f"stop took {took:.2f} s under the flood"
+    assert took < 0.1, f"the safe stop took {took * 1e3:.0f} ms under the flood"
     assert any(s["event"] == "fault" for s in sess.states()), "the FAULT record was lost"
