@@ -58,6 +58,9 @@ class DaemonConfig:
                         doc="arm-request sources accepted: button, command (COMMAND_LONG), cli")
     stats_period_s: float = _f(1.0, unit="s", min=0.1, max=60.0, doc="period of /link/stats records")
     tf_rate_hz: float = _f(50.0, unit="Hz", min=0.0, max=1000.0, doc="rate of the /tf 3D pose topic")
+    check_calibration: bool = _f(True, doc="read the motor controller's ENC_* parameters back and refuse to "
+                                          "arm until they match [encoders] (false: a controller without "
+                                          "them, at the operator's own risk; a warning at start-up)")
     realtime_priority: int = _f(0, min=0, max=99,
                                 doc="SCHED_FIFO priority of the control loop, 1..99 (0: normal scheduling); "
                                     "needs root or CAP_SYS_NICE, else a warning and normal scheduling")

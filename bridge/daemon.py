@@ -34,6 +34,7 @@ from bridge.inputs import InputAssembler
 from bridge.safety import Observation, State, Supervisor, Transition
 from drivers import armlink
 from drivers.dialect import JOINT_SLOTS, dialect_hash
+from drivers.calibration_check import WAITING, CalibrationCheck
 from drivers.motor_controller import command_long
 
 log = logging.getLogger("armbridge.daemon")
@@ -152,6 +153,14 @@ class Daemon:
         self._pos_lo = tuple(lim.pos_min for lim in lims)
         self._pos_hi = tuple(lim.pos_max for lim in lims)
         self.motor = MotorController(self.arm_link, cal, target=CONTROLLER)
+        # The controller's own encoder calibration (its ENC_* parameters) is read back and must agree
+        # with [encoders] before arming (drivers/calibration_check.py, docs/interfaces.md).
+        self.calibration = CalibrationCheck(cal) if config.daemon.check_calibration else None
+        self._cal_poll_ns = self._cal_request_ns = self._cal_reconnects = 0
+        self._cal_logged: str | None = None
+        if self.calibration is None:
+            log.warning("[daemon] check_calibration = false: the controller's encoder calibration is NOT "
+                        "checked against [encoders]; a joint may move against its command")
         self.board = TransducerBoard(self.arm_link, source=TRANSDUCER)
 
         rec_cfg = config.recording
@@ -280,6 +289,8 @@ class Daemon:
                 while (orx := self.operator.recv(timeout=0)) is not None:
                     self._handle_operator(orx)
             now = time.time_ns()
+            if self.calibration is not None and now >= self._cal_poll_ns:
+                self._poll_calibration(now)
             # supervise even when no state arrives (a silent link must still fault); ticks supervise
             # themselves, so between them at most every SUPERVISE_PERIOD_NS
             if now - self._last_supervise_ns >= SUPERVISE_PERIOD_NS:
@@ -318,6 +329,10 @@ class Daemon:
             self._controller_state = msg.state
             self._controller_fault_flags = msg.fault_flags
             self._controller_enabled = msg.state == armlink.ARM_CONTROLLER_STATE_ENABLED
+            if self.calibration is not None:
+                self.calibration.on_device_time(msg.time_usec)  # backwards: it rebooted, read again
+        elif mid == armlink.MAVLINK_MSG_ID_PARAM_VALUE and src == CONTROLLER and self.calibration is not None:
+            self.calibration.on_param_value(msg)
         elif mid == armlink.MAVLINK_MSG_ID_HEARTBEAT and src == CONTROLLER:
             self._controller_enabled = msg.custom_mode == armlink.ARM_CONTROLLER_STATE_ENABLED
         elif mid == armlink.MAVLINK_MSG_ID_COMMAND_LONG:
@@ -493,11 +508,34 @@ class Daemon:
         obs = Observation(now_ns=now_ns, peers_up=up, peers_reason=why, state_age_s=state_age,
                           transducer_age_s=sample_age, controller_enabled=self._controller_enabled,
                           controller_fault=self._controller_fault(), input_fault=self._input_fault,
-                          neutral=self._neutral, stop_request=self._stop_request)
+                          neutral=self._neutral, stop_request=self._stop_request,
+                          calibration=self.calibration.verdict() if self.calibration is not None else "")
         self._stop_request = ""
         for t in self.supervisor.update(obs):
             self._on_transition(t)
         self._sync_enable()
+
+    def _poll_calibration(self, now_ns: int) -> None:
+        """Every 0.1 s: a reconnected arm link may be a rebooted (or another) controller: read again.
+        While not confirmed, ask for the missing ENC_* parameters every 0.5 s. Log each new verdict."""
+        cal = self.calibration
+        self._cal_poll_ns = now_ns + 100_000_000
+        reconnects = self.arm_link.stats.reconnects
+        if reconnects != self._cal_reconnects:
+            self._cal_reconnects = reconnects
+            cal.reset()
+        verdict = cal.verdict()
+        shown = WAITING if verdict.startswith(WAITING) else verdict
+        if shown != self._cal_logged:
+            self._cal_logged = shown
+            if verdict:
+                log.log(logging.INFO if shown == WAITING else logging.WARNING, "%s", verdict)
+            else:
+                log.info("controller calibration confirmed: its ENC_* parameters agree with [encoders]")
+        if verdict and now_ns >= self._cal_request_ns:
+            self._cal_request_ns = now_ns + 500_000_000
+            for m in cal.requests(CONTROLLER):
+                self._send(self.arm_link, m)
 
     def _fault_now(self, reason: str, now_ns: int) -> None:
         for t in self.supervisor.force_fault(reason, now_ns):

@@ -40,6 +40,7 @@ class Observation:
     input_fault: str = ""          # non-finite input, limit violation, ... "" when none
     neutral: bool = False          # transducer inputs at neutral now
     stop_request: str = ""         # patient stop / operator disarm source, "" when none
+    calibration: str = ""          # why the controller's encoder calibration is not confirmed, "" when it is
 
 
 @dataclass(frozen=True)
@@ -139,6 +140,8 @@ class Supervisor:
             return "no fresh joint state"
         if not self._fresh(obs.transducer_age_s, c.stale_transducer_s):
             return "no fresh transducer data"
+        if obs.calibration:
+            return obs.calibration
         if obs.controller_fault:
             return f"controller fault: {obs.controller_fault}"
         if obs.input_fault:

@@ -12,6 +12,7 @@ import signal
 import sys
 
 from firmware_sim.params import ParamError
+from firmware_sim.rig import profile_names
 from firmware_sim.scenarios import ScenarioError, scenario_names
 from firmware_sim.signing import DEFAULT_ALLOW_UNSIGNED, KeyFileError, check_allow_unsigned, load_key
 from firmware_sim.simulator import DEFAULT_POSE, SimConfig, Simulator
@@ -90,6 +91,14 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
     ap.add_argument("--pose", type=_pose, default=DEFAULT_POSE, metavar="GS,BS,AS,GE,GW",
                     help="initial pose, rad (default %s)" % ",".join(str(x) for x in DEFAULT_POSE))
     ap.add_argument("--s4-actuated", action="store_true", help="S4 is its own regulated joint (default coupled)")
+    r = ap.add_argument_group("rig profile (the encoders as mounted; docs/simulator.md)")
+    r.add_argument("--rig-profile", default="plain", metavar="NAME|FILE",
+                   help=f"built-in ({', '.join(profile_names())}) or a TOML file (default plain)")
+    r.add_argument("--flash", type=_name_value, action="append", default=[], metavar="ENC_NAME=VALUE",
+                   help="the controller's own calibration differs from the rig (mis-flashed), e.g. "
+                        "--flash ENC_SIGN_S2=1; reported by ENC_* and used by the firmware (repeatable)")
+    r.add_argument("--no-enc-params", action="store_true",
+                   help="no ENC_* parameters (firmware that predates the calibration check)")
     ap.add_argument("--noise", type=float, default=0.003, help="transducer white noise, normalised units")
     ap.add_argument("--tremor-amp", type=float, help="tremor amplitude, normalised units (default: scenario's)")
     ap.add_argument("--tremor-hz", type=float, help="tremor frequency, Hz")
@@ -126,7 +135,8 @@ def config_from_args(args: argparse.Namespace) -> SimConfig:
         transport=kind, link_path=args.link_path, port=port, baud=args.baud, rate_hz=args.rate,
         transducer_rate_hz=args.transducer_rate, regulator_hz=args.regulator_rate, lockstep=args.lockstep,
         lockstep_timeout_s=args.lockstep_timeout, lockstep_spin_s=args.lockstep_spin * 1e-6, seed=args.seed, scenario=args.scenario,
-        initial_pose=args.pose, s4_actuated=args.s4_actuated, noise_std=args.noise,
+        initial_pose=args.pose, s4_actuated=args.s4_actuated, rig_profile=args.rig_profile,
+        flash=dict(args.flash), enc_params=not args.no_enc_params, noise_std=args.noise,
         tremor_amp=args.tremor_amp, tremor_hz=args.tremor_hz, drop_rate=args.drop, corrupt_rate=args.corrupt,
         latency_ms=args.latency_ms, disconnect_at_s=disc_t, disconnect_for_s=disc_d, enc_stuck=args.enc_stuck,
         enc_jump=args.enc_jump, stall_joint=args.stall, firmware_fault=args.firmware_fault,

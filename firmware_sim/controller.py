@@ -8,6 +8,12 @@ State machine (ARM_CONTROLLER_STATE): DISABLED --enable--> ENABLED; any --e-stop
 a firmware fault --> FAULT (latched); disable from any state clears the latches (then enable again).
 Outside ENABLED the torque is off and the holding brakes hold every joint (velocity 0).
 
+Encoder calibration: set-points are joint rad/s. The controller turns them into motor references with
+its own calibration (as flashed; reported read-only as the ENC_* parameters), so a joint moves at
+v * k_own / k_mounted (k: signed counts per joint radian): the commanded way when the firmware was
+flashed for the rig it drives, the wrong way or speed when not (the regulators and the plant run in true
+joint space; the reference scale is that ratio).
+
 Watchdog: no valid set-point for WD_TIMEOUT_MS -> a stop of category 1 (SS1): the references ramp to
 zero at AMAX_<joint>, and once they are zero and the joints are at rest (|v| < WD_REST_V, or WD_HOLD_S
 after the ramp at the latest) the holding brakes engage. The next valid set-point releases them.
@@ -17,12 +23,14 @@ from __future__ import annotations
 
 import logging
 import math
+from typing import Sequence
 
 from drivers import armlink as al
 from firmware_sim import dynamics as dyn
 from firmware_sim.faults import JUMP_COUNTS, JUMP_PERIOD_FRAMES, FaultInjector
 from firmware_sim.params import SLOTS, ParamError, ParamTable
 from firmware_sim.plant import N_JOINTS, S4, Encoders, Plant, PlantParams, gravity_torques
+from firmware_sim.rig import PLAIN, JointEncoder
 
 log = logging.getLogger(__name__)
 
@@ -46,14 +54,21 @@ def _for_me(target_system: int, target_component: int) -> bool:
 
 class MotorController:
     def __init__(self, params: ParamTable, faults: FaultInjector, q0: list[float], *,
-                 s4_actuated: bool = False, counts_per_rev: int = 4096, gear_ratio: float = 100.0,
-                 plant_params: PlantParams | None = None):
+                 s4_actuated: bool = False, encoders: Sequence[JointEncoder] = PLAIN.joints,
+                 calibration: Sequence[JointEncoder] | None = None, plant_params: PlantParams | None = None):
+        """`encoders`: the rig's encoders as mounted (firmware_sim.rig); `calibration`: the firmware's
+        own idea of them, as flashed (None: right for the rig), which its ENC_* parameters report."""
         self.params = params
         self.faults = faults
         self.s4_actuated = s4_actuated
         pp = plant_params or PlantParams()
         pp.s4_actuated = s4_actuated
-        self.encoders = Encoders(counts_per_rev, gear_ratio)
+        self.encoders = Encoders(encoders)
+        # signed counts per joint radian, the firmware's idea; the reference scale joint rad/s -> true
+        # joint rad/s is 1 when it was flashed for this rig
+        self._k_own = [j.counts_per_rad for j in calibration] if calibration is not None else \
+            list(self.encoders.counts_per_rad)
+        self._ref_scale = [ko / km for ko, km in zip(self._k_own, self.encoders.counts_per_rad)]
         # The regulators and the plant run in firmware_sim.dynamics, one compiled call per period; _x is
         # their state, _prm their parameters.
         self._x = dyn.new_state()
@@ -284,11 +299,12 @@ class MotorController:
         if self.params.version != self._prm_version:
             self._sync_params()
         x = self._x
-        x[dyn.VREF] = self.v_ref
+        scale = self._ref_scale
+        x[dyn.VREF] = [v * k for v, k in zip(self.v_ref, scale)]
         stalled = dyn.advance_period(x, self._prm, n_sub, dt, running, self.watchdog, stall, self.s4_actuated,
                                      self._bits)
         if self.watchdog:
-            self.v_ref = x[dyn.VREF].tolist()
+            self.v_ref = [v / k for v, k in zip(x[dyn.VREF].tolist(), scale)]
         if stalled:
             self.fault_flags |= al.ARM_FAULT_STALL
 
@@ -326,8 +342,8 @@ class MotorController:
             key = (self.params.version, period_s)
             if key != self._enc_key:  # thresholds in counts, cached until a parameter or the period changes
                 self._enc_key = key
-                lim = 2.0 * period_s * self.encoders.counts_per_rad
-                self._enc_lim = [lim * v + 2 for v in self._slot_params("VMAX")]
+                self._enc_lim = [2.0 * period_s * abs(k) * v + 2 for k, v in zip(self._k_own,
+                                                                                  self._slot_params("VMAX"))]
             enc_bad = [abs(c - q) > t for c, q, t in zip(counts, prev, self._enc_lim)]
         else:
             enc_bad = [False] * N_JOINTS

@@ -1,8 +1,12 @@
 """The motor controller's parameter table, served over the standard MAVLink PARAM protocol.
 
 All parameters are MAV_PARAM_TYPE_REAL32, names <= 16 characters. A PARAM_SET outside [min, max], of a
-non-finite value or of an unknown name is rejected (counted and logged); for a known name the controller
-answers with the unchanged value so a ground station sees the set did not take.
+non-finite value, of an unknown name or of a read-only parameter is rejected (counted and logged); for a
+known name the controller answers with the unchanged value so a ground station sees the set did not take.
+
+The controller's encoder calibration (ENC_CPR_, ENC_GEAR_, ENC_SIGN_, ENC_ZERO_<slot>) is read-only: it is
+the firmware's own (as flashed for the rig, firmware_sim.rig), reported so the host can check that its
+idea of each joint's sign, gear and zero agrees before it arms.
 """
 
 from __future__ import annotations
@@ -33,9 +37,30 @@ class Param:
     min: float
     max: float
     doc: str
+    read_only: bool = False
 
 
-def default_params() -> list[Param]:
+def calibration_params(joints) -> list[Param]:
+    """ENC_* (read-only) for one encoder calibration per slot (objects with counts_per_rev, gear_ratio,
+    sign, zero_offset, e.g. firmware_sim.rig.JointEncoder)."""
+    ps: list[Param] = []
+    for s, j in zip(SLOTS, joints, strict=True):
+        ps += [
+            Param(f"ENC_CPR_{s}", float(j.counts_per_rev), 1.0, 2.0**31 - 1, f"{s} encoder counts per motor "
+                  "revolution", read_only=True),
+            Param(f"ENC_GEAR_{s}", float(j.gear_ratio), 1e-3, 1e5, f"{s} gear ratio, motor revolutions per "
+                  "joint revolution", read_only=True),
+            Param(f"ENC_SIGN_{s}", float(j.sign), -1.0, 1.0, f"{s} encoder direction, +1 or -1",
+                  read_only=True),
+            Param(f"ENC_ZERO_{s}", float(j.zero_offset), -(2.0**31), 2.0**31 - 1, f"{s} encoder count at "
+                  "the joint's zero angle", read_only=True),
+        ]
+    return ps
+
+
+def default_params(calibration=None) -> list[Param]:
+    """Every parameter; with `calibration` (one encoder per slot) also the read-only ENC_* ones (a
+    controller without them is one whose firmware predates the calibration check)."""
     ps: list[Param] = []
     for i, s in enumerate(SLOTS):
         ps += [
@@ -64,6 +89,8 @@ def default_params() -> list[Param]:
         Param("FLT_FW", 0.0, 0.0, 1.0, "1 = raise a firmware fault (state FAULT, torque off)"),
         Param("FLT_GARBAGE", 0.0, 0.0, 65535.0, "send this many garbage bytes now (resets to 0)"),
     ]
+    if calibration is not None:
+        ps += calibration_params(calibration)
     for p in ps:
         assert len(p.name) <= 16, p.name
     return ps
@@ -76,8 +103,8 @@ class ParamError(ValueError):
 class ParamTable:
     """Ordered name -> value table with limits; index order is the PARAM_VALUE param_index."""
 
-    def __init__(self, overrides: dict[str, float] | None = None):
-        self._params = {p.name: p for p in default_params()}
+    def __init__(self, overrides: dict[str, float] | None = None, calibration=None):
+        self._params = {p.name: p for p in default_params(calibration)}
         self._names = list(self._params)
         self.rejected = 0
         self.version = 0  # bumped on every change: lets hot paths cache derived values
@@ -108,6 +135,8 @@ class ParamTable:
         try:
             if p is None:
                 raise ParamError(f"unknown parameter {name!r}")
+            if p.read_only:
+                raise ParamError(f"{name} is read-only (the controller's own encoder calibration)")
             v = float(value)
             if not math.isfinite(v):
                 raise ParamError(f"{name}: non-finite value {value!r}")

@@ -15,9 +15,12 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import Sequence
 
 import numpy as np
 from numba import njit
+
+from firmware_sim.rig import PLAIN, JointEncoder
 
 A_PHALANX = 0.05   # m, shoulder phalanx length a
 L_SEGMENT = 0.30   # m, upper arm and forearm length l
@@ -187,18 +190,21 @@ class Plant:
 
 
 class Encoders:
-    """Quantized joint encoders: counts = round(angle * counts_per_rev * gear_ratio / 2 pi).
+    """Quantized joint encoders as mounted on the rig (firmware_sim.rig.JointEncoder, one per slot):
+    counts = zero_offset + round(sign * angle * counts_per_rev * gear_ratio / 2 pi).
 
     The velocity is the count difference over the sample period (counts/s), as firmware computes it.
     """
 
-    def __init__(self, counts_per_rev: int = 4096, gear_ratio: float = 100.0):
-        self.counts_per_rad = counts_per_rev * gear_ratio / (2.0 * math.pi)
+    def __init__(self, joints: Sequence[JointEncoder] = PLAIN.joints):
+        if len(joints) != N_JOINTS:
+            raise ValueError(f"expected {N_JOINTS} joint encoders, got {len(joints)}")
+        self.counts_per_rad = [j.counts_per_rad for j in joints]  # signed
+        self.zero_offset = [int(j.zero_offset) for j in joints]
         self.prev: list[int] | None = None
 
     def sample(self, q: list[float], period_s: float) -> tuple[list[int], list[float]]:
-        k = self.counts_per_rad
-        counts = [round(x * k) for x in q]  # round() of a float is already an int
+        counts = [z + round(x * k) for x, k, z in zip(q, self.counts_per_rad, self.zero_offset)]
         prev = self.prev if self.prev is not None else counts
         vel = [(c - p) / period_s for c, p in zip(counts, prev)]
         self.prev = counts

@@ -41,6 +41,7 @@ from firmware_sim import transducer as trd
 from firmware_sim.controller import MotorController
 from firmware_sim.faults import FaultInjector
 from firmware_sim.params import ParamTable
+from firmware_sim.rig import RigProfile, get_rig_profile
 from firmware_sim.scenarios import Scenario, get_scenario
 from firmware_sim.transducer import TransducerBoard
 from firmware_sim.transport import TokenBucket, Transport, make_transport
@@ -72,8 +73,12 @@ class SimConfig:
     scenario: str | Scenario = "demo"      # built-in name, CSV/JSON path, or a Scenario
     initial_pose: tuple[float, ...] = DEFAULT_POSE
     s4_actuated: bool = False
-    counts_per_rev: int = 4096
-    gear_ratio: float = 100.0
+    # the rig's encoders (firmware_sim.rig): a built-in name (plain, bench-rig), a TOML file or a RigProfile
+    rig_profile: str | RigProfile = "plain"
+    # the controller's own calibration where it differs from the rig (a mis-flashed controller):
+    # ENC_<CPR|GEAR|SIGN|ZERO>_<slot> -> value (--flash NAME=VALUE)
+    flash: dict[str, float] = field(default_factory=dict)
+    enc_params: bool = True                # report ENC_* (False: firmware that predates them, --no-enc-params)
     noise_std: float = 0.003               # white noise on u (normalised units)
     tremor_amp: float | None = None        # normalised units; None = the scenario's
     tremor_hz: float | None = None
@@ -120,12 +125,14 @@ class Simulator:
             raise ValueError(f"initial_pose must be 5 finite angles (rad), got {cfg.initial_pose!r}")
         if not 0.0 <= cfg.lockstep_spin_s <= 0.01:  # NaN fails too
             raise ValueError(f"lockstep_spin_s must be within 0..0.01 s, got {cfg.lockstep_spin_s!r}")
-        self.params = ParamTable(cfg.param_overrides())
+        self.rig = cfg.rig_profile if isinstance(cfg.rig_profile, RigProfile) else get_rig_profile(cfg.rig_profile)
+        flashed = self.rig.with_overrides(cfg.flash)
+        self.params = ParamTable(cfg.param_overrides(), calibration=flashed.joints if cfg.enc_params else None)
         self.faults = FaultInjector(self.params, cfg.seed)
         self.scenario = cfg.scenario if isinstance(cfg.scenario, Scenario) else get_scenario(cfg.scenario)
         self.controller = MotorController(self.params, self.faults, list(cfg.initial_pose),
-                                          s4_actuated=cfg.s4_actuated, counts_per_rev=cfg.counts_per_rev,
-                                          gear_ratio=cfg.gear_ratio)
+                                          s4_actuated=cfg.s4_actuated, encoders=self.rig.joints,
+                                          calibration=flashed.joints)
         self.board = TransducerBoard(self.scenario, cfg.seed, cfg.noise_std, cfg.tremor_amp, cfg.tremor_hz)
         self.transport: Transport = make_transport(cfg.transport, cfg.link_path, cfg.port)
         self._mav_ctl = al.MAVLink(None, ctl.SYSID, ctl.COMPID)

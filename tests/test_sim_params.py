@@ -9,6 +9,7 @@ from pymavlink import mavutil
 
 from firmware_sim import SimConfig, Simulator
 from firmware_sim.params import ParamTable, ParamError
+from firmware_sim.rig import PLAIN
 
 
 @pytest.fixture
@@ -51,12 +52,13 @@ def test_list_get_set_round_trip(gcs):
         if pv is not None:
             count = pv.param_count
             got[pv.param_index] = (pv.param_id, pv.param_value, pv.param_type)
-    table = ParamTable()
+    table = ParamTable(calibration=PLAIN.joints)  # the simulator reports its rig's ENC_* too
     assert count == len(table) and sorted(got) == list(range(count))
     assert {v[0] for v in got.values()} == set(table.names())
     assert all(v[2] == mavutil.mavlink.MAV_PARAM_TYPE_REAL32 and len(v[0]) <= 16 for v in got.values())
     assert dict((v[0], v[1]) for v in got.values())["KP_S1"] == pytest.approx(table["KP_S1"])
-    for name in ("WD_TIMEOUT_MS", "STREAM_HZ", "FLT_DROP", "FLT_GARBAGE", "TMAX_S2", "VMAX_E", "PMIN_W"):
+    for name in ("WD_TIMEOUT_MS", "STREAM_HZ", "FLT_DROP", "FLT_GARBAGE", "TMAX_S2", "VMAX_E", "PMIN_W",
+                 "ENC_SIGN_S2", "ENC_ZERO_S4"):
         assert name in table.names()
 
     m.param_fetch_one("TMAX_S1")

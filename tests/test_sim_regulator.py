@@ -119,7 +119,7 @@ def test_brake_holds_and_coupled_s4():
 
 def test_encoder_quantization():
     """counts = round(angle * 4096 * 100 / 2 pi); velocity = count difference / period."""
-    enc = Encoders(4096, 100)
+    enc = Encoders()
     c0, _ = enc.sample([0.0, 1.0, -1.0, 0.5, 0.0, 0.0], 0.002)
     assert c0[1] == round(409600 / (2 * math.pi)) and c0[2] == -c0[1]
     c1, v1 = enc.sample([0.0, 1.0 + 1e-3, -1.0, 0.5, 0.0, 0.0], 0.002)
