@@ -1,6 +1,7 @@
 """The demo: the simulator on a PTY, the daemon against it, a scripted patient, a recording in logs/.
 
     armbridge demo [--duration S] [--scenario NAME] [--out DIR] [--rate HZ] [--config FILE]
+                   [--rig-profile NAME|FILE]
 
 The simulator runs as its own process (`armbridge sim`), exactly as it would beside a real rig; the
 scripted patient presses the arm button at neutral, reaches in tangential mode, switches to
@@ -86,6 +87,9 @@ def cli(argv: list[str], prog: str = "armbridge demo") -> int:
     ap.add_argument("--baud", type=int, default=921600, help="emulated UART baud (default 921600)")
     ap.add_argument("--seed", type=int, default=1, help="scripted patient's noise seed")
     ap.add_argument("--config", metavar="FILE", help="daemon config (default: built-in simulator defaults)")
+    ap.add_argument("--rig-profile", default="plain", metavar="NAME|FILE",
+                    help="the simulated rig's encoders (armbridge sim --rig-profile); the daemon's [encoders] "
+                         "must match, e.g. bench-rig with --config bridge/configs/bench-rig-sim.toml")
     ap.add_argument("--log-level", default="warning", choices=["debug", "info", "warning", "error"])
     args = ap.parse_args(argv)
 
@@ -113,7 +117,8 @@ def cli(argv: list[str], prog: str = "armbridge demo") -> int:
     print(f"starting the simulator (scenario {args.scenario!r}, {args.rate:g} Hz, {args.baud} baud) ...",
           flush=True)
     try:
-        sim = SimulatorProcess(scenario=args.scenario, rate_hz=args.rate, baud=args.baud, seed=args.seed)
+        sim = SimulatorProcess(scenario=args.scenario, rate_hz=args.rate, baud=args.baud, seed=args.seed,
+                               extra=["--rig-profile", args.rig_profile])
     except RuntimeError as err:
         print(f"{prog}: {err}", file=sys.stderr)
         return 1

@@ -193,26 +193,32 @@ def test_check_calibration_is_a_validated_daemon_key():
         from_mapping({"daemon": {"check_calibration": "no"}}, source="x.toml")
 
 
-def _rig_toml_calibration():
+def _config_calibration(name: str):
+    """[encoders] of a shipped config (only that table: rig.toml names a key file of the real rig)."""
     from dataclasses import asdict
-    enc = tomllib.loads((ROOT / "bridge/configs/rig.toml").read_text())["encoders"]
+    enc = tomllib.loads((ROOT / "bridge/configs" / name).read_text()).get("encoders", {})
     cfg = from_mapping({"encoders": enc})
     return [EncoderCalibration(**asdict(cfg.encoders[s])) for s in JOINT_SLOTS]
 
 
-@pytest.mark.parametrize("profile, host, verdict", [
+def _rig_toml_calibration():
+    return _config_calibration("rig.toml")
+
+
+@pytest.mark.parametrize("profile, config, verdict", [
     ("bench-rig", "rig.toml", ""),
-    ("plain", "defaults", ""),
-    ("bench-rig", "defaults", "controller calibration mismatch: S2 encoder sign: controller -1, host config +1"),
+    ("bench-rig", "bench-rig-sim.toml", ""),
+    ("plain", "sim.toml", ""),
+    ("bench-rig", "sim.toml", "controller calibration mismatch: S2 encoder sign: controller -1, host config +1"),
+    ("plain", "rig.toml", "controller calibration mismatch: S2 encoder sign: controller +1, host config -1"),
 ])
-def test_the_shipped_sim_profiles_match_the_shipped_configs(profile, host, verdict):
+def test_the_shipped_sim_profiles_match_the_shipped_configs(profile, config, verdict):
     """The simulator's firmware (its own MotorController, PARAM protocol) answers the check's requests:
-    bench-rig agrees with bridge/configs/rig.toml's [encoders], plain with the built-in defaults
-    (bridge/configs/sim.toml), and bench-rig does not agree with the defaults."""
+    bench-rig agrees with bridge/configs/rig.toml's and bench-rig-sim.toml's [encoders], plain with
+    sim.toml's (the built-in defaults); across the pairs S2's sign is named first."""
     from firmware_sim import SimConfig, Simulator
     sim = Simulator(SimConfig(rig_profile=profile))
-    cal = _rig_toml_calibration() if host == "rig.toml" else PLAIN
-    check = CalibrationCheck(cal)
+    check = CalibrationCheck(_config_calibration(config))
     for req in check.requests((1, 1)):
         for reply in sim.controller.handle(_wire(req, src=(1, 191)), 0):
             check.on_param_value(_wire(reply))

@@ -11,6 +11,7 @@ import json
 import signal
 import subprocess
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -20,20 +21,39 @@ from tests.e2e import (ARMBRIDGE, DaemonProcess, SimulatorProcess, angle_deg, re
                        run_session, wait_for, write_config)
 
 SIM_RELAXED = ["--param", "WD_TIMEOUT_MS=400"]
+REPO = Path(__file__).resolve().parents[1]
 DOCUMENTED_TOPICS = ["/arm/joint_state", "/arm/setpoint", "/patient/signals", "/synergy/status",
                      "/bridge/state", "/bridge/timing", "/link/stats", "/tf"]
 
 
-@pytest.fixture(scope="module")
-def demo(tmp_path_factory):
-    """One full `armbridge demo` run (the README's first command), shared by the checks below."""
+def _run_demo(tmp_path_factory, extra=()):
     tmp = tmp_path_factory.mktemp("demo")
-    r = subprocess.run(ARMBRIDGE + ["demo", "--out", str(tmp), "--rate", "250"], capture_output=True,
+    r = subprocess.run(ARMBRIDGE + ["demo", "--out", str(tmp), "--rate", "250", *extra], capture_output=True,
                        text=True, timeout=180)
     assert r.returncode == 0, f"demo failed:\n{r.stdout}\n{r.stderr[-3000:]}"
     files = recordings(tmp)
     assert len(files) == 1
     return r.stdout, read_recording(files[0])
+
+
+@pytest.fixture(scope="module")
+def demo(tmp_path_factory):
+    """One full `armbridge demo` run (the README's first command), shared by the checks below."""
+    return _run_demo(tmp_path_factory)
+
+
+@pytest.fixture(scope="module")
+def bench_demo(tmp_path_factory):
+    """The demo on the simulated bench rig (S2 mirrored, E geared 160:1, W 16384 counts/rev, a zero
+    offset on every joint) with the daemon configured for it (bridge/configs/bench-rig-sim.toml)."""
+    return _run_demo(tmp_path_factory, ["--rig-profile", "bench-rig", "--config",
+                                        str(REPO / "bridge/configs/bench-rig-sim.toml")])
+
+
+@pytest.fixture(params=["plain", "bench-rig"])
+def profile_demo(request):
+    """The closed-loop checks below run on both rig profiles (issue 11 item 7)."""
+    return request.getfixturevalue("demo" if request.param == "plain" else "bench_demo")
 
 
 def _active_window(rec):
@@ -89,9 +109,9 @@ def test_one_setpoint_per_state_carrying_its_sequence(demo):
     assert all(d["latency_ns"] == d["tx_ns"] - d["rx_ns"] >= 0 for _, d in timing)
 
 
-def test_no_motion_before_arming(demo):
+def test_no_motion_before_arming(profile_demo):
     """Until the ACTIVE transition every set-point is zero and the arm does not move."""
-    _, rec = demo
+    _, rec = profile_demo
     t_on, _ = _active_window(rec)
     assert t_on is not None, "the demo never armed"
     sp = rec.topics["/arm/setpoint"]
@@ -119,10 +139,10 @@ def _phase(rec, mode, min_speed=0.02):
     return idx, v, h, w
 
 
-def test_wrist_velocity_follows_the_scripted_direction(demo):
+def test_wrist_velocity_follows_the_scripted_direction(profile_demo):
     """While moving, the measured wrist velocity points along (phi, theta) from /patient/signals:
     median error below 8 degrees (the regulators and the signal low-pass lag behind the script)."""
-    _, rec = demo
+    _, rec = profile_demo
     # /patient/signals shares its log time with the tick's /arm/joint_state (the state's receive time)
     sig = {t: d for t, d in rec.topics["/patient/signals"]}
     tick_t = rec.times("/arm/joint_state")
@@ -138,17 +158,41 @@ def test_wrist_velocity_follows_the_scripted_direction(demo):
     assert np.median(err) < 8.0, np.percentile(err, [50, 90, 99])
 
 
-def test_tangential_keeps_the_hand_colinear_with_the_wrist_velocity(demo):
+def direction_error_deg(rec) -> np.ndarray:
+    """Per moving tick (ACTIVE, TANGENTIAL or TRANSLATORY, measured wrist speed > 0.02 m/s): the angle
+    between the commanded wrist velocity (/synergy/status wrist_velocity, from the set-points sent) and
+    the measured one (forward kinematics of the measured joints, central differences over 40 ms)."""
+    cmd = np.array([d["wrist_velocity"] for _, d in rec.topics["/synergy/status"]], dtype=float)
+    errs = []
+    for mode in ("TANGENTIAL", "TRANSLATORY"):
+        idx, v, _, _ = _phase(rec, mode)
+        idx = idx[np.linalg.norm(cmd[idx], axis=1) > 1e-3]
+        errs.append(angle_deg(v[idx], cmd[idx]))
+    return np.concatenate(errs)
+
+
+def test_the_bench_rig_moves_the_wrist_the_commanded_way(demo, bench_demo):
+    """Issue 11 item 7: on the bench rig (S2 mirrored, E 160:1, an offset on every joint), with the host
+    configured for it, the demo arms (the controller's ENC_* agree) and the wrist moves the way it is
+    commanded as closely as on the plain rig: median and 90th percentile of the direction error within
+    1 and 2 degrees of the plain rig's, and below 8 degrees."""
+    plain, bench = direction_error_deg(demo[1]), direction_error_deg(bench_demo[1])
+    assert len(bench) > 0.8 * len(plain) > 100, (len(bench), len(plain))
+    pl, be = np.percentile(plain, [50, 90]), np.percentile(bench, [50, 90])  # degrees: median, p90
+    assert be[0] < 8.0 and be[0] <= pl[0] + 1.0 and be[1] <= pl[1] + 2.0, (pl, be)
+
+
+def test_tangential_keeps_the_hand_colinear_with_the_wrist_velocity(profile_demo):
     """In tangential mode the hand points along the measured wrist velocity: median error < 10 degrees."""
-    _, rec = demo
+    _, rec = profile_demo
     idx, v, h, _ = _phase(rec, "TANGENTIAL")
     err = angle_deg(h[idx], v[idx])
     assert np.median(err) < 10.0, np.percentile(err, [50, 90, 99])
 
 
-def test_translatory_keeps_the_hand_direction(demo):
+def test_translatory_keeps_the_hand_direction(profile_demo):
     """In translatory mode the hand keeps the world direction it had on entering: drift < 5 degrees."""
-    _, rec = demo
+    _, rec = profile_demo
     modes = rec.field("/synergy/status", "mode")
     _, _, q = _kinematics(rec)
     h = syn.hand_direction(q)
