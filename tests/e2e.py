@@ -32,6 +32,14 @@ max_age_s = 0.5
 """
 
 
+def encoder_tables(config: str = "rig.toml") -> str:
+    """The [encoders.<slot>] tables of a shipped config (bridge/configs/), as TOML text for a test config."""
+    import tomllib
+    enc = tomllib.loads((Path(__file__).resolve().parents[1] / "bridge/configs" / config).read_text())["encoders"]
+    return "\n".join(f"[encoders.{slot}]\n" + "".join(f"{k} = {v!r}\n" for k, v in t.items())
+                     for slot, t in enc.items())
+
+
 def write_config(tmp: Path, extra: str = "", base: str = RELAXED_CONFIG) -> Path:
     p = tmp / "test.toml"
     p.write_text(base + "\n" + extra)
@@ -133,14 +141,14 @@ def read_recording(path: Path, seeking: bool = True) -> Rec:
 
 def run_session(tmp: Path, *, scenario: str = "demo", duration: float | None = None, config_extra: str = "",
                 sim_extra: list | None = None, daemon_extra: list | None = None, seed: int = 1,
-                rate: float = 250.0) -> tuple[Rec, DaemonProcess, int]:
+                rate: float = 250.0, config_base: str = RELAXED_CONFIG) -> tuple[Rec, DaemonProcess, int]:
     """Simulator + daemon as processes for `duration` s (default: the scenario's); returns the recording."""
     from firmware_sim.scenarios import get_scenario
 
     if duration is None:
         duration = get_scenario(scenario).duration_s + 0.5
     out = tmp / "logs"
-    cfg = write_config(tmp, config_extra)
+    cfg = write_config(tmp, config_extra, base=config_base)
     # the firmware's set-point watchdog relaxed like the daemon's staleness: a loaded CI machine can
     # stall a process for tens of ms; the watchdog itself is tested in tests/test_sim_*.py
     extra = ["--param", "WD_TIMEOUT_MS=400"] + (sim_extra or [])

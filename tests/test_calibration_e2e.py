@@ -13,23 +13,13 @@ from __future__ import annotations
 
 import signal
 import time
-import tomllib
-from pathlib import Path
 
 import pytest
 
-from tests.e2e import (DaemonProcess, SimulatorProcess, read_recording, recordings, run_session, wait_for,
-                       write_config)
+from tests.e2e import (RELAXED_CONFIG, DaemonProcess, SimulatorProcess, encoder_tables, read_recording,
+                       recordings, run_session, wait_for, write_config)
 
-REPO = Path(__file__).resolve().parents[1]
 SIM_RELAXED = ["--param", "WD_TIMEOUT_MS=400"]
-
-
-def encoder_tables(config: str = "rig.toml") -> str:
-    """The [encoders.<slot>] tables of a shipped config, as TOML text to append to a test config."""
-    enc = tomllib.loads((REPO / "bridge/configs" / config).read_text())["encoders"]
-    return "\n".join(f"[encoders.{slot}]\n" + "".join(f"{k} = {v!r}\n" for k, v in t.items())
-                     for slot, t in enc.items())
 
 
 def _refused_never_armed(rec, words):
@@ -73,26 +63,15 @@ def test_a_controller_without_enc_parameters(tmp_path, check):
     """Firmware that predates ENC_*: with the check on, arming waits for them and is refused; with
     `[daemon] check_calibration = false` the operator has chosen to drive it anyway: it arms, and the
     daemon said at start-up that the calibration is not checked."""
-    rec, d, rc = _session_with_daemon_keys(tmp_path, {} if check else {"check_calibration": "false"},
-                                           sim_extra=["--no-enc-params"])
+    base = RELAXED_CONFIG if check else RELAXED_CONFIG.replace("[daemon]\n", "[daemon]\ncheck_calibration = false\n")
+    rec, d, rc = run_session(tmp_path, scenario="reach", duration=3.5, sim_extra=["--no-enc-params"],
+                             config_base=base)
     assert rc == 0, d.log[-2000:]
     if check:
         _refused_never_armed(rec, "controller calibration not confirmed: waiting for ENC_* parameters")
     else:
         assert any(s["state"] == "ACTIVE" for s in rec.states()), rec.states()
         assert "check_calibration = false" in d.log and "NOT checked" in d.log
-
-
-def _session_with_daemon_keys(tmp_path, keys: dict, sim_extra):
-    """run_session with extra [daemon] keys merged into the relaxed test config's [daemon] table."""
-    from tests.e2e import RELAXED_CONFIG
-    base = RELAXED_CONFIG.replace("[daemon]\n", "[daemon]\n" + "".join(f"{k} = {v}\n" for k, v in keys.items()))
-    out = tmp_path / "logs"
-    cfg = write_config(tmp_path, base=base)
-    with SimulatorProcess(scenario="reach", rate_hz=250, baud=921600, seed=1, extra=SIM_RELAXED + sim_extra) as sim:
-        d = DaemonProcess(sim.device, out, cfg, ["--duration", "3.5"]).start()
-        rc = d.wait(timeout=60)
-    return read_recording(recordings(out)[0]), d, rc
 
 
 def test_a_controller_replaced_behind_the_link_is_checked_again(tmp_path):

@@ -11,17 +11,14 @@ import json
 import signal
 import subprocess
 import time
-from pathlib import Path
-
 import numpy as np
 import pytest
 
 from bridge import synergy as syn
-from tests.e2e import (ARMBRIDGE, DaemonProcess, SimulatorProcess, angle_deg, read_recording, recordings,
-                       run_session, wait_for, write_config)
+from tests.e2e import (ARMBRIDGE, DaemonProcess, SimulatorProcess, angle_deg, encoder_tables, read_recording,
+                       recordings, run_session, wait_for, write_config)
 
 SIM_RELAXED = ["--param", "WD_TIMEOUT_MS=400"]
-REPO = Path(__file__).resolve().parents[1]
 DOCUMENTED_TOPICS = ["/arm/joint_state", "/arm/setpoint", "/patient/signals", "/synergy/status",
                      "/bridge/state", "/bridge/timing", "/link/stats", "/tf"]
 
@@ -45,9 +42,11 @@ def demo(tmp_path_factory):
 @pytest.fixture(scope="module")
 def bench_demo(tmp_path_factory):
     """The demo on the simulated bench rig (S2 mirrored, E geared 160:1, W 16384 counts/rev, a zero
-    offset on every joint) with the daemon configured for it (bridge/configs/bench-rig-sim.toml)."""
-    return _run_demo(tmp_path_factory, ["--rig-profile", "bench-rig", "--config",
-                                        str(REPO / "bridge/configs/bench-rig-sim.toml")])
+    offset on every joint) with the daemon configured for it: the encoders of
+    bridge/configs/bench-rig-sim.toml, staleness relaxed (a fault on a loaded machine is not this run's
+    subject; the thresholds do not change how the arm tracks)."""
+    cfg = write_config(tmp_path_factory.mktemp("bench-config"), encoder_tables("bench-rig-sim.toml"))
+    return _run_demo(tmp_path_factory, ["--rig-profile", "bench-rig", "--config", str(cfg)])
 
 
 @pytest.fixture(params=["plain", "bench-rig"])
@@ -177,7 +176,7 @@ def test_the_bench_rig_moves_the_wrist_the_commanded_way(demo, bench_demo):
     commanded as closely as on the plain rig: median and 90th percentile of the direction error within
     1 and 2 degrees of the plain rig's, and below 8 degrees."""
     plain, bench = direction_error_deg(demo[1]), direction_error_deg(bench_demo[1])
-    assert len(bench) > 0.8 * len(plain) > 100, (len(bench), len(plain))
+    assert len(bench) > 0.8 * len(plain) > 100, (len(bench), len(plain), bench_demo[1].states())
     pl, be = np.percentile(plain, [50, 90]), np.percentile(bench, [50, 90])  # degrees: median, p90
     assert be[0] < 8.0 and be[0] <= pl[0] + 1.0 and be[1] <= pl[1] + 2.0, (pl, be)
 
