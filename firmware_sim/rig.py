@@ -81,6 +81,15 @@ class RigProfile:
     name: str
     joints: tuple[JointEncoder, ...]  # one per slot, in SLOTS order
 
+    def check(self) -> "RigProfile":
+        """Self if it has one valid JointEncoder per slot, else RigProfileError (for profiles built in code)."""
+        if len(self.joints) != len(SLOTS) or not all(isinstance(j, JointEncoder) for j in self.joints):
+            raise RigProfileError(f"rig profile {self.name!r}: expected {len(SLOTS)} JointEncoder (slots "
+                                  f"{' '.join(SLOTS)}), got {self.joints!r}")
+        for slot, j in zip(SLOTS, self.joints):
+            j.check(f"rig profile {self.name!r}: [joints.{slot}]")
+        return self
+
     def with_overrides(self, overrides: dict[str, float], where: str = "flash") -> "RigProfile":
         """A copy with ENC_<FIELD>_<slot> = value overrides (the controller's calibration as flashed)."""
         joints = list(self.joints)

@@ -125,7 +125,8 @@ class Simulator:
             raise ValueError(f"initial_pose must be 5 finite angles (rad), got {cfg.initial_pose!r}")
         if not 0.0 <= cfg.lockstep_spin_s <= 0.01:  # NaN fails too
             raise ValueError(f"lockstep_spin_s must be within 0..0.01 s, got {cfg.lockstep_spin_s!r}")
-        self.rig = cfg.rig_profile if isinstance(cfg.rig_profile, RigProfile) else get_rig_profile(cfg.rig_profile)
+        self.rig = (cfg.rig_profile if isinstance(cfg.rig_profile, RigProfile)
+                    else get_rig_profile(cfg.rig_profile)).check()
         flashed = self.rig.with_overrides(cfg.flash)
         self.params = ParamTable(cfg.param_overrides(), calibration=flashed.joints if cfg.enc_params else None)
         self.faults = FaultInjector(self.params, cfg.seed)

@@ -73,6 +73,15 @@ def test_bad_profile_files_are_named(tmp_path, text, words):
     assert str(p) in str(err.value) and words in str(err.value)
 
 
+def test_a_profile_built_in_code_is_checked_too():
+    from firmware_sim import Simulator
+    from firmware_sim.rig import RigProfile
+    with pytest.raises(RigProfileError, match=r"\[joints.S2\].sign: must be \+1 or -1"):
+        Simulator(SimConfig(rig_profile=RigProfile("x", (JointEncoder(), JointEncoder(sign=0)) + (JointEncoder(),) * 4)))
+    with pytest.raises(RigProfileError, match="expected 6 JointEncoder"):
+        Simulator(SimConfig(rig_profile=RigProfile("x", (JointEncoder(),))))
+
+
 def test_unknown_profile_name():
     with pytest.raises(RigProfileError, match="unknown rig profile 'nope'.*bench-rig"):
         get_rig_profile("nope")
