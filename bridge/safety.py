@@ -46,6 +46,7 @@ class Observation:
     stop_held: bool = False        # the patient's STOP button is held in the latest sample
     drive_disabled: bool = True    # the controller has confirmed it is disabled (after our disable)
     drive_alarm: str = ""          # a disable the controller has not confirmed in time, "" when none
+    calibration: str = ""          # why the controller's encoder calibration is not confirmed, "" when it is
 
 
 @dataclass(frozen=True)
@@ -157,6 +158,8 @@ class Supervisor:
             return "no fresh joint state"
         if not self._fresh(obs.transducer_age_s, c.stale_transducer_s):
             return "no fresh transducer data"
+        if obs.calibration:
+            return obs.calibration
         if obs.controller_fault:
             return f"controller fault: {obs.controller_fault}"
         if obs.input_fault:
