@@ -181,6 +181,8 @@ class Supervisor:
             return f"stale joint state ({_ms(obs.state_age_s)} > {c.stale_state_s * 1e3:.0f} ms)"
         if obs.transducer_age_s is None or obs.transducer_age_s > c.stale_transducer_s:
             return f"stale transducer data ({_ms(obs.transducer_age_s)} > {c.stale_transducer_s * 1e3:.0f} ms)"
+        if obs.calibration:  # a controller that rebooted or now reports another calibration
+            return obs.calibration
         if obs.controller_fault:
             return f"controller fault: {obs.controller_fault}"
         if obs.input_fault:

@@ -191,3 +191,12 @@ def test_an_unconfirmed_disable_is_an_alarm_and_refuses_arming():
     sup.request_arm("button")
     out = sup.update(healthy(402 * MS, drive_alarm="controller not confirmed disabled 0.50 s after disable"))
     assert sup.state is State.DISARMED and out[-1].event == "arm_refused"
+
+
+def test_a_calibration_that_stops_agreeing_while_active_faults():
+    """The controller answers a re-read with another calibration (or a reset check waits again): the
+    host's angles can no longer be trusted, so an ACTIVE rig faults."""
+    sup = armed()
+    sup.update(healthy(402 * MS, calibration="controller calibration mismatch: S2 encoder sign: controller -1, "
+                                             "host config +1"))
+    assert sup.state is State.FAULT and "S2 encoder sign" in sup.reason
