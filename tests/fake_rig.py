@@ -27,6 +27,8 @@ from drivers import armlink as al
 
 COUNTS_PER_RAD = 4096 * 100 / (2 * math.pi)   # the host's default calibration
 Q0 = (0.0, -0.3, 0.2, 1.5, 0.3, -0.75)
+ENC_PARAMS = {f"ENC_{k}_{slot}": v for slot in ("S1", "S2", "S3", "E", "W", "S4")
+              for k, v in (("CPR", 4096.0), ("GEAR", 100.0), ("SIGN", 1.0), ("ZERO", 0.0))}
 
 
 def raw_of(u: float) -> int:
@@ -200,6 +202,15 @@ class FakeRig:
                 if all(math.isfinite(v) for v in vel):
                     self._v = list(vel)
                 self._last_setpoint_seq = m.seq
+            elif typ == "PARAM_REQUEST_READ" and (m.target_system, m.target_component) == (1, 1):
+                # the controller's own calibration, read back by the host (docs/interfaces.md): this
+                # rig's encoders are the host's defaults
+                name = m.param_id if isinstance(m.param_id, str) else m.param_id.decode()
+                value = ENC_PARAMS.get(name.rstrip("\x00"))
+                if value is not None:
+                    self._write(self._pack(self._ctl, al.MAVLink_param_value_message(
+                        name.encode(), float(value), al.MAV_PARAM_TYPE_REAL32, len(ENC_PARAMS),
+                        list(ENC_PARAMS).index(name))))
             elif typ == "COMMAND_LONG" and (m.target_system, m.target_component) == (1, 1):
                 with self._lock:
                     self.commands.append((t, m.command, m.param1))

@@ -144,7 +144,8 @@ def test_very_long_and_unknown_frames_fault_without_harm(tmp_path):
     CRC valid for its length: MAVLink 2 decoders read the known fields and ignore the rest, so its
     content is 16 000 years of device time and positions thousands of rad away), a 255-byte frame of an
     unknown id and an ARM_TRANSDUCER with a 0-byte payload, with the devices' ids. Nothing crashes;
-    the implausible state is a FAULT at once; nothing moves on it; every real frame is recorded."""
+    nothing moves on the forged state; the recurring forgeries FAULT within the staleness threshold;
+    every real frame is recorded."""
     pad = bytes(range(255))
 
     def extra(msg, relay):
@@ -152,9 +153,11 @@ def test_very_long_and_unknown_frames_fault_without_harm(tmp_path):
                 raw_frame(60123, pad, CONTROLLER, 7),
                 raw_frame(armlink.MAVLINK_MSG_ID_ARM_TRANSDUCER, b"", BOARD, relay.next_seq(BOARD))]
     s = run_attack(tmp_path, attacks=[Also(types=("ARM_JOINT_STATE",), start_s=T0, end_s=T0 + 0.8, extra=extra)],
-                   duration_s=2.8)
+                   daemon_keys=STATE_KEYS, duration_s=2.8)
     assert len(s.relay.frames("sent", tags=("inject",))) > 300
-    assert_safe(s, fault=FaultDue(T0, 0.1))
+    # not fresh by content (device time years ahead): never acted on, counted; recurring for
+    # stale_state_s that is a FAULT (issue 11 item 4: "past the staleness threshold, FAULT")
+    assert_safe(s, fault=STALE_DUE)
 
 
 # -- impersonation --------------------------------------------------------------------------------
