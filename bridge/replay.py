@@ -93,6 +93,7 @@ def reconstruct_ticks(session, config, syn) -> Ticks:
     seqs, rxs = [], []
     ok = bad = 0
     frames = []  # (t_ns, link, msg) of every decodable rx frame, in receive order
+    signing_on = bool(config.signing.key_file)
     for t_ns, link, direction, data in session.iter_raw():
         if direction != "rx" or link == "operator":
             continue
@@ -106,12 +107,17 @@ def reconstruct_ticks(session, config, syn) -> Ticks:
             bad += 1
             log.debug("undecodable recorded frame at %d: %s", t_ns, err)
             continue
+        # with signing on the daemon acts on signed frames only (bridge.authority.trusted; frames with a
+        # bad signature never reach the recording): the unsigned ones it let through for liveness are
+        # skipped here too. One recorded record holds one frame; its incompat flags say "signed".
+        unsigned = signing_on and not (len(data) > 2 and data[0] == 0xFD and data[2] & 0x01)
         for msg in msgs:
             if msg.get_type() == "BAD_DATA":
                 bad += 1
                 continue
             ok += 1
-            frames.append((t_ns, link, msg))
+            if not unsigned:
+                frames.append((t_ns, link, msg))
     for i, (t_ns, link, msg) in enumerate(frames):
         src = (msg.get_srcSystem(), msg.get_srcComponent())
         mid = msg.get_msgId()

@@ -276,6 +276,10 @@ def test_unsigned_heartbeat_claiming_disabled_does_not_fault_a_signed_active_rig
     delivered = sum(1 for s in sent if s in rx)
     assert delivered > len(sent) // 2, f"only {delivered}/{len(sent)} forged heartbeats reached the daemon"
     assert not [s for s in d.recording.states() if s["state"] == "FAULT"]
+    # replay applies the daemon's rule (unsigned frames drive nothing) and stays bit-exact
+    r = subprocess.run([sys.executable, "-m", "bridge.cli", "replay", str(d.recording.path)],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0 and "bit-identical" in r.stdout, r.stdout + r.stderr
 
 
 @pytest.fixture(scope="module")
