@@ -8,12 +8,13 @@
     session.errors                           # what could not be read (truncated / corrupt parts)
     for t_ns, link, direction, raw in session.iter_raw(): ...   # raw MAVLink frames in log order
 
-Why a private record scanner rather than mcap's reader: a one-hour 1 kHz session holds ~30 M records;
-mcap's StreamReader builds a dataclass per record (several µs each), this scanner walks the records with
-struct and gathers the message headers with numpy, then decodes each JSON topic with one `json.loads`
-over the joined messages. It reads forward only (never the summary or the index), so a truncated or
-corrupt file yields everything before the damage plus a `ReadError` saying where and what; a missing
-file or one that is not MCAP at all raises `RecordingError` naming the path.
+Files are walked by `bridge.mcap_scan`, the scanner `armbridge recover` uses too: it reads forward,
+skips a damaged chunk or byte range and resumes at the next whole record, takes schemas and channels
+from the summary (when its CRC matches) as well as from the chunks, and bounds what a chunk may inflate
+to (`max_chunk_bytes`). So a damaged file yields everything readable plus a `ReadError` per damaged place
+(byte range, what was wrong); a missing file or one that is not MCAP at all raises `RecordingError`.
+Messages are gathered with numpy (an hour at 1 kHz holds ~30 M records) and each JSON topic is decoded
+with one `json.loads` over the joined messages.
 
 Column rules: a JSON number field becomes int64 (all integers) or float64 (null -> NaN); bool -> bool;
 string -> numpy unicode; a list of numbers -> a 2-D array (n, k); a nested object is flattened with dots
@@ -25,11 +26,8 @@ from __future__ import annotations
 import fnmatch
 import json
 import logging
-import mmap
 import os
-import struct
 import sys
-import zlib
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from itertools import chain
@@ -38,6 +36,23 @@ from pathlib import Path
 from typing import Any, Iterable, Iterator, Sequence
 
 import numpy as np
+from mcap.records import Attachment, Channel, Header, Metadata, Schema
+
+from bridge.mcap_scan import (
+    CHUNK,
+    MAGIC,
+    MAX_CHUNK_BYTES,
+    MESSAGE_HEADER,
+    MESSAGES,
+    MMAP_MIN_BYTES,
+    RECORD,
+    ReadError,
+    Scan,
+    Summary,
+    map_file,
+    not_mcap,
+    read_summary,
+)
 
 try:  # msgspec decodes a field subset into structs, ~2x faster than orjson; optional
     import msgspec as _msgspec
@@ -54,19 +69,6 @@ except ImportError:  # pragma: no cover - depends on the environment
 
 log = logging.getLogger(__name__)
 
-MAGIC = b"\x89MCAP0\r\n"
-# MCAP opcodes (https://mcap.dev/spec)
-OP_HEADER, OP_FOOTER, OP_SCHEMA, OP_CHANNEL, OP_MESSAGE, OP_CHUNK = 0x01, 0x02, 0x03, 0x04, 0x05, 0x06
-OP_METADATA, OP_ATTACHMENT, OP_DATA_END = 0x0C, 0x09, 0x0F
-_KNOWN_OPS = set(range(0x01, 0x10))
-_MSG_HEADER = 22  # channel_id u16, sequence u32, log_time u64, publish_time u64
-_HDR = np.dtype([("len", "<u8"), ("ch", "<u2"), ("seq", "<u4"), ("log", "<u8"), ("pub", "<u8")])
-
-_u16 = struct.Struct("<H").unpack_from
-_u32 = struct.Struct("<I").unpack_from
-_u64 = struct.Struct("<Q").unpack_from
-
-
 class RecordingError(Exception):
     """A recording cannot be read at all (missing, not MCAP, unreadable). `path` names the file."""
 
@@ -74,18 +76,6 @@ class RecordingError(Exception):
         super().__init__(f"{path}: {message}")
         self.path = str(path)
         self.message = message
-
-
-@dataclass(frozen=True)
-class ReadError:
-    """Damage found while reading: the file, the byte offset of the record, what was wrong."""
-
-    path: str
-    offset: int
-    message: str
-
-    def __str__(self) -> str:
-        return f"{self.path}: at byte {self.offset}: {self.message}"
 
 
 @dataclass
@@ -189,7 +179,7 @@ class Session:
 
 
 # ----------------------------------------------------------------------------------------------------
-# Record scanning
+# What the reader keeps of a scan (bridge.mcap_scan walks the file)
 
 
 class _Acc:
@@ -203,27 +193,9 @@ class _Acc:
         self.data: list = []
 
 
-def _str(buf, pos: int) -> tuple[str, int]:
-    n = _u32(buf, pos)[0]
-    end = pos + 4 + n
-    if end > len(buf):
-        raise ValueError("string runs past the record")
-    return bytes(buf[pos + 4:end]).decode("utf-8"), end
+class _Collector:
+    """Message columns, schemas, channels, metadata and attachments from the items of one file's scan."""
 
-
-def _map(buf, pos: int) -> tuple[dict, int]:
-    n = _u32(buf, pos)[0]
-    end = pos + 4 + n
-    pos += 4
-    out = {}
-    while pos < end:
-        k, pos = _str(buf, pos)
-        v, pos = _str(buf, pos)
-        out[k] = v
-    return out, end
-
-
-class _Scanner:
     def __init__(self, path: str, wanted, errors: list):
         self.path = path
         self.wanted = wanted  # callable(topic) -> bool
@@ -234,170 +206,55 @@ class _Scanner:
         self.metadata: dict[str, dict] = {}
         self.attachments: dict[str, bytes] = {}
         self.header = ("", "")
-        self.ended = False
-        self.unknown_channel = 0
         self.progress = None  # callable(bytes done)
         self.t_range: tuple[int, int] | None = None  # log_time range of every message, loaded or not
         self.unknown_acc: dict[int, _Acc] = {}  # messages of channels not (yet) defined
         self.counts: dict[int, int] = {}  # channel id -> messages seen, loaded or not
-        self.defer = False  # top-level chunks: record their spans instead of reading them (parallel load)
-        self.deferred: list[tuple[int, int]] = []
-        self.top_buf = None
-        self.top_messages = 0
+        self.deferred: list[tuple[int, int]] = []  # chunk spans for the parallel readers
 
-    def err(self, offset: int, message: str) -> None:
-        e = ReadError(self.path, offset, message)
-        log.warning("%s", e)
-        self.errors.append(e)
+    def known(self, summary: Summary | None) -> None:
+        """Schemas and channels of the summary, so a damaged chunk that defined them orphans nothing."""
+        if summary is not None:
+            for r in summary.schemas.values():
+                self.schemas[r.id] = (r.name, r.encoding, bytes(r.data))
+            for r in summary.channels.values():
+                self.channels[r.id] = (r.topic, r.message_encoding, r.schema_id)
 
-    def scan(self, buf, pos: int, end: int, base: int, top: bool) -> None:
-        """Walk records of buf[pos:end]; `base` is the file offset of buf[0] for error messages."""
-        msg_off: list[int] = []  # start offsets of message records, decoded in bulk by _gather
-        ap_off = msg_off.append
-        next_progress = pos + (1 << 24)
-        while pos < end:
-            if pos + 9 > end:
-                self.err(base + pos, f"truncated record header ({end - pos} of 9 bytes)")
-                break
-            op = buf[pos]
-            if op == OP_MESSAGE and end == len(buf):
-                # The hot path: a run of message records, one append each; checked after the run.
-                try:
-                    while buf[pos] == OP_MESSAGE:
-                        nxt = pos + 9 + _u64(buf, pos + 1)[0]
-                        ap_off(pos)
-                        pos = nxt
-                except IndexError:  # ran to the end of the buffer
-                    pass
-                except struct.error:
-                    self.err(base + pos, f"truncated record header ({end - pos} of 9 bytes)")
-                    break
-                if pos > end:
-                    bad = msg_off.pop()
-                    self.err(base + bad, "truncated message record")
-                    break
-                if top and self.progress is not None and pos >= next_progress:
-                    self.progress(pos)
-                    next_progress = pos + (1 << 24)
-                continue
-            nxt = pos + 9 + _u64(buf, pos + 1)[0]
-            if op == OP_MESSAGE:
-                if nxt > end:
-                    self.err(base + pos, "truncated message record")
-                    break
-                ap_off(pos)
-                pos = nxt
-                continue
-            if op not in _KNOWN_OPS and op < 0x80:
-                self.err(base + pos, f"invalid opcode 0x{op:02x} (corrupt data)")
-                break
-            if nxt > end:
-                self.err(base + pos, f"truncated record (opcode 0x{op:02x}, needs {nxt - end} more bytes)")
-                break
-            try:
-                self._record(op, buf, pos + 9, nxt, base, top, msg_off)
-            except (ValueError, struct.error, UnicodeDecodeError) as err:
-                self.err(base + pos, f"malformed record (opcode 0x{op:02x}): {err}")
-            pos = nxt
-            if self.ended:
-                break
-            if top and self.progress is not None and pos >= next_progress:
-                self.progress(pos)
-                next_progress = pos + (1 << 24)
-        self._gather(buf, msg_off, base)
+    def feed(self, scan: Scan, items) -> None:
+        next_progress = 1 << 24
+        for item in items:
+            kind = item[0]
+            if kind == MESSAGES:
+                self._gather(scan, item[1], item[2], item[3])
+            elif kind == RECORD:
+                self._record(item[2])
+            elif kind == CHUNK:
+                if item[3]:
+                    self.deferred.append((item[1], item[2]))
+                if self.progress is not None and item[2] >= next_progress:
+                    self.progress(item[2])
+                    next_progress = item[2] + (1 << 24)
 
-    def _record(self, op, buf, body, nxt, base, top, msg_off) -> None:
-        if op == OP_CHUNK and top and self.defer:
-            self.deferred.append((base + body - 9, base + nxt))
-        elif op == OP_CHUNK:
-            # Flush messages seen so far so channel records inside the chunk keep their order.
-            self._gather(buf, msg_off, base)
-            msg_off.clear()
-            self._chunk(buf, body, nxt, base)
-        elif op == OP_SCHEMA:
-            sid = _u16(buf, body)[0]
-            name, p = _str(buf, body + 2)
-            enc, p = _str(buf, p)
-            n = _u32(buf, p)[0]
-            self.schemas[sid] = (name, enc, bytes(buf[p + 4:p + 4 + n]))
-        elif op == OP_CHANNEL:
-            self._gather(buf, msg_off, base)
-            msg_off.clear()
-            cid, sid = struct.unpack_from("<HH", buf, body)
-            topic, p = _str(buf, body + 4)
-            enc, p = _str(buf, p)
-            self.channels[cid] = (topic, enc, sid)
-        elif op == OP_METADATA:
-            name, p = _str(buf, body)
-            self.metadata[name], _ = _map(buf, p)
-        elif op == OP_ATTACHMENT:
-            p = body + 16
-            name, p = _str(buf, p)
-            _media, p = _str(buf, p)
-            n = _u64(buf, p)[0]
-            self.attachments[name] = bytes(buf[p + 8:p + 8 + n])
-        elif op == OP_HEADER:
-            profile, p = _str(buf, body)
-            library, _ = _str(buf, p)
-            self.header = (profile, library)
-        elif op in (OP_DATA_END, OP_FOOTER) and top:
-            self.ended = True
+    def _record(self, r) -> None:
+        if isinstance(r, Schema):
+            self.schemas[r.id] = (r.name, r.encoding, bytes(r.data))
+        elif isinstance(r, Channel):
+            self.channels[r.id] = (r.topic, r.message_encoding, r.schema_id)
+        elif isinstance(r, Metadata):
+            self.metadata[r.name] = dict(r.metadata)
+        elif isinstance(r, Attachment):
+            self.attachments[r.name] = bytes(r.data)
+        elif isinstance(r, Header):
+            self.header = (r.profile, r.library)
 
-    def _chunk(self, buf, body, nxt, base) -> None:
-        _start, _end, usize, ucrc = struct.unpack_from("<QQQI", buf, body)
-        comp, p = _str(buf, body + 28)
-        n = _u64(buf, p)[0]
-        data = buf[p + 8:p + 8 + n]
-        if p + 8 + n > nxt:
-            raise ValueError("chunk records run past the chunk")
-        try:
-            if comp == "":
-                inner = bytes(data)
-            elif comp == "zstd":
-                import zstandard
-                inner = zstandard.ZstdDecompressor().decompress(bytes(data), max_output_size=usize)
-            elif comp == "lz4":
-                import lz4.frame
-                inner = lz4.frame.decompress(bytes(data))
-            else:
-                raise ValueError(f"unknown chunk compression {comp!r}")
-        except Exception as err:  # zstd/lz4 raise their own types; the chunk is lost either way
-            self.err(base + body - 9, f"chunk cannot be decompressed ({comp}): {err}; its messages are skipped")
+    def _gather(self, scan: Scan, buf, offsets: list, chunk: int | None) -> None:
+        """Vectorised header decode of a run of message records, sorted into per-channel columns."""
+        hdr, body = scan.message_table(buf, offsets, chunk)
+        if not len(hdr):
             return
-        if len(inner) != usize:
-            self.err(base + body - 9, f"chunk decompressed to {len(inner)} bytes, expected {usize}; skipped")
-            return
-        if ucrc and zlib.crc32(inner) != ucrc:
-            self.err(base + body - 9, "chunk CRC mismatch (corrupt data); its messages are skipped")
-            return
-        self.scan(inner, 0, len(inner), base + body - 9, top=False)
-
-    def _gather(self, buf, msg_off: list, base: int) -> None:
-        """Vectorised header decode of the message records found in one buffer."""
-        if not msg_off:
-            return
-        if buf is self.top_buf:
-            self.top_messages += len(msg_off)
-        off = np.asarray(msg_off, dtype=np.int64)
-        arr = np.frombuffer(buf, dtype=np.uint8)
-        idx = off[:, None] + np.arange(1, 9 + _MSG_HEADER)
-        if idx[-1, -1] >= len(arr):  # a too-short last record: its header is garbage, caught below
-            idx = np.minimum(idx, len(arr) - 1)
-        hdr = np.ascontiguousarray(arr[idx]).view(_HDR).reshape(-1)
-        length = hdr["len"].astype(np.int64)
-        short = length < _MSG_HEADER
-        if short.any():
-            self.err(base + int(off[short][0]), f"{int(short.sum())} message record(s) shorter than a message "
-                                                "header (corrupt data); skipped")
-            keep = ~short
-            off, hdr, length = off[keep], hdr[keep], length[keep]
-            if not len(off):
-                return
         cid = hdr["ch"]
-        ends = off + 9 + length
+        ends = body - MESSAGE_HEADER + hdr["len"].astype(np.int64)
         times = np.stack([hdr["log"].astype(np.int64), hdr["pub"].astype(np.int64)], axis=1)
-        off = off + 9  # message body
-        msg_end = ends
         lo, hi = int(times[:, 0].min()), int(times[:, 0].max())
         self.t_range = (min(self.t_range[0], lo), max(self.t_range[1], hi)) if self.t_range else (lo, hi)
         chans, counts = np.unique(cid, return_counts=True)
@@ -418,8 +275,7 @@ class _Scanner:
                     acc = self.acc[c] = _Acc()
             acc.log.append(times[sel, 0])
             acc.pub.append(times[sel, 1])
-            acc.data.extend([buf[o + _MSG_HEADER:e] for o, e in zip(off[sel].tolist(),
-                                                                   np.asarray(msg_end)[sel].tolist())])
+            acc.data.extend([buf[o:e] for o, e in zip(body[sel].tolist(), ends[sel].tolist())])
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -606,37 +462,21 @@ def _acc_arrays(acc: _Acc) -> tuple[np.ndarray, np.ndarray]:
     return np.concatenate(acc.log), np.concatenate(acc.pub)
 
 
-def _scan_group(path: str, spans: list, topics, fields_by_topic, channels: dict, schemas: dict):
+def _scan_group(path: str, spans: list, topics, fields_by_topic, channels: dict, schemas: dict,
+                max_chunk_bytes: int):
     """Worker: read and decode a contiguous group of chunks of one file."""
     errors: list = []
-    sc = _Scanner(path, _topic_filter(topics), errors)
-    sc.channels, sc.schemas = dict(channels), dict(schemas)
+    col = _Collector(path, _topic_filter(topics), errors)
+    col.channels, col.schemas = dict(channels), dict(schemas)
+    scan = Scan(b"", path, errors, max_chunk_bytes=max_chunk_bytes)
     with open(path, "rb") as fh:
         for off, end in spans:
             fh.seek(off)
-            buf = fh.read(end - off)
-            try:
-                sc._chunk(buf, 9, len(buf), off)
-            except (ValueError, struct.error, UnicodeDecodeError) as err:
-                sc.err(off, f"malformed chunk record: {err}")
-    pieces = {cid: _piece(sc.channels[cid], *_acc_arrays(acc), acc.data, fields_by_topic, path, errors, True)
-              for cid, acc in sc.acc.items()}
-    unknown = {cid: (*_acc_arrays(acc), acc.data) for cid, acc in sc.unknown_acc.items()}
-    return pieces, unknown, sc.channels, sc.schemas, errors, sc.t_range, sc.counts
-
-
-def _summary_channels(data: bytes, path: str) -> tuple[dict, dict]:
-    """Schemas and channels from the summary section, when the file is complete (they may otherwise be
-    defined inside chunks, where a parallel reader of later chunks cannot see them)."""
-    foot = len(data) - len(MAGIC) - 29
-    if foot < len(MAGIC) or data[-len(MAGIC):] != MAGIC or data[foot] != OP_FOOTER:
-        return {}, {}
-    start = _u64(data, foot + 9)[0]
-    if not (len(MAGIC) <= start < foot):
-        return {}, {}
-    sc = _Scanner(path, lambda t: False, [])
-    sc.scan(data, start, foot, 0, top=False)
-    return sc.channels, sc.schemas
+            col.feed(scan, scan.chunk_items(fh.read(end - off), off))
+    pieces = {cid: _piece(col.channels[cid], *_acc_arrays(acc), acc.data, fields_by_topic, path, errors, True)
+              for cid, acc in col.acc.items()}
+    unknown = {cid: (*_acc_arrays(acc), acc.data) for cid, acc in col.unknown_acc.items()}
+    return pieces, unknown, col.channels, col.schemas, errors, col.t_range, col.counts
 
 
 def _split(spans: list, n: int) -> list[list]:
@@ -668,25 +508,20 @@ def _open(path: Path):
     if not path.is_file():
         raise RecordingError(path, "not a regular file")
     try:
-        with open(path, "rb") as fh:
-            size = os.fstat(fh.fileno()).st_size
-            # Map large files: the reader touches only the records it needs (chunk headers in parallel
-            # mode), and an hour-long file need not be copied into memory.
-            data = mmap.mmap(fh.fileno(), 0, access=mmap.ACCESS_READ) if size > MMAP_MIN_BYTES else fh.read()
+        data = map_file(path, MMAP_MIN_BYTES)
     except (OSError, ValueError) as err:
         raise RecordingError(path, f"cannot read: {getattr(err, 'strerror', None) or err}") from err
-    if len(data) < len(MAGIC) or data[:len(MAGIC)] != MAGIC:
-        what = "empty file" if not data else "does not start with the MCAP magic"
-        raise RecordingError(path, f"not an MCAP file ({what})")
+    why = not_mcap(data)
+    if why:
+        raise RecordingError(path, f"not an MCAP file ({why})")
     return data
 
 
 MIN_CHUNKS_PER_JOB = 8
-MMAP_MIN_BYTES = 64 << 20
 
 
 def load_session(path_or_paths, topics: Sequence[str] | None = None, progress: bool = False,
-                 fields: dict | None = None, jobs: int = 1) -> Session:
+                 fields: dict | None = None, jobs: int = 1, max_chunk_bytes: int = MAX_CHUNK_BYTES) -> Session:
     """Load one session from an MCAP file or its rotated parts (concatenated in the order given).
 
     `topics`: topic names or fnmatch patterns to load (default all, raw /mavlink/* included).
@@ -694,6 +529,7 @@ def load_session(path_or_paths, topics: Sequence[str] | None = None, progress: b
     field absent from the messages becomes a NaN column); other topics decode every field.
     `jobs`: processes reading the chunks of a large file in parallel (1 = this process only).
     `progress`: write a progress line to stderr while scanning large files.
+    `max_chunk_bytes`: a chunk declaring more uncompressed bytes is skipped (reported), not inflated.
     Raises RecordingError for a missing / non-MCAP file; damage inside a file becomes `session.errors`.
     """
     paths = [Path(path_or_paths)] if isinstance(path_or_paths, (str, Path)) else [Path(p) for p in path_or_paths]
@@ -705,27 +541,29 @@ def load_session(path_or_paths, topics: Sequence[str] | None = None, progress: b
     for path in paths:
         data = _open(path)
         spath = str(path)
+        summary = read_summary(data, spath, session.errors)
         errs_before = len(session.errors)
-        sc = _Scanner(spath, wanted, session.errors)
-        sc.top_buf = data
-        sc.defer = jobs > 1
+        sc = _Collector(spath, wanted, session.errors)
+        sc.known(summary)
+        scan = Scan(data, spath, session.errors, max_chunk_bytes=max_chunk_bytes, defer_chunks=jobs > 1)
         if progress and len(data) > (1 << 25):
             sc.progress = _Progress(spath, len(data))
-        sc.scan(data, len(MAGIC), len(data), 0, top=True)
+        sc.feed(scan, scan.items())
         groups: list = []
-        if sc.deferred and (sc.top_messages or len(sc.deferred) < 2 * MIN_CHUNKS_PER_JOB):
+        if sc.deferred and (scan.top_messages or len(sc.deferred) < 2 * MIN_CHUNKS_PER_JOB):
             # Small, or chunks mixed with top-level messages (order matters): read it here, in order.
             del session.errors[errs_before:]  # the first pass's findings are found again
-            sc = _Scanner(spath, wanted, session.errors)
-            sc.top_buf = data
-            sc.scan(data, len(MAGIC), len(data), 0, top=True)
+            progress_line = sc.progress
+            sc = _Collector(spath, wanted, session.errors)
+            sc.known(summary)
+            sc.progress = progress_line
+            scan = Scan(data, spath, session.errors, max_chunk_bytes=max_chunk_bytes)
+            sc.feed(scan, scan.items())
         elif sc.deferred:
-            chans, schemas = _summary_channels(data, spath)
-            chans.update(sc.channels)
-            schemas.update(sc.schemas)
             spans = _split(sc.deferred, min(jobs, max(1, len(sc.deferred) // MIN_CHUNKS_PER_JOB)))
             with ProcessPoolExecutor(max_workers=min(jobs, len(spans))) as ex:
-                futs = [ex.submit(_scan_group, spath, g, topics, fields, chans, schemas) for g in spans]
+                futs = [ex.submit(_scan_group, spath, g, topics, fields, sc.channels, sc.schemas,
+                                  max_chunk_bytes) for g in spans]
                 for k, fut in enumerate(futs):
                     groups.append(fut.result())
                     if sc.progress is not None:
@@ -742,9 +580,6 @@ def load_session(path_or_paths, topics: Sequence[str] | None = None, progress: b
         for cid, acc in sc.acc.items():
             file_pieces.append((cid, _piece(sc.channels[cid], *_acc_arrays(acc), acc.data, fields, spath,
                                             session.errors)))
-        unknown = 0
-        for cid, acc in sc.unknown_acc.items():
-            unknown += sum(len(x) for x in acc.log)
         counts = dict(sc.counts)
         for g in groups:
             for c, k in g[6].items():
@@ -752,23 +587,29 @@ def load_session(path_or_paths, topics: Sequence[str] | None = None, progress: b
         for c, k in counts.items():
             topic = all_channels[c][0] if c in all_channels else f"<channel {c}>"
             session.message_counts[topic] = session.message_counts.get(topic, 0) + k
+        # Messages seen before their channel (defined later in the file, or by a chunk another process
+        # read): resolved now; those whose channel is defined nowhere readable are counted.
+        unknown = 0
+        unresolved = [(cid, (*_acc_arrays(acc), acc.data)) for cid, acc in sc.unknown_acc.items()]
         for pieces, unk, _c, _s, errs, t_range, _n in groups:
             session.errors.extend(errs)
             if t_range is not None:
                 sc.t_range = t_range if sc.t_range is None else (min(sc.t_range[0], t_range[0]),
                                                                  max(sc.t_range[1], t_range[1]))
             file_pieces.extend(pieces.items())
-            for cid, (lt, pt, datas) in unk.items():
-                info = all_channels.get(cid)
-                if info is None:
-                    unknown += len(lt)
-                elif wanted(info[0]):
-                    file_pieces.append((cid, _piece(info, lt, pt, datas, fields, spath, session.errors)))
-        if not sc.ended and not any(e.path == spath for e in session.errors):
-            session.errors.append(ReadError(spath, len(data), "file ends before the data-end record "
-                                            "(truncated or still being written)"))
+            unresolved.extend(unk.items())
+        for cid, (lt, pt, datas) in unresolved:
+            info = all_channels.get(cid)
+            if info is None:
+                unknown += len(lt)
+            elif wanted(info[0]):
+                file_pieces.append((cid, _piece(info, lt, pt, datas, fields, spath, session.errors)))
+        if not scan.data_end and not any(e.path == spath and e.data for e in session.errors[errs_before:]):
+            session.errors.append(ReadError(spath, scan.readable_end, "truncated: the file ends before its "
+                                            "data-end record (cut short, or still being written)", len(data)))
         if unknown:
-            session.errors.append(ReadError(spath, -1, f"{unknown} message(s) on unknown channels"))
+            session.errors.append(ReadError(spath, -1, f"{unknown} message(s) on channels whose definition "
+                                            "was lost (damaged chunk, no usable summary); skipped"))
         if sc.t_range is not None:
             r = session.file_time_range_ns
             session.file_time_range_ns = sc.t_range if r is None else (min(r[0], sc.t_range[0]),

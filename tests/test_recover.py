@@ -82,16 +82,27 @@ def test_recover_of_an_intact_file_keeps_everything(tmp_path, recording, reader_
 
 def test_recover_at_many_random_truncation_offsets(tmp_path, recording):
     """A recording cut at any byte offset (every offset in the first 100 bytes, 150 random ones after)
-    never makes recover crash; the output is always a valid, indexed MCAP holding exactly a prefix of
-    the recorded messages, and the report adds up (kept + discarded = size)."""
+    never makes recover crash: a cut that leaves nothing readable beyond the header (or not even the
+    magic) is a RecoverError and writes nothing; any other cut gives a valid, indexed MCAP holding
+    exactly a prefix of the recorded messages, reported as lost (exit status 3) when the cut falls
+    before the end of the data-end record and as whole (0) when only summary bytes were cut, and the
+    report adds up (kept + discarded = size)."""
     path, expected = recording
     data = path.read_bytes()
     rng = random.Random(20261213)
     offsets = sorted(set(range(100)) | set(rng.sample(range(100, len(data)), 150)))
     cut, out = tmp_path / "cut.mcap", tmp_path / "out.mcap"
+    first_metadata_end = 8 + 9 + int.from_bytes(data[9:17], "little")  # header record end
+    first_metadata_end += 9 + int.from_bytes(data[first_metadata_end + 1:first_metadata_end + 9], "little")
+    summary_start = int.from_bytes(data[-8 - 20:-8 - 12], "little")  # the footer's; DataEnd ends there
     previous = 0
     for off in offsets:
         cut.write_bytes(data[:off])
+        if off < first_metadata_end:
+            with pytest.raises(RecoverError, match="not an MCAP file|nothing readable"):
+                recover(cut, out, force=True)
+            assert not out.exists()
+            continue
         report = recover(cut, out, force=True)
         got = messages(out)
         assert got == expected[: len(got)], off
@@ -99,7 +110,9 @@ def test_recover_at_many_random_truncation_offsets(tmp_path, recording):
         previous = len(got)
         assert report.bytes_kept + report.bytes_discarded == off
         assert not report.complete and report.bytes_kept <= off
+        assert report.lost == (off < summary_start) and report.exit_status == (3 if off < summary_start else 0)
         assert_valid_indexed(out, len(got))
+        out.unlink()
     assert previous > len(expected) * 0.9  # near the end nearly everything comes back
 
 
@@ -149,6 +162,10 @@ def test_recover_refuses_non_mcap_missing_file_and_existing_output(tmp_path, rec
     junk.write_bytes(b"PK\x03\x04 definitely a zip")
     with pytest.raises(RecoverError, match="not an MCAP file"):
         recover(junk, tmp_path / "o.mcap")
+    junk.write_bytes(b"")
+    with pytest.raises(RecoverError, match="not an MCAP file .empty"):
+        recover(junk, tmp_path / "o.mcap")
+    assert not (tmp_path / "o.mcap").exists()
     path, _ = recording
     before = path.read_bytes()
     (tmp_path / "exists.mcap").write_bytes(b"keep")
@@ -160,27 +177,33 @@ def test_recover_refuses_non_mcap_missing_file_and_existing_output(tmp_path, rec
 
 
 def test_cli_default_output_in_place_and_errors(tmp_path, recording, capsys):
-    """The recover subcommand writes FILE.recovered.mcap by default and prints the report, replaces
-    the file with --in-place, and exits 1 with a message on a bad input."""
+    """The recover subcommand writes FILE.recovered.mcap by default and prints the report; a file cut
+    short exits 3 (recovered, something lost). --in-place puts the result in FILE's place and keeps
+    the original bytes beside it as FILE-stem.original.mcap. A missing file exits 1 with a message."""
     path, expected = recording
     cut = tmp_path / "cut.mcap"
     data = path.read_bytes()
     cut.write_bytes(data[: len(data) // 2])
-    assert cli([str(cut)], prog="armbridge recover") == 0
+    assert cli([str(cut)], prog="armbridge recover") == 3
     out = capsys.readouterr().out
-    assert "recovered" in out and "discarded" in out and "torn" in out
+    assert "recovered" in out and "discarded" in out and "torn" in out and "CUT SHORT" in out
     recovered = tmp_path / "cut.recovered.mcap"
     n = len(messages(recovered))
     assert 0 < n < len(expected)
-    assert cli([str(cut), "--in-place"], prog="armbridge recover") == 0
+    assert cli([str(cut), "--in-place"], prog="armbridge recover") == 3
+    assert "original kept as" in capsys.readouterr().out
     assert messages(cut) == messages(recovered)
+    assert (tmp_path / "cut.original.mcap").read_bytes() == data[: len(data) // 2]
     assert_valid_indexed(cut, n)
+    assert cli([str(path), "-o", str(tmp_path / "whole.mcap")], prog="armbridge recover") == 0
+    assert "whole (nothing lost)" in capsys.readouterr().out
     assert cli([str(tmp_path / "missing.mcap")], prog="armbridge recover") == 1
     assert "no such file" in capsys.readouterr().err
 
 
 def test_armbridge_recover_as_a_user_runs_it(tmp_path, recording):
-    """The installed `armbridge recover FILE -o OUT` command recovers a truncated file and exits 0."""
+    """The installed `armbridge recover FILE -o OUT` command recovers a truncated file and exits 3 (cut
+    short: recovered, the end lost), with the summary on stdout."""
     path, _ = recording
     cut = tmp_path / "cut.mcap"
     cut.write_bytes(path.read_bytes()[:5000])
@@ -189,8 +212,8 @@ def test_armbridge_recover_as_a_user_runs_it(tmp_path, recording):
         pytest.skip("armbridge entry point not installed in this venv")
     res = subprocess.run([str(exe), "recover", str(cut), "-o", str(tmp_path / "o.mcap")], capture_output=True,
                          text=True, timeout=60)
-    assert res.returncode == 0, res.stderr
-    assert "recovered" in res.stdout
+    assert res.returncode == 3, res.stderr
+    assert "recovered" in res.stdout and "CUT SHORT" in res.stdout
     assert_valid_indexed(tmp_path / "o.mcap", len(messages(tmp_path / "o.mcap")))
 
 
