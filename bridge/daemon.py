@@ -786,6 +786,13 @@ def cli(argv: list[str], prog: str = "armbridge run") -> int:
         print(f"{config.source}: OK")
         return 0
     urls = args.link or [u for u in (config.links.arm, config.links.transducer) if u]
+    if config.recording.enabled and not args.no_record:
+        from bridge.recorder import OutDirError, check_out_dir
+        try:  # before any link opens: a bad folder is one line and exit 2, not a traceback
+            check_out_dir(args.out or config.recording.dir, config.recording.min_free_bytes)
+        except OutDirError as err:
+            print(f"{prog}: {err}", file=sys.stderr)
+            return 2
     try:
         daemon = Daemon(config, urls, operator_url=args.operator or config.links.operator,
                         record=False if args.no_record else None, out_dir=args.out, rerun=args.rerun)

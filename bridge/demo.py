@@ -17,7 +17,6 @@ import signal
 import subprocess
 import sys
 import time
-from pathlib import Path
 
 log = logging.getLogger("armbridge.demo")
 
@@ -104,11 +103,11 @@ def cli(argv: list[str], prog: str = "armbridge demo") -> int:
     if not duration or duration <= 0:
         print(f"{prog}: --duration must be > 0", file=sys.stderr)
         return 2
-    out_dir = Path(args.out) if args.out else Path(config.recording.dir)
+    from bridge.recorder import OutDirError, check_out_dir
     try:
-        out_dir.mkdir(parents=True, exist_ok=True)
-    except OSError as err:
-        print(f"{prog}: cannot create {out_dir}: {err.strerror}", file=sys.stderr)
+        out_dir = check_out_dir(args.out or config.recording.dir, config.recording.min_free_bytes)
+    except OutDirError as err:
+        print(f"{prog}: {err}", file=sys.stderr)
         return 2
     print(f"starting the simulator (scenario {args.scenario!r}, {args.rate:g} Hz, {args.baud} baud) ...",
           flush=True)

@@ -81,6 +81,59 @@ class DiskFullError(RecorderError):
     """The disk is full (ENOSPC) or its free space fell below `min_free_bytes`."""
 
 
+class OutDirError(RecorderError):
+    """The recording folder cannot hold recordings. `reason` is one of OUT_DIR_REASONS; the message
+    names the folder, the reason and the detail on one line."""
+
+    def __init__(self, path: Path, reason: str, detail: str = "") -> None:
+        super().__init__(f"recording folder {path}: {reason}" + (f" ({detail})" if detail else ""))
+        self.path, self.reason, self.detail = Path(path), reason, detail
+
+
+OUT_DIR_REASONS = ("not a directory", "cannot create", "not writable", "read-only filesystem",
+                   "too little free space")
+
+
+def check_out_dir(path: str | os.PathLike, min_free_bytes: int = 0) -> Path:
+    """Make sure `path` can hold recordings before anything starts: create it (and its parents) if
+    missing, then prove it is a writable directory by creating and removing a probe file, and that it
+    has `min_free_bytes` free. Returns the path; raises OutDirError with a specific reason otherwise.
+    Everything that records calls this first (run, demo, replay's what-if, both recorders' start)."""
+    p = Path(path)
+    if p.exists() and not p.is_dir():
+        raise OutDirError(p, "not a directory", "it is a file" if p.is_file() else "it exists and is not one")
+    try:
+        p.mkdir(parents=True, exist_ok=True)
+    except (FileExistsError, NotADirectoryError) as err:
+        blocker = next((q for q in [p, *p.parents] if q.exists() and not q.is_dir()), None)
+        raise OutDirError(p, "not a directory", f"{blocker} is a file" if blocker and blocker != p
+                          else err.strerror or str(err)) from err
+    except OSError as err:
+        if err.errno == errno.EROFS:
+            raise OutDirError(p, "read-only filesystem", "cannot create it") from err
+        raise OutDirError(p, "cannot create", err.strerror or str(err)) from err
+    try:
+        st = _statvfs(p)
+    except OSError as err:
+        raise OutDirError(p, "not writable", f"cannot check its filesystem: {err.strerror or err}") from err
+    if getattr(st, "f_flag", 0) & getattr(os, "ST_RDONLY", 1):
+        raise OutDirError(p, "read-only filesystem")
+    probe = p / f".armbridge-probe-{os.getpid()}"
+    try:
+        os.close(os.open(probe, os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_CLOEXEC", 0), 0o600))
+        os.unlink(probe)
+    except OSError as err:
+        if err.errno == errno.EROFS:
+            raise OutDirError(p, "read-only filesystem") from err
+        if err.errno in (errno.ENOSPC, errno.EDQUOT):
+            raise OutDirError(p, "too little free space", err.strerror) from err
+        raise OutDirError(p, "not writable", f"cannot create a file in it: {err.strerror or err}") from err
+    free = st.f_bavail * st.f_frsize
+    if free < min_free_bytes:
+        raise OutDirError(p, "too little free space", f"{free} bytes free, below min_free_bytes {min_free_bytes}")
+    return p
+
+
 def check_metadata(metadata: dict, attachments: dict | None) -> tuple[dict, dict]:
     """Validated copies of a recorder's metadata records and attachments (ValueError if malformed)."""
     for name, record in metadata.items():
@@ -450,10 +503,7 @@ class Recorder:
     def _begin(self) -> None:
         """Create the log folder and the first file and start accepting; errors raise RecorderError."""
         cfg = self.config
-        try:
-            cfg.out_dir.mkdir(parents=True, exist_ok=True)
-        except OSError as err:
-            raise RecorderError(f"cannot create log directory {cfg.out_dir}: {err}") from err
+        check_out_dir(cfg.out_dir)  # again here: the folder may have gone since the caller checked it
         self._started_utc = _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
         self._check_space()
         self._rotate_requested = False

@@ -56,6 +56,7 @@ from bridge.recorder import (
     RecorderError,
     RecorderStats,
     check_metadata,
+    check_out_dir,
     default_prefix,
 )
 
@@ -143,10 +144,7 @@ class ProcessRecorder:
             raise RecorderError("recorder already started or closed")
         self._started = True
         cfg = self.config
-        try:
-            cfg.out_dir.mkdir(parents=True, exist_ok=True)
-        except OSError as err:
-            raise RecorderError(f"cannot create log directory {cfg.out_dir}: {err}") from err
+        check_out_dir(cfg.out_dir)  # again here: the folder may have gone since the caller checked it
         data_r, data_w = os.pipe()
         status_r, status_w = os.pipe()
         try:

@@ -336,6 +336,13 @@ def cli(argv: list[str], prog: str = "armbridge replay") -> int:
         if not Path(f).is_file():
             print(f"{prog}: {f}: no such file", file=sys.stderr)
             return 2
+    if args.config:  # a what-if run records: check its folder before the replay's work
+        from bridge.recorder import OutDirError, check_out_dir
+        try:
+            check_out_dir(args.out or "logs")
+        except OutDirError as err:
+            print(f"{prog}: {err}", file=sys.stderr)
+            return 2
     try:
         if args.to:
             session = load_session(args.files, topics=["/mavlink/*"])
