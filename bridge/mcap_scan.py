@@ -85,8 +85,9 @@ MESSAGES, RECORD, CHUNK = "messages", "record", "chunk"
 
 KNOWN_OPCODES = frozenset(int(op) for op in Opcode)
 _OP_MESSAGE = int(Opcode.MESSAGE)
-_DATA_OPCODES = frozenset({Opcode.SCHEMA, Opcode.CHANNEL, Opcode.MESSAGE, Opcode.CHUNK, Opcode.METADATA,
-                           Opcode.ATTACHMENT})
+#: Records that belong in the summary section only: one of them in the data section is a damaged opcode.
+_SUMMARY_ONLY = frozenset({Opcode.CHUNK_INDEX, Opcode.ATTACHMENT_INDEX, Opcode.METADATA_INDEX,
+                           Opcode.STATISTICS, Opcode.SUMMARY_OFFSET})
 _PARSERS = {Opcode.HEADER: Header, Opcode.FOOTER: Footer, Opcode.SCHEMA: Schema, Opcode.CHANNEL: Channel,
             Opcode.MESSAGE_INDEX: MessageIndex, Opcode.CHUNK_INDEX: ChunkIndex, Opcode.ATTACHMENT: Attachment,
             Opcode.ATTACHMENT_INDEX: AttachmentIndex, Opcode.STATISTICS: Statistics, Opcode.METADATA: Metadata,
@@ -232,9 +233,10 @@ def inflate(buf, fields, max_bytes: int = MAX_CHUNK_BYTES) -> bytes:
         raise
     except Exception as err:  # noqa: BLE001 - zstandard.ZstdError, lz4's RuntimeError, ...
         raise ChunkDamage(f"cannot be decompressed ({compression}): {err}") from err
+    if len(inner) > usize:
+        raise ChunkDamage(f"inflates to more than the {usize} bytes its header declares; stopped there")
     if len(inner) != usize:
-        raise ChunkDamage(f"inflates to {'more than ' if len(inner) > usize else ''}{len(inner)} bytes, "
-                          f"its header says {usize}")
+        raise ChunkDamage(f"inflates to {len(inner)} bytes, its header declares {usize}")
     if crc and zlib.crc32(inner) != crc:
         raise ChunkDamage("CRC mismatch")
     return inner
@@ -266,6 +268,7 @@ class Scan:
         self.top_messages = 0
         self._seen: dict[tuple, int] = {}
         self._lost: list | None = None  # [offset, end, why, messages] of the damaged chunk being indexed
+        self._indexing = False  # the last top-level record was a chunk or one of its message indexes
 
     def err(self, offset: int, message: str, end: int | None = None, data: bool = True) -> None:
         e = ReadError(self.path, offset, message, end, data)
@@ -311,11 +314,18 @@ class Scan:
                 return pos, f"truncated: torn record header ({end - pos} of 9 bytes)"
             op = buf[pos]
             if op == Opcode.MESSAGE:
+                if top and self._indexing and _looks_like_message_index(buf, pos, end):
+                    # an index record after its chunk whose opcode flipped to MESSAGE: not a message
+                    nxt = pos + 9 + _u64(buf, pos + 1)[0]
+                    self.err(pos, "message index record with a damaged opcode; skipped", nxt, False)
+                    self.readable_end = pos = nxt
+                    continue
                 offsets, pos, why = _message_run(buf, pos, end)
                 if offsets:
                     if top:
                         self.top_messages += len(offsets)
                         self._close_lost()
+                        self._indexing = False
                         self.readable_end = pos
                     yield MESSAGES, buf, offsets, None if top else at
                 if why:
@@ -328,6 +338,7 @@ class Scan:
             if nxt > end:
                 return pos, (f"truncated: torn {opcode_name(op)} record (needs {length} bytes, "
                              f"{end - pos - 9} present)")
+            in_data = not top or not self.data_end  # damage here may cost recorded data
             if op == Opcode.CHUNK:
                 fields = chunk_fields(buf, pos + 9, nxt) if top else None
                 if fields is None:
@@ -335,31 +346,41 @@ class Scan:
                                  else "chunk inside a chunk")
                 self._close_lost()
                 yield from self._chunk(buf, pos, nxt, fields, pos)
-            elif op < 0x80:
+                self._indexing = True
+            elif op >= 0x80:  # a private record: legal, but nothing this reader can copy or read
+                self.err(at if not top else pos, f"record with the private opcode 0x{op:02x} skipped",
+                         None if not top else nxt, in_data)
+            else:
                 record, why, leftover = parse_record(op, buf[pos + 9:nxt])
-                if (why or leftover) and not _plausible(buf, nxt, end):
-                    return pos, f"{opcode_name(op)} record {'with ' + why if why else 'longer than its fields'}"
+                if why is None and leftover and in_data:  # extra fields are tolerated in the summary only
+                    why = f"{len(buf[pos + 9:nxt])} bytes, longer than its fields"
+                if why is None and in_data and top and op in _SUMMARY_ONLY:
+                    why = "a summary record in the data section (a damaged opcode?)"
+                if why is None and op == Opcode.FOOTER and bytes(buf[nxt:nxt + len(MAGIC)]) != MAGIC:
+                    why = "not followed by the closing magic"
                 if why:
-                    where = at if not top else pos
-                    self.err(where, f"malformed {opcode_name(op)} record ({why}); skipped",
-                             None if not top else nxt, op in _DATA_OPCODES and not self.data_end)
+                    if not _plausible(buf, nxt, end):
+                        return pos, f"{opcode_name(op)} record: {why}"
+                    self.err(at if not top else pos, f"malformed {opcode_name(op)} record ({why}); skipped",
+                             None if not top else nxt, in_data)
                 elif top and op == Opcode.MESSAGE_INDEX:
                     if self._lost is not None:
                         self._lost[3] += len(record.records)
                 elif isinstance(record, _YIELDED):
                     if top:
                         self._close_lost()
+                        self._indexing = False
                     yield RECORD, pos if top else at, record
                     if isinstance(record, DataEnd) and top:
                         self.data_end = True
                     elif isinstance(record, Footer) and top:
                         self.footer = True
                         self.readable_end = nxt
-                        if bytes(buf[nxt:nxt + len(MAGIC)]) != MAGIC:
-                            self.err(nxt, "no closing magic after the footer", end, False)
-                        elif nxt + len(MAGIC) < end:
+                        if nxt + len(MAGIC) < end:
                             self.err(nxt + len(MAGIC), "bytes after the closing magic; ignored", end, False)
                         return None
+                elif top:
+                    self._indexing = False
             if top:
                 self.readable_end = nxt
             pos = nxt
@@ -462,6 +483,16 @@ def _message_run(buf, pos: int, end: int) -> tuple[list, int, str | None]:
     return offsets, pos, None
 
 
+def _looks_like_message_index(buf, p: int, end: int) -> bool:
+    """Whether the record at p has a message index's exact layout: channel id, a byte count of 16-byte
+    entries that fills the record."""
+    length = _u64(buf, p + 1)[0]
+    if length < 22 or p + 9 + length > end:
+        return False
+    n = _u32(buf, p + 11)[0]
+    return n == length - 6 and n % 16 == 0
+
+
 def _plausible(buf, p: int, end: int) -> bool:
     """Whether a record could start at p (or the data ends there)."""
     if p == end:
@@ -518,10 +549,12 @@ def read_summary(data, path: str, errors: list | None = None) -> Summary | None:
         scan.err(foot, f"footer points to a summary at byte {start}, outside the file; not used", end, False)
         return None
     if crc and zlib.crc32(data[start:foot + 25]) != crc:
-        scan.err(start, "summary CRC mismatch; the summary is not used", foot + 29, False)
+        scan.err(start, "summary CRC mismatch (damaged, or not where the footer says); not used", foot + 29,
+                 False)
         return None
     summary = Summary({}, {}, None)
     sub = Scan(data, path, [])
+    sub.data_end = True  # what follows is the summary section
     walk = sub._walk(data, start, offsets_start or foot, 0, top=True)
     while True:
         try:

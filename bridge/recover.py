@@ -236,7 +236,7 @@ class RecoverReport:
     attachments_recovered: int
     bytes_total: int
     bytes_kept: int  # bytes of the source that were read as whole records
-    bytes_discarded: int  # bytes of the source in damaged ranges, torn tail included
+    bytes_discarded: int  # data-section bytes in damaged ranges, torn tail included
     complete: bool  # the source had a footer
     error: str | None  # the first damage found, None if there was none
     orphan_messages: int = 0
@@ -338,7 +338,7 @@ def recover(path: str | os.PathLike, out_path: str | os.PathLike | None = None, 
     except OSError as err:
         _unlink(tmp)
         raise RecoverError(f"cannot write {out}: {err.strerror or err}") from err
-    discarded = _union_bytes(reader.damage)
+    discarded = _union_bytes([e for e in reader.damage if e.data])
     st = reader.statistics
     if st is not None:  # a whole summary (its CRC matched) says exactly what the file held
         expected = st.message_count

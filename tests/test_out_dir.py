@@ -11,11 +11,12 @@ from pathlib import Path
 
 import pytest
 
+import bridge
 from bridge import recorder as recorder_mod
 from bridge.recorder import Recorder, RecorderConfig, RecorderError
 from bridge.recorder_process import ProcessRecorder
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(bridge.__file__).resolve().parents[1]  # the tree under test, even from a copy of this file
 
 
 @pytest.fixture
