@@ -26,7 +26,6 @@ from __future__ import annotations
 import fnmatch
 import json
 import logging
-import os
 import sys
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
@@ -40,7 +39,7 @@ from mcap.records import Attachment, Channel, Header, Metadata, Schema
 
 from bridge.mcap_scan import (
     CHUNK,
-    MAGIC,
+    MAGIC,  # noqa: F401 - re-exported: analyze and the bench check a file's magic with it
     MAX_CHUNK_BYTES,
     MESSAGE_HEADER,
     MESSAGES,

@@ -19,7 +19,7 @@ from __future__ import annotations
 import io
 import json
 import os
-import resource
+import random
 import subprocess
 import sys
 import zlib
@@ -409,3 +409,37 @@ def test_analyze_reports_damage_and_uses_the_rest(tmp_path):
     lost = sum(1 for m in orig.chunks[0][1] if m[0] == "/bridge/timing")
     total = sum(1 for m in orig.messages if m[0] == "/bridge/timing")
     assert result["ticks"] == total - lost > 0
+
+
+# -- past the list: random damage anywhere --------------------------------------------------------------
+
+@pytest.mark.parametrize("how", ["bit", "bytes"])
+def test_random_damage_anywhere_costs_only_the_chunks_it_touches(original, tmp_path, how):
+    """60 random single-bit flips, or 60 random ranges (4 B to 5 KB of zeros or noise), anywhere in the
+    file (seeded): recover (the API: the CLI is the same code, tested above) never invents or doubles a
+    message, keeps every message of every chunk the damage did not touch, and reports a loss (3)
+    whenever a message is missing; a report of 0 means nothing was lost. Only damage that touches a
+    metadata record, an attachment or the data-end record may report 3 with every message kept."""
+    from bridge.recover import recover
+    rng = random.Random(f"{how}-{original.path.name}")
+    whole = Counter(original.messages)
+    src, out = tmp_path / "damaged.mcap", tmp_path / "out.mcap"
+    for _ in range(60):
+        at = rng.randrange(8, len(original.data))
+        if how == "bit":
+            n, damaged = 1, _flip(original.data, at, rng.randrange(8))
+        else:
+            n = rng.choice([4, 16, 300, 5000])
+            junk = bytes(n) if rng.random() < 0.5 else rng.randbytes(n)
+            damaged = original.data[:at] + junk[:len(original.data) - at] + original.data[at + n:]
+        src.write_bytes(damaged)
+        report = recover(src, out, force=True)
+        got = Counter(_read_back(out))
+        assert not got - whole and max(got.values(), default=1) == 1, (at, n)
+        assert not original.survivors_if(range(at, at + n)) - got, (at, n, report.summary())
+        touched = {s.kind for s in original.spans if s.offset < at + n and at < s.end}
+        if sum(got.values()) < len(original.messages):
+            assert report.exit_status == 3, (at, n)
+        elif not touched & {"metadata", "attachment", "data_end"}:
+            assert report.exit_status == 0, (at, n, report.summary())
+        assert src.read_bytes() == damaged  # the source untouched
