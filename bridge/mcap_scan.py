@@ -350,6 +350,14 @@ class Scan:
             elif op >= 0x80:  # a private record: legal, but nothing this reader can copy or read
                 self.err(at if not top else pos, f"record with the private opcode 0x{op:02x} skipped",
                          None if not top else nxt, in_data)
+            elif op == Opcode.MESSAGE_INDEX:  # one entry per message: its layout checked, not parsed
+                n = _message_index_entries(buf, pos, nxt)
+                if n is None:
+                    if not _plausible(buf, nxt, end):
+                        return pos, "MESSAGE_INDEX record whose entries do not fill it"
+                    self.err(pos, "malformed MESSAGE_INDEX record; skipped", nxt, False)
+                elif top and self._lost is not None:
+                    self._lost[3] += n
             else:
                 record, why, leftover = parse_record(op, buf[pos + 9:nxt])
                 if why is None and leftover and in_data:  # extra fields are tolerated in the summary only
@@ -363,9 +371,6 @@ class Scan:
                         return pos, f"{opcode_name(op)} record: {why}"
                     self.err(at if not top else pos, f"malformed {opcode_name(op)} record ({why}); skipped",
                              None if not top else nxt, in_data)
-                elif top and op == Opcode.MESSAGE_INDEX:
-                    if self._lost is not None:
-                        self._lost[3] += len(record.records)
                 elif isinstance(record, _YIELDED):
                     if top:
                         self._close_lost()
@@ -483,14 +488,19 @@ def _message_run(buf, pos: int, end: int) -> tuple[list, int, str | None]:
     return offsets, pos, None
 
 
-def _looks_like_message_index(buf, p: int, end: int) -> bool:
-    """Whether the record at p has a message index's exact layout: channel id, a byte count of 16-byte
-    entries that fills the record."""
-    length = _u64(buf, p + 1)[0]
-    if length < 22 or p + 9 + length > end:
-        return False
+def _message_index_entries(buf, p: int, nxt: int) -> int | None:
+    """Entries of the message index record at p..nxt if its layout is exact (channel id u16, a byte
+    count of 16-byte entries that fills the record, as mcap.records.MessageIndex), else None."""
+    if nxt - p < 15:
+        return None
     n = _u32(buf, p + 11)[0]
-    return n == length - 6 and n % 16 == 0
+    return n // 16 if n == nxt - p - 15 and n % 16 == 0 else None
+
+
+def _looks_like_message_index(buf, p: int, end: int) -> bool:
+    """Whether the (message) record at p has a message index's exact layout, with entries."""
+    nxt = p + 9 + _u64(buf, p + 1)[0]
+    return nxt <= end and bool(_message_index_entries(buf, p, nxt))
 
 
 def _plausible(buf, p: int, end: int) -> bool:
@@ -518,6 +528,8 @@ def _whole_record_at(buf, p: int, end: int) -> bool:
         return length == 20 and bytes(buf[nxt:nxt + len(MAGIC)]) == MAGIC
     if op == Opcode.MESSAGE:
         ok = length >= MESSAGE_HEADER
+    elif op == Opcode.MESSAGE_INDEX:
+        ok = _message_index_entries(buf, p, nxt) is not None
     else:
         record, why, leftover = parse_record(op, buf[p + 9:nxt])
         ok = why is None and not leftover
