@@ -291,7 +291,8 @@ def test_disk_full_stops_recording_and_the_arm(tmp_path):
         fixed = tmp_path / "recovered.mcap"
         r = subprocess.run(ARMBRIDGE + ["recover", str(src), "-o", str(fixed)], capture_output=True, text=True,
                            timeout=60)
-        assert r.returncode == 0, r.stdout + r.stderr
+        # 0: the recorder could still finish the file; 3: the full disk left it without its data end
+        assert r.returncode in (0, 3), r.stdout + r.stderr
         rec = read_recording(fixed)
         assert len(rec.topics["/arm/joint_state"]) > 100
     finally:
@@ -440,7 +441,7 @@ def test_a_truncated_demo_recording_is_analysed_as_far_as_readable(demo, tmp_pat
     fixed = tmp_path / "fixed.mcap"
     r = subprocess.run(ARMBRIDGE + ["recover", str(cut), "-o", str(fixed)], capture_output=True, text=True,
                        timeout=60)
-    assert r.returncode == 0, r.stdout + r.stderr
+    assert r.returncode == 3, r.stdout + r.stderr  # 3: recovered, but the file was cut short
     assert len(read_recording(fixed).topics["/arm/joint_state"]) >= a["ticks"] - 600
 
 
