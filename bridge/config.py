@@ -185,12 +185,14 @@ class RunPlan:
     warnings: tuple       # things that are allowed but probably not meant, one line each
 
 
-def validate_for_run(config: Config, link_urls: list[str], operator_url: str = "") -> RunPlan:
+def validate_for_run(config: Config, link_urls: list[str], operator_url: str = "",
+                     out_dir: str | Path | None = None) -> RunPlan:
     """Everything `run` checks before it opens anything, for `run` (Daemon.__init__) and `--check-config`
     alike, so the two cannot disagree: at least one link; each URL through its link handler's own parsing
     (scheme, declared options and their values); the signing key file (exists, regular file, mode 0600,
-    size, followed through symlinks) loaded by the code the links use. Raises ConfigError naming the key
-    (`rig.toml: [signing] key_file: ...`, `--link: ...`); returns the plan, with warnings."""
+    size, followed through symlinks) loaded by the code the links use; the recording folder `out_dir`
+    (None: nothing is recorded) by bridge.recorder.check_out_dir, which creates it if missing. Raises
+    ConfigError naming the key (`rig.toml: [signing] key_file: ...`, `--link: ...`); returns the plan."""
     from drivers.link import LinkError, check_url
     from drivers.signing import SigningConfig, SigningError
 
@@ -216,6 +218,13 @@ def validate_for_run(config: Config, link_urls: list[str], operator_url: str = "
                                                   allow_unsigned=set(config.signing.allow_unsigned))
         except SigningError as err:
             raise ConfigError(f"{src}: [signing] key_file: {err}") from err
+    if out_dir is not None:
+        from bridge.recorder import OutDirError, check_out_dir
+        try:
+            check_out_dir(out_dir, config.recording.min_free_bytes)
+        except OutDirError as err:
+            where = f"{src}: [recording] dir" if str(out_dir) == config.recording.dir else "--out"
+            raise ConfigError(f"{where}: {err}") from err
     return RunPlan(links=links, operator_url=operator_url, signing=signing,
                    warnings=tuple(_authority_warnings(config, operator_url, signing is not None)))
 

@@ -147,7 +147,10 @@ class Daemon:
         self._rotate = threading.Event()
 
         # the same checks as `run --check-config`, before anything opens
-        plan = validate_for_run(config, link_urls, operator_url)
+        rec_cfg = config.recording
+        self.record = rec_cfg.enabled if record is None else record
+        plan = validate_for_run(config, link_urls, operator_url,
+                                out_dir=(out_dir or rec_cfg.dir) if self.record else None)
         for w in plan.warnings:
             log.warning("%s", w)
         self._signing = plan.signing
@@ -192,8 +195,6 @@ class Daemon:
                         "checked against [encoders]; a joint may move against its command")
         self.board = TransducerBoard(self.arm_link, source=TRANSDUCER)
 
-        rec_cfg = config.recording
-        self.record = rec_cfg.enabled if record is None else record
         self.recorder = None
         if self.record:
             from bridge.recorder import RecorderConfig
@@ -918,6 +919,13 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
     return ap
 
 
+def _out_dir(config: Config, args) -> str | None:
+    """The recording folder `run` will use, or None when it records nothing."""
+    if args.no_record or not config.recording.enabled:
+        return None
+    return args.out or config.recording.dir
+
+
 def install_signal_handlers(daemon: Daemon) -> None:
     def _stop(signum, frame):
         log.info("signal %s: stopping", signal.Signals(signum).name)
@@ -942,7 +950,7 @@ def cli(argv: list[str], prog: str = "armbridge run") -> int:
     if args.check_config:
         # the very checks Daemon() makes before it opens anything (bridge.config.validate_for_run)
         try:
-            plan = validate_for_run(config, urls, operator_url)
+            plan = validate_for_run(config, urls, operator_url, out_dir=_out_dir(config, args))
         except ConfigError as err:
             print(f"{prog}: {err}", file=sys.stderr)
             return 2
@@ -957,7 +965,12 @@ def cli(argv: list[str], prog: str = "armbridge run") -> int:
         print(f"{prog}: {err}", file=sys.stderr)
         return 2
     install_signal_handlers(daemon)
-    summary = daemon.run(duration_s=args.duration)
+    from bridge.recorder import RecorderError
+    try:
+        summary = daemon.run(duration_s=args.duration)
+    except RecorderError as err:  # the folder went bad between the check and the start: links are closed
+        print(f"{prog}: recording could not start: {err}", file=sys.stderr)
+        return 2
     for path in summary.recording:
         print(f"recording: {path}")
     if summary.recording:
