@@ -224,8 +224,13 @@ def nothing_lost(s, link: str = "arm", recorder_drops: bool = False, expect_rx=N
     if spoke is None:
         return ["the daemon never put a valid frame on the wire"]
     # from the daemon's first frame on: its link is open (what came before went into a closed PTY)
+    # ... until its last frame on the wire (its shutdown disable): what arrives after that may be
+    # answered by the device (an ACK) but is never read, and identical frames (the same ACK bytes once
+    # the 8-bit MAVLink seq wraps) would otherwise stretch the window past the close
+    last = max((f.t_ns for f in s.relay.seen if f.direction == TO_SIM and f.valid and f.src == HOST),
+               default=None)
     delivered = [f for f in s.relay.frames("sent", TO_DAEMON) if f.valid and f.tag != "drop"
-                 and f.t_ns >= spoke and (expect_rx is None or expect_rx(f))]
+                 and spoke <= f.t_ns <= last and (expect_rx is None or expect_rx(f))]
     idx = [i for i, f in enumerate(delivered) if f.raw in rx]
     if not idx:
         bad.append(f"none of the {len(delivered)} frames delivered to the daemon is in /mavlink/rx/{link}")
