@@ -4,8 +4,10 @@
 
 Each ARM_JOINT_STATE frame triggers one synergy step and one ARM_SETPOINT that carries the sequence
 number and device time of the state it answers. The set-point is zero unless the safety supervisor is
-ACTIVE. Every frame in and out goes to the recorder (raw bytes, host times in ns), plus the typed
-topics of logs/README.md. The control loop never waits on disk: the recorder runs in its own process
+ACTIVE. Every frame in and out goes to the recorder (raw bytes, host times in ns, the link's read id)
+from one place: the recorder is each link's tap (drivers.link.Link.add_tap), registered once per link,
+so the link's own HEARTBEATs are recorded like every other frame; plus the typed topics of
+logs/README.md. The control loop never waits on disk: the recorder runs in its own process
 (bridge.recorder_process); the loop only appends encoded records to a buffer that it hands to a
 non-blocking pipe once per loop turn.
 """
@@ -13,6 +15,7 @@ non-blocking pipe once per loop turn.
 from __future__ import annotations
 
 import argparse
+import functools
 import gc
 import json
 import logging
@@ -209,6 +212,10 @@ class Daemon:
                 attachments=({"config.toml": ("application/toml", config.text.encode())}
                              if config.text else None),
                 on_error=self._on_recorder_error)
+            # one place records every frame of every link: the link itself (its tap sees each accepted
+            # frame in and each written frame out, its own HEARTBEATs included); no call site can forget
+            for name, link in list(self.links.items()) + ([("operator", self.operator)] if self.operator else []):
+                link.add_tap(functools.partial(self.recorder.write_raw, name))
         self._recorder_failed = ""
         self.live_view = None
         if rerun:
@@ -354,8 +361,6 @@ class Daemon:
 
     def _handle(self, rx, link_name: str) -> None:
         msg = rx.msg
-        if self.recorder:
-            self.recorder.write_raw(link_name, "rx", rx.raw, rx.t_ns)
         if not trusted(self._signing is not None, rx.signed):
             # unsigned while signing is on (a HEARTBEAT, allow_unsigned): the link counted it for liveness
             # (is_up); it drives nothing here, e.g. not the controller's enabled state
@@ -422,8 +427,6 @@ class Daemon:
         return False
 
     def _handle_operator(self, rx) -> None:
-        if self.recorder:
-            self.recorder.write_raw("operator", "rx", rx.raw, rx.t_ns)
         if not trusted(self._signing is not None, rx.signed):
             self.summary.unsigned_ignored += 1
             return
@@ -483,7 +486,7 @@ class Daemon:
                          msg.command, who, why)
         if link is self.operator or link.name in self.config.commands.links:
             ack = armlink.MAVLink_command_ack_message(msg.command, result, 0, 0, *sender)
-            self._send(link, ack)
+            link.send(ack)
 
     def _on_sample(self, rx, link_name: str) -> None:
         msg = rx.msg
@@ -634,7 +637,7 @@ class Daemon:
         if verdict and now_ns >= self._cal_request_ns:
             self._cal_request_ns = now_ns + 500_000_000
             for m in cal.requests(CONTROLLER):
-                self._send(self.arm_link, m)
+                self.arm_link.send(m)
 
     def _fault_now(self, reason: str) -> None:
         now_ns = self.clock.host_ns()
@@ -652,14 +655,9 @@ class Daemon:
     def _send_command(self, enable: float) -> None:
         """MAV_CMD_COMPONENT_ARM_DISARM to the motor controller (param1 1 enable, 0 disable)."""
         try:
-            self._send(self.arm_link, command_long(armlink.MAV_CMD_COMPONENT_ARM_DISARM, enable, CONTROLLER))
+            self.arm_link.send(command_long(armlink.MAV_CMD_COMPONENT_ARM_DISARM, enable, CONTROLLER))
         except Exception as err:  # a command that cannot be sent is logged, not a crash
             log.error("enable=%g command failed: %s", enable, err)
-
-    def _send(self, link, msg) -> None:
-        sent = link.send(msg)
-        if sent is not None and self.recorder:
-            self.recorder.write_raw(link.name, "tx", sent.raw, sent.t_ns)
 
     def _on_transition(self, t: Transition) -> None:
         sm = self.summary
@@ -679,7 +677,7 @@ class Daemon:
             sev = armlink.MAV_SEVERITY_WARNING if t.event != "transition" else armlink.MAV_SEVERITY_INFO
             text = f"{t.state.value}: {t.reason}"[:50]
             try:
-                self._send(self.operator, armlink.MAVLink_statustext_message(sev, text.encode()))
+                self.operator.send(armlink.MAVLink_statustext_message(sev, text.encode()))
             except Exception as err:
                 log.debug("operator STATUSTEXT failed: %s", err)
 
@@ -694,7 +692,6 @@ class Daemon:
         t_rx = rx.t_ns
         if self._recorder_failed:
             self._fault_now(f"recording failed: {self._recorder_failed}")
-        rec.write_raw("arm", "tx", sent.raw, sent.t_ns)
         dev = js.time_ns
         rec.write("/arm/joint_state", t_rx, {
             "seq": js.seq, "t_device_ns": dev, "position": list(q), "velocity": list(qdot),
@@ -762,9 +759,7 @@ class Daemon:
                 for _ in range(3):
                     self._seq = (self._seq + 1) & 0xFFFFFFFF
                     try:
-                        sent = self.motor.send_setpoints(np.zeros(6), seq=self._seq, state_seq=0, state_time_usec=0)
-                        if self.recorder:
-                            self.recorder.write_raw("arm", "tx", sent.raw, sent.t_ns)
+                        self.motor.send_setpoints(np.zeros(6), seq=self._seq, state_seq=0, state_time_usec=0)
                     except Exception as err:
                         log.warning("zero set-point at shutdown failed: %s", err)
                 self._send_command(0.0)

@@ -268,10 +268,10 @@ class _McapFile:
         schema.write(self._chunk)
         return schema_id
 
-    def add_channel(self, topic: str, message_encoding: str, schema_id: int) -> int:
+    def add_channel(self, topic: str, message_encoding: str, schema_id: int, metadata: dict | None = None) -> int:
         channel_id = len(self._channels) + 1
         channel = Channel(id=channel_id, topic=topic, message_encoding=message_encoding,
-                          schema_id=schema_id, metadata={})
+                          schema_id=schema_id, metadata=dict(metadata or {}))
         self._channels[channel_id] = channel
         channel.write(self._chunk)
         return channel_id
@@ -510,15 +510,18 @@ class Recorder:
         self._open_part()
         self._accepting = True
 
-    def write_raw(self, link: str, direction: str, raw: bytes, t_ns: int) -> bool:
-        """Queue one MAVLink frame as received ("rx") or sent ("tx") on `link` at host time `t_ns`."""
+    def write_raw(self, link: str, direction: str, raw: bytes, t_ns: int, read_id: int | None = None) -> bool:
+        """Queue one MAVLink frame as received ("rx") or sent ("tx") on `link` at host time `t_ns`.
+        read_id: the link's read id (drivers.link taps pass it), recorded as the message's `sequence`;
+        None: the per-topic counter. The signature is a link tap's, so
+        `link.add_tap(functools.partial(recorder.write_raw, name))` records every frame of a link."""
         if direction != "rx" and direction != "tx":
             raise ValueError(f"direction must be 'rx' or 'tx', not {direction!r}")
         if type(raw) is not bytes:
             if not isinstance(raw, (bytearray, memoryview)):
                 raise TypeError(f"raw must be bytes, not {type(raw).__name__}")
             raw = bytes(raw)  # a bytearray could change under us before the recorder thread reads it
-        return self._put(("r", link, direction, raw, t_ns))
+        return self._put(("r", link, direction, raw, t_ns, read_id))
 
     def write(self, topic: str, log_time_ns: int, message: dict, publish_time_ns: int | None = None,
               critical: bool = False) -> bool:
@@ -664,17 +667,20 @@ class Recorder:
         f = self._file
         try:  # a caller's bad value is a counted, logged rejection, never the end of the recording
             if item[0] == "r":
-                _, link, direction, data, t_ns = item
+                _, link, direction, data, t_ns, seq = item
                 topic = (topics.MAVLINK_RX_PREFIX if direction == "rx" else topics.MAVLINK_TX_PREFIX) + str(link)
                 log_time = publish_time = _time_ns(t_ns)
                 schema = None
             elif item[0] == "p":  # pre-encoded (the process recorder): JSON bytes or a raw frame
-                _, topic, data, log_time, publish_time, schema = item
+                _, topic, data, log_time, publish_time, schema, seq = item
             else:
+                seq = None
                 _, topic, message, log_time, publish_time = item
                 log_time, publish_time = _time_ns(log_time), _time_ns(publish_time)
                 data = topics.encode(message)
                 schema = topics.SCHEMAS[topic]
+            if seq is not None:
+                seq = int(seq) & 0xFFFFFFFF  # MCAP's u32: a read id wraps after 2**32 reads
         except (TypeError, ValueError, OverflowError) as err:
             self._rejected += 1
             with self._lock:
@@ -684,14 +690,16 @@ class Recorder:
             return
         cid = self._channels.get(topic)
         if cid is None:
-            if schema is None:
-                cid = f.add_channel(topic, topics.MAVLINK_ENCODING, 0)
+            if schema is None:  # a raw channel: its sequence is the read id when its first frame has one
+                cid = f.add_channel(topic, topics.MAVLINK_ENCODING, 0,
+                                    topics.RAW_READ_ID_METADATA if seq is not None else None)
             else:
                 sid = f.add_schema(schema.name, schema.encoding, schema.data)
                 cid = f.add_channel(topic, schema.message_encoding, sid)
             self._channels[topic] = cid
-        seq = self._sequence[topic]
-        self._sequence[topic] = seq + 1
+        if seq is None:
+            seq = self._sequence[topic]
+            self._sequence[topic] = seq + 1
         f.add_message(cid, log_time, publish_time, data, seq)
 
     def _flush_chunk(self) -> None:

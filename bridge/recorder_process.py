@@ -13,8 +13,9 @@ daemon, a recorder thread held the GIL for up to a switch interval at a time and
 fed the garbage collector; both made ~0.3 % of 1 kHz ticks late.
 
 Wire format, parent -> child (one pipe): first one length-prefixed pickle (config, metadata,
-attachments, prefix, log level, parent pid), then records `<BHQQI` (op, topic id, log time ns, publish
-time ns, payload length) each followed by its payload. Ops: MSG (a message on a topic id), TOPIC
+attachments, prefix, log level, parent pid), then records `<BHQQIq` (op, topic id, log time ns, publish
+time ns, payload length, sequence: the raw frame's read id, or -1 for the recorder's per-topic counter)
+each followed by its payload. Ops: MSG (a message on a topic id), TOPIC
 (defines a topic id: the payload is the topic name, the publish-time field 1 for a typed JSON topic, 0
 for raw MAVLink), ROTATE, CLOSE. Child -> parent (a second pipe): length-prefixed pickled dicts
 `started` / `start_failed`, `stats` (every STATUS_PERIOD_S and after each rotation), `error`, `final`.
@@ -62,7 +63,7 @@ from bridge.recorder import (
 
 log = logging.getLogger("bridge.recorder")
 
-_REC = struct.Struct("<BHQQI")
+_REC = struct.Struct("<BHQQIq")
 _LEN = struct.Struct("<I")
 OP_MSG, OP_TOPIC, OP_ROTATE, OP_CLOSE = 1, 2, 3, 4
 PIPE_BYTES = 1 << 20  # F_SETPIPE_SZ wish: ~100 ms of 1 kHz recording; the kernel may cap it
@@ -190,8 +191,9 @@ class ProcessRecorder:
         log.info("recording to %s (recorder process %d)", first.get("current_file"), self._proc.pid)
         return self
 
-    def write_raw(self, link: str, direction: str, raw: bytes, t_ns: int) -> bool:
-        """Buffer one MAVLink frame as received ("rx") or sent ("tx") on `link` at host time `t_ns`."""
+    def write_raw(self, link: str, direction: str, raw: bytes, t_ns: int, read_id: int | None = None) -> bool:
+        """Buffer one MAVLink frame as received ("rx") or sent ("tx") on `link` at host time `t_ns`; read_id
+        as in `Recorder.write_raw` (a link tap's signature)."""
         if direction != "rx" and direction != "tx":
             raise ValueError(f"direction must be 'rx' or 'tx', not {direction!r}")
         if type(raw) is not bytes and not isinstance(raw, (bytearray, memoryview)):
@@ -201,7 +203,8 @@ class ProcessRecorder:
             if tid is None:
                 topic = (topics.MAVLINK_RX_PREFIX if direction == "rx" else topics.MAVLINK_TX_PREFIX) + str(link)
                 tid = self._raw_ids[(direction, link)] = self._define(topic, 0)
-            return self._put(tid, t_ns, t_ns, raw, topic_name=f"{direction} {link}")
+            return self._put(tid, t_ns, t_ns, raw, topic_name=f"{direction} {link}",
+                             sequence=-1 if read_id is None else read_id)
 
     def write(self, topic: str, log_time_ns: int, message: dict, publish_time_ns: int | None = None,
               critical: bool = False) -> bool:
@@ -255,7 +258,7 @@ class ProcessRecorder:
                 return
             deadline = None if timeout is None else time.monotonic() + timeout
             self._flush()
-            self._buf += _REC.pack(OP_CLOSE, 0, 0, 0, 0)
+            self._buf += _REC.pack(OP_CLOSE, 0, 0, 0, 0, -1)
             while (self._buf or self._backlog) and self._fd >= 0:
                 left = None if deadline is None else deadline - time.monotonic()
                 if left is not None and left <= 0:
@@ -333,11 +336,12 @@ class ProcessRecorder:
         if tid > 0xFFFF:
             raise ValueError("more than 65535 topics")
         name = topic.encode()
-        self._buf += _REC.pack(OP_TOPIC, tid, 0, typed, len(name))
+        self._buf += _REC.pack(OP_TOPIC, tid, 0, typed, len(name), -1)
         self._buf += name
         return tid
 
-    def _put(self, tid: int, log_time, publish_time, data, topic_name: str, critical: bool = False) -> bool:
+    def _put(self, tid: int, log_time, publish_time, data, topic_name: str, critical: bool = False,
+             sequence: int = -1) -> bool:
         if not self._accepting:
             self._dropped += 1
             return False
@@ -348,16 +352,16 @@ class ProcessRecorder:
             self._log_drops()
             return False
         try:
-            head = _REC.pack(OP_MSG, tid, log_time, publish_time, len(data))
+            head = _REC.pack(OP_MSG, tid, log_time, publish_time, len(data), sequence)
         except struct.error:
             try:
-                head = _REC.pack(OP_MSG, tid, int(log_time), int(publish_time), len(data))
+                head = _REC.pack(OP_MSG, tid, int(log_time), int(publish_time), len(data), int(sequence))
             except (struct.error, TypeError, ValueError, OverflowError) as err:
-                self._reject_locked(topic_name, ValueError(f"timestamp outside [0, 2**64) ns: {err}"))
+                self._reject_locked(topic_name, ValueError(f"timestamp or read id out of range: {err}"))
                 return False
         if self._rotate_requested:
             self._rotate_requested = False
-            buf += _REC.pack(OP_ROTATE, 0, 0, 0, 0)
+            buf += _REC.pack(OP_ROTATE, 0, 0, 0, 0, -1)
         buf += head
         buf += data
         self._enqueued += 1
@@ -380,7 +384,7 @@ class ProcessRecorder:
     def _flush(self) -> None:
         if self._rotate_requested:
             self._rotate_requested = False
-            self._buf += _REC.pack(OP_ROTATE, 0, 0, 0, 0)
+            self._buf += _REC.pack(OP_ROTATE, 0, 0, 0, 0, -1)
         fd = self._fd
         if fd < 0:
             return
@@ -472,7 +476,7 @@ class ProcessRecorder:
         n = pos = 0
         view = memoryview(buf)
         while pos + _REC.size <= len(view):
-            op, _, _, _, length = _REC.unpack_from(view, pos)
+            op, _, _, _, length, _ = _REC.unpack_from(view, pos)
             n += op == OP_MSG
             pos += _REC.size + length
         return n + (0 < len(view) - pos)
@@ -660,7 +664,7 @@ class _Child:
         unpack = _REC.unpack_from
         closing = False
         while pos + size <= end:
-            op, tid, t_log, t_pub, length = unpack(view, pos)
+            op, tid, t_log, t_pub, length, seq = unpack(view, pos)
             if pos + size + length > end:
                 break
             body = pos + size
@@ -670,7 +674,7 @@ class _Child:
                     self.lost_after_failure += 1
                     continue
                 topic, schema = self.topics[tid]
-                q.append(("p", topic, bytes(view[body:pos]), t_log, t_pub, schema))
+                q.append(("p", topic, bytes(view[body:pos]), t_log, t_pub, schema, None if seq < 0 else seq))
                 rec._enqueued += 1
                 if len(q) > rec._high_water:
                     rec._high_water = len(q)

@@ -20,6 +20,9 @@ from typing import Any
 MAVLINK_RX_PREFIX = "/mavlink/rx/"
 MAVLINK_TX_PREFIX = "/mavlink/tx/"
 MAVLINK_ENCODING = "mavlink"
+#: Channel metadata of a raw channel whose MCAP `sequence` is the link's read id (drivers.link.Link.read_id:
+#: frames of one read share it) rather than a per-topic counter (recordings made before the link's tap).
+RAW_READ_ID_METADATA = {"sequence": "read_id"}
 
 JOINT_STATE = "/arm/joint_state"
 SETPOINT = "/arm/setpoint"

@@ -5,6 +5,7 @@
         link.send(msg)                    # -> Sent(raw, t_ns, written)
         rx = link.recv(timeout=0.01)      # -> Received(msg, raw, t_ns, signed) or None
         link.stats, link.is_up(), link.peers
+        link.add_tap(fn)                  # fn(direction, raw, t_ns, read_id) for every frame in and out
 
 Design (python-can style): `Link` is a small abstract class; each URL scheme has one handler module in
 `drivers/transports/` implementing a handful of private hooks (`_open_transport`, `_close_transport`,
@@ -17,6 +18,13 @@ After `open()` nothing raises into the caller's loop: a vanished device or a dro
 link-down event and a counter; `recv()` keeps returning None while reopen attempts are made inside it
 with exponential backoff (50 ms doubling to 2 s), and `send()` returns a `Sent` with written=False.
 Bad bytes never raise either: they are counted in `stats` and logged at a limited rate.
+
+Taps (python-can's Listener idea): `add_tap(fn)` registers a callable that sees every frame that
+crossed the wire, from the one place that knows it: each accepted frame ("rx", when its read is decoded)
+and each written frame ("tx": the caller's and the link's own HEARTBEATs). So a recorder registered once
+per link misses nothing that `stats.frames_in` / `frames_out` count, and records nothing they do not:
+rejected frames (bad CRC, unknown, bad signature, unsigned where signing is required) and frames not
+written (`tx_dropped`) stay counters, and `send_raw()` bytes (tests, fault injection) are not frames.
 
 One reader at a time: call `recv()` from one thread. `send()` may be called from another thread.
 """
@@ -82,6 +90,8 @@ class Received:
     msg: armlink.MAVLink_message
     raw: bytes
     t_ns: int
+    # the link's read counter (`Link.read_id`) of the read that completed it: frames of one read share it
+    read_id: int = 0
     # True only when the link has a key and this frame's signature (and timestamp) verified against it;
     # an unsigned frame the policy let through (allow_unsigned) is False, and so is every frame of a link
     # without signing. Whoever acts on a frame decides what an unverified one may do (the daemon: liveness).
@@ -133,6 +143,7 @@ class LinkStats:
     tx_dropped: int = 0              # frames not written (link down, no peer yet, write failed)
     link_down_events: int = 0
     reconnects: int = 0
+    tap_errors: int = 0              # calls of a tap (add_tap) that raised; the frame itself went through
     seq_gaps_by_component: dict = field(default_factory=dict)   # (sysid, compid) -> gaps
     last_heard_ns: dict = field(default_factory=dict)           # (sysid, compid) -> the link's clock, ns
     connected: bool = False          # the transport is open (not the same as is_up())
@@ -345,6 +356,8 @@ class Link(abc.ABC):
         self._next_health = 0.0
         self._recv_thread = 0
         self._ratelog = _RateLimitedLog(logger)
+        self._taps: tuple[Callable[[str, bytes, int, int], object], ...] = ()
+        self._read_id = 0  # completed reads with data, counted from open; frames of one read share it
 
     # --- transport hooks (one set per back-end) ---
 
@@ -435,6 +448,38 @@ class Link(abc.ABC):
         in one read, so they carry the same receive time."""
         return tuple(self._rx)
 
+    # --- taps ---
+
+    def add_tap(self, tap: Callable[[str, bytes, int, int], object]) -> None:
+        """Call `tap(direction, raw, t_ns, read_id)` for every frame in ("rx": accepted, in the read that
+        decoded it, before recv() returns it) and out ("tx": written, HEARTBEATs included), on the thread
+        that read or sent it. raw: the frame's exact bytes; t_ns: its Received/Sent time; read_id: for rx
+        the read that completed it, for tx the last completed read. A tap runs on the caller's hot path:
+        it must be quick and never block (the recorder only appends to a buffer). A tap that raises is
+        counted (`stats.tap_errors`) and logged, never passed on into the caller's loop."""
+        if not callable(tap):
+            raise TypeError(f"a tap must be callable, got {tap!r}")
+        with self._lock:
+            self._taps = (*self._taps, tap)
+
+    def remove_tap(self, tap: Callable[[str, bytes, int, int], object]) -> None:
+        with self._lock:
+            self._taps = tuple(t for t in self._taps if t is not tap)
+
+    def _tap(self, direction: str, raw: bytes, t_ns: int) -> None:
+        for tap in self._taps:
+            try:
+                tap(direction, raw, t_ns, self._read_id)
+            except Exception as err:  # a listener's bug must not stop the control loop
+                self._c["tap_errors"] += 1
+                self._ratelog(logging.ERROR, "tap", "%s: tap %r failed: %s", self.name, tap, err)
+
+    @property
+    def read_id(self) -> int:
+        """Reads that delivered bytes since the link was created (the id the last completed read gave its
+        frames)."""
+        return self._read_id
+
     @property
     def is_open(self) -> bool:
         return self._is_open
@@ -482,6 +527,8 @@ class Link(abc.ABC):
             if ok:
                 self._c["bytes_out"] += len(raw)
                 self._c["frames_out"] += 1
+                if self._taps:  # under the lock: taps see frames in wire order, whatever thread sent them
+                    self._tap("tx", raw, t_ns)
             else:
                 self._c["tx_dropped"] += 1
         return Sent(raw, t_ns, ok)
@@ -596,6 +643,7 @@ class Link(abc.ABC):
         """Decode bytes; accepted frames go to the receive queue, everything else to the counters."""
         c = self._c
         c["bytes_in"] += len(data)
+        self._read_id += 1
         msgs = self._mav.parse_buffer(data)
         if not msgs:
             return
@@ -630,7 +678,10 @@ class Link(abc.ABC):
             peer.last_heartbeat_mono = peer.last_heard_mono
             peer.heartbeat = m
         # _signed: set by the generated decoder when check_signature passed (never without a key)
-        self._rx.append(Received(m, bytes(m.get_msgbuf()), t_ns, bool(getattr(m, "_signed", False))))
+        rx = Received(m, bytes(m.get_msgbuf()), t_ns, self._read_id, bool(getattr(m, "_signed", False)))
+        self._rx.append(rx)
+        if self._taps:
+            self._tap("rx", rx.raw, t_ns)
 
     def _reject(self, m: armlink.MAVLink_bad_data, kind: str) -> None:
         c = self._c
@@ -710,7 +761,8 @@ class Link(abc.ABC):
         return LinkStats(
             **{k: c[k] for k in ("bytes_in", "bytes_out", "frames_in", "frames_out", "crc_errors",
                                  "unknown_frames", "bytes_discarded", "seq_gaps", "signature_rejects",
-                                 "unsigned_rejected", "tx_dropped", "link_down_events", "reconnects")},
+                                 "unsigned_rejected", "tx_dropped", "link_down_events", "reconnects",
+                                 "tap_errors")},
             seq_gaps_by_component={k: p.seq_gaps for k, p in self._peers.items()},
             last_heard_ns={k: p.last_heard_ns for k, p in self._peers.items()},
             connected=self._connected,
