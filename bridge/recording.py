@@ -37,6 +37,8 @@ from typing import Any, Iterable, Iterator, Sequence
 import numpy as np
 from mcap.records import Attachment, Channel, Header, Metadata, Schema
 
+from bridge.topics import RAW_READ_ID_METADATA
+
 from bridge.mcap_scan import (
     CHUNK,
     MAGIC,  # noqa: F401 - re-exported: analyze and the bench check a file's magic with it
@@ -96,6 +98,10 @@ class RawChannel:
     log_time_ns: np.ndarray
     data: list
     publish_time_ns: np.ndarray | None = None
+    #: MCAP sequence of each frame (int64); the link's read id when `read_ids` (the channel's metadata
+    #: says so: topics.RAW_READ_ID_METADATA, recordings made through the link's tap), else a counter
+    sequence: np.ndarray | None = None
+    read_ids: bool = False
 
 
 @dataclass
@@ -162,9 +168,10 @@ class Session:
                 lo.append(rc.log_time_ns.min()), hi.append(rc.log_time_ns.max())
         return (int(min(lo)), int(max(hi))) if lo else None
 
-    def iter_raw(self, links: Iterable[str] | None = None) -> Iterator[tuple[int, str, str, bytes]]:
+    def iter_raw(self, links: Iterable[str] | None = None, read_ids: bool = False) -> Iterator[tuple]:
         """Raw frames of every loaded /mavlink channel merged in log-time order (stable: file order on ties):
-        (log_time_ns, link, direction, frame bytes). For replay."""
+        (log_time_ns, link, direction, frame bytes), and with read_ids=True a fifth item, the frame's read
+        id on its link (None in a recording made before the link's tap, see `RawChannel.read_ids`). For replay."""
         chans = [rc for rc in self.raw.values() if links is None or rc.link in set(links)]
         if not chans:
             return
@@ -174,7 +181,11 @@ class Session:
         order = np.argsort(t, kind="stable")
         for o in order:
             rc = chans[which[o]]
-            yield int(t[o]), rc.link, rc.direction, rc.data[idx[o]]
+            if read_ids:
+                yield (int(t[o]), rc.link, rc.direction, rc.data[idx[o]],
+                       int(rc.sequence[idx[o]]) if rc.read_ids and rc.sequence is not None else None)
+            else:
+                yield int(t[o]), rc.link, rc.direction, rc.data[idx[o]]
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -184,11 +195,12 @@ class Session:
 class _Acc:
     """Per-channel accumulation across buffers (chunks)."""
 
-    __slots__ = ("log", "pub", "data")
+    __slots__ = ("log", "pub", "seq", "data")
 
     def __init__(self):
         self.log: list = []
         self.pub: list = []
+        self.seq: list = []
         self.data: list = []
 
 
@@ -200,7 +212,7 @@ class _Collector:
         self.wanted = wanted  # callable(topic) -> bool
         self.errors = errors
         self.schemas: dict[int, tuple[str, str, bytes]] = {}
-        self.channels: dict[int, tuple[str, str, int]] = {}  # id -> (topic, encoding, schema id)
+        self.channels: dict[int, tuple[str, str, int, dict]] = {}  # id -> (topic, encoding, schema id, metadata)
         self.acc: dict[int, _Acc] = {}
         self.metadata: dict[str, dict] = {}
         self.attachments: dict[str, bytes] = {}
@@ -217,7 +229,7 @@ class _Collector:
             for r in summary.schemas.values():
                 self.schemas[r.id] = (r.name, r.encoding, bytes(r.data))
             for r in summary.channels.values():
-                self.channels[r.id] = (r.topic, r.message_encoding, r.schema_id)
+                self.channels[r.id] = (r.topic, r.message_encoding, r.schema_id, dict(r.metadata))
 
     def feed(self, scan: Scan, items) -> None:
         next_progress = 1 << 24
@@ -238,7 +250,7 @@ class _Collector:
         if isinstance(r, Schema):
             self.schemas[r.id] = (r.name, r.encoding, bytes(r.data))
         elif isinstance(r, Channel):
-            self.channels[r.id] = (r.topic, r.message_encoding, r.schema_id)
+            self.channels[r.id] = (r.topic, r.message_encoding, r.schema_id, dict(r.metadata))
         elif isinstance(r, Metadata):
             self.metadata[r.name] = dict(r.metadata)
         elif isinstance(r, Attachment):
@@ -274,6 +286,7 @@ class _Collector:
                     acc = self.acc[c] = _Acc()
             acc.log.append(times[sel, 0])
             acc.pub.append(times[sel, 1])
+            acc.seq.append(hdr["seq"][sel].astype(np.int64))
             acc.data.extend([buf[o:e] for o, e in zip(body[sel].tolist(), ends[sel].tolist())])
 
 
@@ -441,13 +454,13 @@ def _is_raw(topic: str, enc: str) -> bool:
     return enc == "mavlink" or topic.startswith("/mavlink/")
 
 
-def _piece(info: tuple, log_t: np.ndarray, pub_t: np.ndarray, datas: list, fields_by_topic, path: str,
-           errors: list, pack_raw: bool = False):
-    topic, enc, _sid = info
+def _piece(info: tuple, log_t: np.ndarray, pub_t: np.ndarray, seq: np.ndarray, datas: list, fields_by_topic,
+           path: str, errors: list, pack_raw: bool = False):
+    topic, enc = info[0], info[1]
     if _is_raw(topic, enc):
         if pack_raw:  # one bytes object + lengths pickles far faster than millions of small ones
-            return ("raw", log_t, pub_t, (b"".join(datas), np.fromiter(map(len, datas), np.int64, len(datas))))
-        return ("raw", log_t, pub_t, datas)
+            return ("raw", log_t, pub_t, (b"".join(datas), np.fromiter(map(len, datas), np.int64, len(datas))), seq)
+        return ("raw", log_t, pub_t, datas, seq)
     if enc != "json":
         return ("other", log_t, pub_t, None)
     fields = fields_by_topic.get(topic) if fields_by_topic else None
@@ -455,10 +468,11 @@ def _piece(info: tuple, log_t: np.ndarray, pub_t: np.ndarray, datas: list, field
     return ("cols", log_t[ok], pub_t[ok], cols)
 
 
-def _acc_arrays(acc: _Acc) -> tuple[np.ndarray, np.ndarray]:
+def _acc_arrays(acc: _Acc) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(log times, publish times, sequences) of a channel's messages."""
     if not acc.log:
-        return np.zeros(0, np.int64), np.zeros(0, np.int64)
-    return np.concatenate(acc.log), np.concatenate(acc.pub)
+        return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0, np.int64)
+    return np.concatenate(acc.log), np.concatenate(acc.pub), np.concatenate(acc.seq)
 
 
 def _scan_group(path: str, spans: list, topics, fields_by_topic, channels: dict, schemas: dict,
@@ -597,12 +611,12 @@ def load_session(path_or_paths, topics: Sequence[str] | None = None, progress: b
                                                                  max(sc.t_range[1], t_range[1]))
             file_pieces.extend(pieces.items())
             unresolved.extend(unk.items())
-        for cid, (lt, pt, datas) in unresolved:
+        for cid, (lt, pt, sq, datas) in unresolved:
             info = all_channels.get(cid)
             if info is None:
                 unknown += len(lt)
             elif wanted(info[0]):
-                file_pieces.append((cid, _piece(info, lt, pt, datas, fields, spath, session.errors)))
+                file_pieces.append((cid, _piece(info, lt, pt, sq, datas, fields, spath, session.errors)))
         if not scan.data_end and not any(e.path == spath and e.data for e in session.errors[errs_before:]):
             session.errors.append(ReadError(spath, scan.readable_end, "truncated: the file ends before its "
                                             "data-end record (cut short, or still being written)", len(data)))
@@ -619,19 +633,19 @@ def load_session(path_or_paths, topics: Sequence[str] | None = None, progress: b
             session.metadata.setdefault(name, md)
         for name, att in sc.attachments.items():
             session.attachments.setdefault(name, att)
-        for cid, (topic, enc, sid) in all_channels.items():
+        for cid, (topic, enc, sid, md) in all_channels.items():
             if wanted(topic) and topic not in session.channels:
                 schema = all_schemas.get(sid)
                 session.channels[topic] = {"message_encoding": enc, "schema_name": schema[0] if schema else "",
-                                           "schema": schema[2] if schema else b""}
+                                           "schema": schema[2] if schema else b"", "metadata": md}
         for cid, piece in file_pieces:
             per_topic.setdefault(all_channels[cid][0], []).append((piece, spath))
     for topic, info in session.channels.items():
         pieces = per_topic.get(topic, [])
         if _is_raw(topic, info["message_encoding"]):
-            logs, pubs, datas = [], [], []
-            for (_kind, lt, pt, payload), _p in pieces:
-                logs.append(lt), pubs.append(pt)
+            logs, pubs, seqs, datas = [], [], [], []
+            for (_kind, lt, pt, payload, sq), _p in pieces:
+                logs.append(lt), pubs.append(pt), seqs.append(sq)
                 if isinstance(payload, tuple):
                     blob, lengths = payload
                     ends = np.cumsum(lengths).tolist()
@@ -641,7 +655,11 @@ def load_session(path_or_paths, topics: Sequence[str] | None = None, progress: b
             bits = topic.strip("/").split("/")
             direction = bits[1] if len(bits) > 2 else ""
             link = "/".join(bits[2:]) if len(bits) > 2 else topic
-            session.raw[topic] = RawChannel(topic, link, direction, _cat(logs), datas, _cat(pubs))
+            # read ids only when the channel says so (in the first file that defines it: a recording
+            # made before the link's tap numbers its frames per topic instead)
+            read_ids = all(info.get("metadata", {}).get(k) == v for k, v in RAW_READ_ID_METADATA.items())
+            session.raw[topic] = RawChannel(topic, link, direction, _cat(logs), datas, _cat(pubs), _cat(seqs),
+                                            read_ids)
             continue
         if info["message_encoding"] != "json":
             session.errors.append(ReadError(pieces[0][1] if pieces else "", -1,

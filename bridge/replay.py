@@ -92,9 +92,9 @@ def reconstruct_ticks(session, config, syn) -> Ticks:
                             "sample_age_s", "selector")}
     seqs, rxs = [], []
     ok = bad = 0
-    frames = []  # (t_ns, link, msg) of every decodable rx frame, in receive order
+    frames = []  # (t_ns, link, msg, read id or None) of every decodable rx frame, in receive order
     signing_on = bool(config.signing.key_file)
-    for t_ns, link, direction, data in session.iter_raw():
+    for t_ns, link, direction, data, read_id in session.iter_raw(read_ids=True):
         if direction != "rx" or link == "operator":
             continue
         mav = parsers.get(link)
@@ -117,8 +117,8 @@ def reconstruct_ticks(session, config, syn) -> Ticks:
                 continue
             ok += 1
             if not unsigned:
-                frames.append((t_ns, link, msg))
-    for i, (t_ns, link, msg) in enumerate(frames):
+                frames.append((t_ns, link, msg, read_id))
+    for i, (t_ns, link, msg, _read) in enumerate(frames):
         src = (msg.get_srcSystem(), msg.get_srcComponent())
         mid = msg.get_msgId()
         if mid == armlink.MAVLINK_MSG_ID_ARM_TRANSDUCER and src == TRANSDUCER:
@@ -156,14 +156,24 @@ def reconstruct_ticks(session, config, syn) -> Ticks:
 
 
 def _newer_state_in_read(frames, i: int, fresh) -> bool:
-    """The daemon's rule (bridge.daemon.newer_state_queued) on a recording: frames of one read on the arm
-    link carry the same receive time; the state at `i` was skipped if a later one of its read would
-    have been fresh."""
-    t_ns = frames[i][0]
-    for t, link, m in frames[i + 1:]:
-        if t != t_ns:
-            return False
-        if link == "arm" and m.get_msgId() == armlink.MAVLINK_MSG_ID_ARM_JOINT_STATE and \
+    """The daemon's rule (bridge.daemon.newer_state_queued) on a recording: the state at `i` was skipped
+    if a later one of its read on the arm link would have been fresh. Frames of one read share the
+    link's read id (recorded as their MCAP sequence); a recording made before the link's tap has none,
+    and there the frames of one read are those with the same receive time."""
+    t_ns, _, _, read_id = frames[i]
+    for j in range(i + 1, len(frames)):  # not frames[i + 1:]: a copy of the rest per state
+        t, link, m, rid = frames[j]
+        if read_id is None:
+            if t != t_ns:
+                return False
+            if link != "arm":
+                continue
+        else:
+            if link != "arm":
+                continue
+            if rid != read_id:
+                return False
+        if m.get_msgId() == armlink.MAVLINK_MSG_ID_ARM_JOINT_STATE and \
                 (m.get_srcSystem(), m.get_srcComponent()) == CONTROLLER and \
                 fresh.peek(m.seq, m.time_usec * 1000, t):
             return True
@@ -262,9 +272,9 @@ def write_whatif(session, config, ticks: Ticks, outs: dict, active: np.ndarray, 
     rec = Recorder(RecorderConfig(out_dir=out_dir, prefix=stem), metadata=meta)
     rec.start()
     try:
-        for t_ns, link, direction, data in session.iter_raw():
+        for t_ns, link, direction, data, read_id in session.iter_raw(read_ids=True):
             if direction == "rx":
-                rec.write_raw(link, "rx", bytes(data), t_ns)
+                rec.write_raw(link, "rx", bytes(data), t_ns, read_id)
         qd = np.where(active[:, None], outs["qdot_cmd"], 0.0)
         for k in range(len(qd)):
             t = int(ticks.rx_ns[k])
