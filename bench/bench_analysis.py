@@ -27,6 +27,7 @@ from pathlib import Path
 
 import zstandard
 
+NS = 1_000_000_000
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tests"))
 sys.path.insert(0, str(ROOT))
@@ -131,15 +132,15 @@ def generate(path: Path, minutes: float) -> int:
                 prev = st
             w.message(cid["/mavlink/rx/arm"], k, th, js_frame)
             w.message(cid["/arm/joint_state"], k, th, (
-                '{"seq":%d,"t_device_ns":%d,"position":[%r,%r,%r,%r,%r],"velocity":[%r,%r,%r,%r,%r],'
+                '{"seq":%d,"t_device":{"sec":%d,"nsec":%d},"position":[%r,%r,%r,%r,%r],"velocity":[%r,%r,%r,%r,%r],'
                 '"s4_position":%r,"s4_velocity":%r,"flags":[0,0,0,0,0,0],"setpoint_seq":%d}'
-                % (k, tdev, *q, *qd, -q[3] / 2, -qd[3] / 2, k - 1)).encode())
+                % (k, *divmod(tdev, NS), *q, *qd, -q[3] / 2, -qd[3] / 2, k - 1)).encode())
             w.message(cid["/mavlink/rx/transducer"], k, th + 10_000, td_frame)
             ph, tht = float(g["phi"][b]), float(g["theta"][b])
             w.message(cid["/patient/signals"], k, th + 10_000, (
-                '{"seq":%d,"t_device_ns":%d,"raw":[40000,30000,35000,32768],"u":[0.5,%r,%r],"v_w":0.08,'
+                '{"seq":%d,"t_device":{"sec":%d,"nsec":%d},"raw":[40000,30000,35000,32768],"u":[0.5,%r,%r],"v_w":0.08,'
                 '"phi":%r,"theta":%r,"buttons":0,"selector":"%s","valid":true,"reason":""}'
-                % (k, tdev, ph / 1.5708, tht / 1.5708, ph, tht, mode)).encode())
+                % (k, *divmod(tdev, NS), ph / 1.5708, tht / 1.5708, ph, tht, mode)).encode())
             w.message(cid["/synergy/status"], k, th + 100_000, (
                 '{"mode":"%s","memory":{"phi":null,"theta":null,"alpha_s":null,"gamma_w":null},'
                 '"references":{"alpha_s":%r,"gamma_w":%r},"wrist_velocity":[0.01,0.02,0.03],"scale":1.0,'
@@ -149,8 +150,8 @@ def generate(path: Path, minutes: float) -> int:
                 '{"seq":%d,"state_seq":%d,"velocity":[%r,%r,%r,%r,%r,0.0],"zero":%s}'
                 % (k, k, *(x + 0.001 for x in qd[:5]), "false" if st == "ACTIVE" else "true")).encode())
             w.message(cid["/bridge/timing"], k, th + lat, (
-                '{"state_seq":%d,"rx_ns":%d,"tx_ns":%d,"latency_ns":%d,"late":%s}'
-                % (k, th, th + lat, lat, "true" if lat > 1_000_000 else "false")).encode())
+                '{"state_seq":%d,"t_rx":{"sec":%d,"nsec":%d},"t_tx":{"sec":%d,"nsec":%d},"latency_ns":%d,"late":%s}'
+                % (k, *divmod(th, NS), *divmod(th + lat, NS), lat, "true" if lat > 1_000_000 else "false")).encode())
             count += 9
             if k % 20 == 0:
                 w.message(cid["/tf"], k, th + 200_000, json.dumps(sf._tf(th, g["q"][b])).encode())

@@ -46,17 +46,17 @@ def frames(i: int) -> tuple[bytes, bytes, bytes]:
 def tick_messages(i: int, t: int) -> list[tuple[str, dict]]:
     q = [0.1 + 1e-4 * i, -0.2, 0.3, 1.2, 0.05]
     return [
-        (topics.JOINT_STATE, {"seq": i, "t_device_ns": t, "position": q, "velocity": [0.01] * 5,
+        (topics.JOINT_STATE, {"seq": i, "t_device": topics.seconds_nanos(t), "position": q, "velocity": [0.01] * 5,
                               "s4_position": -0.6, "s4_velocity": 0.0, "flags": [0] * 6, "setpoint_seq": i - 1}),
         (topics.SETPOINT, {"seq": i, "state_seq": i, "velocity": [0.0, 0.1, -0.1, 0.2, 0.0, 0.0], "zero": False}),
-        (topics.PATIENT_SIGNALS, {"seq": i, "t_device_ns": t, "raw": [49152, 32768, 16384, 32768],
+        (topics.PATIENT_SIGNALS, {"seq": i, "t_device": topics.seconds_nanos(t), "raw": [49152, 32768, 16384, 32768],
                                   "u": [1.0, 0.0, -1.0], "v_w": 0.15, "phi": 0.0, "theta": -math.pi / 2,
                                   "buttons": 0, "selector": "TANGENTIAL", "valid": True, "reason": ""}),
         (topics.SYNERGY_STATUS, {"mode": "TANGENTIAL", "memory": {"phi": None, "theta": None, "alpha_s": None,
                                                                   "gamma_w": None},
                                  "references": {"alpha_s": 0.3, "gamma_w": None}, "wrist_velocity": [0.1, 0, 0],
                                  "scale": 1.0, "limit": "none", "reason": ""}),
-        (topics.BRIDGE_TIMING, {"state_seq": i, "rx_ns": t, "tx_ns": t + 200_000, "latency_ns": 200_000,
+        (topics.BRIDGE_TIMING, {"state_seq": i, "t_rx": topics.seconds_nanos(t), "t_tx": topics.seconds_nanos(t + 200_000), "latency_ns": 200_000,
                                 "late": False}),
         (topics.TF, {"transforms": [{"timestamp": topics.seconds_nanos(t), "parent_frame_id": p,
                                      "child_frame_id": c, "translation": {"x": 0.0, "y": 0.0, "z": 0.04},

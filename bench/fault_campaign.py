@@ -47,6 +47,8 @@ sys.path.insert(0, str(REPO))
 
 from mcap.reader import make_reader  # noqa: E402
 
+from bridge.topics import JOINT_STATE, message_time_ns  # noqa: E402
+
 ARMBRIDGE = [sys.executable, "-m", "bridge.cli"]
 RATE_HZ = 250.0
 PERIOD_S = 1.0 / RATE_HZ
@@ -298,7 +300,7 @@ def check(res: RunResult, out: Path, sim_log: str, daemon_log: str) -> None:
     if not js or not sp:
         res.violations.append("no joint state or set-point recorded")
         return
-    dev_of_seq = {d["seq"]: d["t_device_ns"] / 1e9 for _, d in js}
+    dev_of_seq = {d["seq"]: message_time_ns(JOINT_STATE, d, "t_device") / 1e9 for _, d in js}
     res.device_end_s = max(dev_of_seq.values())
     if not res.applied:
         if res.device_end_s < t_f + 0.5:

@@ -28,6 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from bridge.recording import MAGIC, RecordingError, Session, load_session
+from bridge.topics import normalize_times
 
 log = logging.getLogger(__name__)
 
@@ -36,7 +37,8 @@ ANALYSIS_TOPICS = ("/arm/joint_state", "/arm/setpoint", "/patient/signals", "/sy
                    "/bridge/state", "/bridge/timing", "/link/stats")
 #: The fields analysis reads (load_session decodes only these; the other topics are read whole).
 ANALYSIS_FIELDS = {
-    "/arm/joint_state": ["seq", "t_device_ns", "position", "velocity", "s4_velocity"],
+    # t_device: the time object; t_device_ns: the integer of recordings made before it (topics.TIME_FIELDS)
+    "/arm/joint_state": ["seq", "t_device", "t_device_ns", "position", "velocity", "s4_velocity"],
     "/arm/setpoint": ["state_seq", "velocity", "zero"],
     "/patient/signals": ["u", "v_w", "phi", "theta"],
     "/synergy/status": ["mode", "limit"],
@@ -309,6 +311,7 @@ def _tracking(session: Session) -> dict:
 
 def analyze(session: Session, speed_threshold: float = DEFAULT_SPEED_THRESHOLD) -> dict:
     """All per-session figures as a JSON-ready dict (SI units; names carry the unit)."""
+    normalize_times(session.topics)  # absolute times as int64 ns columns, whichever form the file has
     rng = session.time_range_ns
     out: dict = {"files": list(session.paths), "version": session.version,
                  "read_errors": [str(e) for e in session.errors],

@@ -27,6 +27,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "export": ("bridge.export", "one Parquet table per topic"),
     "recover": ("bridge.recover", "restore a valid, indexed MCAP from a truncated recording"),
     "keygen": ("drivers.signing", "create a MAVLink 2 signing key file (mode 0600)"),
+    "dialect": ("drivers.dialect", "install the armlink dialect for pymavlink's tools and MAVProxy"),
     "selftest": ("drivers.selftest", "loopback self-test of the link layer over a PTY pair"),
 }
 

@@ -8,6 +8,7 @@ Validation is driven by the dataclasses themselves: field types, and `metadata={
 from __future__ import annotations
 
 import dataclasses
+import enum
 import math
 import tomllib
 import types
@@ -152,6 +153,45 @@ class Config:
     synergy: Any = None  # bridge.synergy.SynergyConfig
     source: str = ""     # the file it came from ("" for defaults)
     text: str = ""       # the file's text, recorded in every recording
+
+
+def to_toml(config: Config) -> str:
+    """The effective configuration as TOML: every key of every section, defaults included, so
+    `from_mapping(tomllib.loads(to_toml(c)))` equals `c` (but for `source` and `text`). This is the text
+    every recording carries (metadata `config_toml`, attachment `config.toml`), whether the run had a
+    file or the built-in defaults."""
+    import tomlkit
+
+    doc = tomlkit.document()
+    doc.add(tomlkit.comment(f"armbridge effective configuration (source: {config.source or '<defaults>'}); "
+                            "every key, defaults included"))
+    for f in dataclasses.fields(Config):
+        if f.name in ("source", "text"):
+            continue
+        doc[f.name] = _toml_value(getattr(config, f.name))
+    return tomlkit.dumps(doc)
+
+
+def _toml_value(value):
+    import tomlkit
+
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        table = tomlkit.table()
+        for f in dataclasses.fields(value):
+            table[f.name] = _toml_value(getattr(value, f.name))
+        return table
+    if isinstance(value, dict):
+        table = tomlkit.table()
+        for k, v in value.items():
+            table[str(k)] = _toml_value(v)
+        return table
+    if isinstance(value, (list, tuple)):
+        return [_toml_value(v) for v in value]
+    if isinstance(value, enum.Enum):
+        return value.name  # build() accepts an Enum member by name
+    if isinstance(value, (bool, int, float, str)):
+        return value
+    raise TypeError(f"cannot write a config value of type {type(value).__name__} as TOML")
 
 
 def load_config(path: str | Path | None) -> Config:

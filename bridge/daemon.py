@@ -28,10 +28,10 @@ from pathlib import Path
 
 import numpy as np
 
-from bridge import __version__
+from bridge import __version__, topics
 from bridge.authority import command_source, trusted
 from bridge.clock import Clock
-from bridge.config import Config, ConfigError, load_config, validate_for_run
+from bridge.config import Config, ConfigError, load_config, to_toml, validate_for_run
 from bridge.inputs import InputAssembler
 from bridge.monitor import (FRESH, RESTART, DriveGuard, JointPlausibility, PlausibilityLimits, SetpointEcho,
                             StreamFreshness, describe, instant_neutral)
@@ -205,8 +205,8 @@ class Daemon:
                                queue_size=rec_cfg.queue_size, min_free_bytes=rec_cfg.min_free_bytes,
                                process_priority=rec_cfg.process_priority),
                 metadata=self._metadata(),
-                attachments=({"config.toml": ("application/toml", config.text.encode())}
-                             if config.text else None),
+                attachments={topics.ATTACHMENT_CONFIG: (topics.ATTACHMENT_CONFIG_MEDIA_TYPE,
+                                                        to_toml(config).encode())},
                 on_error=self._on_recorder_error)
         self._recorder_failed = ""
         self.live_view = None
@@ -696,14 +696,14 @@ class Daemon:
         rec.write_raw("arm", "tx", sent.raw, sent.t_ns)
         dev = js.time_ns
         rec.write("/arm/joint_state", t_rx, {
-            "seq": js.seq, "t_device_ns": dev, "position": list(q), "velocity": list(qdot),
+            "seq": js.seq, "t_device": topics.seconds_nanos(dev), "position": list(q), "velocity": list(qdot),
             "s4_position": s4, "s4_velocity": float(js.velocity_rad_s[5]),
             "flags": list(js.flags), "setpoint_seq": js.setpoint_seq}, publish_time_ns=_stamp(dev, t_rx))
         rec.write("/arm/setpoint", sent.t_ns, {
             "seq": self._seq, "state_seq": js.seq, "velocity": list(vel), "zero": not active})
         if sample is not None:
             rec.write("/patient/signals", t_rx, {
-                "seq": sample.seq, "t_device_ns": sample.time_ns, "raw": list(sample.channels),
+                "seq": sample.seq, "t_device": topics.seconds_nanos(sample.time_ns), "raw": list(sample.channels),
                 "u": [float(x) for x in out.u], "v_w": float(out.v_w), "phi": float(out.phi),
                 "theta": float(out.theta), "buttons": sample.buttons,
                 "selector": SELECTOR_NAMES.get(sample.selector, str(sample.selector)),
@@ -718,7 +718,8 @@ class Daemon:
             "wrist_velocity": [float(x) for x in out.wrist_velocity], "scale": float(out.scale),
             "limit": out.limit, "reason": out.reason})
         rec.write("/bridge/timing", sent.t_ns, {
-            "state_seq": js.seq, "rx_ns": t_rx, "tx_ns": sent.t_ns, "latency_ns": latency, "late": bool(late)})
+            "state_seq": js.seq, "t_rx": topics.seconds_nanos(t_rx), "t_tx": topics.seconds_nanos(sent.t_ns),
+            "latency_ns": latency, "late": bool(late)})
         rate = self.config.daemon.tf_rate_hz
         if rate > 0 and t_rx - self._last_tf_ns >= 1e9 / rate:
             self._last_tf_ns = t_rx
@@ -746,7 +747,7 @@ class Daemon:
         return {
             "armbridge": {"version": __version__, "dialect_hash": dialect_hash(),
                           "started_utc": self.clock.utc_label(),
-                          "config_toml": cfg.text or "", "config_source": cfg.source,
+                          "config_toml": to_toml(cfg), "config_source": cfg.source,
                           "calibration": json.dumps(_jsonable(getattr(cfg.synergy, "mapping", None)))},
             "geometry": {"a": repr(float(geo.a)), "l": repr(float(geo.l)),
                          "limits": json.dumps(_jsonable(limits))},

@@ -12,7 +12,9 @@ read_table) refuse a partition key that is also a file column.
 
 Columns: `log_time_ns`, `publish_time_ns` int64 ns; JSON numbers int64 / float64 (null -> NaN for
 floats), bools, strings; fixed-length arrays (position[5], velocity[6], u[3], ...) as
-fixed_size_list<float64 | int64>; nested objects flattened with "_" (memory_phi, references_alpha_s);
+fixed_size_list<float64 | int64>; nested objects flattened with "_" (memory_phi, references_alpha_s),
+but a {sec, nsec} time object is one int64 ns column named as older recordings' integer field
+(t_device -> t_device_ns, t_rx -> rx_ns, t_tx -> tx_ns: bridge.topics.TIME_FIELDS);
 anything else (the /tf transforms list) as a JSON text column `<name>_json`. Raw /mavlink channels:
 `log_time_ns`, `publish_time_ns`, `link`, `direction`, `data` (binary: the exact frame bytes). Every
 table has a `session` string column (the file stem).
@@ -30,6 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from bridge.recording import RecordingError, Session, load_session
+from bridge.topics import ns_columns
 
 log = logging.getLogger(__name__)
 
@@ -58,6 +61,7 @@ def session_tables(session: Session, stem: str) -> dict:
     import pyarrow as pa
     tables = {}
     for topic, cols in session.topics.items():
+        cols = ns_columns(topic, cols)  # a time object -> one int64 ns column (old recordings: already)
         names, arrays = [], []
         for name, arr in cols.items():
             a, is_json = _arrow_column(arr)

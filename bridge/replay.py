@@ -243,17 +243,21 @@ def _compare_wire(session, replayed, state_seq, sp) -> bool | None:
 def write_whatif(session, config, ticks: Ticks, outs: dict, active: np.ndarray, out_dir: Path) -> list[str]:
     """A new recording: the original raw rx frames plus the set-points and status of the new config."""
     from bridge import __version__
+    from bridge import topics
+    from bridge.config import to_toml
     from bridge.recorder import Recorder, RecorderConfig
     from drivers.dialect import dialect_hash
 
     meta = {"armbridge": {"version": __version__, "dialect_hash": dialect_hash(),
                           "started_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-                          "config_toml": config.text or "", "config_source": config.source,
+                          "config_toml": to_toml(config), "config_source": config.source,
                           "replay_of": ",".join(session.paths), "calibration": ""},
             "geometry": {"a": repr(float(config.synergy.geometry.a)), "l": repr(float(config.synergy.geometry.l)),
                          "limits": "{}"}}
     stem = Path(session.paths[0]).stem + "-whatif"
-    rec = Recorder(RecorderConfig(out_dir=out_dir, prefix=stem), metadata=meta)
+    rec = Recorder(RecorderConfig(out_dir=out_dir, prefix=stem), metadata=meta,
+                   attachments={topics.ATTACHMENT_CONFIG: (topics.ATTACHMENT_CONFIG_MEDIA_TYPE,
+                                                           to_toml(config).encode())})
     rec.start()
     try:
         for t_ns, link, direction, data in session.iter_raw():

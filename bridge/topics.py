@@ -6,6 +6,11 @@ message_encoding "json" with a schema of encoding "jsonschema". Raw MAVLink fram
 
 Numbers that may be non-finite in the daemon (NaN, ±inf) are written as JSON null, so every float field's
 schema type is ``["number", "null"]``.
+
+Absolute times are foxglove time objects ``{"sec": int, "nsec": int}`` (`seconds_nanos`), never one integer
+of ns: a time since the epoch in ns (~1.8e18) is above 2**53, and every JavaScript JSON reader (Foxglove
+included) rounds it. Durations (``latency_ns``) stay integer ns. Recordings made before this carried the
+integer fields named in `TIME_FIELDS`; `time_ns` and `ns_columns` read both.
 """
 
 from __future__ import annotations
@@ -14,6 +19,7 @@ import dataclasses
 import enum
 import json
 import math
+from pathlib import Path
 from typing import Any
 
 # ---- topic names -----------------------------------------------------------------------------------
@@ -84,6 +90,14 @@ def _ints(n: int, description: str) -> dict:
             "description": description}
 
 
+def _time(description: str) -> dict:
+    # the foxglove "time" object, as in FrameTransforms' timestamp
+    return {"type": "object", "title": "time", "description": description,
+            "properties": {"sec": {"type": "integer", "minimum": 0},
+                           "nsec": {"type": "integer", "minimum": 0, "maximum": 999_999_999}},
+            "required": ["sec", "nsec"]}
+
+
 def _str(description: str, enum_values: list[str] | None = None) -> dict:
     d: dict[str, Any] = {"type": "string", "description": description}
     if enum_values is not None:
@@ -110,7 +124,7 @@ _Q5 = "(gamma_s, beta_s, alpha_s, gamma_e, gamma_w)"
 
 JOINT_STATE_SCHEMA = _obj("armbridge.JointState", "Calibrated joint state from ARM_JOINT_STATE, one per frame", {
     "seq": _int("ARM_JOINT_STATE sequence number"),
-    "t_device_ns": _int("motor controller clock, ns"),
+    "t_device": _time("motor controller clock at the encoder sample"),
     "position": _nums(5, f"joint angles q {_Q5}, rad"),
     "velocity": _nums(5, f"joint velocities q-dot {_Q5}, rad/s"),
     "s4_position": _num("S4 joint angle, rad"),
@@ -128,7 +142,7 @@ SETPOINT_SCHEMA = _obj("armbridge.Setpoint", "Joint velocity set-points sent in 
 
 PATIENT_SIGNALS_SCHEMA = _obj("armbridge.PatientSignals", "Transducer board signals, raw and calibrated", {
     "seq": _int("ARM_TRANSDUCER sequence number"),
-    "t_device_ns": _int("transducer board clock, ns"),
+    "t_device": _time("transducer board clock at the sample"),
     "raw": _ints(4, "ADC counts of channels 0..3 (u1, u2, u3, spare)"),
     "u": _nums(3, "normalised signals (u1 intensity, u2 phi, u3 theta), dimensionless in [-1, 1]"),
     "v_w": _num("commanded wrist speed v_W, m/s"),
@@ -180,9 +194,9 @@ BRIDGE_STATE_SCHEMA = _obj("armbridge.BridgeState", "Bridge state machine transi
 
 BRIDGE_TIMING_SCHEMA = _obj("armbridge.BridgeTiming", "Receive-to-send latency of one control tick", {
     "state_seq": _int("seq of the joint state that started the tick"),
-    "rx_ns": _int("host receive time of the joint state (monotonic host clock labelled as UTC, ns)"),
-    "tx_ns": _int("host send time of the set-point (monotonic host clock labelled as UTC, ns)"),
-    "latency_ns": _int("tx_ns - rx_ns, ns"),
+    "t_rx": _time("host receive time of the joint state (monotonic host clock labelled as UTC)"),
+    "t_tx": _time("host send time of the set-point (monotonic host clock labelled as UTC)"),
+    "latency_ns": _int("t_tx - t_rx, ns"),
     "late": _bool("latency above the configured deadline (default 1 ms)"),
 })
 
@@ -203,56 +217,11 @@ LINK_STATS_SCHEMA = _obj("armbridge.LinkStats", "Link counters, 1 Hz per link (c
     "rate_limited": _int("frames read but not acted on because this link exceeded its command rate"),
 })
 
-# The foxglove JSON schema, verbatim in substance (foxglove/schemas, jsonschema/FrameTransforms.json), so
-# Foxglove's 3D panel shows the arm without a converter.
-FRAME_TRANSFORMS_SCHEMA = {
-    "title": "foxglove.FrameTransforms",
-    "description": "An array of FrameTransform messages",
-    "type": "object",
-    "properties": {
-        "transforms": {
-            "type": "array",
-            "items": {
-                "title": "foxglove.FrameTransform",
-                "description": "A transform between two reference frames in 3D space",
-                "type": "object",
-                "properties": {
-                    "timestamp": {
-                        "type": "object", "title": "time",
-                        "properties": {
-                            "sec": {"type": "integer", "minimum": 0},
-                            "nsec": {"type": "integer", "minimum": 0, "maximum": 999999999},
-                        },
-                        "description": "Timestamp of transform",
-                    },
-                    "parent_frame_id": {"type": "string", "description": "Name of the parent frame"},
-                    "child_frame_id": {"type": "string", "description": "Name of the child frame"},
-                    "translation": {
-                        "title": "foxglove.Vector3", "description": "Translation component of the transform",
-                        "type": "object",
-                        "properties": {
-                            "x": {"type": "number", "description": "x coordinate length"},
-                            "y": {"type": "number", "description": "y coordinate length"},
-                            "z": {"type": "number", "description": "z coordinate length"},
-                        },
-                    },
-                    "rotation": {
-                        "title": "foxglove.Quaternion", "description": "Rotation component of the transform",
-                        "type": "object",
-                        "properties": {
-                            "x": {"type": "number", "description": "x value"},
-                            "y": {"type": "number", "description": "y value"},
-                            "z": {"type": "number", "description": "z value"},
-                            "w": {"type": "number", "description": "w value"},
-                        },
-                    },
-                },
-            },
-            "description": "Array of transforms",
-        }
-    },
-    "required": ["transforms"],
-}
+# The official foxglove JSON Schema document, verbatim (bridge/schemas/README.md: source, version), stored
+# byte for byte as the /tf schema, so Foxglove's 3D panel shows the arm without a converter.
+FRAME_TRANSFORMS_SCHEMA_PATH = Path(__file__).resolve().parent / "schemas" / "foxglove.FrameTransforms.json"
+FRAME_TRANSFORMS_SCHEMA_BYTES = FRAME_TRANSFORMS_SCHEMA_PATH.read_bytes()
+FRAME_TRANSFORMS_SCHEMA = json.loads(FRAME_TRANSFORMS_SCHEMA_BYTES)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -266,9 +235,9 @@ class TopicSchema:
     encoding: str = SCHEMA_ENCODING
 
 
-def _entry(schema: dict) -> TopicSchema:
+def _entry(schema: dict, data: bytes | None = None) -> TopicSchema:
     return TopicSchema(name=schema["title"], schema=schema,
-                       data=json.dumps(schema, indent=1, sort_keys=False).encode())
+                       data=json.dumps(schema, indent=1, sort_keys=False).encode() if data is None else data)
 
 
 #: topic -> its schema. The recorder refuses to write a topic that is not in here.
@@ -280,7 +249,7 @@ SCHEMAS: dict[str, TopicSchema] = {
     BRIDGE_STATE: _entry(BRIDGE_STATE_SCHEMA),
     BRIDGE_TIMING: _entry(BRIDGE_TIMING_SCHEMA),
     LINK_STATS: _entry(LINK_STATS_SCHEMA),
-    TF: _entry(FRAME_TRANSFORMS_SCHEMA),
+    TF: _entry(FRAME_TRANSFORMS_SCHEMA, FRAME_TRANSFORMS_SCHEMA_BYTES),
 }
 
 
@@ -346,3 +315,73 @@ def seconds_nanos(t_ns: int) -> dict[str, int]:
     """A foxglove time {"sec", "nsec"} from integer ns."""
     sec, nsec = divmod(int(t_ns), 1_000_000_000)
     return {"sec": sec, "nsec": nsec}
+
+
+# ---- absolute times: time objects, and the integer-ns fields of older recordings ----------------------
+#: topic -> {time-object field: the integer-ns field recordings before it carried}. Readers see one int64
+#: ns column per time, under the older name (`ns_columns`), whichever form the file has, so the Parquet
+#: export and every figure are the same for both.
+TIME_FIELDS: dict[str, dict[str, str]] = {
+    JOINT_STATE: {"t_device": "t_device_ns"},
+    PATIENT_SIGNALS: {"t_device": "t_device_ns"},
+    BRIDGE_TIMING: {"t_rx": "rx_ns", "t_tx": "tx_ns"},
+}
+
+
+def time_ns(value: Any) -> int | None:
+    """Integer ns of a recorded time: a {"sec", "nsec"} object or (older recordings) an integer; None when
+    missing or malformed."""
+    if isinstance(value, dict):
+        sec, nsec = value.get("sec"), value.get("nsec")
+        if type(sec) is int and type(nsec) is int:
+            return sec * 1_000_000_000 + nsec
+        return None
+    if type(value) is int:
+        return value
+    return None
+
+
+def message_time_ns(topic: str, message: dict, field: str) -> int | None:
+    """The time `field` (a time-object field of TIME_FIELDS, e.g. "t_rx") of one decoded message, in int
+    ns, from a recording of either form."""
+    value = message.get(field)
+    if value is None:
+        value = message.get(TIME_FIELDS[topic][field])
+    return time_ns(value)
+
+
+def ns_columns(topic: str, cols: dict) -> dict:
+    """Columns of one topic (as bridge.recording.load_session makes them: a time object becomes "f.sec" and
+    "f.nsec") with each absolute time as one int64 ns column under its TIME_FIELDS name, for files of
+    either form. A message without the time gets NaN (and the column is float64)."""
+    import numpy as np
+
+    fields = TIME_FIELDS.get(topic)
+    if not fields:
+        return cols
+    out = dict(cols)
+    for field, ns_name in fields.items():
+        sec, nsec = out.pop(field + ".sec", None), out.pop(field + ".nsec", None)
+        out.pop(field, None)  # a requested field absent from every message: an all-NaN column
+        if sec is None or nsec is None:
+            continue  # an older recording: `ns_name` already holds integer ns
+        sec, nsec = np.asarray(sec), np.asarray(nsec)
+        if sec.dtype.kind in "iu" and nsec.dtype.kind in "iu":
+            t = sec.astype(np.int64) * 1_000_000_000 + nsec.astype(np.int64)
+        else:  # nulls (or a part without the field): float with NaN there
+            t = sec.astype(np.float64) * 1e9 + nsec.astype(np.float64)
+        old = out.get(ns_name)
+        if old is not None and len(old) == len(t) and np.asarray(old).dtype.kind in "iuf":
+            # parts of both forms concatenated: each row from whichever form it has
+            old = np.asarray(old)
+            if t.dtype.kind == "f":
+                t = np.where(np.isnan(t), old, t)
+        out[ns_name] = t
+    return out
+
+
+def normalize_times(session_topics: dict) -> dict:
+    """`ns_columns` over every topic of a loaded session's `topics` dict (in place; returned too)."""
+    for topic in list(session_topics):
+        session_topics[topic] = ns_columns(topic, session_topics[topic])
+    return session_topics

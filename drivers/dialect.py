@@ -4,13 +4,21 @@
 `drivers/armlink.xml` and committed; `tests/test_dialect.py` regenerates it and fails on any difference.
 
     python -m drivers.dialect regenerate      # rewrite drivers/armlink.py from the XML
-    python -m drivers.dialect budget          # print the link-budget table (docs/link-budget.md)
+    python -m drivers.dialect budget          # print the link-budget table (docs/link.md, "Link budget")
+    armbridge dialect [--install] [--pymavlink DIR]   # make pymavlink's tools and MAVProxy know armlink
+
+pymavlink's tools (mavlogdump.py, mavproxy.py, ...) load a dialect given by `--dialect NAME` as the module
+`pymavlink.dialects.v20.NAME` (mavutil.set_dialect; MAVLink 2, which those tools select by default), and
+otherwise try to generate it from an XML in pymavlink's own folders (or $MDEF), which fails for armlink
+with FileNotFoundError. `--install` puts the committed, tested codec there: `drivers/armlink.py` becomes
+`<pymavlink>/dialects/v20/armlink.py`.
 """
 
 from __future__ import annotations
 
 import argparse
 import hashlib
+import os
 import subprocess
 import sys
 import tempfile
@@ -151,6 +159,71 @@ def budget_table_markdown() -> str:
                     f"{'yes' if b.fits else 'NO'} |"
                 )
     return "\n".join(lines)
+
+
+def pymavlink_dir() -> Path:
+    """The folder of the pymavlink package this interpreter imports (not resolved: a symlinked copy is
+    its own install)."""
+    import pymavlink
+
+    return Path(pymavlink.__file__).parent
+
+
+def installed_path(pymavlink: Path | None = None) -> Path:
+    """Where pymavlink looks for the armlink dialect (MAVLink 2)."""
+    return (pymavlink or pymavlink_dir()) / "dialects" / "v20" / "armlink.py"
+
+
+def install(pymavlink: Path | None = None) -> tuple[Path, bool]:
+    """Copy drivers/armlink.py to where pymavlink's tools find `--dialect armlink`; returns (path, changed).
+    Raises ValueError when `pymavlink` is not a pymavlink package folder, OSError when it cannot write."""
+    root = pymavlink or pymavlink_dir()
+    if not (root / "dialects" / "v20" / "__init__.py").is_file():
+        raise ValueError(f"{root}: not a pymavlink package (no dialects/v20/)")
+    target = installed_path(root)
+    data = GENERATED_PATH.read_bytes()
+    if target.is_file() and target.read_bytes() == data:
+        return target, False
+    tmp = target.with_name(f".armlink.py.{os.getpid()}.tmp")
+    tmp.write_bytes(data)
+    os.replace(tmp, target)  # never a half-written module for a tool starting meanwhile
+    return target, True
+
+
+def cli(argv: list[str], prog: str = "armbridge dialect") -> int:
+    ap = argparse.ArgumentParser(
+        prog=prog, description="Make pymavlink's tools (mavlogdump.py, ...) and MAVProxy load the armlink "
+        "dialect with --dialect armlink: --install copies drivers/armlink.py into pymavlink's dialect folder. "
+        "Without --install: say where the dialect is and whether pymavlink has it. Run it with the Python "
+        "of the environment the tools are installed in, or name that pymavlink with --pymavlink. "
+        "Exit 0 ok (with --install: installed or already there), 1 not installed or it could not be "
+        "written, 2 bad arguments.")
+    ap.add_argument("--install", action="store_true", help="copy the dialect into pymavlink (idempotent)")
+    ap.add_argument("--pymavlink", metavar="DIR", type=Path,
+                    help="the pymavlink package folder to install into (default: the one this Python imports)")
+    args = ap.parse_args(argv)
+    root = args.pymavlink
+    try:
+        if root is None:
+            root = pymavlink_dir()
+        elif not (root / "dialects" / "v20" / "__init__.py").is_file():
+            print(f"{prog}: error: --pymavlink {root}: not a pymavlink package (no dialects/v20/)", file=sys.stderr)
+            return 2
+        if args.install:
+            target, changed = install(root)
+            print(f"{'installed' if changed else 'already installed'}: {target} "
+                  f"(use: mavlogdump.py --dialect armlink LOG, mavproxy.py --dialect armlink ...)")
+            return 0
+    except OSError as err:
+        print(f"{prog}: error: cannot install into {root}: {err.strerror or err}", file=sys.stderr)
+        return 1
+    target = installed_path(root)
+    current = target.is_file() and target.read_bytes() == GENERATED_PATH.read_bytes()
+    print(f"dialect: {XML_PATH} (codec {GENERATED_PATH}, hash {dialect_hash()[:16]})")
+    print(f"pymavlink: {root}")
+    state = "installed, current" if current else ("installed, OUT OF DATE" if target.is_file() else "not installed")
+    print(f"{target}: {state}" + ("" if current else f" (run: {prog} --install)"))
+    return 0 if current else 1
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -378,7 +378,10 @@ class MotorController:
             status = al.MAV_STATE_CRITICAL
         else:
             status = al.MAV_STATE_STANDBY
-        return al.MAVLink_heartbeat_message(al.MAV_TYPE_GENERIC, al.MAV_AUTOPILOT_INVALID, base,
+        # MAV_AUTOPILOT_GENERIC (not INVALID): ground stations (MAVProxy, QGroundControl, pymavlink's
+        # mavutil) take only a heartbeat with a real autopilot as their target vehicle; the transducer
+        # board stays INVALID, a peripheral no ground station should target.
+        return al.MAVLink_heartbeat_message(al.MAV_TYPE_GENERIC, al.MAV_AUTOPILOT_GENERIC, base,
                                             self.state, status, 3)
 
     def pending_params(self, limit: int = PARAMS_PER_PERIOD) -> list:

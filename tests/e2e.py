@@ -109,6 +109,8 @@ class Rec:
     raw_counts: dict
     metadata: dict
     schemas: dict
+    attachments: dict = field(default_factory=dict)   # name -> (media type, bytes)
+    schema_data: dict = field(default_factory=dict)   # topic -> the schema document's bytes
 
     def times(self, topic: str) -> np.ndarray:
         return np.array([t for t, _ in self.topics.get(topic, [])], dtype=np.int64)
@@ -125,6 +127,7 @@ def read_recording(path: Path, seeking: bool = True) -> Rec:
     topics: dict = {}
     raw: dict = {}
     schemas: dict = {}
+    schema_data: dict = {}
     with open(path, "rb") as f:
         reader = make_reader(f) if seeking else make_reader(f, validate_crcs=True)
         for schema, channel, message in reader.iter_messages(log_time_order=True):
@@ -132,11 +135,24 @@ def read_recording(path: Path, seeking: bool = True) -> Rec:
                 topics.setdefault(channel.topic, []).append((message.log_time, json.loads(message.data)))
                 if schema is not None:
                     schemas[channel.topic] = schema.name
+                    schema_data[channel.topic] = schema.data
             else:
                 raw[channel.topic] = raw.get(channel.topic, 0) + 1
         f.seek(0)
         metadata = {m.name: dict(m.metadata) for m in make_reader(f).iter_metadata()}
-    return Rec(path, topics, raw, metadata, schemas)
+        f.seek(0)
+        attachments = {a.name: (a.media_type, a.data) for a in make_reader(f).iter_attachments()}
+    return Rec(path, topics, raw, metadata, schemas, attachments, schema_data)
+
+
+def run_demo(tmp: Path, extra=()) -> tuple[str, Rec]:
+    """One `armbridge demo` run (the README's first command) into `tmp`: (its stdout, the recording)."""
+    r = subprocess.run(ARMBRIDGE + ["demo", "--out", str(tmp), "--rate", "250", *extra], capture_output=True,
+                       text=True, timeout=180)
+    assert r.returncode == 0, f"demo failed:\n{r.stdout}\n{r.stderr[-3000:]}"
+    files = recordings(tmp)
+    assert len(files) == 1
+    return r.stdout, read_recording(files[0])
 
 
 def run_session(tmp: Path, *, scenario: str = "demo", duration: float | None = None, config_extra: str = "",

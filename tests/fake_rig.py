@@ -146,7 +146,7 @@ class FakeRig:
             if dev >= next_hb:
                 next_hb = dev + 1.0
                 self._write(self._pack(self._ctl, al.MAVLink_heartbeat_message(
-                    al.MAV_TYPE_GENERIC, al.MAV_AUTOPILOT_INVALID, 0, self.state, al.MAV_STATE_STANDBY, 3)))
+                    al.MAV_TYPE_GENERIC, al.MAV_AUTOPILOT_GENERIC, 0, self.state, al.MAV_STATE_STANDBY, 3)))
                 self._write(self._pack(self._brd, al.MAVLink_heartbeat_message(
                     al.MAV_TYPE_GENERIC, al.MAV_AUTOPILOT_INVALID, 0, 0, al.MAV_STATE_ACTIVE, 3)))
             if dev >= next_status:

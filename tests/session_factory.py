@@ -33,6 +33,7 @@ from pathlib import Path
 import numpy as np
 from mcap.writer import CompressionType, Writer
 
+from bridge.topics import seconds_nanos
 from drivers import armlink
 
 A_M = 0.04  # shoulder phalanx length a, m
@@ -65,46 +66,60 @@ def _arr(desc: str, n: int, unit: str | None = None, kind: str = "number") -> di
     return d
 
 
-SCHEMAS = {
-    "/arm/joint_state": ("armbridge.JointState", _schema("armbridge.JointState", {
-        "seq": _num("ARM_JOINT_STATE.seq", kind="integer"),
-        "t_device_ns": _num("device time of the encoder sample", "ns", "integer"),
-        "position": _arr("q: gamma_s, beta_s, alpha_s, gamma_e, gamma_w", 5, "rad"),
-        "velocity": _arr("q dot", 5, "rad/s"),
-        "s4_position": _num("S4 angle", "rad"), "s4_velocity": _num("S4 velocity", "rad/s"),
-        "flags": _arr("per-slot ARM_JOINT_FLAGS", 6, kind="integer"),
-        "setpoint_seq": _num("ARM_SETPOINT.seq last applied", kind="integer")})),
-    "/arm/setpoint": ("armbridge.Setpoint", _schema("armbridge.Setpoint", {
-        "seq": _num("ARM_SETPOINT.seq", kind="integer"),
-        "state_seq": _num("ARM_JOINT_STATE.seq answered", kind="integer"),
-        "velocity": _arr("slot set-points S1,S2,S3,E,W,S4", 6, "rad/s"),
-        "zero": {"type": "boolean", "description": "zeros sent because not ACTIVE or faulted"}})),
-    "/patient/signals": ("armbridge.PatientSignals", _schema("armbridge.PatientSignals", {
-        "seq": _num("ARM_TRANSDUCER.seq", kind="integer"),
-        "t_device_ns": _num("device time", "ns", "integer"),
-        "raw": _arr("raw ADC counts", 4, kind="integer"), "u": _arr("u1, u2, u3 normalised", 3),
-        "v_w": _num("wrist speed", "m/s"), "phi": _num("azimuth", "rad"), "theta": _num("elevation", "rad"),
-        "buttons": _num("ARM_BUTTONS", kind="integer"), "selector": {"type": "string"},
-        "valid": {"type": "boolean"}, "reason": {"type": "string"}})),
-    "/synergy/status": ("armbridge.SynergyStatus", _schema("armbridge.SynergyStatus", {
-        "mode": {"type": "string"}, "memory": {"type": "object"}, "references": {"type": "object"},
-        "wrist_velocity": _arr("commanded wrist velocity", 3, "m/s"),
-        "scale": _num("scale factor in [0, 1]"), "limit": {"type": "string"}, "reason": {"type": "string"}})),
-    "/bridge/state": ("armbridge.BridgeState", _schema("armbridge.BridgeState", {
-        "state": {"type": "string"}, "previous": {"type": "string"}, "event": {"type": "string"},
-        "reason": {"type": "string"}})),
-    "/bridge/timing": ("armbridge.Timing", _schema("armbridge.Timing", {
-        "state_seq": _num("state answered", kind="integer"), "rx_ns": _num("receive", "ns", "integer"),
-        "tx_ns": _num("send", "ns", "integer"), "latency_ns": _num("tx - rx", "ns", "integer"),
-        "late": {"type": "boolean"}})),
-    "/link/stats": ("armbridge.LinkStats", _schema("armbridge.LinkStats", {
-        "link": {"type": "string"}, "up": {"type": "boolean"},
-        **{k: _num(k, kind="integer") for k in ("bytes_in", "bytes_out", "frames_in", "frames_out",
-                                                  "crc_errors", "seq_gaps", "signature_rejects",
-                                                  "reconnects", "dropped_by_recorder")}})),
-    "/tf": ("foxglove.FrameTransforms", _schema("foxglove.FrameTransforms", {
-        "transforms": {"type": "array", "items": {"type": "object"}}})),
-}
+_TIME = {"type": "object", "title": "time", "properties": {"sec": {"type": "integer"}, "nsec": {"type": "integer"}}}
+
+
+def _t(desc: str, legacy: bool) -> dict:
+    return _num(desc, "ns", "integer") if legacy else {**_TIME, "description": desc}
+
+
+def _schemas(legacy: bool) -> dict:
+    """The topic schemas; `legacy`: absolute times as integer ns (recordings before time objects)."""
+    dev = "t_device_ns" if legacy else "t_device"
+    rx, tx = ("rx_ns", "tx_ns") if legacy else ("t_rx", "t_tx")
+    return {
+        "/arm/joint_state": ("armbridge.JointState", _schema("armbridge.JointState", {
+            "seq": _num("ARM_JOINT_STATE.seq", kind="integer"),
+            dev: _t("device time of the encoder sample", legacy),
+            "position": _arr("q: gamma_s, beta_s, alpha_s, gamma_e, gamma_w", 5, "rad"),
+            "velocity": _arr("q dot", 5, "rad/s"),
+            "s4_position": _num("S4 angle", "rad"), "s4_velocity": _num("S4 velocity", "rad/s"),
+            "flags": _arr("per-slot ARM_JOINT_FLAGS", 6, kind="integer"),
+            "setpoint_seq": _num("ARM_SETPOINT.seq last applied", kind="integer")})),
+        "/arm/setpoint": ("armbridge.Setpoint", _schema("armbridge.Setpoint", {
+            "seq": _num("ARM_SETPOINT.seq", kind="integer"),
+            "state_seq": _num("ARM_JOINT_STATE.seq answered", kind="integer"),
+            "velocity": _arr("slot set-points S1,S2,S3,E,W,S4", 6, "rad/s"),
+            "zero": {"type": "boolean", "description": "zeros sent because not ACTIVE or faulted"}})),
+        "/patient/signals": ("armbridge.PatientSignals", _schema("armbridge.PatientSignals", {
+            "seq": _num("ARM_TRANSDUCER.seq", kind="integer"),
+            dev: _t("device time", legacy),
+            "raw": _arr("raw ADC counts", 4, kind="integer"), "u": _arr("u1, u2, u3 normalised", 3),
+            "v_w": _num("wrist speed", "m/s"), "phi": _num("azimuth", "rad"), "theta": _num("elevation", "rad"),
+            "buttons": _num("ARM_BUTTONS", kind="integer"), "selector": {"type": "string"},
+            "valid": {"type": "boolean"}, "reason": {"type": "string"}})),
+        "/synergy/status": ("armbridge.SynergyStatus", _schema("armbridge.SynergyStatus", {
+            "mode": {"type": "string"}, "memory": {"type": "object"}, "references": {"type": "object"},
+            "wrist_velocity": _arr("commanded wrist velocity", 3, "m/s"),
+            "scale": _num("scale factor in [0, 1]"), "limit": {"type": "string"}, "reason": {"type": "string"}})),
+        "/bridge/state": ("armbridge.BridgeState", _schema("armbridge.BridgeState", {
+            "state": {"type": "string"}, "previous": {"type": "string"}, "event": {"type": "string"},
+            "reason": {"type": "string"}})),
+        "/bridge/timing": ("armbridge.Timing", _schema("armbridge.Timing", {
+            "state_seq": _num("state answered", kind="integer"), rx: _t("receive", legacy),
+            tx: _t("send", legacy), "latency_ns": _num("tx - rx", "ns", "integer"),
+            "late": {"type": "boolean"}})),
+        "/link/stats": ("armbridge.LinkStats", _schema("armbridge.LinkStats", {
+            "link": {"type": "string"}, "up": {"type": "boolean"},
+            **{k: _num(k, kind="integer") for k in ("bytes_in", "bytes_out", "frames_in", "frames_out",
+                                                      "crc_errors", "seq_gaps", "signature_rejects",
+                                                      "reconnects", "dropped_by_recorder")}})),
+        "/tf": ("foxglove.FrameTransforms", _schema("foxglove.FrameTransforms", {
+            "transforms": {"type": "array", "items": {"type": "object"}}})),
+    }
+
+
+SCHEMAS = _schemas(legacy=False)
 
 
 @dataclass
@@ -127,6 +142,7 @@ class SessionSpec:
     tf_every: int = 20
     seed: int = 1
     t0_ns: int = 1_765_650_000_000_000_000
+    legacy_times: bool = False   # absolute times as integer ns, as recordings before time objects had
 
 
 @dataclass
@@ -274,7 +290,7 @@ def write_session(path: str | Path, spec: SessionSpec | None = None, *, chunk_si
         w = Writer(fh, chunk_size=chunk_size, compression=compression)
         w.start(profile="", library="armbridge 0.1.0")
         ch = {}
-        for topic, (name, schema) in SCHEMAS.items():
+        for topic, (name, schema) in _schemas(spec.legacy_times).items():
             sid = w.register_schema(name=name, encoding="jsonschema", data=schema)
             ch[topic] = w.register_channel(topic=topic, message_encoding="json", schema_id=sid)
         raw_topics = ["/mavlink/rx/arm", "/mavlink/tx/arm", "/mavlink/rx/transducer"]
@@ -295,6 +311,9 @@ def write_session(path: str | Path, spec: SessionSpec | None = None, *, chunk_si
             counts[topic] = counts.get(topic, 0) + 1
 
         arm, tdb, host = _Packer(1, 1), _Packer(1, 158), _Packer(1, 191)
+        stamp = int if spec.legacy_times else seconds_nanos
+        dev_key, rx_key, tx_key = ("t_device_ns", "rx_ns", "tx_ns") if spec.legacy_times else \
+            ("t_device", "t_rx", "t_tx")
         states = g["state"]
         prev_state = ""
         bias = np.array(spec.bias)
@@ -345,11 +364,11 @@ def write_session(path: str | Path, spec: SessionSpec | None = None, *, chunk_si
                 stats["arm"]["bytes_in"] += len(frame)
                 if k % int(spec.rate_hz) == 0:
                     put("/mavlink/rx/arm", th + 1000, arm.pack(armlink.MAVLink_heartbeat_message(
-                        armlink.MAV_TYPE_GENERIC, armlink.MAV_AUTOPILOT_INVALID, 0, 0, 4, 3)))
+                        armlink.MAV_TYPE_GENERIC, armlink.MAV_AUTOPILOT_GENERIC, 0, 0, 4, 3)))
                     put("/mavlink/tx/arm", th + 2000, host.pack(armlink.MAVLink_heartbeat_message(
                         armlink.MAV_TYPE_ONBOARD_CONTROLLER, armlink.MAV_AUTOPILOT_INVALID, 0, 0, 4, 3)))
             put("/arm/joint_state", th, {
-                "seq": k, "t_device_ns": int(t_dev[k]), "position": pos.tolist(), "velocity": vel.tolist(),
+                "seq": k, dev_key: stamp(int(t_dev[k])), "position": pos.tolist(), "velocity": vel.tolist(),
                 "s4_position": float(s4p), "s4_velocity": float(s4v), "flags": [0] * 6,
                 "setpoint_seq": max(k - 1, 0)}, pub=int(t_dev[k]))
             # patient signals
@@ -368,7 +387,7 @@ def write_session(path: str | Path, spec: SessionSpec | None = None, *, chunk_si
                 stats["transducer"]["frames_in"] += 1
                 stats["transducer"]["bytes_in"] += len(frame)
             put("/patient/signals", ts, {
-                "seq": k, "t_device_ns": int(t_dev[k]), "raw": raw, "u": [u1, u2, u3], "v_w": v_w,
+                "seq": k, dev_key: stamp(int(t_dev[k])), "raw": raw, "u": [u1, u2, u3], "v_w": v_w,
                 "phi": float(g["phi"][k]), "theta": float(g["theta"][k]), "buttons": 0, "selector": sel,
                 "valid": True, "reason": ""}, pub=int(t_dev[k]))
             m = mode[k] if active else "STOP"
@@ -399,7 +418,7 @@ def write_session(path: str | Path, spec: SessionSpec | None = None, *, chunk_si
                 stats["arm"]["frames_out"] += 1
                 stats["arm"]["bytes_out"] += len(frame)
             put("/arm/setpoint", tx, {"seq": k, "state_seq": k, "velocity": sp.tolist(), "zero": zero})
-            put("/bridge/timing", tx, {"state_seq": k, "rx_ns": th, "tx_ns": tx,
+            put("/bridge/timing", tx, {"state_seq": k, rx_key: stamp(th), tx_key: stamp(tx),
                                        "latency_ns": int(latency[k]), "late": bool(latency[k] > 1_000_000)})
             if k % spec.tf_every == 0:
                 put("/tf", th + 200_000, _tf(th, pos))

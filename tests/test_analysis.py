@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 
+from bridge.topics import JOINT_STATE, message_time_ns
 from bridge.analysis import analyze
 from bridge.recording import load_session
 from session_factory import A_M, L_M, SessionSpec, write_session
@@ -131,7 +132,7 @@ def _wrist_series(topics):
     pts = [fk_chain(m["position"]) for _, m in js]
     p = np.array([w for w, _ in pts])
     h = np.array([h for _, h in pts])
-    t = np.array([m["t_device_ns"] for _, m in js]) / 1e9
+    t = np.array([message_time_ns(JOINT_STATE, m, "t_device") for _, m in js]) / 1e9
     v = np.zeros_like(p)
     for k in range(len(p)):
         i, j = max(k - 1, 0), min(k + 1, len(p) - 1)

@@ -14,9 +14,9 @@ import time
 import numpy as np
 import pytest
 
-from bridge import synergy as syn
+from bridge import synergy as syn, topics
 from tests.e2e import (ARMBRIDGE, DaemonProcess, SimulatorProcess, angle_deg, encoder_tables, read_recording,
-                       recordings, run_session, wait_for, write_config)
+                       recordings, run_demo, run_session, wait_for, write_config)
 
 SIM_RELAXED = ["--param", "WD_TIMEOUT_MS=400"]
 DOCUMENTED_TOPICS = ["/arm/joint_state", "/arm/setpoint", "/patient/signals", "/synergy/status",
@@ -24,19 +24,14 @@ DOCUMENTED_TOPICS = ["/arm/joint_state", "/arm/setpoint", "/patient/signals", "/
 
 
 def _run_demo(tmp_path_factory, extra=()):
-    tmp = tmp_path_factory.mktemp("demo")
-    r = subprocess.run(ARMBRIDGE + ["demo", "--out", str(tmp), "--rate", "250", *extra], capture_output=True,
-                       text=True, timeout=180)
-    assert r.returncode == 0, f"demo failed:\n{r.stdout}\n{r.stderr[-3000:]}"
-    files = recordings(tmp)
-    assert len(files) == 1
-    return r.stdout, read_recording(files[0])
+    return run_demo(tmp_path_factory.mktemp("demo"), extra)
 
 
 @pytest.fixture(scope="module")
-def demo(tmp_path_factory):
-    """One full `armbridge demo` run (the README's first command), shared by the checks below."""
-    return _run_demo(tmp_path_factory)
+def demo(demo_run):
+    """One full `armbridge demo` run (the README's first command; tests/conftest.py, shared with
+    tests/test_interop.py), shared by the checks below."""
+    return demo_run
 
 
 @pytest.fixture(scope="module")
@@ -68,7 +63,8 @@ def _active_window(rec):
 
 def _kinematics(rec):
     js = rec.topics["/arm/joint_state"]
-    t = np.array([d["t_device_ns"] for _, d in js], dtype=np.float64) / 1e9
+    t = np.array([topics.message_time_ns(topics.JOINT_STATE, d, "t_device") for _, d in js],
+                 dtype=np.float64) / 1e9
     q = np.array([d["position"] for _, d in js])
     return np.array([lt for lt, _ in js]), t, q
 
@@ -99,13 +95,76 @@ def test_every_documented_topic_is_present_with_a_schema(demo):
     assert meta["version"] and len(meta["dialect_hash"]) == 64
 
 
+@pytest.mark.parametrize("which", ["demo", "bench_demo"])
+def test_the_recording_carries_the_effective_config(which, request):
+    """Without --config (the built-in defaults) and with one: the metadata `config_toml` and the
+    `config.toml` attachment hold the same text, and it loads back (bridge.config.from_mapping) to the
+    very configuration the daemon ran with (logs/README.md, "Metadata and attachments")."""
+    import dataclasses
+    import tomllib
+
+    from bridge.config import from_mapping, load_config
+
+    _, rec = request.getfixturevalue(which)
+    meta = rec.metadata["armbridge"]
+    text = meta["config_toml"]
+    assert text.strip(), "empty config_toml"
+    assert rec.attachments["config.toml"] == ("application/toml", text.encode())
+    source = meta["config_source"]
+    ran_with = load_config(None if source == "<defaults>" else source)
+    assert (which == "demo") == (source == "<defaults>")
+    recorded = from_mapping(tomllib.loads(text), source="recorded")
+    assert dataclasses.replace(recorded, source="", text="") == dataclasses.replace(ran_with, source="", text="")
+
+
+def _integers(value, path=""):
+    if isinstance(value, bool):
+        return
+    if isinstance(value, int):
+        yield path, value
+    elif isinstance(value, dict):
+        for k, v in value.items():
+            yield from _integers(v, f"{path}.{k}")
+    elif isinstance(value, list):
+        for i, v in enumerate(value):
+            yield from _integers(v, f"{path}[{i}]")
+
+
+def test_no_json_integer_a_javascript_reader_would_round(demo):
+    """Every integer in every JSON topic is exact in an IEEE double (|n| <= 2**53), so Foxglove and every
+    other JavaScript reader see the recorded value; absolute times are {sec, nsec} objects."""
+    _, rec = demo
+    worst = {}
+    for topic, msgs in rec.topics.items():
+        for _, d in msgs:
+            for path, n in _integers(d):
+                if abs(n) > 2**53:
+                    worst.setdefault(f"{topic}{path}", n)
+    assert not worst, f"integers above 2**53: {worst}"
+    d = rec.topics["/bridge/timing"][-1][1]
+    assert topics.time_ns(d["t_rx"]) > 1.6e18 and set(d["t_rx"]) == {"sec", "nsec"}
+
+
+def test_every_message_validates_against_its_recorded_schema(demo):
+    """Each typed topic's messages validate (jsonschema) against the schema document stored in the file."""
+    jsonschema = pytest.importorskip("jsonschema", reason="jsonschema is in the test extra")
+    _, rec = demo
+    for topic, msgs in rec.topics.items():
+        schema = json.loads(rec.schema_data[topic])
+        v = jsonschema.Draft202012Validator(schema)
+        for _, d in msgs[:: max(1, len(msgs) // 500)] + msgs[-1:]:
+            errs = sorted(v.iter_errors(d), key=str)
+            assert not errs, f"{topic}: {errs[0].message} at {list(errs[0].absolute_path)}"
+
+
 def test_one_setpoint_per_state_carrying_its_sequence(demo):
     _, rec = demo
     js_seq = rec.field("/arm/joint_state", "seq")
     sp_state_seq = rec.field("/arm/setpoint", "state_seq")
     assert np.array_equal(js_seq, sp_state_seq)
     timing = rec.topics["/bridge/timing"]
-    assert all(d["latency_ns"] == d["tx_ns"] - d["rx_ns"] >= 0 for _, d in timing)
+    assert all(d["latency_ns"] == topics.time_ns(d["t_tx"]) - topics.time_ns(d["t_rx"]) >= 0
+               for _, d in timing)
 
 
 def test_no_motion_before_arming(profile_demo):

@@ -13,6 +13,7 @@ import pyarrow.parquet as pq
 import pytest
 from mcap.reader import make_reader
 
+from bridge.topics import TIME_FIELDS, time_ns
 from session_factory import SessionSpec, write_session
 
 ARMBRIDGE = str(Path(sys.executable).with_name("armbridge"))
@@ -40,9 +41,11 @@ def _reference(path):
     return out
 
 
-def _flat(d, prefix=""):
+def _flat(d, prefix="", times=None):
     for k, v in d.items():
-        if isinstance(v, dict):
+        if times and k in times:  # a time object: one int64 ns column (topics.TIME_FIELDS)
+            yield times[k], time_ns(v)
+        elif isinstance(v, dict):
             yield from _flat(v, prefix + k + "_")
         else:
             yield prefix + k, v
@@ -65,7 +68,7 @@ def test_round_trip_every_topic(exported):
             continue
         cols = table.to_pydict()
         for i, (_, _, data) in enumerate(msgs):
-            for key, value in _flat(json.loads(data)):
+            for key, value in _flat(json.loads(data), times=TIME_FIELDS.get(topic)):
                 if isinstance(value, list) and value and isinstance(value[0], dict):
                     assert json.loads(cols[key + "_json"][i]) == value
                 elif value is None:

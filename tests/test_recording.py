@@ -11,6 +11,7 @@ from mcap.stream_reader import breakup_chunk
 from mcap.records import Message
 from mcap.writer import CompressionType
 
+from bridge import topics
 from bridge.recording import RecordingError, load_session
 from drivers import armlink
 from session_factory import SessionSpec, write_session
@@ -263,7 +264,8 @@ def test_file_written_by_the_recorder_loads(tmp_path):
     t0 = 1_765_650_000_000_000_000
     for k in range(40):
         t = t0 + k * 1_000_000
-        rec.write("/bridge/timing", t, {"state_seq": k, "rx_ns": t, "tx_ns": t + 250_000,
+        rec.write("/bridge/timing", t, {"state_seq": k, "t_rx": topics.seconds_nanos(t),
+                                       "t_tx": topics.seconds_nanos(t + 250_000),
                                        "latency_ns": 250_000 + k, "late": k == 7})
         rec.write_raw("arm", "rx", bytes([0xFD, k, 0]), t)
     rec.close()

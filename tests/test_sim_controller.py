@@ -35,7 +35,7 @@ def test_enable_disable_estop_acks_and_heartbeat_status():
     with connected(SimConfig(lockstep=True, lockstep_timeout_s=0.02)) as (sim, host):
         hb = _heartbeat(host)
         assert hb.system_status == al.MAV_STATE_STANDBY and not hb.base_mode & al.MAV_MODE_FLAG_SAFETY_ARMED
-        assert hb.custom_mode == al.ARM_CONTROLLER_STATE_DISABLED and hb.autopilot == al.MAV_AUTOPILOT_INVALID
+        assert hb.custom_mode == al.ARM_CONTROLLER_STATE_DISABLED and hb.autopilot == al.MAV_AUTOPILOT_GENERIC
         _enable(host)
         states = host.run(60, answer=lambda s: [0, 0, 0, 0.3, 0, 0])
         assert states[-1].flags[E] & al.ARM_JOINT_FLAGS_ENABLED

@@ -87,3 +87,24 @@ def test_param_table_rejects_bad_values():
             t.set(name, v)
     assert t.rejected == 4
     assert t.set("FLT_DROP", 0.5) == 0.5
+
+
+def test_a_stock_ground_station_targets_the_controller_without_being_told():
+    """pymavlink's mavutil (and MAVProxy, QGroundControl: the same rule) takes as its vehicle only a
+    HEARTBEAT whose autopilot is not MAV_AUTOPILOT_INVALID: the controller (1, 1) must be one, the
+    transducer board (1, 158) must not, so `param show/set` work with no --target flags."""
+    sim = Simulator(SimConfig(lockstep=False))
+    dev = sim.start()
+    m = mavutil.mavlink_connection(dev, baud=921600, source_system=255, source_component=190, dialect="common")
+    try:
+        seen = {}
+        deadline = time.monotonic() + 3.0
+        while time.monotonic() < deadline and len(seen) < 2:
+            hb = m.recv_match(type="HEARTBEAT", blocking=True, timeout=0.5)
+            if hb is not None:
+                seen[(hb.get_srcSystem(), hb.get_srcComponent())] = m.probably_vehicle_heartbeat(hb)
+        assert seen == {(1, 1): True, (1, 158): False}
+        assert m.sysid == 1  # mavutil locked onto the controller's system
+    finally:
+        m.close()
+        sim.stop()
