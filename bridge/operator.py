@@ -67,10 +67,19 @@ def _client_url(operator_url: str) -> str:
     return urllib.parse.urlunsplit(u._replace(query=urllib.parse.urlencode(query)))
 
 
+ARM_HELP = ("Ask a running daemon to arm: COMMAND_LONG MAV_CMD_COMPONENT_ARM_DISARM param1=1 to the daemon "
+            "(1, 191) on its operator link. The daemon arms only from DISARMED, with the patient's inputs at "
+            "neutral, the calibration confirmed and this sender allowed ([commands] cli_senders, signed when "
+            "signing is on); its STATUSTEXT replies say why not.")
+DISARM_HELP = ("Ask a running daemon to disarm: COMMAND_LONG MAV_CMD_COMPONENT_ARM_DISARM param1=0. Stop wins: "
+               "the daemon obeys a disarm from any sender whose frame its link accepts, in any state, and "
+               "sends zero set-points and disables the controller.")
+EXIT_HELP = "Exit 0 accepted, 1 refused or no COMMAND_ACK, 2 bad arguments (URL, key file, config)."
+
+
 def cli(argv: list[str], prog: str = "armbridge arm") -> int:
     arm = not prog.endswith("disarm")
-    ap = argparse.ArgumentParser(prog=prog, description=__doc__,
-                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(prog=prog, description=f"{ARM_HELP if arm else DISARM_HELP} {EXIT_HELP}")
     ap.add_argument("--to", metavar="URL",
                     help=f"daemon's operator link (default: [links] operator of --config, else {DEFAULT_URL})")
     ap.add_argument("--config", metavar="FILE", help="the daemon's TOML config: its signing key and operator link")

@@ -352,31 +352,34 @@ def message_time_ns(topic: str, message: dict, field: str) -> int | None:
 
 def ns_columns(topic: str, cols: dict) -> dict:
     """Columns of one topic (as bridge.recording.load_session makes them: a time object becomes "f.sec" and
-    "f.nsec") with each absolute time as one int64 ns column under its TIME_FIELDS name, for files of
-    either form. A message without the time gets NaN (and the column is float64)."""
+    "f.nsec") with each absolute time as one int64 ns column under its TIME_FIELDS name, in the time
+    object's place, for files of either form. A message without the time gets NaN (the column is then
+    float64)."""
     import numpy as np
 
     fields = TIME_FIELDS.get(topic)
-    if not fields:
-        return cols
-    out = dict(cols)
-    for field, ns_name in fields.items():
-        sec, nsec = out.pop(field + ".sec", None), out.pop(field + ".nsec", None)
-        out.pop(field, None)  # a requested field absent from every message: an all-NaN column
-        if sec is None or nsec is None:
-            continue  # an older recording: `ns_name` already holds integer ns
-        sec, nsec = np.asarray(sec), np.asarray(nsec)
-        if sec.dtype.kind in "iu" and nsec.dtype.kind in "iu":
-            t = sec.astype(np.int64) * 1_000_000_000 + nsec.astype(np.int64)
-        else:  # nulls (or a part without the field): float with NaN there
-            t = sec.astype(np.float64) * 1e9 + nsec.astype(np.float64)
-        old = out.get(ns_name)
-        if old is not None and len(old) == len(t) and np.asarray(old).dtype.kind in "iuf":
-            # parts of both forms concatenated: each row from whichever form it has
-            old = np.asarray(old)
-            if t.dtype.kind == "f":
-                t = np.where(np.isnan(t), old, t)
-        out[ns_name] = t
+    if not fields or not any(f + ".sec" in cols for f in fields):
+        return cols  # an older recording: the integer-ns columns are already there
+    out: dict = {}
+    for name, col in cols.items():
+        field = name[:-4] if name.endswith(".sec") else None
+        if field in fields:
+            nsec = cols.get(field + ".nsec")
+            if nsec is None:
+                continue
+            sec, nsec = np.asarray(col), np.asarray(nsec)
+            if sec.dtype.kind in "iu" and nsec.dtype.kind in "iu":
+                t = sec.astype(np.int64) * 1_000_000_000 + nsec.astype(np.int64)
+            else:  # nulls (or a part without the field): float with NaN there
+                t = sec.astype(np.float64) * 1e9 + nsec.astype(np.float64)
+            old = cols.get(fields[field])
+            if old is not None and t.dtype.kind == "f" and np.asarray(old).dtype.kind in "iuf":
+                t = np.where(np.isnan(t), old, t)  # parts of both forms: each row from the form it has
+            out[fields[field]] = t
+        elif name in fields or (name.endswith(".nsec") and name[:-5] in fields) or name in fields.values():
+            continue  # the pieces of a time, an all-NaN requested field, or the older column merged above
+        else:
+            out[name] = col
     return out
 
 

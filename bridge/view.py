@@ -17,9 +17,11 @@ from __future__ import annotations
 
 import argparse
 import logging
-from types import SimpleNamespace
+import os
+import shutil
 import sys
 import time
+from types import SimpleNamespace
 from pathlib import Path
 
 import numpy as np
@@ -125,8 +127,21 @@ def build(session: Session, rec, rate_3d_hz: float = 50.0) -> dict[str, int]:
     return rows
 
 
+def viewer_unavailable() -> str:
+    """Why a Rerun Viewer cannot be spawned here ("" when it can): rerun's spawn runs the `rerun`
+    executable from PATH, and on Linux a window needs $DISPLAY or $WAYLAND_DISPLAY."""
+    if shutil.which("rerun") is None:
+        return "no Rerun Viewer (the `rerun` executable is not on PATH)"
+    if sys.platform.startswith("linux") and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+        return "no display (neither DISPLAY nor WAYLAND_DISPLAY is set)"
+    return ""
+
+
 def cli(argv: list[str], prog: str = "armbridge view") -> int:
-    ap = argparse.ArgumentParser(prog=prog, description="Show a session in Rerun (3D arm, trails, time series).")
+    ap = argparse.ArgumentParser(prog=prog, description="Show a session in Rerun (3D arm, trails, time series). "
+                                 "Exit 0 ok, 1 a damaged recording (what is readable is shown) or no viewer "
+                                 "could be shown (no `rerun` on PATH, no display: use --save or --serve), "
+                                 "2 bad arguments or not a recording.")
     ap.add_argument("file", metavar="FILE", help="MCAP recording")
     out = ap.add_mutually_exclusive_group()
     out.add_argument("--save", metavar="OUT.rrd", help="write a .rrd file instead of showing it")
@@ -139,6 +154,13 @@ def cli(argv: list[str], prog: str = "armbridge view") -> int:
         if not d.is_dir():
             print(f"{prog}: error: --save {args.save}: directory {d} does not exist", file=sys.stderr)
             return 2
+    spawn = not args.save and not args.serve
+    if spawn:
+        why = viewer_unavailable()
+        if why:
+            print(f"{prog}: cannot show {args.file}: {why}; write a file with --save OUT.rrd (open it with "
+                  "`rerun OUT.rrd` where there is a screen) or serve it with --serve", file=sys.stderr)
+            return 1
     try:
         session = load_session(args.file, topics=VIEW_TOPICS, progress=sys.stderr.isatty())
     except RecordingError as err:
@@ -149,16 +171,22 @@ def cli(argv: list[str], prog: str = "armbridge view") -> int:
     import rerun as rr
 
     rec = rr.RecordingStream("armbridge", recording_id=Path(args.file).stem)
-    if args.save:
-        rec.save(args.save)
-    elif args.serve:
-        uri = rec.serve_grpc()
-        print(f"serving: {uri}  (connect with: rerun {uri})", flush=True)
-    else:
-        rec.spawn()
-    rows = build(session, rec, rate_3d_hz=args.rate_3d)
-    log.info("sent %s", rows)
-    rec.flush()
+    try:
+        if args.save:
+            rec.save(args.save)
+        elif args.serve:
+            uri = rec.serve_grpc()
+            print(f"serving: {uri}  (connect with: rerun {uri})", flush=True)
+        else:
+            rec.spawn()
+        rows = build(session, rec, rate_3d_hz=args.rate_3d)
+        log.info("sent %s", rows)
+        rec.flush()
+    except RuntimeError as err:  # the viewer died or never listened (gRPC timeout): say so in one line
+        first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+        print(f"{prog}: cannot show {args.file}: the Rerun Viewer did not take the recording ({first}); "
+              "use --save OUT.rrd or --serve", file=sys.stderr)
+        return 1
     if args.serve:
         try:
             while True:

@@ -10,7 +10,7 @@
     0 S1 (gamma_s), 1 S2 (beta_s), 2 S3 (alpha_s), 3 E (gamma_e), 4 W (gamma_w), 5 S4 (when actuated).
   Slots 0..4 are the paper's generalized coordinates q in its order, so q = position[:5].
 
-  Sizes are chosen against the link budget (docs/link-budget.md, drivers/dialect.py:link_budget):
+  Sizes are chosen against the link budget (docs/link.md "Link budget", drivers/dialect.py:link_budget):
   at 1 kHz state + transducer (device to host) use 63 % of 2 Mbaud, and at 500 Hz 68 % of 921600 baud.
 
   The vendored common.xml/standard.xml/minimal.xml in message_definitions/ are the copies shipped with

@@ -26,6 +26,7 @@ import logging
 import os
 import stat
 import struct
+import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -232,17 +233,18 @@ class ArmlinkMAVLink(codec.FastMAVLink):
 def cli(argv: list[str], prog: str) -> int:
     """`armbridge keygen [PATH]`: write a random 32-byte signing key with mode 0600."""
     ap = argparse.ArgumentParser(prog=prog, description="Write a random 32-byte MAVLink 2 signing key "
-                                 "(raw bytes, mode 0600). Give the same file to every component of the rig.")
+                                 "(raw bytes, mode 0600). Give the same file to every component of the rig. Exit 0 written, 2 the "
+                                 "file exists (without --force) or cannot be written.")
     ap.add_argument("path", nargs="?", default="armbridge.key", help="key file to create (default: %(default)s)")
     ap.add_argument("--force", action="store_true", help="overwrite an existing file")
     args = ap.parse_args(argv)
     try:
         write_key(args.path, overwrite=args.force)
     except FileExistsError:
-        print(f"{prog}: {args.path} exists (use --force to overwrite)")
-        return 1
+        print(f"{prog}: {args.path} exists (use --force to overwrite)", file=sys.stderr)
+        return 2
     except (OSError, SigningError) as err:
-        print(f"{prog}: cannot write {args.path}: {err}")
-        return 1
+        print(f"{prog}: cannot write {args.path}: {err}", file=sys.stderr)
+        return 2
     print(f"wrote a {KEY_LEN}-byte signing key to {args.path} (mode 0600)")
     return 0

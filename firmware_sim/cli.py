@@ -1,7 +1,8 @@
 """`armbridge sim`: run the loopback firmware simulator until SIGINT/SIGTERM.
 
 Prints exactly one line `device: <path>` (or `device: udp://127.0.0.1:PORT`, `device: tcp://...`) on
-stdout, flushed, once the link is ready; logs go to stderr. Exit 0 on SIGINT/SIGTERM, 2 on bad options.
+stdout, flushed, once the link is ready; logs go to stderr. Exit 0 on SIGINT/SIGTERM, 1 when the simulator
+stopped on an error, 2 on bad options.
 """
 
 from __future__ import annotations
@@ -69,7 +70,8 @@ def _pose(text: str) -> tuple[float, ...]:
 
 def build_parser(prog: str) -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog=prog, description="Loopback firmware simulator: motor controller "
-                                 "(sysid 1, compid 1) and transducer board (compid 158) over one paced link.")
+                                 "(sysid 1, compid 1) and transducer board (compid 158) over one paced link. "
+                                 "Exit 0 stopped by SIGINT/SIGTERM, 1 stopped on an error, 2 bad options.")
     link = ap.add_mutually_exclusive_group()
     link.add_argument("--pty", action="store_true", help="a PTY pair (default)")
     link.add_argument("--udp", type=int, metavar="PORT", help="listen on udp 127.0.0.1:PORT (0 = any free)")
@@ -116,10 +118,16 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
     f.add_argument("--corrupt", type=float, default=0.0, metavar="P", help="fraction of frames with a corrupted byte")
     f.add_argument("--latency-ms", type=float, default=0.0, help="added outgoing latency")
     f.add_argument("--disconnect", type=_t_d, metavar="T[:D]", help="link disappears at T s for D s")
-    f.add_argument("--enc-stuck", type=int, default=-1, metavar="SLOT")
-    f.add_argument("--enc-jump", type=int, default=-1, metavar="SLOT")
-    f.add_argument("--stall", type=int, default=-1, metavar="SLOT")
-    f.add_argument("--firmware-fault", action="store_true")
+    slots = "SLOT 0..5 = S1, S2, S3, E, W, S4 (the joint slots of docs/interfaces.md)"
+    f.add_argument("--enc-stuck", type=int, default=-1, metavar="SLOT",
+                   help=f"the encoder of joint {slots} reports a frozen count while the joint moves "
+                        "(FLT_ENC_STUCK; the host must detect it)")
+    f.add_argument("--enc-jump", type=int, default=-1, metavar="SLOT",
+                   help=f"the encoder of joint {slots} jumps (FLT_ENC_JUMP; the firmware flags ENCODER_FAULT)")
+    f.add_argument("--stall", type=int, default=-1, metavar="SLOT",
+                   help=f"joint {slots} is mechanically blocked (FLT_STALL; the firmware flags STALLED)")
+    f.add_argument("--firmware-fault", action="store_true",
+                   help="the controller is in FAULT from the start, torque off (FLT_FW=1)")
     f.add_argument("--at", type=_at, action="append", default=[], metavar="T:NAME=VALUE",
                    help="set parameter NAME at scenario time T s (e.g. --at 4:FLT_FW=1); repeatable")
     f.add_argument("--garbage", type=_n_at_t, metavar="N[@T]", help="burst of N garbage bytes at T s")

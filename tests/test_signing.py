@@ -176,7 +176,7 @@ def test_keygen_command_writes_a_private_random_key(tmp_path):
     assert len(key) == 32 and key != bytes(32)
     r2 = subprocess.run([*ARMBRIDGE, "keygen", str(p)], capture_output=True, text=True, timeout=60,
                         cwd=Path(__file__).resolve().parents[1])
-    assert r2.returncode == 1 and "exists" in r2.stdout
+    assert r2.returncode == 2 and "exists" in r2.stderr  # a usage error: README "Exit status"
     assert p.read_bytes() == key
     link = open_link("loop://keygen", signing=p)
     assert link.signing.key == key

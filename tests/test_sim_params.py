@@ -108,3 +108,37 @@ def test_a_stock_ground_station_targets_the_controller_without_being_told():
     finally:
         m.close()
         sim.stop()
+
+
+def _doc_rows(text: str, first_cell: str):
+    """Cells of the markdown table rows of docs/simulator.md whose first cell matches."""
+    import re
+    for line in text.splitlines():
+        cells = [c.strip() for c in line.strip().strip("|").split("|")]
+        if line.startswith("|") and re.fullmatch(first_cell, cells[0]):
+            yield cells
+
+
+def test_the_documented_parameter_defaults_are_the_firmware_defaults():
+    """docs/simulator.md's parameter tables state the defaults firmware_sim/params.py has (the hard stops
+    once read ±1.5 where the firmware has ±1.65)."""
+    from pathlib import Path
+
+    from firmware_sim.params import SLOTS, default_params
+
+    doc = (Path(__file__).resolve().parents[1] / "docs" / "simulator.md").read_text()
+    params = {p.name: p for p in default_params()}
+    per_slot = {c[0]: c[1:] for c in _doc_rows(doc, "|".join(SLOTS))}
+    assert sorted(per_slot) == sorted(SLOTS)
+    for slot, cells in per_slot.items():
+        for prefix, cell in zip(("KP", "KI", "TMAX", "VMAX", "AMAX", "PMIN", "PMAX"), cells, strict=True):
+            assert float(cell) == pytest.approx(params[f"{prefix}_{slot}"].value), f"{prefix}_{slot}"
+    checked = 0
+    for name_cell, default, *_ in _doc_rows(doc, r"`[A-Z_0-9]+`( / `[A-Z_0-9]+`)?"):
+        names = [n.strip("` ") for n in name_cell.split("/")]
+        values = [v.strip() for v in default.split("/")]
+        for n, v in zip(names, values, strict=True):
+            if n in params and not n.startswith("ENC_"):
+                assert float(v) == pytest.approx(params[n].value), n
+                checked += 1
+    assert checked >= 20

@@ -86,3 +86,31 @@ def test_view_missing_file_exit_2(tmp_path):
     out = subprocess.run([ARMBRIDGE, "view", str(tmp_path / "none.mcap"), "--save", str(tmp_path / "x.rrd")],
                          capture_output=True, text=True, timeout=60)
     assert out.returncode == 2 and "no such file" in out.stderr
+
+
+@pytest.mark.parametrize("case", ["no viewer on PATH", "viewer but no display"])
+def test_view_without_a_viewer_says_what_to_do_in_one_line(saved, tmp_path, case):
+    """`armbridge view FILE` on a headless machine: one clear line naming --save and --serve, exit
+    non-zero, promptly: no traceback, no gRPC timeout."""
+    import os
+    import shutil
+    import time
+
+    mcap_path = saved[0]
+    env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
+    bindir = str(Path(sys.executable).parent)
+    if case == "no viewer on PATH":
+        env["PATH"] = "/usr/bin:/bin"
+        if shutil.which("rerun", path=env["PATH"]):
+            pytest.skip("a rerun executable is installed system-wide")
+    else:
+        if not Path(bindir, "rerun").exists():
+            pytest.skip("rerun-sdk installed without its `rerun` executable")
+        env["PATH"] = bindir + os.pathsep + env.get("PATH", "")
+    t0 = time.monotonic()
+    out = subprocess.run([sys.executable, "-m", "bridge.cli", "view", str(mcap_path)], capture_output=True,
+                         text=True, timeout=60, env=env, cwd=tmp_path)
+    lines = out.stderr.strip().splitlines()
+    assert out.returncode == 1, out.stderr
+    assert len(lines) == 1 and "--save" in lines[0] and "--serve" in lines[0], out.stderr
+    assert "Traceback" not in out.stderr and time.monotonic() - t0 < 20
