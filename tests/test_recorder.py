@@ -33,11 +33,11 @@ NAN = float("nan")
 def sample_messages() -> dict[str, dict]:
     """One realistic message per typed topic, with non-finite values where the daemon could make them."""
     return {
-        topics.JOINT_STATE: {"seq": 7, "t_device_ns": 123_456_789, "position": [0.1, -0.2, 0.3, 1.2, NAN],
+        topics.JOINT_STATE: {"seq": 7, "t_device": topics.seconds_nanos(123_456_789), "position": [0.1, -0.2, 0.3, 1.2, NAN],
                              "velocity": [0.0, 0.01, -0.02, 0.5, float("inf")], "s4_position": -0.6,
                              "s4_velocity": 0.0, "flags": [0, 0, 0, 1, 0, 0], "setpoint_seq": 6},
         topics.SETPOINT: {"seq": 8, "state_seq": 7, "velocity": [0.0, 0.1, -0.1, 0.2, 0.0, 0.0], "zero": False},
-        topics.PATIENT_SIGNALS: {"seq": 3, "t_device_ns": 99, "raw": [49152, 32768, 16384, 32768],
+        topics.PATIENT_SIGNALS: {"seq": 3, "t_device": topics.seconds_nanos(99), "raw": [49152, 32768, 16384, 32768],
                                  "u": [1.0, 0.0, -1.0], "v_w": 0.15, "phi": 0.0, "theta": -math.pi / 2,
                                  "buttons": 1, "selector": "TANGENTIAL", "valid": True, "reason": ""},
         topics.SYNERGY_STATUS: {"mode": "TRANSLATORY",
@@ -47,7 +47,9 @@ def sample_messages() -> dict[str, dict]:
                                 "reason": "E at 2.0 rad/s"},
         topics.BRIDGE_STATE: {"state": "ACTIVE", "previous": "DISARMED", "event": "transition",
                               "reason": "arm request"},
-        topics.BRIDGE_TIMING: {"state_seq": 7, "rx_ns": 1000, "tx_ns": 1500, "latency_ns": 500, "late": False},
+        topics.BRIDGE_TIMING: {"state_seq": 7, "t_rx": topics.seconds_nanos(1_765_650_000_000_001_000),
+                                "t_tx": topics.seconds_nanos(1_765_650_000_000_001_500), "latency_ns": 500,
+                                "late": False},
         topics.LINK_STATS: {"link": "arm", "up": True, "bytes_in": 1, "bytes_out": 2, "frames_in": 3,
                             "frames_out": 4, "crc_errors": 5, "seq_gaps": 6, "signature_rejects": 7,
                             "reconnects": 8, "dropped_by_recorder": 9, "stale_rejects": 10,
