@@ -301,3 +301,17 @@ def test_an_operator_flood_neither_stalls_the_loop_nor_delays_stop(tmp_path):
     assert gaps[-1] < 0.1, f"the loop stalled for {gaps[-1] * 1e3:.0f} ms under the flood"
     assert took < 0.1, f"the safe stop took {took * 1e3:.0f} ms under the flood"
     assert any(s["event"] == "fault" for s in sess.states()), "the FAULT record was lost"
+
+
+def test_a_controller_enabled_behind_the_daemons_back_is_disabled_again(tmp_path):
+    """A ground station (or anyone on the line) enables the controller while the daemon is DISARMED: the
+    daemon disables it again as soon as a report says ENABLED, and the set-points stay zero."""
+    with FakeRig() as rig:
+        with Session(rig, tmp_path) as sess:
+            time.sleep(0.3)
+            t = rig.now()
+            rig.state = al.ARM_CONTROLLER_STATE_ENABLED   # not the daemon's doing
+            assert _wait(lambda: rig.disables(t) > 0, 1.0), "the drive stayed enabled behind the daemon's back"
+            assert _wait(lambda: rig.state == al.ARM_CONTROLLER_STATE_DISABLED, 1.0)
+            assert sess.daemon.supervisor.state.value == "DISARMED"
+            assert not rig.nonzero_setpoints()
