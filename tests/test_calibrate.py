@@ -215,6 +215,7 @@ def test_updated_config_creates_missing_tables():
                                                                  "full_scale": 900.0}
 
 
+@pytest.mark.slow  # run by .ci/run's second step (pytest -m slow), not the default run
 def test_against_the_simulator_calibration_scenario(tmp_path):
     """`armbridge sim --scenario calibration` + `armbridge calibrate --yes --out` with the default phase
     timings: neutral 32768 within 10 counts and full scale 16384 within 2 % on channels 0..2."""

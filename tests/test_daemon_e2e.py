@@ -316,6 +316,7 @@ def test_each_fault_trigger_stops_the_arm(tmp_path, sim_extra, words):
     _assert_fault_then_still(rec, words)
 
 
+@pytest.mark.slow  # run by .ci/run's second step (pytest -m slow), not the default run
 def test_pty_disappears_and_returns(tmp_path):
     """The simulator's PTY vanishes at 4 s for 1.5 s: the daemon survives, goes to FAULT, reconnects,
     and the arm stays still (set-points zero) without a re-arm."""
@@ -463,6 +464,7 @@ def test_operator_arms_and_disarms_over_command_long(tmp_path):
     assert any(s["reason"] == "armed by cli" for s in states if s["state"] == "ACTIVE"), states
 
 
+@pytest.mark.slow  # run by .ci/run's second step (pytest -m slow), not the default run
 def test_sighup_rotates_the_recording(tmp_path):
     """SIGHUP closes the current part and starts the next; both parts are complete, indexed files."""
     out = tmp_path / "logs"

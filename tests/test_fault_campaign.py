@@ -23,6 +23,7 @@ def _run(tmp_path, faults):
     return r
 
 
+@pytest.mark.slow  # run by .ci/run's second step (pytest -m slow), not the default run
 @pytest.mark.parametrize("fault, outcome", [
     (fc.Fault("fw", 4.0), "FAULT"),
     (fc.Fault("drop_all", 3.5, value=1.0), "FAULT"),
@@ -38,6 +39,7 @@ def test_single_fault_stops_or_is_survived_cleanly(tmp_path, fault, outcome):
         assert r.outcome == outcome and r.fault_transitions >= 1, (r.outcome, r.fault_reasons)
 
 
+@pytest.mark.slow  # run by .ci/run's second step (pytest -m slow), not the default run
 def test_seeded_combination(tmp_path):
     """A seeded 2-3 fault combination (the campaign's plan) ends safe and recorded."""
     faults = fc.plan(2, seed=3)[1]

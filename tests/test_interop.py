@@ -267,6 +267,7 @@ def _param_values(rec_path: Path, name: str) -> list[float]:
     return out
 
 
+@pytest.mark.slow  # run by .ci/run's second step (pytest -m slow), not the default run
 def test_mavproxy_routes_the_daemon_and_sets_a_simulator_parameter(tmp_path):
     """mavproxy.py --master=<simulator PTY> --out=<daemon>, no --target flags: it takes the controller
     (1, 1) as its vehicle, `param show` / `param set` work on it (the simulator's own answer carries the

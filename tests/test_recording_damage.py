@@ -413,6 +413,7 @@ def test_analyze_reports_damage_and_uses_the_rest(tmp_path):
 
 # -- past the list: random damage anywhere --------------------------------------------------------------
 
+@pytest.mark.slow  # run by .ci/run's second step (pytest -m slow), not the default run
 @pytest.mark.parametrize("how", ["bit", "bytes"])
 def test_random_damage_anywhere_costs_only_the_chunks_it_touches(original, tmp_path, how):
     """60 random single-bit flips, or 60 random ranges (4 B to 5 KB of zeros or noise), anywhere in the
