@@ -23,6 +23,13 @@ def live_threads() -> set[threading.Thread]:
     return set(threading.enumerate())
 
 
+def free_udp_port() -> int:
+    """A UDP port on 127.0.0.1 that nothing is bound to right now (bound, read, released)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
 def open_pty() -> tuple[int, str]:
     """A PTY pair in raw mode: (master fd, slave path); the slave fd itself is closed again."""
     master, slave = os.openpty()

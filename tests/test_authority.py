@@ -30,7 +30,7 @@ from drivers import armlink as al
 from drivers.signing import SigningConfig, write_key
 from tests.e2e import (ARMBRIDGE, RELAXED_CONFIG, DaemonProcess, read_recording, recordings, wait_for,
                        write_config)
-from tests.link_helpers import Packer, make_transport, recv_n
+from tests.link_helpers import Packer, free_udp_port, make_transport, recv_n
 
 KEY = bytes(range(7, 39))
 WRONG_KEY = bytes(range(140, 172))
@@ -42,12 +42,6 @@ SIM_RELAXED = ["--param", "WD_TIMEOUT_MS=400"]
 
 # --- helpers ---------------------------------------------------------------------------------------
 
-def _free_udp_port() -> int:
-    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    s.bind(("127.0.0.1", 0))
-    port = s.getsockname()[1]
-    s.close()
-    return port
 
 
 def _quiet_scenario(tmp: Path, presses: tuple = ()) -> Path:
@@ -170,7 +164,7 @@ def test_strangers_and_the_cli_ids_cannot_arm_when_sources_exclude_them(tmp_path
     Now a sender outside [commands] is DENIED and never arms, nor does the CLI's (255, 25) with any param3;
     a listed ground station still arms (the rig was armable all along), but only with param1 exactly 1
     (on 8161f93 param1 >= 0.5 armed), and a disarm from the stranger is obeyed (stop wins: docs/daemon.md)."""
-    port = _free_udp_port()
+    port = free_udp_port()
     out = tmp_path / "logs"
     cfg = write_config(tmp_path, base=RELAXED_CONFIG.replace("[daemon]\n", '[daemon]\nsources = ["button", "command"]\n'))
     wire = Wire()
@@ -221,7 +215,7 @@ def test_command_long_on_the_arm_link_cannot_arm(tmp_path):
     to the daemon's UDP socket, from a listed ground station's ids) armed the rig. Now only the links in
     [commands] links (the operator link by default) carry commands: the frame arrives (it is in the
     recording), is refused without a reply on the arm link, and the same command on the operator link arms."""
-    port = _free_udp_port()
+    port = free_udp_port()
     wire = Wire()
     try:
         with udp_sim(tmp_path, _quiet_scenario(tmp_path)) as url, \
@@ -289,7 +283,7 @@ def signed_operator_session(tmp_path_factory):
     --key-file`. Outcomes collected for the tests below (each is its own defect on 8161f93)."""
     tmp = tmp_path_factory.mktemp("signed_operator")
     key = _key_file(tmp)
-    port = _free_udp_port()
+    port = free_udp_port()
     out = tmp / "logs"
     cfg = write_config(tmp, f'[signing]\nkey_file = "{key}"\n')
     res = {}

@@ -34,6 +34,7 @@ from mcap.reader import make_reader
 
 from bridge import topics
 from tests.e2e import DaemonProcess, read_recording, recordings, write_config
+from tests.link_helpers import free_udp_port
 
 ROOT = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
@@ -203,10 +204,6 @@ def test_mavlogdump_decodes_the_daemon_traffic_with_the_dialect(recording, tmp_p
 
 
 # ---- MAVProxy: router and ground station -----------------------------------------------------------
-def _free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 class _Console:
@@ -277,7 +274,7 @@ def test_mavproxy_routes_the_daemon_and_sets_a_simulator_parameter(tmp_path):
     mavproxy = _tool("mavproxy.py")
     from bridge.demo import SimulatorProcess
 
-    daemon_port = _free_udp_port()
+    daemon_port = free_udp_port()
     cfg = write_config(tmp_path)
     with SimulatorProcess(scenario="demo", rate_hz=250, baud=921600, seed=1,
                           extra=["--param", "WD_TIMEOUT_MS=400"]) as sim:

@@ -18,6 +18,7 @@ from mcap.reader import make_reader
 
 from drivers import armlink
 from tests.e2e import ARMBRIDGE, DaemonProcess, SimulatorProcess, recordings, wait_for, write_config
+from tests.link_helpers import free_udp_port
 
 HOST = (1, 191)
 SETPOINT = armlink.MAVLINK_MSG_ID_ARM_SETPOINT
@@ -27,12 +28,6 @@ def _msgid(frame: bytes) -> int:
     return frame[7] | frame[8] << 8 | frame[9] << 16  # MAVLink 2 header (every frame here is v2)
 
 
-def _free_udp_port() -> int:
-    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    s.bind(("127.0.0.1", 0))
-    port = s.getsockname()[1]
-    s.close()
-    return port
 
 
 def _read(path):
@@ -59,7 +54,7 @@ def _heartbeats_from(frames, src) -> int:
 
 
 def test_link_stats_count_exactly_the_recorded_frames_heartbeats_included(tmp_path):
-    port = _free_udp_port()
+    port = free_udp_port()
     out = tmp_path / "logs"
     cfg = write_config(tmp_path)
     with SimulatorProcess(scenario="tremor", rate_hz=250, baud=921600, seed=1,

@@ -31,6 +31,7 @@ from mcap.reader import make_reader
 from bridge.demo import SimulatorProcess
 from drivers import armlink
 from tests.e2e import DaemonProcess, RELAXED_CONFIG, recordings, write_config
+from tests.link_helpers import free_udp_port
 from tests.mitm import Relay, pack_as
 
 STOP, TANGENTIAL, TRANSLATORY, FIXED_HAND = 0, 1, 2, 3
@@ -83,12 +84,6 @@ def write_scenario(tmp: Path, samples: list, name: str = "scenario.json") -> Pat
     return p
 
 
-def free_udp_port() -> int:
-    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    s.bind(("127.0.0.1", 0))
-    port = s.getsockname()[1]
-    s.close()
-    return port
 
 
 class Operator:
