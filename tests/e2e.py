@@ -3,6 +3,7 @@ recordings read back with the reference `mcap` reader."""
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import signal
@@ -13,6 +14,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+import pytest
 from mcap.reader import make_reader
 
 from bridge.demo import SimulatorProcess
@@ -44,6 +46,20 @@ def write_config(tmp: Path, extra: str = "", base: str = RELAXED_CONFIG) -> Path
     p = tmp / "test.toml"
     p.write_text(base + "\n" + extra)
     return p
+
+
+@contextlib.contextmanager
+def tmpfs(path: Path, options: str):
+    """A real tmpfs mounted at `path` with mount `options` ("size=2m", "ro,size=1m"), unmounted after;
+    the test is skipped where mounting is not allowed (needs root or CAP_SYS_ADMIN)."""
+    path.mkdir(parents=True, exist_ok=True)
+    res = subprocess.run(["mount", "-t", "tmpfs", "-o", options, "tmpfs", str(path)], capture_output=True, text=True)
+    if res.returncode != 0:
+        pytest.skip(f"cannot mount a tmpfs here (needs root / CAP_SYS_ADMIN): {res.stderr.strip()}")
+    try:
+        yield path
+    finally:
+        subprocess.run(["umount", "-l", str(path)], capture_output=True)
 
 
 @dataclass

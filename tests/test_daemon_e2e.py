@@ -16,7 +16,7 @@ import pytest
 
 from bridge import synergy as syn, topics
 from tests.e2e import (ARMBRIDGE, DaemonProcess, SimulatorProcess, angle_deg, encoder_tables, read_recording,
-                       recordings, run_demo, run_session, wait_for, write_config)
+                       recordings, run_demo, run_session, tmpfs, wait_for, write_config)
 
 SIM_RELAXED = ["--param", "WD_TIMEOUT_MS=400"]
 DOCUMENTED_TOPICS = ["/arm/joint_state", "/arm/setpoint", "/patient/signals", "/synergy/status",
@@ -373,12 +373,7 @@ def test_sigkill_loses_at_most_the_last_second(tmp_path):
 def test_disk_full_stops_recording_and_the_arm(tmp_path):
     """Recording onto a 3 MiB tmpfs: when it fills, recording stops with a clear error, the daemon
     brings the arm to a safe stop (FAULT: zero set-points) and what was written stays readable."""
-    mnt = tmp_path / "tiny"
-    mnt.mkdir()
-    r = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=3m", "tmpfs", str(mnt)], capture_output=True)
-    if r.returncode != 0:
-        pytest.skip(f"cannot mount a tmpfs here: {r.stderr.decode().strip()}")
-    try:
+    with tmpfs(tmp_path / "tiny", "size=3m") as mnt:
         out = mnt / "logs"
         cfg = write_config(tmp_path, "[recording]\nmin_free_bytes = 0\n")
         with SimulatorProcess(scenario="reach", rate_hz=500, baud=921600, seed=1, extra=SIM_RELAXED) as sim:
@@ -398,8 +393,6 @@ def test_disk_full_stops_recording_and_the_arm(tmp_path):
         assert r.returncode in (0, 3), r.stdout + r.stderr
         rec = read_recording(fixed)
         assert len(rec.topics["/arm/joint_state"]) > 100
-    finally:
-        subprocess.run(["umount", "-l", str(mnt)], capture_output=True)
 
 
 def _quat_to_matrix(r):

@@ -15,6 +15,7 @@ import bridge
 from bridge import recorder as recorder_mod
 from bridge.recorder import Recorder, RecorderConfig, RecorderError
 from bridge.recorder_process import ProcessRecorder
+from tests.e2e import tmpfs
 
 REPO = Path(bridge.__file__).resolve().parents[1]  # the tree under test, even from a copy of this file
 
@@ -22,14 +23,8 @@ REPO = Path(bridge.__file__).resolve().parents[1]  # the tree under test, even f
 @pytest.fixture
 def read_only_mount(tmp_path):
     """A real read-only filesystem (a tmpfs mounted ro); skipped where mounting is not allowed."""
-    mnt = tmp_path / "ro"
-    mnt.mkdir()
-    res = subprocess.run(["mount", "-t", "tmpfs", "-o", "ro,size=1m", "tmpfs", str(mnt)], capture_output=True,
-                         text=True)
-    if res.returncode != 0:
-        pytest.skip(f"cannot mount a tmpfs here (needs root / CAP_SYS_ADMIN): {res.stderr.strip()}")
-    yield mnt
-    subprocess.run(["umount", "-l", str(mnt)], capture_output=True)
+    with tmpfs(tmp_path / "ro", "ro,size=1m") as mnt:
+        yield mnt
 
 
 def _not_writable(tmp_path: Path) -> Path:

@@ -19,6 +19,7 @@ from bridge import recorder as recorder_mod
 from bridge import topics
 from bridge.recorder import DiskFullError, Recorder, RecorderConfig, RecorderError, part_path
 from bridge.recover import TolerantReader, recover
+from tests.e2e import tmpfs
 
 READERS = [SeekingReader, NonSeekingReader]
 METADATA = {
@@ -480,13 +481,7 @@ def test_unexpected_exception_on_recorder_thread_is_reported(tmp_path, monkeypat
 def test_real_tmpfs_filling_up(tmp_path):
     """On a real 2 MiB tmpfs the disk fills: the recorder stops with DiskFullError and on_error, and the
     file on the full disk is readable up to the last complete chunk and recoverable elsewhere."""
-    mnt = tmp_path / "tiny"
-    mnt.mkdir()
-    res = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=2m", "tmpfs", str(mnt)], capture_output=True,
-                         text=True)
-    if res.returncode != 0:
-        pytest.skip(f"cannot mount a tmpfs here (needs root / CAP_SYS_ADMIN): {res.stderr.strip()}")
-    try:
+    with tmpfs(tmp_path / "tiny", "size=2m") as mnt:
         errors = []
         rec = Recorder(RecorderConfig(out_dir=mnt, prefix="full", min_free_bytes=0, chunk_bytes=64_000),
                        METADATA, ATTACHMENTS, on_error=errors.append).start()
@@ -506,5 +501,3 @@ def test_real_tmpfs_filling_up(tmp_path):
         report = recover(rec.paths[0], tmp_path / "out.mcap")
         assert report.messages_recovered == written
         assert summary(tmp_path / "out.mcap").statistics.message_count == written
-    finally:
-        subprocess.run(["umount", str(mnt)], capture_output=True)

@@ -22,6 +22,7 @@ from bridge.recorder_process import ProcessRecorder
 from bridge.recover import TolerantReader, recover
 
 from test_recorder import ATTACHMENTS, METADATA, read_attachments, read_messages, read_metadata, sample_messages
+from tests.e2e import tmpfs
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -266,14 +267,8 @@ def test_child_killed_reports_an_error_and_keeps_what_was_written(tmp_path):
 
 @pytest.fixture
 def tiny_tmpfs(tmp_path):
-    mnt = tmp_path / "tiny"
-    mnt.mkdir()
-    res = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=1m", "tmpfs", str(mnt)], capture_output=True,
-                         text=True)
-    if res.returncode != 0:
-        pytest.skip(f"cannot mount a tmpfs here (needs root / CAP_SYS_ADMIN): {res.stderr.strip()}")
-    yield mnt
-    subprocess.run(["umount", "-l", str(mnt)], capture_output=True)
+    with tmpfs(tmp_path / "tiny", "size=1m") as mnt:
+        yield mnt
 
 
 def test_disk_full_in_the_child_calls_on_error_in_the_parent(tmp_path, tiny_tmpfs):
