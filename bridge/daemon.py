@@ -239,6 +239,7 @@ class Daemon:
         self._sample_neutral = False   # the latest fresh sample's own values at neutral (no filter)
         self._mode = None
         self._stop_request = ""
+        self._arm_acks: list = []  # (link, command, sender) of arm requests awaiting their verdict
         self._last_stats_ns = 0
         self._last_tf_ns = 0
         self._last_out = None
@@ -476,7 +477,11 @@ class Daemon:
             result = armlink.MAV_RESULT_UNSUPPORTED if source else armlink.MAV_RESULT_DENIED
         elif source in self.config.daemon.sources:
             self.supervisor.request_arm(source)
-            result = armlink.MAV_RESULT_ACCEPTED  # accepted for evaluation; /bridge/state tells
+            # the ACK carries the verdict: sent by _supervise once the request has been judged, so a tool
+            # never reads ACCEPTED for an arm the daemon then refuses (a stop in the same observation wins)
+            if link is self.operator or link.name in self.config.commands.links:
+                self._arm_acks.append((link, msg.command, sender))
+            return
         else:
             why = why or f"arm source {source!r} not allowed by [daemon] sources"
             result = armlink.MAV_RESULT_DENIED
@@ -616,6 +621,20 @@ class Daemon:
         for t in self.supervisor.update(obs):
             self._on_transition(t)
         self._sync_enable(now_ns)
+        if self._arm_acks:
+            self._ack_arm_requests()
+
+    def _ack_arm_requests(self) -> None:
+        """COMMAND_ACK for the arm requests the last update() judged: ACCEPTED if the rig is ACTIVE now,
+        TEMPORARILY_REJECTED if it refused (the reason went out as STATUSTEXT and on /bridge/state)."""
+        result = (armlink.MAV_RESULT_ACCEPTED if self.supervisor.state is State.ACTIVE
+                  else armlink.MAV_RESULT_TEMPORARILY_REJECTED)
+        acks, self._arm_acks = self._arm_acks, []
+        for link, command, sender in acks:
+            try:
+                link.send(armlink.MAVLink_command_ack_message(command, result, 0, 0, *sender))
+            except Exception as err:  # a reply that cannot be sent is logged, not a crash
+                log.error("COMMAND_ACK to %s/%s failed: %s", sender[0], sender[1], err)
 
     def _poll_calibration(self, now_ns: int) -> None:
         """Every 0.1 s: a reconnected arm link may be a rebooted (or another) controller: read again.

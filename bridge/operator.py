@@ -74,7 +74,8 @@ ARM_HELP = ("Ask a running daemon to arm: COMMAND_LONG MAV_CMD_COMPONENT_ARM_DIS
 DISARM_HELP = ("Ask a running daemon to disarm: COMMAND_LONG MAV_CMD_COMPONENT_ARM_DISARM param1=0. Stop wins: "
                "the daemon obeys a disarm from any sender whose frame its link accepts, in any state, and "
                "sends zero set-points and disables the controller.")
-EXIT_HELP = "Exit 0 accepted, 1 refused or no COMMAND_ACK, 2 bad arguments (URL, key file, config)."
+EXIT_HELP = ("Exit 0 accepted (for arm: the rig is ACTIVE), 1 refused or no COMMAND_ACK, 2 bad arguments "
+             "(URL, key file, config).")
 
 
 def cli(argv: list[str], prog: str = "armbridge arm") -> int:

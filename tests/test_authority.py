@@ -82,6 +82,10 @@ class Wire:
     def command(self, port: int, sender, param1=1.0, param3=0.0, key=None, wait_s=1.5) -> int | None:
         """Send an arm (param1 1) or disarm (0) request; the daemon's COMMAND_ACK result, or None."""
         self.send(port, _command_long(param1=param1, param3=param3), sender, key)
+        return self.ack(sender, wait_s)
+
+    def ack(self, sender, wait_s=1.5) -> int | None:
+        """The result of the next COMMAND_ACK addressed to `sender`, or None."""
         mav = al.MAVLink(None, 0, 0)
         mav.robust_parsing = True
         deadline = time.monotonic() + wait_s
@@ -191,6 +195,8 @@ def test_strangers_and_the_cli_ids_cannot_arm_when_sources_exclude_them(tmp_path
                 time.sleep(0.5)
                 assert "-> ACTIVE" not in d.log, d.log[-1500:]
                 assert wire.command(port, STRANGER, param1=0.0) == al.MAV_RESULT_ACCEPTED  # a stop: obeyed
+                # the stop is judged in its own observation (one tick); an arm in the same one is refused
+                time.sleep(0.2)
                 assert wire.command(port, GROUND_STATION) == al.MAV_RESULT_ACCEPTED
                 assert wait_for(lambda: "DISARMED -> ACTIVE" in d.log, 10), d.log[-2000:]
                 assert wire.command(port, STRANGER, param1=0.0) == al.MAV_RESULT_ACCEPTED
@@ -227,8 +233,15 @@ def test_command_long_on_the_arm_link_cannot_arm(tmp_path):
             time.sleep(1.0)
             assert d.supervisor.state.value == "DISARMED", d.summary.transitions
             assert wait_for(lambda: d.summary.commands_refused == 5, 10), d.summary.commands_refused
+            # a disarm and an arm in one datagram reach one observation: stop wins, and the arm's ACK says
+            # so (on 48277d5 it said ACCEPTED, for an arm the daemon then refused)
+            both = Packer(*STRANGER).pack(_command_long(param1=0.0)) + Packer(*GROUND_STATION).pack(_command_long())
+            wire.sock.sendto(both, ("127.0.0.1", port))
+            assert wire.ack(GROUND_STATION) == al.MAV_RESULT_TEMPORARILY_REJECTED
+            assert d.supervisor.state.value == "DISARMED", d.summary.transitions
+            # the ACK of an arm carries the verdict: ACCEPTED means ACTIVE already
             assert wire.command(port, GROUND_STATION) == al.MAV_RESULT_ACCEPTED
-            assert wait_for(lambda: d.supervisor.state.value == "ACTIVE", 10), d.summary.transitions
+            assert d.supervisor.state.value == "ACTIVE", d.summary.transitions
     finally:
         wire.close()
     rx = _raw_frames(d.recording.path, "/mavlink/rx/arm")
