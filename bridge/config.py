@@ -98,7 +98,7 @@ COMMAND_LINKS = ("operator", "arm", "transducer")
 @dataclass(frozen=True)
 class CommandsConfig:
     """Who may command the daemon: the link a COMMAND_LONG arrived on and its sender's ids (signed, when
-    signing is on) decide; nothing inside the command does. bridge.authority applies it."""
+    signing is on) decide; nothing inside the command does. bridge.daemon.authority applies it."""
 
     links: tuple = _f(("operator",), doc="links on which an arm request is obeyed (operator, arm, transducer); "
                                          "from any other link it is refused, counted and logged")

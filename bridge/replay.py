@@ -74,11 +74,11 @@ def _config_for(session, override: str | None):
 
 def reconstruct_ticks(session, config, syn) -> Ticks:
     """Decode the recorded rx frames in receive order and assemble each tick's synergy inputs."""
-    from bridge.inputs import InputAssembler
+    from bridge.daemon.inputs import InputAssembler
     from drivers.motor_controller import EncoderCalibration, decode_joint_state
     from drivers.transducer_board import decode_transducer as decode_sample
 
-    from bridge.monitor import FRESH, RESTART, StreamFreshness
+    from bridge.daemon.monitor import FRESH, RESTART, StreamFreshness
 
     cal = [EncoderCalibration(**asdict(config.encoders[n])) for n in JOINT_SLOTS]
     parsers: dict[str, armlink.MAVLink] = {}
@@ -107,7 +107,7 @@ def reconstruct_ticks(session, config, syn) -> Ticks:
             bad += 1
             log.debug("undecodable recorded frame at %d: %s", t_ns, err)
             continue
-        # with signing on the daemon acts on signed frames only (bridge.authority.trusted; frames with a
+        # with signing on the daemon acts on signed frames only (bridge.daemon.authority.trusted; frames with a
         # bad signature never reach the recording): the unsigned ones it let through for liveness are
         # skipped here too. One recorded record holds one frame; its incompat flags say "signed".
         unsigned = signing_on and not (len(data) > 2 and data[0] == 0xFD and data[2] & 0x01)
@@ -156,7 +156,7 @@ def reconstruct_ticks(session, config, syn) -> Ticks:
 
 
 def _newer_state_in_read(frames, i: int, fresh) -> bool:
-    """The daemon's rule (bridge.daemon.newer_state_queued) on a recording: the state at `i` was skipped
+    """The daemon's rule (bridge.daemon.loop.newer_state_queued) on a recording: the state at `i` was skipped
     if a later one of its read on the arm link would have been fresh. Frames of one read share the
     link's read id (recorded as their MCAP sequence); a recording made before the link's tap has none,
     and there the frames of one read are those with the same receive time."""

@@ -314,7 +314,7 @@ class Link(abc.ABC):
                  clock_ns: Callable[[], int] | None = None) -> None:
         self.url = url
         # host time stamped on frames in and out (Received.t_ns, Sent.t_ns); the daemon passes its
-        # monotonic bridge.clock.Clock.host_ns so a wall-clock step cannot age or freshen a frame
+        # monotonic bridge.daemon.clock.Clock.host_ns so a wall-clock step cannot age or freshen a frame
         self._clock_ns: Callable[[], int] = clock_ns or time.time_ns
         self.name = name or url
         self._parsed = parse_url(url, self.url_options)

@@ -415,8 +415,8 @@ def test_commands_section_is_validated(tmp_path, toml, words):
 
 
 def test_command_source_comes_from_link_and_sender_only():
-    """bridge.authority.command_source: the arm source of a (link, sender), or None and why."""
-    from bridge.authority import command_source, trusted
+    """bridge.daemon.authority.command_source: the arm source of a (link, sender), or None and why."""
+    from bridge.daemon.authority import command_source, trusted
     from bridge.config import CommandsConfig
     c = CommandsConfig()
     assert command_source(c, "operator", CLI_IDS) == ("cli", "")
@@ -433,7 +433,7 @@ def test_command_source_comes_from_link_and_sender_only():
 def test_the_cli_finds_the_daemon_and_the_key_from_its_config(tmp_path):
     """`armbridge arm --config F`: the key from [signing] key_file, the address from [links] operator
     without `listen`."""
-    from bridge.operator import _client_url, _target
+    from bridge.daemon.operator import _client_url, _target
     key = _key_file(tmp_path)
     p = tmp_path / "c.toml"
     p.write_text(f'[links]\noperator = "udp://127.0.0.1:14999?listen=1"\n[signing]\nkey_file = "{key}"\n')

@@ -16,7 +16,7 @@ from pathlib import Path
 import pytest
 
 from bridge.config import ConfigError, from_mapping
-from bridge.safety import Observation, State, Supervisor
+from bridge.daemon.safety import Observation, State, Supervisor
 from drivers import armlink
 from drivers.calibration_check import REL_TOL, WAITING, CalibrationCheck
 from drivers.codec import FastMAVLink

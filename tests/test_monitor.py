@@ -1,4 +1,4 @@
-"""bridge.monitor, pure: freshness by content, joint-state plausibility, the drive guard, the arming sample."""
+"""bridge.daemon.monitor, pure: freshness by content, joint-state plausibility, the drive guard, the arming sample."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from bridge.monitor import (FRESH, REPEAT, RESTART, SEQ_BACK, TIME_BACK, TIME_FROZEN, TIME_JUMP, DriveGuard,
+from bridge.daemon.monitor import (FRESH, REPEAT, RESTART, SEQ_BACK, TIME_BACK, TIME_FROZEN, TIME_JUMP, DriveGuard,
                             JointPlausibility, PlausibilityLimits, SetpointEcho, StreamFreshness,
                             instant_neutral)
 from bridge.synergy import ChannelCalibration

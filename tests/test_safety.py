@@ -3,7 +3,7 @@
 import pytest
 
 from bridge.config import DaemonConfig
-from bridge.safety import Observation, State, Supervisor
+from bridge.daemon.safety import Observation, State, Supervisor
 
 MS = 1_000_000
 

@@ -160,7 +160,7 @@ class SteppedClock:
         self.steps.append((time.time_ns(), self.wall_offset_ns, self.mono_offset_ns))
 
     def real_wall(self, label_ns: int) -> int:
-        """The real wall time of a recorded label. bridge.clock.Clock labels host times with the monotonic
+        """The real wall time of a recorded label. bridge.daemon.clock.Clock labels host times with the monotonic
         clock offset by one wall reading at start-up, so a wall step never moves a label and a monotonic
         step moves every later one: undo the monotonic offset in effect."""
         ends = [s[0] for s in self.steps[1:]] + [1 << 62]
@@ -171,8 +171,8 @@ class SteppedClock:
 
     def for_daemon(self):
         try:
-            from bridge.clock import Clock
-        except ImportError:  # base: no bridge.clock; Daemon(clock=...) then fails with a TypeError
+            from bridge.daemon.clock import Clock
+        except ImportError:  # base: no bridge.daemon.clock; Daemon(clock=...) then fails with a TypeError
             return types.SimpleNamespace(mono_ns=self.mono_ns, wall_ns=self.wall_ns)
         return Clock(mono_ns=self.mono_ns, wall_ns=self.wall_ns)
 

@@ -32,13 +32,13 @@ from pathlib import Path
 import numpy as np
 
 from bridge import __version__, topics
-from bridge.authority import command_source, trusted
-from bridge.clock import Clock
+from bridge.daemon.authority import command_source, trusted
+from bridge.daemon.clock import Clock
 from bridge.config import Config, ConfigError, load_config, to_toml, validate_for_run
-from bridge.inputs import InputAssembler
-from bridge.monitor import (FRESH, RESTART, DriveGuard, JointPlausibility, PlausibilityLimits, SetpointEcho,
+from bridge.daemon.inputs import InputAssembler
+from bridge.daemon.monitor import (FRESH, RESTART, DriveGuard, JointPlausibility, PlausibilityLimits, SetpointEcho,
                             StreamFreshness, describe, instant_neutral)
-from bridge.safety import Observation, State, Supervisor, Transition
+from bridge.daemon.safety import Observation, State, Supervisor, Transition
 from drivers import armlink
 from drivers.dialect import JOINT_SLOTS, dialect_hash
 from drivers.link import RateLimitedLog
@@ -82,7 +82,7 @@ class DaemonSummary:
     latency: "LatencyHistogram" = field(default_factory=lambda: LatencyHistogram())
     late_ticks: int = 0
     coalesced_states: int = 0  # joint states skipped because a newer one was already queued
-    stale_rejects: dict = field(default_factory=dict)  # stream -> {verdict: count} (bridge.monitor)
+    stale_rejects: dict = field(default_factory=dict)  # stream -> {verdict: count} (bridge.daemon.monitor)
     rate_limited: int = 0      # operator commands dropped by the per-link rate limit
     wrist_path_m: float = 0.0
     mode_changes: int = 0
@@ -163,7 +163,7 @@ class Daemon:
                                          signing=plan.signing, name=name, clock_ns=self.clock.host_ns)
         self.operator = None
         if plan.operator_url:
-            # signed like every other link: commands authenticate by their signature (bridge.authority)
+            # signed like every other link: commands authenticate by their signature (bridge.daemon.authority)
             self.operator = open_link(plan.operator_url, source_system=HOST[0], source_component=HOST[1],
                                       signing=plan.signing, heartbeat=True, name="operator",
                                       clock_ns=self.clock.host_ns)
@@ -256,7 +256,7 @@ class Daemon:
     def request_arm(self, source: str) -> None:
         """An arm request from `source` (button, command, cli), judged at the next supervision if
         `[daemon] sources` allows it. Callers establish the source; commands get theirs from
-        bridge.authority, never from the command itself."""
+        bridge.daemon.authority, never from the command itself."""
         if source in self.config.daemon.sources:
             self.supervisor.request_arm(source)
         else:
@@ -450,7 +450,7 @@ class Daemon:
 
     def _handle_command(self, rx, link) -> None:
         """A COMMAND_LONG to the daemon, from a trusted frame (signed when signing is on). Its authority is
-        the link it came on and its sender's ids (bridge.authority), never a field it carries. A disarm is
+        the link it came on and its sender's ids (bridge.daemon.authority), never a field it carries. A disarm is
         obeyed from any sender (stop wins; docs/daemon.md says why) and is never rate-limited; an arm
         request only from an operator whose source [daemon] sources allows, within the link's command
         rate. Refusals are counted and logged; the reply goes only on links configured for commands (on a
@@ -646,7 +646,7 @@ class Daemon:
         self._sync_enable(now_ns)
 
     def _sync_enable(self, now_ns: int) -> None:
-        """Enable/disable commands from bridge.monitor.DriveGuard: disable at start-up and on every disarm
+        """Enable/disable commands from bridge.daemon.monitor.DriveGuard: disable at start-up and on every disarm
         or fault, repeated until the controller confirms it; disable then enable on arming (a latched
         controller fault is cleared by disable)."""
         for cmd in self.drive.update(self.supervisor.want_enabled, now_ns):
@@ -834,7 +834,7 @@ def stop_queued(queued, signing_on: bool) -> bool:
 
 
 def newer_state_queued(queued, fresh: StreamFreshness) -> bool:
-    """True if a controller ARM_JOINT_STATE that would be fresh (bridge.monitor.StreamFreshness.peek,
+    """True if a controller ARM_JOINT_STATE that would be fresh (bridge.daemon.monitor.StreamFreshness.peek,
     against the state in hand) is among `queued` (frames of the same read, not yet handled): the daemon
     then skips the state in hand. A repeated, older or implausibly "newer" frame queued behind it does
     not count. bridge.replay applies the same rule to a recording."""

@@ -1,6 +1,6 @@
 """The daemon's input and encoder checks, pure: observations in, verdicts out (no clock, no I/O).
 
-Beside `bridge.safety` (the state machine) this module judges what comes in, so every rule can be
+Beside `bridge.daemon.safety` (the state machine) this module judges what comes in, so every rule can be
 unit-tested without processes; the daemon feeds it decoded frames with its own monotonic host times.
 
 - `StreamFreshness`: is a sample new? Judged by its content (seq and device time), never by its arrival:
