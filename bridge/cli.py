@@ -16,7 +16,7 @@ from bridge import __version__
 #: name -> (module, one-line help). Order is the order shown by --help.
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "demo": ("bridge.demo", "run the simulator and the daemon with a scripted patient, record to logs/"),
-    "run": ("bridge.daemon.loop", "the daemon: links -> synergy level -> set-points, with recording"),
+    "run": ("bridge.daemon.cli", "the daemon: links -> synergy level -> set-points, with recording"),
     "sim": ("firmware_sim.cli", "the loopback firmware simulator (motor controller + transducer board)"),
     "arm": ("bridge.daemon.operator", "ask a running daemon to arm (COMMAND_LONG on its operator link)"),
     "disarm": ("bridge.daemon.operator", "ask a running daemon to disarm"),

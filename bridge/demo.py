@@ -93,7 +93,8 @@ def cli(argv: list[str], prog: str = "armbridge demo") -> int:
     args = ap.parse_args(argv)
 
     from bridge.config import ConfigError, load_config
-    from bridge.daemon.loop import Daemon, install_signal_handlers, setup_logging
+    from bridge.daemon import Daemon
+    from bridge.daemon.cli import install_signal_handlers, setup_logging
 
     setup_logging(args.log_level)
     try:

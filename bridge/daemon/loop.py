@@ -1,44 +1,35 @@
-"""The bridge daemon: read -> update -> write, one tick per joint-state frame, with the safety state.
+"""The running daemon's wiring and loop: class Daemon.
 
-    armbridge run --link URL [--link URL] [--config rig.toml] [--operator URL] [--out DIR]
-
-Each ARM_JOINT_STATE frame triggers one synergy step and one ARM_SETPOINT that carries the sequence
-number and device time of the state it answers. The set-point is zero unless the safety supervisor is
-ACTIVE. Every frame in and out goes to the recorder (raw bytes, host times in ns, the link's read id)
-from one place: the recorder is each link's tap (drivers.link.Link.add_tap), registered once per link,
-so the link's own HEARTBEATs are recorded like every other frame; plus the typed topics of
-logs/README.md. The control loop never waits on disk: the recorder runs in its own process
-(bridge.recorder_process); the loop only appends encoded records to a buffer that it hands to a
-non-blocking pipe once per loop turn.
+Daemon opens the links, wires the devices (motor controller, transducer board), the synergy level, the
+safety supervisor and the recorder, and runs the loop: read -> supervise -> step -> set-point ->
+record, one tick per ARM_JOINT_STATE (docs/daemon.md "One tick"). Every rule it applies lives in its
+own module beside it (safety, monitor, authority, inputs); the messages it records are built by
+bridge.publish; `armbridge run` is bridge.daemon.cli.
 """
 
 from __future__ import annotations
 
-import argparse
 import functools
-import gc
 import json
 import logging
 import math
-import os
-import signal
-import socket
-import sys
 import threading
-import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
 
 from bridge import __version__, topics
+from bridge.config import Config, to_toml, validate_for_run
+from bridge.daemon import scheduling
 from bridge.daemon.authority import command_source, trusted
 from bridge.daemon.clock import Clock
-from bridge.config import Config, ConfigError, load_config, to_toml, validate_for_run
 from bridge.daemon.inputs import InputAssembler
-from bridge.daemon.monitor import (FRESH, RESTART, DriveGuard, JointPlausibility, PlausibilityLimits, SetpointEcho,
-                            StreamFreshness, describe, instant_neutral)
+from bridge.daemon.monitor import (FRESH, RESTART, DriveGuard, JointPlausibility, PlausibilityLimits,
+                                   SetpointEcho, StreamFreshness, describe, instant_neutral)
 from bridge.daemon.safety import Observation, State, Supervisor, Transition
+from bridge.daemon.summary import DaemonSummary
+from bridge.daemon.systemd import SdNotify
 from drivers import armlink
 from drivers.dialect import JOINT_SLOTS, dialect_hash
 from drivers.link import RateLimitedLog
@@ -70,61 +61,6 @@ _JOINT_FAULT_BITS = {
 _CONTROLLER_STATE_NAMES = {getattr(armlink, n): n[len("ARM_CONTROLLER_STATE_"):]
                            for n in dir(armlink) if n.startswith("ARM_CONTROLLER_STATE_") and
                            isinstance(getattr(armlink, n), int) and not n.endswith("_ENUM_END")}
-
-
-@dataclass
-class DaemonSummary:
-    """What a run did, for the demo's summary and for tests."""
-
-    duration_s: float = 0.0
-    ticks: int = 0
-    active_ticks: int = 0
-    latency: "LatencyHistogram" = field(default_factory=lambda: LatencyHistogram())
-    late_ticks: int = 0
-    coalesced_states: int = 0  # joint states skipped because a newer one was already queued
-    stale_rejects: dict = field(default_factory=dict)  # stream -> {verdict: count} (bridge.daemon.monitor)
-    rate_limited: int = 0      # operator commands dropped by the per-link rate limit
-    wrist_path_m: float = 0.0
-    mode_changes: int = 0
-    transitions: list = field(default_factory=list)  # (state, previous, event, reason)
-    faults: list = field(default_factory=list)       # reasons
-    recording: list = field(default_factory=list)    # paths
-    recorder_dropped: int = 0
-    recorder_high_water: int = 0
-    recorder_error: str | None = None
-    final_state: str = ""
-    commands_refused: int = 0    # COMMAND_LONGs to the daemon refused (not an operator, source not allowed)
-    unsigned_ignored: int = 0    # unsigned frames let through for liveness while signing is on: drove nothing
-
-    def latency_percentiles_us(self) -> tuple[float, float, float]:
-        h = self.latency
-        return (h.percentile_us(50), h.percentile_us(99), h.max_ns / 1e3 if h.count else math.nan)
-
-
-class LatencyHistogram:
-    """Receive -> send latencies in 1 µs bins up to 50 ms (and an overflow bin): constant memory over a
-    run of any length, percentiles exact to the bin (the recording keeps every tick's exact value)."""
-
-    BINS = 50_000
-
-    def __init__(self):
-        self.counts = np.zeros(self.BINS + 1, dtype=np.int64)
-        self.count = 0
-        self.max_ns = 0
-
-    def add(self, latency_ns: int) -> None:
-        b = latency_ns // 1000
-        self.counts[b if 0 <= b < self.BINS else self.BINS] += 1
-        self.count += 1
-        if latency_ns > self.max_ns:
-            self.max_ns = latency_ns
-
-    def percentile_us(self, p: float) -> float:
-        if not self.count:
-            return math.nan
-        rank = int(math.ceil(p / 100.0 * self.count))
-        b = int(np.searchsorted(np.cumsum(self.counts), max(rank, 1)))
-        return float(b) + 0.5 if b < self.BINS else self.max_ns / 1e3
 
 
 class Daemon:
@@ -243,7 +179,7 @@ class Daemon:
         self._last_tf_ns = 0
         self._last_out = None
         self._t0_ns = 0
-        self._notify = _SdNotify()
+        self._notify = SdNotify()
         self._cmdlog = RateLimitedLog(log)  # one line per kind of refusal per 5 s: a flood cannot flood the log
 
     # -- public ----------------------------------------------------------------------------------
@@ -266,13 +202,7 @@ class Daemon:
         """Run until stop(), a signal, or `duration_s` elapses. Always ends safe and recorded."""
         if hasattr(self.syn, "warmup"):
             self.syn.warmup()
-        # other threads (the recorder's status reader, the live view) may want the GIL: a short switch
-        # interval bounds how long they can hold the loop off (5 ms by default)
-        sys.setswitchinterval(0.0005)
-        # everything alive now (modules, config, compiled kernel) never becomes garbage: move it out of
-        # the collector's sight so the collections that do run during the loop stay short
-        gc.collect()
-        gc.freeze()
+        scheduling.quiet_interpreter()
         opened = []
         try:
             for link in self.links.values():
@@ -284,38 +214,17 @@ class Daemon:
             if self.recorder:
                 self.recorder.start()
             self._t0_ns = self.clock.host_ns()
-            self._realtime(self.config.daemon.realtime_priority)
+            scheduling.realtime(self.config.daemon.realtime_priority)
             self._notify.send("READY=1", f"STATUS=armbridge {__version__}: {self.supervisor.state.value}")
             self._loop(duration_s)
         finally:
             self._shutdown(opened)
         return self.summary
 
-    @staticmethod
-    def _realtime(priority: int) -> None:
-        """Run this (the control) thread under SCHED_FIFO at `priority`, as ros2_control's update loop
-        does: a frame that arrives while another process holds the CPU is then served at once instead of
-        after that process's time slice. SCHED_RESET_ON_FORK: threads and processes started from here
-        (the recorder's, the live view's) get normal scheduling. The loop sleeps between frames, and the
-        kernel's RT throttling (sched_rt_runtime_us) still bounds it if it ever spun."""
-        if priority <= 0:
-            return
-        try:
-            os.sched_setscheduler(0, os.SCHED_FIFO | getattr(os, "SCHED_RESET_ON_FORK", 0),
-                                  os.sched_param(priority))
-        except (OSError, AttributeError) as err:
-            log.warning("[daemon] realtime_priority = %d: cannot switch the control loop to SCHED_FIFO (%s); "
-                        "running with normal scheduling (needs root or CAP_SYS_NICE, e.g. systemd's "
-                        "CPUSchedulingPolicy=fifo or AmbientCapabilities=CAP_SYS_NICE)", priority, err)
-            return
-        log.info("control loop runs SCHED_FIFO, priority %d", priority)
-
     # -- the loop --------------------------------------------------------------------------------
     def _loop(self, duration_s: float | None) -> None:
         end_ns = None if duration_s is None else self._t0_ns + int(duration_s * 1e9)
         others = [l for n, l in self.links.items() if l is not self.arm_link]
-        watchdog_period_ns = self._notify.watchdog_period_ns
-        next_watchdog_ns = 0
         arm = self.arm_link
         while not self._stop.is_set():
             rx = arm.recv(timeout=0.005)
@@ -353,9 +262,7 @@ class Daemon:
                 self._write_stats(now)
             if self.recorder:
                 self.recorder.flush(self._flush_period_ns)  # at most one pipe write() per 2 ms
-            if watchdog_period_ns and now >= next_watchdog_ns:
-                next_watchdog_ns = now + watchdog_period_ns
-                self._notify.send("WATCHDOG=1", f"STATUS={self.supervisor.state.value}")
+            self._notify.watchdog(now, self.supervisor.state.value)
             if end_ns is not None and now >= end_ns:
                 break
 
@@ -864,114 +771,3 @@ def _frame_transforms(syn, q, geometry, t_ns) -> dict:
          "translation": {"x": p[0], "y": p[1], "z": p[2]},
          "rotation": {"x": qq[0], "y": qq[1], "z": qq[2], "w": qq[3]}}
         for i, (p, qq) in enumerate(zip(rel_p, quats))]}
-
-
-class _SdNotify:
-    """sd_notify(3) without a dependency: a datagram to $NOTIFY_SOCKET when systemd gave us one."""
-
-    def __init__(self):
-        self.addr = os.environ.get("NOTIFY_SOCKET", "")
-        if self.addr.startswith("@"):
-            self.addr = "\0" + self.addr[1:]
-        usec = os.environ.get("WATCHDOG_USEC", "")
-        # ping at half the watchdog period, as sd_watchdog_enabled(3) advises
-        self.watchdog_period_ns = int(usec) * 500 if usec.isdigit() and self.addr else 0
-        self.sock = None
-        if self.addr:
-            try:
-                self.sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
-            except OSError as err:
-                log.warning("sd_notify unavailable: %s", err)
-
-    def send(self, *lines: str) -> None:
-        if self.sock is None:
-            return
-        try:
-            self.sock.sendto("\n".join(lines).encode(), self.addr)
-        except OSError as err:
-            log.debug("sd_notify failed: %s", err)
-
-
-# -- CLI ------------------------------------------------------------------------------------------
-def setup_logging(level: str) -> None:
-    logging.basicConfig(level=getattr(logging, level.upper(), logging.INFO), stream=sys.stderr,
-                        format="%(asctime)s %(levelname)-7s %(name)s: %(message)s")
-
-
-def build_parser(prog: str) -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog=prog, description=__doc__,
-                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--link", action="append", default=[], metavar="URL",
-                    help="link URL (first: motor controller; second: transducer board if separate); "
-                         "overrides [links] in the config")
-    ap.add_argument("--config", metavar="FILE", help="TOML config (default: built-in simulator defaults)")
-    ap.add_argument("--operator", metavar="URL", help="operator command link, e.g. udp://127.0.0.1:14560?listen=1")
-    ap.add_argument("--out", metavar="DIR", help="recording folder (default: [recording] dir, logs/)")
-    ap.add_argument("--no-record", action="store_true", help="do not record")
-    ap.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
-    ap.add_argument("--rerun", metavar="ADDR", help="stream a decimated live view to a Rerun viewer")
-    ap.add_argument("--check-config", action="store_true", help="validate the config and exit")
-    ap.add_argument("--log-level", default="info", choices=["debug", "info", "warning", "error"])
-    return ap
-
-
-def _out_dir(config: Config, args) -> str | None:
-    """The recording folder `run` will use, or None when it records nothing."""
-    if args.no_record or not config.recording.enabled:
-        return None
-    return args.out or config.recording.dir
-
-
-def install_signal_handlers(daemon: Daemon) -> None:
-    def _stop(signum, frame):
-        log.info("signal %s: stopping", signal.Signals(signum).name)
-        daemon.stop()
-
-    signal.signal(signal.SIGINT, _stop)
-    signal.signal(signal.SIGTERM, _stop)
-    if hasattr(signal, "SIGHUP"):
-        signal.signal(signal.SIGHUP, lambda s, f: daemon.rotate())
-
-
-def cli(argv: list[str], prog: str = "armbridge run") -> int:
-    args = build_parser(prog).parse_args(argv)
-    setup_logging(args.log_level)
-    try:
-        config = load_config(args.config)
-    except ConfigError as err:
-        print(f"{prog}: {err}", file=sys.stderr)
-        return 2
-    urls = args.link or [u for u in (config.links.arm, config.links.transducer) if u]
-    operator_url = args.operator or config.links.operator
-    if args.check_config:
-        # the very checks Daemon() makes before it opens anything (bridge.config.validate_for_run)
-        try:
-            plan = validate_for_run(config, urls, operator_url, out_dir=_out_dir(config, args))
-        except ConfigError as err:
-            print(f"{prog}: {err}", file=sys.stderr)
-            return 2
-        for w in plan.warnings:
-            print(f"{config.source}: warning: {w}")
-        print(f"{config.source}: OK")
-        return 0
-    try:
-        daemon = Daemon(config, urls, operator_url=operator_url,
-                        record=False if args.no_record else None, out_dir=args.out, rerun=args.rerun)
-    except Exception as err:  # bad URL, unreadable key file, ...: a clear error, no traceback
-        print(f"{prog}: {err}", file=sys.stderr)
-        return 2
-    install_signal_handlers(daemon)
-    from bridge.recorder import RecorderError
-    try:
-        summary = daemon.run(duration_s=args.duration)
-    except RecorderError as err:  # the folder went bad between the check and the start: links are closed
-        print(f"{prog}: recording could not start: {err}", file=sys.stderr)
-        return 2
-    for path in summary.recording:
-        print(f"recording: {path}")
-    if summary.recording:
-        print(f"recorder: {summary.recorder_dropped} dropped, queue high water {summary.recorder_high_water}")
-    print(f"ticks: {summary.ticks}, late {summary.late_ticks}, coalesced {summary.coalesced_states} "
-          f"(stale joint states skipped: a newer one had arrived in the same read)")
-    print(f"commands refused: {summary.commands_refused}, unsigned frames ignored: {summary.unsigned_ignored}")
-    return 0
