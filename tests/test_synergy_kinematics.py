@@ -11,7 +11,7 @@ from hypothesis import strategies as st
 
 from bridge.synergy import (
     ArmGeometry, c0, c1, c1_branch, direction_angles, direction_vector, forward_kinematics, frames,
-    hand_direction, rotation_to_quaternion, wrist_position, wrist_velocity,
+    hand_direction, relative_frames, rotation_to_quaternion, wrist_point, wrist_position, wrist_velocity,
 )
 from bridge.synergy.converters import shoulder_direction_scalar
 from bridge.synergy.geometry import rot_x, rot_y, rot_z
@@ -85,6 +85,42 @@ def test_fk_is_vectorised_and_quaternions_are_unit():
     np.testing.assert_allclose(back, rot, atol=1e-9)
     with pytest.raises(ValueError):
         frames(np.zeros(4))
+
+
+def _quaternion_matrix(quat):
+    x, y, z, w = np.moveaxis(quat, -1, 0)
+    return np.stack([
+        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], -1),
+        np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], -1),
+        np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1)], -2)
+
+
+@settings(max_examples=60, deadline=None)
+@given(q_away)
+def test_wrist_point_is_wrist_position_of_one_pose(q):
+    """The scalar form (the daemon's per tick) and the vectorised form are one formula."""
+    geo = ArmGeometry(a=0.04, l=0.28)
+    p = wrist_point(q, geo)
+    assert isinstance(p, tuple) and all(type(c) is float for c in p)
+    np.testing.assert_allclose(p, wrist_position(np.array(q), geo), rtol=0, atol=1e-15)
+
+
+@settings(max_examples=40, deadline=None)
+@given(q_away)
+def test_relative_frames_compose_back_to_the_chain(q):
+    """The /tf chain: each frame relative to its parent; composed from the body frame they give frames()."""
+    pos, rot = frames(np.array(q), GEO)
+    rel_p, rel_q = relative_frames(q, GEO)
+    assert rel_p.shape == (7, 3) and rel_q.shape == (7, 4)
+    np.testing.assert_allclose(np.linalg.norm(rel_q, axis=-1), 1.0, atol=1e-12)
+    t_r, t_p = np.eye(3), np.zeros(3)
+    for i in range(7):
+        t_p = t_p + t_r @ rel_p[i]
+        t_r = t_r @ _quaternion_matrix(rel_q[i])
+        # rotation_to_quaternion's square roots lose digits near half turns (alpha_s up to 3 rad here),
+        # and the composed positions carry that error
+        np.testing.assert_allclose(t_p, pos[i], atol=1e-7)
+        np.testing.assert_allclose(t_r, rot[i], atol=1e-7)
 
 
 @settings(max_examples=150, deadline=None)

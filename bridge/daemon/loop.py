@@ -165,7 +165,7 @@ class Daemon:
         self._last_supervise_ns = 0
         self._peers_at_ns = -(1 << 62)
         self._peers_cached = (False, "not started")
-        self._last_wrist: np.ndarray | None = None
+        self._last_wrist: tuple[float, float, float] | None = None
         self._buttons_prev = 0
         self._stop_held = False
         self._controller_state = None
@@ -200,8 +200,7 @@ class Daemon:
 
     def run(self, duration_s: float | None = None) -> DaemonSummary:
         """Run until stop(), a signal, or `duration_s` elapses. Always ends safe and recorded."""
-        if hasattr(self.syn, "warmup"):
-            self.syn.warmup()
+        self.syn.warmup()
         scheduling.quiet_interpreter()
         opened = []
         try:
@@ -458,25 +457,15 @@ class Daemon:
         if self._mode is not None and mode != self._mode:
             sm.mode_changes += 1
         self._mode = mode
-        wrist = None
-        if hasattr(self.syn, "forward_kinematics"):
-            wrist = self._wrist(q)
-            if self._last_wrist is not None:
-                sm.wrist_path_m += math.dist(wrist, self._last_wrist)
-            self._last_wrist = wrist
+        wrist = self.syn.wrist_point(q, self.syn_config.geometry)
+        if self._last_wrist is not None:
+            sm.wrist_path_m += math.dist(wrist, self._last_wrist)
+        self._last_wrist = wrist
         self._last_out = out
         if self.recorder:
             self._record_tick(rx, js, q, qdot, s4, sample, out, vel, active, sent, latency, late, mode)
         if self.live_view is not None:
             self.live_view.offer(t_rx, q, out)
-
-    def _wrist(self, q) -> tuple[float, float, float]:
-        """Wrist position (A.1), scalar math: cheaper than the vectorised FK for one sample."""
-        g = self.syn_config.geometry
-        gs, bs, ge = q[0], q[1], q[3]
-        big_r = 2 * g.a + 2 * g.l * math.cos(ge / 2)
-        rho = g.a + math.cos(bs) * big_r
-        return (math.cos(gs) * rho, math.sin(gs) * rho, -math.sin(bs) * big_r)
 
     def _controller_fault(self) -> str:
         flags = self._controller_fault_flags
@@ -755,14 +744,9 @@ def newer_state_queued(queued, fresh: StreamFreshness) -> bool:
 
 
 def _frame_transforms(syn, q, geometry, t_ns) -> dict:
-    """The arm as a foxglove.FrameTransforms chain world -> s1 -> ... -> hand, from forward kinematics
-    (one vectorised pass: relative poses of all 7 frames, one quaternion conversion)."""
-    pos, rot = syn.frames(q, geometry)
-    parent_r = np.concatenate([np.eye(3)[None], rot[:-1]])
-    parent_p = np.concatenate([np.zeros((1, 3)), pos[:-1]])
-    rel_r = np.einsum("nji,njk->nik", parent_r, rot)          # parent^T @ child
-    rel_p = np.einsum("nji,nj->ni", parent_r, pos - parent_p)  # parent^T @ (child - parent)
-    quats = syn.rotation_to_quaternion(rel_r).tolist()
+    """The arm as a foxglove.FrameTransforms chain world -> s1 -> ... -> hand (bridge.synergy.relative_frames)."""
+    rel_p, quats = syn.relative_frames(q, geometry)
+    quats = quats.tolist()
     rel_p = rel_p.tolist()
     stamp = {"sec": int(t_ns // 1_000_000_000), "nsec": int(t_ns % 1_000_000_000)}
     names = ("world",) + tuple(syn.FRAME_NAMES)

@@ -10,7 +10,8 @@ from bridge.synergy.config import SynergyConfig
 from bridge.synergy.converters import c0, c1, c1_branch
 from bridge.synergy.geometry import (
     FRAME_NAMES, SLOTS, ArmGeometry, JointLimit, JointLimits, direction_angles, direction_vector,
-    forward_kinematics, frames, hand_direction, rotation_to_quaternion, wrist_position, wrist_velocity,
+    forward_kinematics, frames, hand_direction, relative_frames, rotation_to_quaternion, wrist_point,
+    wrist_position, wrist_velocity,
 )
 from bridge.synergy.limits import LIMIT_NAMES, LimitMargins
 from bridge.synergy.signals import ChannelCalibration, SignalMapping, calibrate_channel, normalise
@@ -25,6 +26,6 @@ __all__ = [
     "LIMIT_NAMES", "LimitMargins", "MovementType", "SLOTS", "SignalMapping", "SynergyConfig",
     "SynergyInputs", "SynergyOutput", "SynergyState", "c0", "c1", "c1_branch", "calibrate_channel",
     "direction_angles", "direction_vector", "forward_kinematics", "frames", "hand_direction", "normalise",
-    "pack_batch", "pack_inputs", "rotation_to_quaternion", "step", "step_batch", "step_batch_raw",
-    "unpack_batch", "warmup", "wrist_position", "wrist_velocity",
+    "pack_batch", "pack_inputs", "relative_frames", "rotation_to_quaternion", "step", "step_batch",
+    "step_batch_raw", "unpack_batch", "warmup", "wrist_point", "wrist_position", "wrist_velocity",
 ]

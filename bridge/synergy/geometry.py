@@ -142,13 +142,23 @@ def forward_kinematics(q, geometry: ArmGeometry = ArmGeometry()) -> dict:
             "wrist": pos[..., 5, :], "hand": rot[..., 6, :, 0], "rotations": rot, "positions": pos}
 
 
+def _wrist(gs, bs, ge, a, l, cos, sin):  # noqa: E741
+    # A.1 once, for numpy's cos/sin (arrays) and math's (one pose)
+    big_r = 2 * a + 2 * l * cos(ge / 2)
+    rho = a + cos(bs) * big_r
+    return cos(gs) * rho, sin(gs) * rho, -sin(bs) * big_r
+
+
 def wrist_position(q, geometry: ArmGeometry = ArmGeometry()):
     """Closed-form wrist position (A.1, corrected): rho = a + cos(beta_s)·R, R = 2a + 2l·cos(gamma_e/2)."""
     q = np.asarray(q, dtype=float)
-    gs, bs, ge = q[..., 0], q[..., 1], q[..., 3]
-    big_r = 2 * geometry.a + 2 * geometry.l * np.cos(ge / 2)
-    rho = geometry.a + np.cos(bs) * big_r
-    return np.stack([np.cos(gs) * rho, np.sin(gs) * rho, -np.sin(bs) * big_r], -1)
+    return np.stack(_wrist(q[..., 0], q[..., 1], q[..., 3], geometry.a, geometry.l, np.cos, np.sin), -1)
+
+
+def wrist_point(q, geometry: ArmGeometry = ArmGeometry()) -> tuple[float, float, float]:
+    """`wrist_position` of one pose (q: 5 angles, rad) as three floats (m), in scalar math: a tenth of the
+    vectorised form's cost for a single sample (the daemon's per-tick wrist path)."""
+    return _wrist(float(q[0]), float(q[1]), float(q[3]), geometry.a, geometry.l, math.cos, math.sin)
 
 
 def wrist_velocity(q, qdot, geometry: ArmGeometry = ArmGeometry()):
@@ -191,6 +201,19 @@ def direction_vector(phi, theta):
     """Unit vector (cos φ cos ϑ, sin φ cos ϑ, -sin ϑ) (A.3 / B.1); ϑ > 0 points down."""
     phi, theta = np.broadcast_arrays(np.asarray(phi, float), np.asarray(theta, float))
     return np.stack([np.cos(phi) * np.cos(theta), np.sin(phi) * np.cos(theta), -np.sin(theta)], -1)
+
+
+def relative_frames(q, geometry: ArmGeometry = ArmGeometry()):
+    """The pose of each frame of `frames` relative to its parent (s1's parent: the body frame) for one
+    pose q (5 angles, rad): translations (7, 3) m and rotations as unit quaternions (7, 4) (x, y, z, w),
+    in FRAME_NAMES order; the /tf chain (bridge.publish). One vectorised pass: all 7 relative poses, one
+    quaternion conversion."""
+    pos, rot = frames(q, geometry)
+    parent_r = np.concatenate([np.eye(3)[None], rot[:-1]])
+    parent_p = np.concatenate([np.zeros((1, 3)), pos[:-1]])
+    rel_r = np.einsum("nji,njk->nik", parent_r, rot)          # parent^T @ child
+    rel_p = np.einsum("nji,nj->ni", parent_r, pos - parent_p)  # parent^T @ (child - parent)
+    return rel_p, rotation_to_quaternion(rel_r)
 
 
 def rotation_to_quaternion(r):
