@@ -207,8 +207,7 @@ def replay(path_or_paths, config_path: str | None = None) -> tuple[ReplayResult,
     active = ~rec_zero[:m]
     batch["active"] = active
     outs, _ = syn.step_batch(config.synergy, syn.SynergyState.initial(), batch)
-    replayed = np.where(active[:, None], outs["qdot_cmd"], 0.0)
-    replayed = np.where(np.all(np.isfinite(replayed), axis=1, keepdims=True), replayed, 0.0)
+    replayed = sent_velocities(outs, active)
     recorded = rec_vel[:m]
     same = (replayed == recorded) | (np.isnan(replayed) & np.isnan(recorded))
     diverging = ~np.all(same, axis=1)
@@ -224,6 +223,13 @@ def replay(path_or_paths, config_path: str | None = None) -> tuple[ReplayResult,
                                 "abs_diff": float(diff[k, j])}
     res.wire_identical = _compare_wire(session, replayed, rec_seq[:m], sp)
     return res, session, config, ticks
+
+
+def sent_velocities(outs: dict, active: np.ndarray) -> np.ndarray:
+    """The set-points the daemon sends for step_batch's outputs: zero unless active, and never a non-finite
+    one (the daemon then sends zeros and faults)."""
+    vel = np.where(active[:, None], outs["qdot_cmd"], 0.0)
+    return np.where(np.all(np.isfinite(vel), axis=1, keepdims=True), vel, 0.0)
 
 
 def _velocity_matrix(sp) -> np.ndarray:
@@ -257,52 +263,32 @@ def _compare_wire(session, replayed, state_seq, sp) -> bool | None:
 
 # -- what-if -----------------------------------------------------------------------------------------
 def write_whatif(session, config, ticks: Ticks, outs: dict, active: np.ndarray, out_dir: Path) -> list[str]:
-    """A new recording: the original raw rx frames plus the set-points and status of the new config."""
-    from bridge import __version__
-    from bridge import topics
-    from bridge.config import to_toml
+    """A new recording: the original raw rx frames plus the set-points and status of the new config, with
+    the daemon's metadata for that config (bridge.publish) and `replay_of`."""
+    from bridge import publish, topics
+    from bridge.daemon.clock import Clock
     from bridge.recorder import Recorder, RecorderConfig
-    from drivers.dialect import dialect_hash
 
-    meta = {"armbridge": {"version": __version__, "dialect_hash": dialect_hash(),
-                          "started_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-                          "config_toml": to_toml(config), "config_source": config.source,
-                          "replay_of": ",".join(session.paths), "calibration": ""},
-            "geometry": {"a": repr(float(config.synergy.geometry.a)), "l": repr(float(config.synergy.geometry.l)),
-                         "limits": "{}"}}
+    meta = publish.metadata(config, Clock().utc_label(), replay_of=",".join(session.paths))
     stem = Path(session.paths[0]).stem + "-whatif"
     rec = Recorder(RecorderConfig(out_dir=out_dir, prefix=stem), metadata=meta,
-                   attachments={topics.ATTACHMENT_CONFIG: (topics.ATTACHMENT_CONFIG_MEDIA_TYPE,
-                                                           to_toml(config).encode())})
+                   attachments=publish.attachments(config))
     rec.start()
     try:
         for t_ns, link, direction, data, read_id in session.iter_raw(read_ids=True):
             if direction == "rx":
                 rec.write_raw(link, "rx", bytes(data), t_ns, read_id)
-        qd = np.where(active[:, None], outs["qdot_cmd"], 0.0)
-        for k in range(len(qd)):
+        qd = sent_velocities(outs, active)
+        for k, status in enumerate(publish.synergy_status_rows(outs)):
             t = int(ticks.rx_ns[k])
-            rec.write("/arm/setpoint", t, {"seq": k + 1, "state_seq": int(ticks.state_seq[k]),
-                                           "velocity": [float(x) for x in qd[k]], "zero": bool(not active[k])})
-            rec.write("/synergy/status", t, {
-                "mode": ("STOP", "TANGENTIAL", "TRANSLATORY", "FIXED_HAND")[int(outs["mode"][k])]
-                if 0 <= int(outs["mode"][k]) <= 3 else "STOP",
-                "memory": {"phi": _num(outs["memory_phi"][k]), "theta": _num(outs["memory_theta"][k]),
-                           "alpha_s": _num(outs["memory_alpha_s"][k]), "gamma_w": _num(outs["memory_gamma_w"][k])},
-                "references": {"alpha_s": _num(outs["ref_alpha_s"][k]), "gamma_w": _num(outs["ref_gamma_w"][k])},
-                "wrist_velocity": [float(x) for x in outs["wrist_velocity"][k]], "scale": float(outs["scale"][k]),
-                "limit": str(outs["limit"][k]), "reason": str(outs["reason"][k])})
+            rec.write(topics.SETPOINT, t, publish.setpoint(k + 1, int(ticks.state_seq[k]), qd[k], not active[k]))
+            rec.write(topics.SYNERGY_STATUS, t, status)
             if k % 4096 == 4095:
                 while rec.stats.enqueued - rec.stats.written > 32768:  # keep the queue from overflowing
                     time.sleep(0.01)
     finally:
         rec.close()
     return [str(p) for p in rec.stats.files]
-
-
-def _num(x):
-    x = float(x)
-    return x if math.isfinite(x) else None
 
 
 # -- feeding a live daemon ---------------------------------------------------------------------------

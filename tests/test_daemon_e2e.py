@@ -268,6 +268,36 @@ def test_replay_of_the_demo_is_bit_exact(demo):
     assert "bit-identical" in r.stdout
 
 
+def test_a_whatif_replay_with_the_recorded_config_records_what_the_daemon_recorded(demo, tmp_path):
+    """`replay --config` with the very config the demo ran with: the what-if recording's per-tick topics
+    equal the daemon's field by field, and its metadata and attachment are the daemon's (bridge.publish
+    builds both); only the start time, the config's source and `replay_of` differ."""
+    _, rec = demo
+    cfg = tmp_path / "recorded.toml"
+    cfg.write_text(rec.metadata["armbridge"]["config_toml"])
+    out = tmp_path / "whatif"
+    r = subprocess.run(ARMBRIDGE + ["replay", str(rec.path), "--config", str(cfg), "--out", str(out)],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert " 0 differ from the recording" in r.stdout, r.stdout
+    (path,) = recordings(out)
+    whatif = read_recording(path)
+    for topic in (topics.SETPOINT, topics.SYNERGY_STATUS):
+        recorded = [d for _, d in rec.topics[topic]]
+        replayed = [d for _, d in whatif.topics[topic]]
+        assert len(replayed) == len(recorded) > 1000, topic
+        for k, (a, b) in enumerate(zip(recorded, replayed)):
+            assert a == b, (topic, k, a, b)
+    assert whatif.schemas == {t: rec.schemas[t] for t in whatif.schemas}
+    ours, theirs = dict(whatif.metadata["armbridge"]), dict(rec.metadata["armbridge"])
+    assert ours.pop("replay_of") == str(rec.path)
+    assert ours.pop("config_source") == f"{cfg}" and theirs.pop("config_source") == "<defaults>"
+    ours.pop("started_utc"), theirs.pop("started_utc")
+    assert ours == theirs
+    assert whatif.metadata["geometry"] == rec.metadata["geometry"]
+    assert whatif.attachments == rec.attachments
+
+
 def test_arming_is_refused_with_a_non_neutral_input(tmp_path):
     """The patient presses ARM while pushing u1: the request is refused and the arm never moves."""
     scen = tmp_path / "pushing.json"

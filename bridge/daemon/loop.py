@@ -10,7 +10,6 @@ bridge.publish; `armbridge run` is bridge.daemon.cli.
 from __future__ import annotations
 
 import functools
-import json
 import logging
 import math
 import threading
@@ -19,8 +18,8 @@ from pathlib import Path
 
 import numpy as np
 
-from bridge import __version__, topics
-from bridge.config import Config, to_toml, validate_for_run
+from bridge import __version__, publish, topics
+from bridge.config import Config, validate_for_run
 from bridge.daemon import scheduling
 from bridge.daemon.authority import command_source, trusted
 from bridge.daemon.clock import Clock
@@ -31,7 +30,7 @@ from bridge.daemon.safety import Observation, State, Supervisor, Transition
 from bridge.daemon.summary import DaemonSummary
 from bridge.daemon.systemd import SdNotify
 from drivers import armlink
-from drivers.dialect import JOINT_SLOTS, dialect_hash
+from drivers.dialect import JOINT_SLOTS
 from drivers.link import RateLimitedLog
 from drivers.calibration_check import WAITING, CalibrationCheck
 from drivers.motor_controller import command_long
@@ -46,7 +45,6 @@ OTHER_LINK_FRAMES_PER_TURN = 8
 CONTROLLER = (1, 1)
 TRANSDUCER = (1, 158)
 HOST = (1, 191)
-SELECTOR_NAMES = {0: "STOP", 1: "TANGENTIAL", 2: "TRANSLATORY", 3: "FIXED_HAND"}
 _FAULT_BITS = {
     armlink.ARM_FAULT_WATCHDOG: "set-point watchdog",
     armlink.ARM_FAULT_ESTOP: "e-stop",
@@ -144,9 +142,8 @@ class Daemon:
                                rotate_bytes=rec_cfg.rotate_bytes, rotate_seconds=rec_cfg.rotate_seconds,
                                queue_size=rec_cfg.queue_size, min_free_bytes=rec_cfg.min_free_bytes,
                                process_priority=rec_cfg.process_priority),
-                metadata=self._metadata(),
-                attachments={topics.ATTACHMENT_CONFIG: (topics.ATTACHMENT_CONFIG_MEDIA_TYPE,
-                                                        to_toml(config).encode())},
+                metadata=publish.metadata(config, self.clock.utc_label()),
+                attachments=publish.attachments(config),
                 on_error=self._on_recorder_error)
             # one place records every frame of every link: the link itself (its tap sees each accepted
             # frame in and each written frame out, its own HEARTBEATs included); no call site can forget
@@ -421,8 +418,6 @@ class Daemon:
         js = self.motor.decode_state(rx.msg)
         t_rx = rx.t_ns
         q = js.position_rad[:5]
-        qdot = js.velocity_rad_s[:5]
-        s4 = js.position_rad[5]
         self._input_fault = (self.plausibility.check(js.position_rad, js.velocity_rad_s, js.flags, js.time_ns,
                                                      self._last_cmd)
                              or self.setpoint_echo.check(js.setpoint_seq, self._seq))
@@ -453,7 +448,7 @@ class Daemon:
         sm.latency.add(latency)
         late = latency > self.config.daemon.late_deadline_s * 1e9
         sm.late_ticks += late
-        mode = out.mode.name if hasattr(out.mode, "name") else str(out.mode)
+        mode = publish.movement_name(out.mode)
         if self._mode is not None and mode != self._mode:
             sm.mode_changes += 1
         self._mode = mode
@@ -463,7 +458,7 @@ class Daemon:
         self._last_wrist = wrist
         self._last_out = out
         if self.recorder:
-            self._record_tick(rx, js, q, qdot, s4, sample, out, vel, active, sent, latency, late, mode)
+            self._record_tick(js, sample, out, vel, active, t_rx, t_tx, late)
         if self.live_view is not None:
             self.live_view.offer(t_rx, q, out)
 
@@ -565,9 +560,7 @@ class Daemon:
             sm.faults.append(t.reason)
         if self.recorder:
             # the reserved lane: a transition is never dropped, whatever the backlog (a flood, a slow disk)
-            self.recorder.write("/bridge/state", t.now_ns, {
-                "state": t.state.value, "previous": t.previous.value, "event": t.event, "reason": t.reason},
-                critical=True)
+            self.recorder.write(topics.BRIDGE_STATE, t.now_ns, publish.bridge_state(t), critical=True)
         self._notify.send(f"STATUS={t.state.value}: {t.reason}")
         if self.operator is not None:  # operator tools see the verdict (STATUSTEXT carries 50 chars)
             sev = armlink.MAV_SEVERITY_WARNING if t.event != "transition" else armlink.MAV_SEVERITY_INFO
@@ -583,69 +576,31 @@ class Daemon:
         log.error("recording stopped: %s", err)
 
     # -- recording -------------------------------------------------------------------------------
-    def _record_tick(self, rx, js, q, qdot, s4, sample, out, vel, active, sent, latency, late, mode):
+    def _record_tick(self, js, sample, out, vel, active, t_rx, t_tx, late) -> None:
         rec = self.recorder
-        t_rx = rx.t_ns
         if self._recorder_failed:
             self._fault_now(f"recording failed: {self._recorder_failed}")
-        dev = js.time_ns
-        rec.write("/arm/joint_state", t_rx, {
-            "seq": js.seq, "t_device": topics.seconds_nanos(dev), "position": list(q), "velocity": list(qdot),
-            "s4_position": s4, "s4_velocity": float(js.velocity_rad_s[5]),
-            "flags": list(js.flags), "setpoint_seq": js.setpoint_seq}, publish_time_ns=_stamp(dev, t_rx))
-        rec.write("/arm/setpoint", sent.t_ns, {
-            "seq": self._seq, "state_seq": js.seq, "velocity": list(vel), "zero": not active})
-        if sample is not None:
-            rec.write("/patient/signals", t_rx, {
-                "seq": sample.seq, "t_device": topics.seconds_nanos(sample.time_ns), "raw": list(sample.channels),
-                "u": [float(x) for x in out.u], "v_w": float(out.v_w), "phi": float(out.phi),
-                "theta": float(out.theta), "buttons": sample.buttons,
-                "selector": SELECTOR_NAMES.get(sample.selector, str(sample.selector)),
-                "valid": bool(out.signal_valid), "reason": "" if out.signal_valid else out.reason},
-                publish_time_ns=_stamp(sample.time_ns, t_rx))
-        mem = out.memory or {}
-        ref = out.references or {}
-        rec.write("/synergy/status", t_rx, {
-            "mode": mode,
-            "memory": {k: _num(mem.get(k)) for k in ("phi", "theta", "alpha_s", "gamma_w")},
-            "references": {k: _num(ref.get(k)) for k in ("alpha_s", "gamma_w")},
-            "wrist_velocity": [float(x) for x in out.wrist_velocity], "scale": float(out.scale),
-            "limit": out.limit, "reason": out.reason})
-        rec.write("/bridge/timing", sent.t_ns, {
-            "state_seq": js.seq, "t_rx": topics.seconds_nanos(t_rx), "t_tx": topics.seconds_nanos(sent.t_ns),
-            "latency_ns": latency, "late": bool(late)})
+        for topic, t_ns, msg, publish_ns in publish.tick_messages(
+                js, sample, out, seq=self._seq, velocity=vel, active=active, t_rx_ns=t_rx, t_tx_ns=t_tx,
+                late=late):
+            rec.write(topic, t_ns, msg, publish_time_ns=publish_ns)
         rate = self.config.daemon.tf_rate_hz
         if rate > 0 and t_rx - self._last_tf_ns >= 1e9 / rate:
             self._last_tf_ns = t_rx
-            rec.write("/tf", t_rx, _frame_transforms(self.syn, np.asarray(q), self.syn_config.geometry, t_rx))
+            rec.write(topics.TF, t_rx, publish.frame_transforms(js.position_rad[:5], self.syn_config.geometry,
+                                                                t_rx))
 
     def _write_stats(self, now_ns: int) -> None:
         rec = self.recorder
         dropped = rec.stats.dropped if rec else 0
         for name, link in list(self.links.items()) + ([("operator", self.operator)] if self.operator else []):
-            st = link.stats
-            d = {"link": name, "up": bool(link.is_up()), "bytes_in": st.bytes_in, "bytes_out": st.bytes_out,
-                 "frames_in": st.frames_in, "frames_out": st.frames_out, "crc_errors": st.crc_errors,
-                 "seq_gaps": st.seq_gaps, "signature_rejects": st.signature_rejects,
-                 "reconnects": st.reconnects, "dropped_by_recorder": dropped,
-                 "stale_rejects": self._stale_by_link.get(name, 0), "rate_limited": self._rate_limited.get(name, 0)}
+            d = publish.link_stats(name, link.is_up(), link.stats, dropped_by_recorder=dropped,
+                                   stale_rejects=self._stale_by_link.get(name, 0),
+                                   rate_limited=self._rate_limited.get(name, 0))
             if rec:
-                rec.write("/link/stats", now_ns, d)
+                rec.write(topics.LINK_STATS, now_ns, d)
         if rec and self._recorder_failed:
             self._fault_now(f"recording failed: {self._recorder_failed}")
-
-    def _metadata(self) -> dict:
-        cfg = self.config
-        geo = cfg.synergy.geometry
-        limits = cfg.synergy.geometry.limits
-        return {
-            "armbridge": {"version": __version__, "dialect_hash": dialect_hash(),
-                          "started_utc": self.clock.utc_label(),
-                          "config_toml": to_toml(cfg), "config_source": cfg.source,
-                          "calibration": json.dumps(_jsonable(getattr(cfg.synergy, "mapping", None)))},
-            "geometry": {"a": repr(float(geo.a)), "l": repr(float(geo.l)),
-                         "limits": json.dumps(_jsonable(limits))},
-        }
 
     # -- shutdown --------------------------------------------------------------------------------
     def _shutdown(self, opened) -> None:
@@ -685,39 +640,6 @@ class Daemon:
                 sm.recorder_error = st.error
 
 
-def _stamp(device_ns: int, host_ns: int) -> int:
-    """MCAP publish time: the device time when it fits an MCAP timestamp, else the host time (a device
-    time of 2**64 ns or more, forged or broken, must not cost the record: the value stays in its JSON)."""
-    return device_ns if 0 <= device_ns < 1 << 63 else host_ns
-
-
-def _num(x):
-    if x is None:
-        return None
-    x = float(x)
-    return x if math.isfinite(x) else None
-
-
-def _jsonable(obj):
-    import dataclasses
-    import enum
-    if obj is None:
-        return None
-    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
-        return {f.name: _jsonable(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
-    if isinstance(obj, enum.Enum):
-        return obj.name
-    if isinstance(obj, dict):
-        return {str(k): _jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple, np.ndarray)):
-        return [_jsonable(v) for v in obj]
-    if isinstance(obj, (np.floating, float)):
-        return _num(obj)
-    if isinstance(obj, (np.integer, int, bool, str)):
-        return obj.item() if isinstance(obj, np.generic) else obj
-    return str(obj)
-
-
 def stop_queued(queued, signing_on: bool) -> bool:
     """True if a trusted transducer sample with the STOP button is among `queued` (the rest of the same
     read)."""
@@ -741,17 +663,3 @@ def newer_state_queued(queued, fresh: StreamFreshness) -> bool:
                 fresh.peek(m.seq, m.time_usec * 1000, q.t_ns):
             return True
     return False
-
-
-def _frame_transforms(syn, q, geometry, t_ns) -> dict:
-    """The arm as a foxglove.FrameTransforms chain world -> s1 -> ... -> hand (bridge.synergy.relative_frames)."""
-    rel_p, quats = syn.relative_frames(q, geometry)
-    quats = quats.tolist()
-    rel_p = rel_p.tolist()
-    stamp = {"sec": int(t_ns // 1_000_000_000), "nsec": int(t_ns % 1_000_000_000)}
-    names = ("world",) + tuple(syn.FRAME_NAMES)
-    return {"transforms": [
-        {"timestamp": stamp, "parent_frame_id": names[i], "child_frame_id": names[i + 1],
-         "translation": {"x": p[0], "y": p[1], "z": p[2]},
-         "rotation": {"x": qq[0], "y": qq[1], "z": qq[2], "w": qq[3]}}
-        for i, (p, qq) in enumerate(zip(rel_p, quats))]}

@@ -118,12 +118,6 @@ class SynergyOutput:
     theta: float                    # rad
     signal_valid: bool
 
-    def status(self) -> dict:
-        """The /synergy/status record (logs/README.md); non-finite values are the caller's to null."""
-        return {"mode": self.mode.name, "memory": dict(self.memory), "references": dict(self.references),
-                "wrist_velocity": list(self.wrist_velocity), "scale": self.scale, "limit": self.limit,
-                "reason": self.reason}
-
 
 def _none_if_nan(x: float):
     return None if x != x else x

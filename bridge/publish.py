@@ -1,0 +1,162 @@
+"""What a recording holds, built in one place: pure functions from a tick's data to the typed topics'
+messages, and the recording's metadata, used by the daemon (bridge.daemon.loop) and by replay's what-if
+recordings (bridge.replay), so the two cannot drift apart.
+
+    for topic, log_time_ns, message, publish_time_ns in tick_messages(js, sample, out, ...):
+        recorder.write(topic, log_time_ns, message, publish_time_ns=publish_time_ns)
+
+bridge.topics holds the names and schemas, logs/README.md what every field means. Floats that may be
+non-finite are left to the encoder (bridge.topics.encode writes them as null).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from typing import Iterator
+
+from bridge import __version__, topics
+from bridge.config import to_toml
+from bridge.synergy import FRAME_NAMES, MovementType, relative_frames
+from drivers.dialect import dialect_hash
+
+MEMORY_KEYS = ("phi", "theta", "alpha_s", "gamma_w")
+REFERENCE_KEYS = ("alpha_s", "gamma_w")
+#: ARM_SELECTOR value (= MovementType value) -> name
+_MOVEMENT_NAMES = {m.value: m.name for m in MovementType}
+_TF_NAMES = ("world",) + tuple(FRAME_NAMES)
+
+
+def movement_name(value) -> str:
+    """The name of a movement type (MovementType or an ARM_SELECTOR value); a selector out of range as its
+    number (recorded as received)."""
+    return _MOVEMENT_NAMES.get(value, str(value))
+
+
+def publish_time_ns(device_ns: int, host_ns: int) -> int:
+    """MCAP publish time: the device time when it fits an MCAP timestamp, else the host time (a device
+    time of 2**64 ns or more, forged or broken, must not cost the record: the value stays in its JSON)."""
+    return device_ns if 0 <= device_ns < 1 << 63 else host_ns
+
+
+def _num(x):
+    if x is None:
+        return None
+    x = float(x)
+    return x if math.isfinite(x) else None
+
+
+# ---- one tick --------------------------------------------------------------------------------------
+def joint_state(js) -> dict:
+    """/arm/joint_state of a drivers.motor_controller.JointState."""
+    pos, vel = js.position_rad, js.velocity_rad_s
+    return {"seq": js.seq, "t_device": topics.seconds_nanos(js.time_ns), "position": list(pos[:5]),
+            "velocity": list(vel[:5]), "s4_position": pos[5], "s4_velocity": float(vel[5]),
+            "flags": list(js.flags), "setpoint_seq": js.setpoint_seq}
+
+
+def setpoint(seq: int, state_seq: int, velocity, zero: bool) -> dict:
+    """/arm/setpoint: the 6 velocities sent (rad/s), `zero` when the bridge was not ACTIVE."""
+    return {"seq": seq, "state_seq": state_seq, "velocity": [float(v) for v in velocity], "zero": bool(zero)}
+
+
+def patient_signals(sample, out) -> dict:
+    """/patient/signals: a drivers.transducer_board sample and what the synergy level made of it."""
+    return {"seq": sample.seq, "t_device": topics.seconds_nanos(sample.time_ns), "raw": list(sample.channels),
+            "u": [float(x) for x in out.u], "v_w": float(out.v_w), "phi": float(out.phi),
+            "theta": float(out.theta), "buttons": sample.buttons, "selector": movement_name(sample.selector),
+            "valid": bool(out.signal_valid), "reason": "" if out.signal_valid else out.reason}
+
+
+def _status(mode: str, memory, references, wrist_velocity, scale, limit: str, reason: str) -> dict:
+    return {"mode": mode, "memory": {k: _num(memory.get(k)) for k in MEMORY_KEYS},
+            "references": {k: _num(references.get(k)) for k in REFERENCE_KEYS},
+            "wrist_velocity": [float(x) for x in wrist_velocity], "scale": float(scale), "limit": limit,
+            "reason": reason}
+
+
+def synergy_status(out) -> dict:
+    """/synergy/status of one bridge.synergy.SynergyOutput."""
+    return _status(movement_name(out.mode), out.memory or {}, out.references or {}, out.wrist_velocity,
+                   out.scale, out.limit, out.reason)
+
+
+def synergy_status_rows(outs: dict) -> Iterator[dict]:
+    """/synergy/status of each tick of bridge.synergy.step_batch's named output arrays: the same messages
+    `synergy_status` makes of the same ticks stepped one by one."""
+    for k in range(len(outs["mode"])):
+        yield _status(movement_name(int(outs["mode"][k])),
+                      {key: outs["memory_" + key][k] for key in MEMORY_KEYS},
+                      {key: outs["ref_" + key][k] for key in REFERENCE_KEYS},
+                      outs["wrist_velocity"][k], outs["scale"][k], str(outs["limit"][k]), str(outs["reason"][k]))
+
+
+def timing(state_seq: int, t_rx_ns: int, t_tx_ns: int, late: bool) -> dict:
+    """/bridge/timing: receive -> send latency of one tick."""
+    return {"state_seq": state_seq, "t_rx": topics.seconds_nanos(t_rx_ns), "t_tx": topics.seconds_nanos(t_tx_ns),
+            "latency_ns": t_tx_ns - t_rx_ns, "late": bool(late)}
+
+
+def tick_messages(js, sample, out, *, seq: int, velocity, active: bool, t_rx_ns: int, t_tx_ns: int,
+                  late: bool) -> list[tuple[str, int, dict, int]]:
+    """(topic, log time ns, message, publish time ns) of everything one tick records except /tf (which
+    the daemon paces, `frame_transforms`): the joint state received at t_rx_ns, the set-point `seq` with
+    `velocity` sent at t_tx_ns, the latest transducer `sample` (None: none yet) and the step's `out`."""
+    msgs = [(topics.JOINT_STATE, t_rx_ns, joint_state(js), publish_time_ns(js.time_ns, t_rx_ns)),
+            (topics.SETPOINT, t_tx_ns, setpoint(seq, js.seq, velocity, not active), t_tx_ns)]
+    if sample is not None:
+        msgs.append((topics.PATIENT_SIGNALS, t_rx_ns, patient_signals(sample, out),
+                     publish_time_ns(sample.time_ns, t_rx_ns)))
+    msgs.append((topics.SYNERGY_STATUS, t_rx_ns, synergy_status(out), t_rx_ns))
+    msgs.append((topics.BRIDGE_TIMING, t_tx_ns, timing(js.seq, t_rx_ns, t_tx_ns, late), t_tx_ns))
+    return msgs
+
+
+def frame_transforms(q, geometry, t_ns: int) -> dict:
+    """/tf: the arm as a foxglove.FrameTransforms chain world -> s1 -> ... -> hand at joint angles q
+    (bridge.synergy.relative_frames), stamped t_ns."""
+    rel_p, quats = relative_frames(q, geometry)
+    quats = quats.tolist()
+    rel_p = rel_p.tolist()
+    stamp = {"sec": int(t_ns // 1_000_000_000), "nsec": int(t_ns % 1_000_000_000)}
+    return {"transforms": [
+        {"timestamp": stamp, "parent_frame_id": _TF_NAMES[i], "child_frame_id": _TF_NAMES[i + 1],
+         "translation": {"x": p[0], "y": p[1], "z": p[2]},
+         "rotation": {"x": qq[0], "y": qq[1], "z": qq[2], "w": qq[3]}}
+        for i, (p, qq) in enumerate(zip(rel_p, quats))]}
+
+
+# ---- events and counters ---------------------------------------------------------------------------
+def bridge_state(t) -> dict:
+    """/bridge/state of a bridge.daemon.safety.Transition."""
+    return {"state": t.state.value, "previous": t.previous.value, "event": t.event, "reason": t.reason}
+
+
+def link_stats(name: str, up: bool, st, *, dropped_by_recorder: int, stale_rejects: int,
+               rate_limited: int) -> dict:
+    """/link/stats of one link: its drivers.link counters `st` and the daemon's own counts for it."""
+    return {"link": name, "up": bool(up), "bytes_in": st.bytes_in, "bytes_out": st.bytes_out,
+            "frames_in": st.frames_in, "frames_out": st.frames_out, "crc_errors": st.crc_errors,
+            "seq_gaps": st.seq_gaps, "signature_rejects": st.signature_rejects,
+            "reconnects": st.reconnects, "dropped_by_recorder": dropped_by_recorder,
+            "stale_rejects": stale_rejects, "rate_limited": rate_limited}
+
+
+# ---- the recording's metadata and attachment ---------------------------------------------------------
+def metadata(config, started_utc: str, **armbridge_extra: str) -> dict:
+    """The `armbridge` and `geometry` metadata records of a recording made with `config` (logs/README.md);
+    `armbridge_extra`: further keys of the `armbridge` record (replay's `replay_of`)."""
+    geo = config.synergy.geometry
+    return {
+        topics.METADATA_ARMBRIDGE: {
+            "version": __version__, "dialect_hash": dialect_hash(), "started_utc": started_utc,
+            "config_toml": to_toml(config), "config_source": config.source,
+            "calibration": json.dumps(topics.json_safe(config.synergy.mapping)), **armbridge_extra},
+        topics.METADATA_GEOMETRY: {"a": repr(float(geo.a)), "l": repr(float(geo.l)),
+                                   "limits": json.dumps(topics.json_safe(geo.limits))},
+    }
+
+
+def attachments(config) -> dict:
+    """The recording's attachments: the effective configuration as TOML."""
+    return {topics.ATTACHMENT_CONFIG: (topics.ATTACHMENT_CONFIG_MEDIA_TYPE, to_toml(config).encode())}
