@@ -11,6 +11,8 @@ import json
 import signal
 import subprocess
 import time
+import tomllib
+
 import numpy as np
 import pytest
 
@@ -293,9 +295,13 @@ def test_a_whatif_replay_with_the_recorded_config_records_what_the_daemon_record
     assert ours.pop("replay_of") == str(rec.path)
     assert ours.pop("config_source") == f"{cfg}" and theirs.pop("config_source") == "<defaults>"
     ours.pop("started_utc"), theirs.pop("started_utc")
+    # the effective configuration is the same; its header comment names the source
+    assert tomllib.loads(ours.pop("config_toml")) == tomllib.loads(theirs.pop("config_toml"))
     assert ours == theirs
     assert whatif.metadata["geometry"] == rec.metadata["geometry"]
-    assert whatif.attachments == rec.attachments
+    (name, (media_type, data)), = whatif.attachments.items()
+    assert (name, media_type) == (topics.ATTACHMENT_CONFIG, rec.attachments[name][0])
+    assert tomllib.loads(data.decode()) == tomllib.loads(rec.attachments[name][1].decode())
 
 
 def test_arming_is_refused_with_a_non_neutral_input(tmp_path):
