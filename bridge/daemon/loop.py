@@ -1,46 +1,36 @@
-"""The bridge daemon: read -> update -> write, one tick per joint-state frame, with the safety state.
+"""The running daemon's wiring and loop: class Daemon.
 
-    armbridge run --link URL [--link URL] [--config rig.toml] [--operator URL] [--out DIR]
-
-Each ARM_JOINT_STATE frame triggers one synergy step and one ARM_SETPOINT that carries the sequence
-number and device time of the state it answers. The set-point is zero unless the safety supervisor is
-ACTIVE. Every frame in and out goes to the recorder (raw bytes, host times in ns, the link's read id)
-from one place: the recorder is each link's tap (drivers.link.Link.add_tap), registered once per link,
-so the link's own HEARTBEATs are recorded like every other frame; plus the typed topics of
-logs/README.md. The control loop never waits on disk: the recorder runs in its own process
-(bridge.recorder_process); the loop only appends encoded records to a buffer that it hands to a
-non-blocking pipe once per loop turn.
+Daemon opens the links, wires the devices (motor controller, transducer board), the synergy level, the
+safety supervisor and the recorder, and runs the loop: read -> supervise -> step -> set-point ->
+record, one tick per ARM_JOINT_STATE (docs/daemon.md "One tick"). Every rule it applies lives in its
+own module beside it (safety, monitor, authority, inputs); the messages it records are built by
+bridge.publish; `armbridge run` is bridge.daemon.cli.
 """
 
 from __future__ import annotations
 
-import argparse
 import functools
-import gc
-import json
 import logging
 import math
-import os
-import signal
-import socket
-import sys
 import threading
-import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
 
-from bridge import __version__, topics
-from bridge.authority import command_source, trusted
-from bridge.clock import Clock
-from bridge.config import Config, ConfigError, load_config, to_toml, validate_for_run
-from bridge.inputs import InputAssembler
-from bridge.monitor import (FRESH, RESTART, DriveGuard, JointPlausibility, PlausibilityLimits, SetpointEcho,
-                            StreamFreshness, describe, instant_neutral)
-from bridge.safety import Observation, State, Supervisor, Transition
+from bridge import __version__, publish, topics
+from bridge.config import Config, validate_for_run
+from bridge.daemon import scheduling
+from bridge.daemon.authority import command_source, trusted
+from bridge.daemon.clock import Clock
+from bridge.daemon.inputs import InputAssembler
+from bridge.daemon.monitor import (FRESH, RESTART, DriveGuard, JointPlausibility, PlausibilityLimits,
+                                   SetpointEcho, StreamFreshness, describe, instant_neutral)
+from bridge.daemon.safety import Observation, State, Supervisor, Transition
+from bridge.daemon.summary import DaemonSummary
+from bridge.daemon.systemd import SdNotify
 from drivers import armlink
-from drivers.dialect import JOINT_SLOTS, dialect_hash
+from drivers.dialect import JOINT_SLOTS
 from drivers.link import RateLimitedLog
 from drivers.calibration_check import WAITING, CalibrationCheck
 from drivers.motor_controller import command_long
@@ -55,7 +45,6 @@ OTHER_LINK_FRAMES_PER_TURN = 8
 CONTROLLER = (1, 1)
 TRANSDUCER = (1, 158)
 HOST = (1, 191)
-SELECTOR_NAMES = {0: "STOP", 1: "TANGENTIAL", 2: "TRANSLATORY", 3: "FIXED_HAND"}
 _FAULT_BITS = {
     armlink.ARM_FAULT_WATCHDOG: "set-point watchdog",
     armlink.ARM_FAULT_ESTOP: "e-stop",
@@ -70,61 +59,6 @@ _JOINT_FAULT_BITS = {
 _CONTROLLER_STATE_NAMES = {getattr(armlink, n): n[len("ARM_CONTROLLER_STATE_"):]
                            for n in dir(armlink) if n.startswith("ARM_CONTROLLER_STATE_") and
                            isinstance(getattr(armlink, n), int) and not n.endswith("_ENUM_END")}
-
-
-@dataclass
-class DaemonSummary:
-    """What a run did, for the demo's summary and for tests."""
-
-    duration_s: float = 0.0
-    ticks: int = 0
-    active_ticks: int = 0
-    latency: "LatencyHistogram" = field(default_factory=lambda: LatencyHistogram())
-    late_ticks: int = 0
-    coalesced_states: int = 0  # joint states skipped because a newer one was already queued
-    stale_rejects: dict = field(default_factory=dict)  # stream -> {verdict: count} (bridge.monitor)
-    rate_limited: int = 0      # operator commands dropped by the per-link rate limit
-    wrist_path_m: float = 0.0
-    mode_changes: int = 0
-    transitions: list = field(default_factory=list)  # (state, previous, event, reason)
-    faults: list = field(default_factory=list)       # reasons
-    recording: list = field(default_factory=list)    # paths
-    recorder_dropped: int = 0
-    recorder_high_water: int = 0
-    recorder_error: str | None = None
-    final_state: str = ""
-    commands_refused: int = 0    # COMMAND_LONGs to the daemon refused (not an operator, source not allowed)
-    unsigned_ignored: int = 0    # unsigned frames let through for liveness while signing is on: drove nothing
-
-    def latency_percentiles_us(self) -> tuple[float, float, float]:
-        h = self.latency
-        return (h.percentile_us(50), h.percentile_us(99), h.max_ns / 1e3 if h.count else math.nan)
-
-
-class LatencyHistogram:
-    """Receive -> send latencies in 1 µs bins up to 50 ms (and an overflow bin): constant memory over a
-    run of any length, percentiles exact to the bin (the recording keeps every tick's exact value)."""
-
-    BINS = 50_000
-
-    def __init__(self):
-        self.counts = np.zeros(self.BINS + 1, dtype=np.int64)
-        self.count = 0
-        self.max_ns = 0
-
-    def add(self, latency_ns: int) -> None:
-        b = latency_ns // 1000
-        self.counts[b if 0 <= b < self.BINS else self.BINS] += 1
-        self.count += 1
-        if latency_ns > self.max_ns:
-            self.max_ns = latency_ns
-
-    def percentile_us(self, p: float) -> float:
-        if not self.count:
-            return math.nan
-        rank = int(math.ceil(p / 100.0 * self.count))
-        b = int(np.searchsorted(np.cumsum(self.counts), max(rank, 1)))
-        return float(b) + 0.5 if b < self.BINS else self.max_ns / 1e3
 
 
 class Daemon:
@@ -163,7 +97,7 @@ class Daemon:
                                          signing=plan.signing, name=name, clock_ns=self.clock.host_ns)
         self.operator = None
         if plan.operator_url:
-            # signed like every other link: commands authenticate by their signature (bridge.authority)
+            # signed like every other link: commands authenticate by their signature (bridge.daemon.authority)
             self.operator = open_link(plan.operator_url, source_system=HOST[0], source_component=HOST[1],
                                       signing=plan.signing, heartbeat=True, name="operator",
                                       clock_ns=self.clock.host_ns)
@@ -208,9 +142,8 @@ class Daemon:
                                rotate_bytes=rec_cfg.rotate_bytes, rotate_seconds=rec_cfg.rotate_seconds,
                                queue_size=rec_cfg.queue_size, min_free_bytes=rec_cfg.min_free_bytes,
                                process_priority=rec_cfg.process_priority),
-                metadata=self._metadata(),
-                attachments={topics.ATTACHMENT_CONFIG: (topics.ATTACHMENT_CONFIG_MEDIA_TYPE,
-                                                        to_toml(config).encode())},
+                metadata=publish.metadata(config, self.clock.utc_label()),
+                attachments=publish.attachments(config),
                 on_error=self._on_recorder_error)
             # one place records every frame of every link: the link itself (its tap sees each accepted
             # frame in and each written frame out, its own HEARTBEATs included); no call site can forget
@@ -229,7 +162,7 @@ class Daemon:
         self._last_supervise_ns = 0
         self._peers_at_ns = -(1 << 62)
         self._peers_cached = (False, "not started")
-        self._last_wrist: np.ndarray | None = None
+        self._last_wrist: tuple[float, float, float] | None = None
         self._buttons_prev = 0
         self._stop_held = False
         self._controller_state = None
@@ -244,7 +177,7 @@ class Daemon:
         self._last_tf_ns = 0
         self._last_out = None
         self._t0_ns = 0
-        self._notify = _SdNotify()
+        self._notify = SdNotify()
         self._cmdlog = RateLimitedLog(log)  # one line per kind of refusal per 5 s: a flood cannot flood the log
 
     # -- public ----------------------------------------------------------------------------------
@@ -257,7 +190,7 @@ class Daemon:
     def request_arm(self, source: str) -> None:
         """An arm request from `source` (button, command, cli), judged at the next supervision if
         `[daemon] sources` allows it. Callers establish the source; commands get theirs from
-        bridge.authority, never from the command itself."""
+        bridge.daemon.authority, never from the command itself."""
         if source in self.config.daemon.sources:
             self.supervisor.request_arm(source)
         else:
@@ -265,15 +198,8 @@ class Daemon:
 
     def run(self, duration_s: float | None = None) -> DaemonSummary:
         """Run until stop(), a signal, or `duration_s` elapses. Always ends safe and recorded."""
-        if hasattr(self.syn, "warmup"):
-            self.syn.warmup()
-        # other threads (the recorder's status reader, the live view) may want the GIL: a short switch
-        # interval bounds how long they can hold the loop off (5 ms by default)
-        sys.setswitchinterval(0.0005)
-        # everything alive now (modules, config, compiled kernel) never becomes garbage: move it out of
-        # the collector's sight so the collections that do run during the loop stay short
-        gc.collect()
-        gc.freeze()
+        self.syn.warmup()
+        scheduling.quiet_interpreter()
         opened = []
         try:
             for link in self.links.values():
@@ -285,38 +211,17 @@ class Daemon:
             if self.recorder:
                 self.recorder.start()
             self._t0_ns = self.clock.host_ns()
-            self._realtime(self.config.daemon.realtime_priority)
+            scheduling.realtime(self.config.daemon.realtime_priority)
             self._notify.send("READY=1", f"STATUS=armbridge {__version__}: {self.supervisor.state.value}")
             self._loop(duration_s)
         finally:
             self._shutdown(opened)
         return self.summary
 
-    @staticmethod
-    def _realtime(priority: int) -> None:
-        """Run this (the control) thread under SCHED_FIFO at `priority`, as ros2_control's update loop
-        does: a frame that arrives while another process holds the CPU is then served at once instead of
-        after that process's time slice. SCHED_RESET_ON_FORK: threads and processes started from here
-        (the recorder's, the live view's) get normal scheduling. The loop sleeps between frames, and the
-        kernel's RT throttling (sched_rt_runtime_us) still bounds it if it ever spun."""
-        if priority <= 0:
-            return
-        try:
-            os.sched_setscheduler(0, os.SCHED_FIFO | getattr(os, "SCHED_RESET_ON_FORK", 0),
-                                  os.sched_param(priority))
-        except (OSError, AttributeError) as err:
-            log.warning("[daemon] realtime_priority = %d: cannot switch the control loop to SCHED_FIFO (%s); "
-                        "running with normal scheduling (needs root or CAP_SYS_NICE, e.g. systemd's "
-                        "CPUSchedulingPolicy=fifo or AmbientCapabilities=CAP_SYS_NICE)", priority, err)
-            return
-        log.info("control loop runs SCHED_FIFO, priority %d", priority)
-
     # -- the loop --------------------------------------------------------------------------------
     def _loop(self, duration_s: float | None) -> None:
         end_ns = None if duration_s is None else self._t0_ns + int(duration_s * 1e9)
         others = [l for n, l in self.links.items() if l is not self.arm_link]
-        watchdog_period_ns = self._notify.watchdog_period_ns
-        next_watchdog_ns = 0
         arm = self.arm_link
         while not self._stop.is_set():
             rx = arm.recv(timeout=0.005)
@@ -354,9 +259,7 @@ class Daemon:
                 self._write_stats(now)
             if self.recorder:
                 self.recorder.flush(self._flush_period_ns)  # at most one pipe write() per 2 ms
-            if watchdog_period_ns and now >= next_watchdog_ns:
-                next_watchdog_ns = now + watchdog_period_ns
-                self._notify.send("WATCHDOG=1", f"STATUS={self.supervisor.state.value}")
+            self._notify.watchdog(now, self.supervisor.state.value)
             if end_ns is not None and now >= end_ns:
                 break
 
@@ -451,7 +354,7 @@ class Daemon:
 
     def _handle_command(self, rx, link) -> None:
         """A COMMAND_LONG to the daemon, from a trusted frame (signed when signing is on). Its authority is
-        the link it came on and its sender's ids (bridge.authority), never a field it carries. A disarm is
+        the link it came on and its sender's ids (bridge.daemon.authority), never a field it carries. A disarm is
         obeyed from any sender (stop wins; docs/daemon.md says why) and is never rate-limited; an arm
         request only from an operator whose source [daemon] sources allows, within the link's command
         rate. Refusals are counted and logged; the reply goes only on links configured for commands (on a
@@ -520,8 +423,6 @@ class Daemon:
         js = self.motor.decode_state(rx.msg)
         t_rx = rx.t_ns
         q = js.position_rad[:5]
-        qdot = js.velocity_rad_s[:5]
-        s4 = js.position_rad[5]
         self._input_fault = (self.plausibility.check(js.position_rad, js.velocity_rad_s, js.flags, js.time_ns,
                                                      self._last_cmd)
                              or self.setpoint_echo.check(js.setpoint_seq, self._seq))
@@ -552,29 +453,19 @@ class Daemon:
         sm.latency.add(latency)
         late = latency > self.config.daemon.late_deadline_s * 1e9
         sm.late_ticks += late
-        mode = out.mode.name if hasattr(out.mode, "name") else str(out.mode)
+        mode = publish.movement_name(out.mode)
         if self._mode is not None and mode != self._mode:
             sm.mode_changes += 1
         self._mode = mode
-        wrist = None
-        if hasattr(self.syn, "forward_kinematics"):
-            wrist = self._wrist(q)
-            if self._last_wrist is not None:
-                sm.wrist_path_m += math.dist(wrist, self._last_wrist)
-            self._last_wrist = wrist
+        wrist = self.syn.wrist_point(q, self.syn_config.geometry)
+        if self._last_wrist is not None:
+            sm.wrist_path_m += math.dist(wrist, self._last_wrist)
+        self._last_wrist = wrist
         self._last_out = out
         if self.recorder:
-            self._record_tick(rx, js, q, qdot, s4, sample, out, vel, active, sent, latency, late, mode)
+            self._record_tick(js, sample, out, vel, active, t_rx, t_tx, late)
         if self.live_view is not None:
             self.live_view.offer(t_rx, q, out)
-
-    def _wrist(self, q) -> tuple[float, float, float]:
-        """Wrist position (A.1), scalar math: cheaper than the vectorised FK for one sample."""
-        g = self.syn_config.geometry
-        gs, bs, ge = q[0], q[1], q[3]
-        big_r = 2 * g.a + 2 * g.l * math.cos(ge / 2)
-        rho = g.a + math.cos(bs) * big_r
-        return (math.cos(gs) * rho, math.sin(gs) * rho, -math.sin(bs) * big_r)
 
     def _controller_fault(self) -> str:
         flags = self._controller_fault_flags
@@ -665,7 +556,7 @@ class Daemon:
         self._sync_enable(now_ns)
 
     def _sync_enable(self, now_ns: int) -> None:
-        """Enable/disable commands from bridge.monitor.DriveGuard: disable at start-up and on every disarm
+        """Enable/disable commands from bridge.daemon.monitor.DriveGuard: disable at start-up and on every disarm
         or fault, repeated until the controller confirms it; disable then enable on arming (a latched
         controller fault is cleared by disable)."""
         for cmd in self.drive.update(self.supervisor.want_enabled, now_ns):
@@ -688,9 +579,7 @@ class Daemon:
             sm.faults.append(t.reason)
         if self.recorder:
             # the reserved lane: a transition is never dropped, whatever the backlog (a flood, a slow disk)
-            self.recorder.write("/bridge/state", t.now_ns, {
-                "state": t.state.value, "previous": t.previous.value, "event": t.event, "reason": t.reason},
-                critical=True)
+            self.recorder.write(topics.BRIDGE_STATE, t.now_ns, publish.bridge_state(t), critical=True)
         self._notify.send(f"STATUS={t.state.value}: {t.reason}")
         if self.operator is not None:  # operator tools see the verdict (STATUSTEXT carries 50 chars)
             sev = armlink.MAV_SEVERITY_WARNING if t.event != "transition" else armlink.MAV_SEVERITY_INFO
@@ -706,69 +595,31 @@ class Daemon:
         log.error("recording stopped: %s", err)
 
     # -- recording -------------------------------------------------------------------------------
-    def _record_tick(self, rx, js, q, qdot, s4, sample, out, vel, active, sent, latency, late, mode):
+    def _record_tick(self, js, sample, out, vel, active, t_rx, t_tx, late) -> None:
         rec = self.recorder
-        t_rx = rx.t_ns
         if self._recorder_failed:
             self._fault_now(f"recording failed: {self._recorder_failed}")
-        dev = js.time_ns
-        rec.write("/arm/joint_state", t_rx, {
-            "seq": js.seq, "t_device": topics.seconds_nanos(dev), "position": list(q), "velocity": list(qdot),
-            "s4_position": s4, "s4_velocity": float(js.velocity_rad_s[5]),
-            "flags": list(js.flags), "setpoint_seq": js.setpoint_seq}, publish_time_ns=_stamp(dev, t_rx))
-        rec.write("/arm/setpoint", sent.t_ns, {
-            "seq": self._seq, "state_seq": js.seq, "velocity": list(vel), "zero": not active})
-        if sample is not None:
-            rec.write("/patient/signals", t_rx, {
-                "seq": sample.seq, "t_device": topics.seconds_nanos(sample.time_ns), "raw": list(sample.channels),
-                "u": [float(x) for x in out.u], "v_w": float(out.v_w), "phi": float(out.phi),
-                "theta": float(out.theta), "buttons": sample.buttons,
-                "selector": SELECTOR_NAMES.get(sample.selector, str(sample.selector)),
-                "valid": bool(out.signal_valid), "reason": "" if out.signal_valid else out.reason},
-                publish_time_ns=_stamp(sample.time_ns, t_rx))
-        mem = out.memory or {}
-        ref = out.references or {}
-        rec.write("/synergy/status", t_rx, {
-            "mode": mode,
-            "memory": {k: _num(mem.get(k)) for k in ("phi", "theta", "alpha_s", "gamma_w")},
-            "references": {k: _num(ref.get(k)) for k in ("alpha_s", "gamma_w")},
-            "wrist_velocity": [float(x) for x in out.wrist_velocity], "scale": float(out.scale),
-            "limit": out.limit, "reason": out.reason})
-        rec.write("/bridge/timing", sent.t_ns, {
-            "state_seq": js.seq, "t_rx": topics.seconds_nanos(t_rx), "t_tx": topics.seconds_nanos(sent.t_ns),
-            "latency_ns": latency, "late": bool(late)})
+        for topic, t_ns, msg, publish_ns in publish.tick_messages(
+                js, sample, out, seq=self._seq, velocity=vel, active=active, t_rx_ns=t_rx, t_tx_ns=t_tx,
+                late=late):
+            rec.write(topic, t_ns, msg, publish_time_ns=publish_ns)
         rate = self.config.daemon.tf_rate_hz
         if rate > 0 and t_rx - self._last_tf_ns >= 1e9 / rate:
             self._last_tf_ns = t_rx
-            rec.write("/tf", t_rx, _frame_transforms(self.syn, np.asarray(q), self.syn_config.geometry, t_rx))
+            rec.write(topics.TF, t_rx, publish.frame_transforms(js.position_rad[:5], self.syn_config.geometry,
+                                                                t_rx))
 
     def _write_stats(self, now_ns: int) -> None:
         rec = self.recorder
         dropped = rec.stats.dropped if rec else 0
         for name, link in list(self.links.items()) + ([("operator", self.operator)] if self.operator else []):
-            st = link.stats
-            d = {"link": name, "up": bool(link.is_up()), "bytes_in": st.bytes_in, "bytes_out": st.bytes_out,
-                 "frames_in": st.frames_in, "frames_out": st.frames_out, "crc_errors": st.crc_errors,
-                 "seq_gaps": st.seq_gaps, "signature_rejects": st.signature_rejects,
-                 "reconnects": st.reconnects, "dropped_by_recorder": dropped,
-                 "stale_rejects": self._stale_by_link.get(name, 0), "rate_limited": self._rate_limited.get(name, 0)}
+            d = publish.link_stats(name, link.is_up(), link.stats, dropped_by_recorder=dropped,
+                                   stale_rejects=self._stale_by_link.get(name, 0),
+                                   rate_limited=self._rate_limited.get(name, 0))
             if rec:
-                rec.write("/link/stats", now_ns, d)
+                rec.write(topics.LINK_STATS, now_ns, d)
         if rec and self._recorder_failed:
             self._fault_now(f"recording failed: {self._recorder_failed}")
-
-    def _metadata(self) -> dict:
-        cfg = self.config
-        geo = cfg.synergy.geometry
-        limits = cfg.synergy.geometry.limits
-        return {
-            "armbridge": {"version": __version__, "dialect_hash": dialect_hash(),
-                          "started_utc": self.clock.utc_label(),
-                          "config_toml": to_toml(cfg), "config_source": cfg.source,
-                          "calibration": json.dumps(_jsonable(getattr(cfg.synergy, "mapping", None)))},
-            "geometry": {"a": repr(float(geo.a)), "l": repr(float(geo.l)),
-                         "limits": json.dumps(_jsonable(limits))},
-        }
 
     # -- shutdown --------------------------------------------------------------------------------
     def _shutdown(self, opened) -> None:
@@ -808,39 +659,6 @@ class Daemon:
                 sm.recorder_error = st.error
 
 
-def _stamp(device_ns: int, host_ns: int) -> int:
-    """MCAP publish time: the device time when it fits an MCAP timestamp, else the host time (a device
-    time of 2**64 ns or more, forged or broken, must not cost the record: the value stays in its JSON)."""
-    return device_ns if 0 <= device_ns < 1 << 63 else host_ns
-
-
-def _num(x):
-    if x is None:
-        return None
-    x = float(x)
-    return x if math.isfinite(x) else None
-
-
-def _jsonable(obj):
-    import dataclasses
-    import enum
-    if obj is None:
-        return None
-    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
-        return {f.name: _jsonable(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
-    if isinstance(obj, enum.Enum):
-        return obj.name
-    if isinstance(obj, dict):
-        return {str(k): _jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple, np.ndarray)):
-        return [_jsonable(v) for v in obj]
-    if isinstance(obj, (np.floating, float)):
-        return _num(obj)
-    if isinstance(obj, (np.integer, int, bool, str)):
-        return obj.item() if isinstance(obj, np.generic) else obj
-    return str(obj)
-
-
 def stop_queued(queued, signing_on: bool) -> bool:
     """True if a trusted transducer sample with the STOP button is among `queued` (the rest of the same
     read)."""
@@ -853,7 +671,7 @@ def stop_queued(queued, signing_on: bool) -> bool:
 
 
 def newer_state_queued(queued, fresh: StreamFreshness) -> bool:
-    """True if a controller ARM_JOINT_STATE that would be fresh (bridge.monitor.StreamFreshness.peek,
+    """True if a controller ARM_JOINT_STATE that would be fresh (bridge.daemon.monitor.StreamFreshness.peek,
     against the state in hand) is among `queued` (frames of the same read, not yet handled): the daemon
     then skips the state in hand. A repeated, older or implausibly "newer" frame queued behind it does
     not count. bridge.replay applies the same rule to a recording."""
@@ -864,133 +682,3 @@ def newer_state_queued(queued, fresh: StreamFreshness) -> bool:
                 fresh.peek(m.seq, m.time_usec * 1000, q.t_ns):
             return True
     return False
-
-
-def _frame_transforms(syn, q, geometry, t_ns) -> dict:
-    """The arm as a foxglove.FrameTransforms chain world -> s1 -> ... -> hand, from forward kinematics
-    (one vectorised pass: relative poses of all 7 frames, one quaternion conversion)."""
-    pos, rot = syn.frames(q, geometry)
-    parent_r = np.concatenate([np.eye(3)[None], rot[:-1]])
-    parent_p = np.concatenate([np.zeros((1, 3)), pos[:-1]])
-    rel_r = np.einsum("nji,njk->nik", parent_r, rot)          # parent^T @ child
-    rel_p = np.einsum("nji,nj->ni", parent_r, pos - parent_p)  # parent^T @ (child - parent)
-    quats = syn.rotation_to_quaternion(rel_r).tolist()
-    rel_p = rel_p.tolist()
-    stamp = {"sec": int(t_ns // 1_000_000_000), "nsec": int(t_ns % 1_000_000_000)}
-    names = ("world",) + tuple(syn.FRAME_NAMES)
-    return {"transforms": [
-        {"timestamp": stamp, "parent_frame_id": names[i], "child_frame_id": names[i + 1],
-         "translation": {"x": p[0], "y": p[1], "z": p[2]},
-         "rotation": {"x": qq[0], "y": qq[1], "z": qq[2], "w": qq[3]}}
-        for i, (p, qq) in enumerate(zip(rel_p, quats))]}
-
-
-class _SdNotify:
-    """sd_notify(3) without a dependency: a datagram to $NOTIFY_SOCKET when systemd gave us one."""
-
-    def __init__(self):
-        self.addr = os.environ.get("NOTIFY_SOCKET", "")
-        if self.addr.startswith("@"):
-            self.addr = "\0" + self.addr[1:]
-        usec = os.environ.get("WATCHDOG_USEC", "")
-        # ping at half the watchdog period, as sd_watchdog_enabled(3) advises
-        self.watchdog_period_ns = int(usec) * 500 if usec.isdigit() and self.addr else 0
-        self.sock = None
-        if self.addr:
-            try:
-                self.sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
-            except OSError as err:
-                log.warning("sd_notify unavailable: %s", err)
-
-    def send(self, *lines: str) -> None:
-        if self.sock is None:
-            return
-        try:
-            self.sock.sendto("\n".join(lines).encode(), self.addr)
-        except OSError as err:
-            log.debug("sd_notify failed: %s", err)
-
-
-# -- CLI ------------------------------------------------------------------------------------------
-def setup_logging(level: str) -> None:
-    logging.basicConfig(level=getattr(logging, level.upper(), logging.INFO), stream=sys.stderr,
-                        format="%(asctime)s %(levelname)-7s %(name)s: %(message)s")
-
-
-def build_parser(prog: str) -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog=prog, description=__doc__,
-                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--link", action="append", default=[], metavar="URL",
-                    help="link URL (first: motor controller; second: transducer board if separate); "
-                         "overrides [links] in the config")
-    ap.add_argument("--config", metavar="FILE", help="TOML config (default: built-in simulator defaults)")
-    ap.add_argument("--operator", metavar="URL", help="operator command link, e.g. udp://127.0.0.1:14560?listen=1")
-    ap.add_argument("--out", metavar="DIR", help="recording folder (default: [recording] dir, logs/)")
-    ap.add_argument("--no-record", action="store_true", help="do not record")
-    ap.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
-    ap.add_argument("--rerun", metavar="ADDR", help="stream a decimated live view to a Rerun viewer")
-    ap.add_argument("--check-config", action="store_true", help="validate the config and exit")
-    ap.add_argument("--log-level", default="info", choices=["debug", "info", "warning", "error"])
-    return ap
-
-
-def _out_dir(config: Config, args) -> str | None:
-    """The recording folder `run` will use, or None when it records nothing."""
-    if args.no_record or not config.recording.enabled:
-        return None
-    return args.out or config.recording.dir
-
-
-def install_signal_handlers(daemon: Daemon) -> None:
-    def _stop(signum, frame):
-        log.info("signal %s: stopping", signal.Signals(signum).name)
-        daemon.stop()
-
-    signal.signal(signal.SIGINT, _stop)
-    signal.signal(signal.SIGTERM, _stop)
-    if hasattr(signal, "SIGHUP"):
-        signal.signal(signal.SIGHUP, lambda s, f: daemon.rotate())
-
-
-def cli(argv: list[str], prog: str = "armbridge run") -> int:
-    args = build_parser(prog).parse_args(argv)
-    setup_logging(args.log_level)
-    try:
-        config = load_config(args.config)
-    except ConfigError as err:
-        print(f"{prog}: {err}", file=sys.stderr)
-        return 2
-    urls = args.link or [u for u in (config.links.arm, config.links.transducer) if u]
-    operator_url = args.operator or config.links.operator
-    if args.check_config:
-        # the very checks Daemon() makes before it opens anything (bridge.config.validate_for_run)
-        try:
-            plan = validate_for_run(config, urls, operator_url, out_dir=_out_dir(config, args))
-        except ConfigError as err:
-            print(f"{prog}: {err}", file=sys.stderr)
-            return 2
-        for w in plan.warnings:
-            print(f"{config.source}: warning: {w}")
-        print(f"{config.source}: OK")
-        return 0
-    try:
-        daemon = Daemon(config, urls, operator_url=operator_url,
-                        record=False if args.no_record else None, out_dir=args.out, rerun=args.rerun)
-    except Exception as err:  # bad URL, unreadable key file, ...: a clear error, no traceback
-        print(f"{prog}: {err}", file=sys.stderr)
-        return 2
-    install_signal_handlers(daemon)
-    from bridge.recorder import RecorderError
-    try:
-        summary = daemon.run(duration_s=args.duration)
-    except RecorderError as err:  # the folder went bad between the check and the start: links are closed
-        print(f"{prog}: recording could not start: {err}", file=sys.stderr)
-        return 2
-    for path in summary.recording:
-        print(f"recording: {path}")
-    if summary.recording:
-        print(f"recorder: {summary.recorder_dropped} dropped, queue high water {summary.recorder_high_water}")
-    print(f"ticks: {summary.ticks}, late {summary.late_ticks}, coalesced {summary.coalesced_states} "
-          f"(stale joint states skipped: a newer one had arrived in the same read)")
-    print(f"commands refused: {summary.commands_refused}, unsigned frames ignored: {summary.unsigned_ignored}")
-    return 0
