@@ -84,7 +84,7 @@ class CpuSampler(threading.Thread):
                 for c in _children(self.pid):
                     try:
                         with open(f"/proc/{c}/cmdline", "rb") as fh:
-                            if b"recorder_process" in fh.read():
+                            if b"bridge.recorder.process" in fh.read():
                                 self.rec_pid = c
                                 self.first = None  # measure both over the same window
                     except OSError:

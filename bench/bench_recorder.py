@@ -1,4 +1,5 @@
-"""Recorder benchmark: caller-side enqueue cost, and sustained recording at a 1 kHz session's load.
+"""Recorder benchmark, thread sink (bridge.recorder.ThreadRecorder): caller-side enqueue cost, and sustained
+recording at a 1 kHz session's load.
 
     .venv/bin/python bench/bench_recorder.py [--seconds 5] [--burst-ticks 20000]
 
@@ -23,7 +24,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bridge import topics  # noqa: E402
-from bridge.recorder import Recorder, RecorderConfig  # noqa: E402
+from bridge.recorder import RecorderConfig, ThreadRecorder  # noqa: E402
 from drivers import armlink  # noqa: E402
 
 METADATA = {"armbridge": {"version": "bench"}, "geometry": {"a": "0.04", "l": "0.28"}}
@@ -65,7 +66,7 @@ def tick_messages(i: int, t: int) -> list[tuple[str, dict]]:
     ]
 
 
-def one_tick(rec: Recorder, i: int, fr, msgs) -> None:
+def one_tick(rec: ThreadRecorder, i: int, fr, msgs) -> None:
     t = time.time_ns()
     rec.write_raw("arm", "rx", fr[0], t)
     rec.write_raw("transducer", "rx", fr[1], t)
@@ -82,7 +83,7 @@ def pct(values: list[int], p: float) -> float:
 def bench_enqueue(out: Path, n: int = 20000) -> None:
     fr = frames(1)
     msg = tick_messages(1, 0)[4][1]
-    with Recorder(RecorderConfig(out_dir=out, prefix="enqueue", min_free_bytes=0), METADATA) as rec:
+    with ThreadRecorder(RecorderConfig(out_dir=out, prefix="enqueue", min_free_bytes=0), METADATA) as rec:
         clock = time.perf_counter_ns
         empty = []
         for _ in range(n):
@@ -107,7 +108,7 @@ def bench_enqueue(out: Path, n: int = 20000) -> None:
 
 
 def bench_paced(out: Path, seconds: float) -> None:
-    rec = Recorder(RecorderConfig(out_dir=out, prefix="paced", min_free_bytes=0), METADATA).start()
+    rec = ThreadRecorder(RecorderConfig(out_dir=out, prefix="paced", min_free_bytes=0), METADATA).start()
     n = int(seconds * 1000)
     cpu0, t0 = os.times(), time.monotonic()
     next_t = t0
@@ -151,8 +152,8 @@ def fr_cache(i: int):
 
 
 def bench_burst(out: Path, ticks: int) -> None:
-    rec = Recorder(RecorderConfig(out_dir=out, prefix="burst", queue_size=ticks * 9 + 1, min_free_bytes=0),
-                   METADATA).start()
+    rec = ThreadRecorder(RecorderConfig(out_dir=out, prefix="burst", queue_size=ticks * 9 + 1, min_free_bytes=0),
+                         METADATA).start()
     fr = frames(3)
     msgs = tick_messages(3, 0)
     t0 = time.monotonic()

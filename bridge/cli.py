@@ -25,7 +25,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "analyze": ("bridge.analysis", "per-session figures, plots and a report"),
     "view": ("bridge.view", "a Rerun recording of a session (3D arm, trails, time series)"),
     "export": ("bridge.export", "one Parquet table per topic"),
-    "recover": ("bridge.recover", "restore a valid, indexed MCAP from a truncated recording"),
+    "recover": ("bridge.recorder.recover", "restore a valid, indexed MCAP from a truncated recording"),
     "keygen": ("drivers.signing", "create a MAVLink 2 signing key file (mode 0600)"),
     "dialect": ("drivers.dialect", "install the armlink dialect for pymavlink's tools and MAVProxy"),
     "selftest": ("drivers.selftest", "loopback self-test of the link layer over a PTY pair"),

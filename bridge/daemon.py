@@ -8,14 +8,13 @@ ACTIVE. Every frame in and out goes to the recorder (raw bytes, host times in ns
 from one place: the recorder is each link's tap (drivers.link.Link.add_tap), registered once per link,
 so the link's own HEARTBEATs are recorded like every other frame; plus the typed topics of
 logs/README.md. The control loop never waits on disk: the recorder runs in its own process
-(bridge.recorder_process); the loop only appends encoded records to a buffer that it hands to a
+(bridge.recorder.process); the loop only appends encoded records to a buffer that it hands to a
 non-blocking pipe once per loop turn.
 """
 
 from __future__ import annotations
 
 import argparse
-import functools
 import gc
 import json
 import logging
@@ -38,6 +37,7 @@ from bridge.config import Config, ConfigError, load_config, to_toml, validate_fo
 from bridge.inputs import InputAssembler
 from bridge.monitor import (FRESH, RESTART, DriveGuard, JointPlausibility, PlausibilityLimits, SetpointEcho,
                             StreamFreshness, describe, instant_neutral)
+from bridge.recorder import Sink
 from bridge.safety import Observation, State, Supervisor, Transition
 from drivers import armlink
 from drivers.dialect import JOINT_SLOTS, dialect_hash
@@ -198,10 +198,9 @@ class Daemon:
                         "checked against [encoders]; a joint may move against its command")
         self.board = TransducerBoard(self.arm_link, source=TRANSDUCER)
 
-        self.recorder = None
+        self.recorder: Sink | None = None
         if self.record:
-            from bridge.recorder import RecorderConfig
-            from bridge.recorder_process import FLUSH_PERIOD_NS, ProcessRecorder
+            from bridge.recorder import FLUSH_PERIOD_NS, ProcessRecorder, RecorderConfig
             self._flush_period_ns = FLUSH_PERIOD_NS
             self.recorder = ProcessRecorder(
                 RecorderConfig(out_dir=Path(out_dir or rec_cfg.dir), prefix=prefix,
@@ -215,7 +214,7 @@ class Daemon:
             # one place records every frame of every link: the link itself (its tap sees each accepted
             # frame in and each written frame out, its own HEARTBEATs included); no call site can forget
             for name, link in list(self.links.items()) + ([("operator", self.operator)] if self.operator else []):
-                link.add_tap(functools.partial(self.recorder.write_raw, name))
+                link.add_tap(self.recorder.tap(name))
         self._recorder_failed = ""
         self.live_view = None
         if rerun:

@@ -261,7 +261,7 @@ def write_whatif(session, config, ticks: Ticks, outs: dict, active: np.ndarray, 
     from bridge import __version__
     from bridge import topics
     from bridge.config import to_toml
-    from bridge.recorder import Recorder, RecorderConfig
+    from bridge.recorder import RecorderConfig, ThreadRecorder
     from drivers.dialect import dialect_hash
 
     meta = {"armbridge": {"version": __version__, "dialect_hash": dialect_hash(),
@@ -271,9 +271,9 @@ def write_whatif(session, config, ticks: Ticks, outs: dict, active: np.ndarray, 
             "geometry": {"a": repr(float(config.synergy.geometry.a)), "l": repr(float(config.synergy.geometry.l)),
                          "limits": "{}"}}
     stem = Path(session.paths[0]).stem + "-whatif"
-    rec = Recorder(RecorderConfig(out_dir=out_dir, prefix=stem), metadata=meta,
-                   attachments={topics.ATTACHMENT_CONFIG: (topics.ATTACHMENT_CONFIG_MEDIA_TYPE,
-                                                           to_toml(config).encode())})
+    rec = ThreadRecorder(RecorderConfig(out_dir=out_dir, prefix=stem), metadata=meta,
+                         attachments={topics.ATTACHMENT_CONFIG: (topics.ATTACHMENT_CONFIG_MEDIA_TYPE,
+                                                                 to_toml(config).encode())})
     rec.start()
     try:
         for t_ns, link, direction, data, read_id in session.iter_raw(read_ids=True):

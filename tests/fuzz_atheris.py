@@ -43,7 +43,8 @@ with atheris.instrument_imports():
     from drivers.link import open_link
     from drivers.signing import SigningConfig
     from bridge import config as _config
-    from bridge import recover as _recover
+    from bridge.recorder import recover as _recover
+    from bridge.recorder.scan import MAGIC as _MAGIC
     from firmware_sim import controller as _controller, params as _params
     from firmware_sim.faults import FaultInjector
     try:
@@ -150,7 +151,7 @@ def _pack_raw(mav, cls, payload: bytes) -> bytes:
 
 def fuzz_mcap(data: bytes) -> None:
     src, out = _TMP / "in.mcap", _TMP / "out.mcap"
-    src.write_bytes(_recover.MCAP_MAGIC + data)
+    src.write_bytes(_MAGIC + data)
     try:
         reader = _recover.read_messages_tolerant(src)
         for _ in reader:
@@ -179,7 +180,7 @@ TARGETS = {"link": fuzz_link, "signed": fuzz_signed, "config": fuzz_config, "sim
 
 def write_corpus(root: Path) -> None:
     """A few valid inputs per target, so the fuzzer starts from the interesting structure."""
-    from bridge.recorder import Recorder, RecorderConfig
+    from bridge.recorder import RecorderConfig, ThreadRecorder
     mav = al.MAVLink(None, 1, 1)
     frames = [al.MAVLink_heartbeat_message(0, 8, 0, 0, 3, 3),
               al.MAVLink_arm_setpoint_message(1, 2, [0.1] * 6, 3, 4, 1, 1),
@@ -202,12 +203,12 @@ def write_corpus(root: Path) -> None:
         b'[links]\narm = "loop://x"\n[daemon]\nstale_state_s = 0.05\nsources = ["button"]\n'
         b'[encoders.S1]\nsign = -1\n[signing]\nallow_unsigned = ["HEARTBEAT"]\n')
     (root / "mcap").mkdir(parents=True, exist_ok=True)
-    rec = Recorder(RecorderConfig(out_dir=_TMP / "rec", prefix="seed", chunk_bytes=400, min_free_bytes=0),
-                   {"geometry": {"a": "0.04"}}).start()
+    rec = ThreadRecorder(RecorderConfig(out_dir=_TMP / "rec", prefix="seed", chunk_bytes=400, min_free_bytes=0),
+                         {"geometry": {"a": "0.04"}}).start()
     for i in range(20):
         rec.write_raw("arm", "rx", frames[i % len(frames)].pack(mav), 1000 * i)
     rec.close()
-    (root / "mcap" / "recording").write_bytes(rec.paths[0].read_bytes()[len(_recover.MCAP_MAGIC):])
+    (root / "mcap" / "recording").write_bytes(rec.paths[0].read_bytes()[len(_MAGIC):])
 
 
 def main() -> None:

@@ -784,11 +784,11 @@ def small_recording(tmp_path_factory) -> bytes:
     """A small finished recording from the project recorder: raw frames, a JSON topic, metadata, an
     attachment, several chunks."""
     from bridge import topics
-    from bridge.recorder import Recorder, RecorderConfig
+    from bridge.recorder import RecorderConfig, ThreadRecorder
     d = tmp_path_factory.mktemp("rec")
-    rec = Recorder(RecorderConfig(out_dir=d, prefix="fz", chunk_bytes=600, min_free_bytes=0),
-                   {"armbridge": {"version": "0", "config_toml": "x = 1\n"}, "geometry": {"a": "0.04", "l": "0.28"}},
-                   {"config.toml": ("application/toml", b"x = 1\n")}).start()
+    rec = ThreadRecorder(RecorderConfig(out_dir=d, prefix="fz", chunk_bytes=600, min_free_bytes=0),
+                         {"armbridge": {"version": "0", "config_toml": "x = 1\n"}, "geometry": {"a": "0.04", "l": "0.28"}},
+                         {"config.toml": ("application/toml", b"x = 1\n")}).start()
     mav = al.MAVLink(None, 1, 1)
     for i in range(60):
         raw = al.MAVLink_heartbeat_message(0, 8, 0, i, 3, 3).pack(mav)
@@ -825,7 +825,7 @@ def damaged_mcap(draw, original: bytes):
 def _check_mcap_readers(data: bytes, d: Path) -> None:
     from mcap.reader import SeekingReader
 
-    from bridge.recover import RecoverError, read_messages_tolerant, recover
+    from bridge.recorder.recover import RecoverError, read_messages_tolerant, recover
     src = d / "in.mcap"
     out = d / "out.mcap"
     src.write_bytes(data)
@@ -878,7 +878,7 @@ def test_mcap_readers_survive_damaged_recordings(small_recording, data, tmp_path
 def test_mcap_readers_survive_arbitrary_bytes(blob, keep_magic, tmp_path_factory):
     """Arbitrary bytes (optionally behind a valid MCAP magic) as a recording: the documented errors or a
     result, nothing else."""
-    from bridge.recover import MCAP_MAGIC
+    from bridge.recorder.scan import MAGIC as MCAP_MAGIC
     _check_mcap_readers((MCAP_MAGIC if keep_magic else b"") + blob, tmp_path_factory.mktemp("mcap"))
 
 
@@ -910,7 +910,7 @@ def _envelope(inner: bytes, how: str, crc_ok: bool) -> bytes:
 
     import zstandard
     from mcap.records import Chunk, DataEnd, Footer, Header
-    from bridge.recover import MCAP_MAGIC
+    from bridge.recorder.scan import MAGIC as MCAP_MAGIC
     head = _serialize(Header(profile="", library="fuzz"))
     if how == "top":
         body = inner

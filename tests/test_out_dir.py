@@ -12,9 +12,7 @@ from pathlib import Path
 import pytest
 
 import bridge
-from bridge import recorder as recorder_mod
-from bridge.recorder import Recorder, RecorderConfig, RecorderError
-from bridge.recorder_process import ProcessRecorder
+from bridge.recorder import ProcessRecorder, RecorderConfig, RecorderError, ThreadRecorder, writer
 from tests.e2e import tmpfs
 
 REPO = Path(bridge.__file__).resolve().parents[1]  # the tree under test, even from a copy of this file
@@ -131,7 +129,7 @@ def test_check_out_dir_creates_missing_folders_and_names_each_reason(tmp_path, m
         st = real(path)
         return os.statvfs_result((st.f_bsize, st.f_frsize, st.f_blocks, st.f_bfree, st.f_bavail, st.f_files,
                                   st.f_ffree, st.f_favail, st.f_flag | os.ST_RDONLY, st.f_namemax))
-    monkeypatch.setattr(recorder_mod, "_statvfs", read_only)
+    monkeypatch.setattr(writer, "statvfs", read_only)
     with pytest.raises(OutDirError) as info:
         check_out_dir(tmp_path)
     assert info.value.reason == "read-only filesystem"
@@ -146,7 +144,7 @@ def test_recorder_start_still_refuses_a_folder_that_went_bad(tmp_path, kind):
     check_out_dir(out)
     out.rmdir()
     out.write_text("now a file")
-    cls = Recorder if kind == "thread" else ProcessRecorder
+    cls = ThreadRecorder if kind == "thread" else ProcessRecorder
     rec = cls(RecorderConfig(out_dir=out, prefix="x", min_free_bytes=0), {"armbridge": {"version": "t"}})
     with pytest.raises(OutDirError, match="not a directory"):
         rec.start()

@@ -254,12 +254,12 @@ def test_field_subset(small):
 
 
 def test_file_written_by_the_recorder_loads(tmp_path):
-    """A session written by bridge.recorder (the daemon's writer) loads: typed topics, raw frames and
+    """A session written by bridge.recorder (the daemon's writer core) loads: typed topics, raw frames and
     metadata, values as written."""
     recorder = pytest.importorskip("bridge.recorder")
-    rec = recorder.Recorder(recorder.RecorderConfig(out_dir=tmp_path, prefix="real"),
-                            metadata={"geometry": {"a": "0.04", "l": "0.28", "limits": "{}"},
-                                      "armbridge": {"version": "9.9"}})
+    rec = recorder.ThreadRecorder(recorder.RecorderConfig(out_dir=tmp_path, prefix="real"),
+                                  metadata={"geometry": {"a": "0.04", "l": "0.28", "limits": "{}"},
+                                            "armbridge": {"version": "9.9"}})
     rec.start()
     t0 = 1_765_650_000_000_000_000
     for k in range(40):

@@ -36,8 +36,7 @@ from mcap.stream_reader import StreamReader, breakup_chunk
 
 import bridge
 from bridge import topics
-from bridge.recorder import RecorderConfig
-from bridge.recorder_process import ProcessRecorder
+from bridge.recorder import ProcessRecorder, RecorderConfig
 from bridge.recording import load_session
 from session_factory import SessionSpec, write_session
 
@@ -421,7 +420,7 @@ def test_random_damage_anywhere_costs_only_the_chunks_it_touches(original, tmp_p
     message, keeps every message of every chunk the damage did not touch, and reports a loss (3)
     whenever a message is missing; a report of 0 means nothing was lost. Only damage that touches a
     metadata record, an attachment or the data-end record may report 3 with every message kept."""
-    from bridge.recover import recover
+    from bridge.recorder.recover import recover
     rng = random.Random(f"{how}-{original.path.name}")
     whole = Counter(original.messages)
     src, out = tmp_path / "damaged.mcap", tmp_path / "out.mcap"

@@ -88,14 +88,12 @@ def test_link_stats_count_exactly_the_recorded_frames_heartbeats_included(tmp_pa
 
 # --- the tap itself, on real links, and the read id in both recorders ---------------------------------
 
-import functools  # noqa: E402
 import itertools  # noqa: E402
 
 import pytest  # noqa: E402
 from mcap.reader import SeekingReader  # noqa: E402
 
-from bridge.recorder import Recorder, RecorderConfig  # noqa: E402
-from bridge.recorder_process import ProcessRecorder  # noqa: E402
+from bridge.recorder import ProcessRecorder, RecorderConfig, ThreadRecorder  # noqa: E402
 from drivers.link import open_link  # noqa: E402
 
 _names = itertools.count()
@@ -169,13 +167,13 @@ def test_a_tap_that_raises_is_counted_and_the_frame_still_arrives():
         host.close(), dev.close()
 
 
-@pytest.mark.parametrize("kind", [Recorder, ProcessRecorder])
+@pytest.mark.parametrize("kind", [ThreadRecorder, ProcessRecorder])
 def test_each_raw_frame_is_recorded_with_its_read_id_as_mcap_sequence(tmp_path, kind):
     from bridge.topics import RAW_READ_ID_METADATA
     rec = kind(RecorderConfig(out_dir=tmp_path, prefix="tap"), metadata=META)
     rec.start()
     host, dev = _pair(heartbeat=False)
-    host.add_tap(functools.partial(rec.write_raw, "arm"))
+    host.add_tap(rec.tap("arm"))
     mav = armlink.MAVLink(None, 1, 1)
     try:
         reads = []
@@ -214,7 +212,7 @@ def test_replay_skips_a_state_only_when_a_newer_one_came_in_the_same_read(tmp_pa
     from bridge.recording import load_session
     from bridge.replay import _config_for, reconstruct_ticks
 
-    rec = Recorder(RecorderConfig(out_dir=tmp_path, prefix="r"), metadata=META)
+    rec = ThreadRecorder(RecorderConfig(out_dir=tmp_path, prefix="r"), metadata=META)
     rec.start()
     mav = armlink.MAVLink(None, 1, 1)
     t = 1_000_000_000

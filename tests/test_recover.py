@@ -16,8 +16,8 @@ import pytest
 from mcap.reader import NonSeekingReader, SeekingReader
 
 from bridge import topics
-from bridge.recorder import Recorder, RecorderConfig
-from bridge.recover import RecoverError, TolerantReader, cli, read_messages_tolerant, recover
+from bridge.recorder import RecorderConfig, ThreadRecorder
+from bridge.recorder.recover import RecoverError, TolerantReader, cli, read_messages_tolerant, recover
 
 READERS = [SeekingReader, NonSeekingReader]
 REPO = Path(__file__).resolve().parents[1]
@@ -27,8 +27,8 @@ ATTACHMENTS = {"config.toml": ("application/toml", b"x = 1\n")}
 
 def record(path_dir: Path, n: int = 600, chunk_bytes: int = 3000) -> tuple[Path, list[tuple[str, int, bytes]]]:
     """A finished recording with many small chunks; returns it and the (topic, log_time, data) written."""
-    rec = Recorder(RecorderConfig(out_dir=path_dir, prefix="rec", chunk_bytes=chunk_bytes, min_free_bytes=0),
-                   METADATA, ATTACHMENTS).start()
+    rec = ThreadRecorder(RecorderConfig(out_dir=path_dir, prefix="rec", chunk_bytes=chunk_bytes, min_free_bytes=0),
+                         METADATA, ATTACHMENTS).start()
     expected = []
     for i in range(n):
         raw = b"\xfd" + i.to_bytes(4, "little") + os.urandom(i % 20)
@@ -220,10 +220,10 @@ def test_armbridge_recover_as_a_user_runs_it(tmp_path, recording):
 CHILD = textwrap.dedent("""
     import sys, time
     from pathlib import Path
-    from bridge.recorder import Recorder, RecorderConfig
+    from bridge.recorder import RecorderConfig, ThreadRecorder
     out_dir, side = Path(sys.argv[1]), open(sys.argv[2], "w")
-    rec = Recorder(RecorderConfig(out_dir=out_dir, prefix="crash", min_free_bytes=0),
-                   {"armbridge": {"version": "test"}}).start()
+    rec = ThreadRecorder(RecorderConfig(out_dir=out_dir, prefix="crash", min_free_bytes=0),
+                         {"armbridge": {"version": "test"}}).start()
     print("ready", flush=True)
     i = 0
     next_t = time.monotonic()

@@ -2,13 +2,13 @@
 
     armbridge recover FILE [-o OUT | --in-place] [--force] [--max-chunk-mib N]
 
-The file is walked by `bridge.mcap_scan`, the scanner the session reader uses too: a damaged chunk or
+The file is walked by `bridge.recorder.scan`, the scanner the session reader uses too: a damaged chunk or
 byte range is skipped and reading resumes at the next whole record; schemas and channels come from the
 summary (when its CRC matches) as well as from every chunk, so losing the chunk that defined a channel
 loses only that chunk's messages; a chunk declaring more than `--max-chunk-mib` uncompressed is
 skipped, never inflated. Every record read (schemas, channels, messages, metadata, attachments) is
-written in file order by the reference `mcap.writer.Writer`, which adds chunk and message indexes,
-statistics and the summary. The output is checked before it is put in place: its statistics (read by
+written in file order by the recorder's own writer core (`bridge.recorder.writer.McapFile`), which adds
+chunk and message indexes, statistics and the summary. The output is checked before it is put in place: its statistics (read by
 mcap's reader) must count every record read, and with --in-place every message is read back.
 
 The source is never modified. `--in-place` keeps the original beside FILE as `<stem>.original.mcap`
@@ -36,10 +36,8 @@ from typing import Iterator
 
 from mcap.reader import make_reader
 from mcap.records import Attachment, Channel, Header, Message, Metadata, Schema, Statistics
-from mcap.writer import CompressionType, Writer
 
-from bridge.mcap_scan import (
-    MAGIC,
+from bridge.recorder.scan import (
     MAX_CHUNK_BYTES,
     MESSAGE_HEADER,
     MESSAGES,
@@ -51,10 +49,12 @@ from bridge.mcap_scan import (
     not_mcap,
     read_summary,
 )
+from bridge.recorder.writer import LIBRARY, McapFile
 
 log = logging.getLogger(__name__)
 
-MCAP_MAGIC = MAGIC  # the name tests and older callers import from here
+#: Uncompressed size at which the output's chunks are closed: the recorder's default chunk size.
+CHUNK_BYTES = MiB
 #: Messages whose channel is not known yet (defined later in the file) wait here, up to this many
 #: bytes; beyond it they are counted as orphans. Files written by mcap or the recorder define every
 #: channel before its messages, so this fills only when the defining chunk was lost without a summary.
@@ -320,10 +320,8 @@ def recover(path: str | os.PathLike, out_path: str | os.PathLike | None = None, 
     tmp = out.with_name(f".{out.name}.tmp-{os.getpid()}")
     original = None
     try:
-        with open(tmp, "wb") as fh:
-            _copy(reader, fh)
-            fh.flush()
-            os.fsync(fh.fileno())
+        _unlink(tmp)  # left by an interrupted run that had this pid
+        _copy(reader, tmp)
         if not reader.readable:
             raise RecoverError(f"{src}: nothing readable"
                                + (f" ({reader.error})" if reader.error else " beyond its header")
@@ -360,37 +358,39 @@ def recover(path: str | os.PathLike, out_path: str | os.PathLike | None = None, 
     return report
 
 
-def _copy(reader: TolerantReader, fh) -> None:
-    from bridge.recorder import LIBRARY  # the same library string a recording carries by default
-
-    writer = Writer(fh, compression=CompressionType.ZSTD)
-    schema_ids: dict[int, int] = {}
-    channel_ids: dict[int, int] = {}
-    started = False
-    for record in reader.records():
+def _copy(reader: TolerantReader, path: Path) -> None:
+    """Write every record the reader yields to a new file at `path` (finished, fsync'ed). Raises OSError."""
+    out = McapFile(path)
+    try:
+        schema_ids: dict[int, int] = {}
+        channel_ids: dict[int, int] = {}
+        started = False
+        for record in reader.records():
+            if not started:
+                header = record if isinstance(record, Header) else None
+                out.start(profile=header.profile if header else "",
+                          library=(header.library if header else "") or LIBRARY)
+                started = True
+            if isinstance(record, Schema):
+                schema_ids[record.id] = out.add_schema(record.name, record.encoding, record.data)
+            elif isinstance(record, Channel):
+                # a channel whose schema was lost keeps its messages, schemaless
+                channel_ids[record.id] = out.add_channel(record.topic, record.message_encoding,
+                                                         schema_ids.get(record.schema_id, 0), dict(record.metadata))
+            elif isinstance(record, Message):
+                out.add_message(channel_ids[record.channel_id], record.log_time, record.publish_time, record.data,
+                                record.sequence)
+                if out.chunk_size >= CHUNK_BYTES:
+                    out.flush_chunk()
+            elif isinstance(record, Metadata):
+                out.add_metadata(record.name, dict(record.metadata))
+            elif isinstance(record, Attachment):
+                out.add_attachment(record.name, record.media_type, record.data, record.log_time, record.create_time)
         if not started:
-            header = record if isinstance(record, Header) else None
-            writer.start(profile=header.profile if header else "",
-                         library=(header.library if header else "") or LIBRARY)
-            started = True
-        if isinstance(record, Schema):
-            schema_ids[record.id] = writer.register_schema(record.name, record.encoding, record.data)
-        elif isinstance(record, Channel):
-            # a channel whose schema was lost keeps its messages, schemaless
-            channel_ids[record.id] = writer.register_channel(record.topic, record.message_encoding,
-                                                             schema_ids.get(record.schema_id, 0),
-                                                             dict(record.metadata))
-        elif isinstance(record, Message):
-            writer.add_message(channel_ids[record.channel_id], record.log_time, record.data,
-                               record.publish_time, record.sequence)
-        elif isinstance(record, Metadata):
-            writer.add_metadata(record.name, dict(record.metadata))
-        elif isinstance(record, Attachment):
-            writer.add_attachment(record.create_time, record.log_time, record.name, record.media_type,
-                                  record.data)
-    if not started:
-        writer.start(profile="", library=LIBRARY)
-    writer.finish()
+            out.start(library=LIBRARY)
+        out.finish()
+    finally:
+        out.close()
 
 
 def _verify(path: Path, reader: TolerantReader, full: bool) -> None:

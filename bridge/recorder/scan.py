@@ -1,7 +1,7 @@
 """The one MCAP record scanner: what is readable in a recording, whole or damaged.
 
 Both readers of recordings walk files with it: the session reader (`bridge.recording.load_session`,
-behind `analyze`, `replay`, `export`, `view`) and `armbridge recover` (`bridge.recover`). It yields
+behind `analyze`, `replay`, `export`, `view`) and `armbridge recover` (`bridge.recorder.recover`). It yields
 what it finds in file order; what to keep is the caller's business:
 
     scan = Scan(data, path)                 # data: bytes or an mmap, starting with the MCAP magic
@@ -18,7 +18,7 @@ Why not mcap's StreamReader: it stops at the first bad byte (one flipped bit los
 inflates a chunk to whatever its header declares (a 16 KiB chunk took 512 MiB), and builds a dataclass
 per message (several µs; an hour at 1 kHz holds ~30 M records). Record layouts still come from `mcap`:
 opcodes, magic and every record's fields are parsed by `mcap.records`; only the two hot layouts, the
-message header and the chunk header, are read here with struct.
+message header (the writer core's `MESSAGE_HEAD`) and the chunk header, are read here with struct.
 
 Damage:
 - A record's bounds are trusted only if its own fields add up to its length (a chunk's compression name
@@ -70,6 +70,8 @@ from mcap.records import (
 )
 from mcap.writer import MCAP0_MAGIC as MAGIC
 
+from bridge.recorder.writer import MESSAGE_HEAD
+
 log = logging.getLogger(__name__)
 
 MiB = 1 << 20
@@ -96,9 +98,11 @@ _PARSERS = {Opcode.HEADER: Header, Opcode.FOOTER: Footer, Opcode.SCHEMA: Schema,
 _YIELDED = (Header, Schema, Channel, Metadata, Attachment, Statistics, DataEnd, Footer)
 
 #: Message record after opcode: record length u64, channel id u16, sequence u32, log time u64,
-#: publish time u64 (mcap.records.Message), then the data.
-MESSAGE_HEADER = 22
+#: publish time u64 (mcap.records.Message), then the data. MESSAGE_HEADER: the bytes of those fields
+#: that the record length counts.
+MESSAGE_HEADER = MESSAGE_HEAD.size - 9
 MESSAGE_DTYPE = np.dtype([("len", "<u8"), ("ch", "<u2"), ("seq", "<u4"), ("log", "<u8"), ("pub", "<u8")])
+assert MESSAGE_DTYPE.itemsize == MESSAGE_HEAD.size - 1
 _CHUNK_HEAD = struct.Struct("<QQQII")  # message start/end time, uncompressed size, CRC, compression length
 _u64 = struct.Struct("<Q").unpack_from
 _u32 = struct.Struct("<I").unpack_from

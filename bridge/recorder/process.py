@@ -1,16 +1,17 @@
-"""The MCAP recorder in its own process: the control process only appends bytes to a pipe.
+"""The process sink: the MCAP writer core in a child process; the control process only appends bytes
+to a pipe.
 
-`ProcessRecorder` has the API of `bridge.recorder.Recorder`; the daemon uses this one. `write_raw()` and
+`ProcessRecorder` implements `bridge.recorder.Sink`; the daemon uses this one. `write_raw()` and
 `write()` run in the caller: a typed topic is JSON-encoded there (orjson, ~1 µs) and each message
 becomes one small framed record in a local buffer. `flush(period_ns)` (the daemon calls it every loop
 turn with 2 ms) hands the buffer to a pipe opened O_NONBLOCK (1 MiB where the kernel allows); a write
 also flushes once the buffer passes FLUSH_BYTES. The caller never blocks: what the pipe cannot take
 waits in a backlog of blocks, and once the estimated backlog (pipe plus local, in messages) reaches
-`queue_size`, new messages are dropped and counted. The child runs the threaded recorder's own writer
-code (`Recorder._drain` / `_periodic`, on one thread): chunks, zstd, writes, fsync, rotation, the
-free-space check and the ENOSPC transactions, all off the control process's GIL and heap. Why: in the
-daemon, a recorder thread held the GIL for up to a switch interval at a time and its queued messages
-fed the garbage collector; both made ~0.3 % of 1 kHz ticks late.
+`queue_size`, new messages are dropped and counted. The child hands every record to the writer core,
+`bridge.recorder.writer.RecordingWriter` (chunks, zstd, writes, fsync, rotation, the free-space check
+and the ENOSPC transactions), all off the control process's GIL and heap. Why: in the daemon, a
+recorder thread held the GIL for up to a switch interval at a time and its queued messages fed the
+garbage collector; both made ~0.3 % of 1 kHz ticks late.
 
 Wire format, parent -> child (one pipe): first one length-prefixed pickle (config, metadata,
 attachments, prefix, log level, parent pid), then records `<BHQQIq` (op, topic id, log time ns, publish
@@ -28,7 +29,7 @@ finishes and exits when it finds itself re-parented. It runs under SCHED_IDLE by
 `final`: `error` is set and `on_error` fires (on the status thread); what the child wrote stays in the
 file, and `armbridge recover` indexes it.
 
-    python -c "...; bridge.recorder_process.main(argv)" PACKAGE_ROOT DATA_FD STATUS_FD
+    python -c "...; bridge.recorder.process.main(argv)" PACKAGE_ROOT DATA_FD STATUS_FD
     (started by ProcessRecorder only, with this package's root first on sys.path)
 """
 
@@ -51,17 +52,11 @@ from pathlib import Path
 from typing import Callable
 
 from bridge import topics
-from bridge.recorder import (
-    Recorder,
-    RecorderConfig,
-    RecorderError,
-    RecorderStats,
-    check_metadata,
-    check_out_dir,
-    default_prefix,
-)
+from bridge.recorder.sink import BaseSink, DropLog, RecorderConfig, RecorderError, RecorderStats, check_metadata, \
+    default_prefix
+from bridge.recorder.writer import RecordingWriter, check_out_dir
 
-log = logging.getLogger("bridge.recorder")
+log = logging.getLogger(__name__)
 
 _REC = struct.Struct("<BHQQIq")
 _LEN = struct.Struct("<I")
@@ -77,17 +72,18 @@ _F_SETPIPE_SZ = getattr(fcntl, "F_SETPIPE_SZ", 1031)
 _FIONREAD = termios.FIONREAD
 _FOUR = b"\0\0\0\0"
 # The child must run this very code, whatever its working directory holds (`python -m` would put the
-# cwd first on sys.path: another checkout there would answer the import).
-_PACKAGE_ROOT = str(Path(__file__).resolve().parents[1])
-_CHILD_MAIN = ("import sys; sys.path.insert(0, sys.argv[1]); from bridge.recorder_process import main; "
+# cwd first on sys.path: another checkout there would answer the import). The root is the folder that
+# holds the top-level package of this module.
+_PACKAGE_ROOT = str(Path(__file__).resolve().parents[__name__.count(".")])
+_CHILD_MAIN = (f"import sys; sys.path.insert(0, sys.argv[1]); from {__name__} import main; "
                "raise SystemExit(main(sys.argv[2:]))")
 
 
-class ProcessRecorder:
+class ProcessRecorder(BaseSink):
     """Records raw MAVLink frames and typed topics to MCAP in a child process.
 
-    Same contract as `bridge.recorder.Recorder`, with these differences: a typed message is encoded
-    when `write()` is called (so the caller may reuse the dict; an unencodable one is rejected there:
+    The contract of `bridge.recorder.Sink`, as `ThreadRecorder` keeps it, with these differences: a typed
+    message is encoded when `write()` is called (so the caller may reuse the dict; an unencodable one is rejected there:
     counted in `stats.rejected` and `stats.dropped`, logged); `flush()` should be called regularly (at
     least every few ms; `close()` flushes everything); `queue_high_water` is the largest backlog seen at
     a flush, in messages, estimated from the bytes waiting in the local buffer and the pipe; `written`,
@@ -98,11 +94,9 @@ class ProcessRecorder:
     def __init__(self, config: RecorderConfig, metadata: dict[str, dict[str, str]],
                  attachments: dict[str, tuple[str, bytes]] | None = None,
                  on_error: Callable[[Exception], None] | None = None) -> None:
-        self.config = config
+        super().__init__(config, on_error, log, "backlog full, closed or unencodable")
         self._metadata, self._attachments = check_metadata(metadata, attachments)
-        self._on_error = on_error
         self._prefix = config.prefix or default_prefix()
-        self._lock = threading.Lock()  # the caller side: buffer, topic ids, counters
         self._buf = bytearray()  # records not yet offered to the pipe
         # what the pipe could not take, in blocks of ~BACKLOG_BLOCK: a partial write never moves the
         # rest of a big buffer (a memmove of megabytes per flush would itself make ticks late)
@@ -111,22 +105,15 @@ class ProcessRecorder:
         self._backlog_bytes = 0  # unwritten bytes in _backlog
         self._topic_ids: dict[str, int] = {}
         self._raw_ids: dict[tuple[str, str], int] = {}
-        self._accepting = False
         self._started = False
         self._closed = False
         self._rotate_requested = False
-        self._enqueued = 0
-        self._dropped = 0
-        self._rejected = 0
-        self._high_water = 0
         self._bytes_in = 0  # bytes of MSG records appended, for the bytes -> messages estimate
         self._pipe_bytes = 0  # bytes in the pipe at the last measurement (or the pipe size when full)
         self._pipe_size = 65536
         self._flushes = 0
         self._last_flush_ns = 0
         self._limit_bytes = float("inf")  # backlog (bytes) at which messages are dropped
-        self._dropped_logged = 0
-        self._last_drop_log = 0.0
         self._last_behind_log = -1e9
         self._fd = -1
         self._proc: subprocess.Popen | None = None
@@ -134,7 +121,6 @@ class ProcessRecorder:
         self._status_thread: threading.Thread | None = None
         self._child: dict = {}  # last stats from the child
         self._final = threading.Event()
-        self._error: Exception | None = None
         self._rusage = None
 
     # -- public API ----------------------------------------------------------------------------------
@@ -193,15 +179,13 @@ class ProcessRecorder:
 
     def write_raw(self, link: str, direction: str, raw: bytes, t_ns: int, read_id: int | None = None) -> bool:
         """Buffer one MAVLink frame as received ("rx") or sent ("tx") on `link` at host time `t_ns`; read_id
-        as in `Recorder.write_raw` (a link tap's signature)."""
-        if direction != "rx" and direction != "tx":
-            raise ValueError(f"direction must be 'rx' or 'tx', not {direction!r}")
+        as in `Sink.write_raw` (a link tap's signature)."""
         if type(raw) is not bytes and not isinstance(raw, (bytearray, memoryview)):
             raise TypeError(f"raw must be bytes, not {type(raw).__name__}")
         with self._lock:
             tid = self._raw_ids.get((direction, link))
             if tid is None:
-                topic = (topics.MAVLINK_RX_PREFIX if direction == "rx" else topics.MAVLINK_TX_PREFIX) + str(link)
+                topic = topics.raw_topic(link, direction)  # ValueError for a direction other than rx/tx
                 tid = self._raw_ids[(direction, link)] = self._define(topic, 0)
             return self._put(tid, t_ns, t_ns, raw, topic_name=f"{direction} {link}",
                              sequence=-1 if read_id is None else read_id)
@@ -291,13 +275,9 @@ class ProcessRecorder:
         if self._status_thread is not None and self._status_thread.is_alive():
             log.error("recorder process still writing after %.1f s", timeout or 0)
 
-    def __enter__(self) -> "ProcessRecorder":
-        if not self._started:
-            self.start()
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
+    @property
+    def started(self) -> bool:
+        return self._started
 
     @property
     def pid(self) -> int | None:
@@ -310,11 +290,6 @@ class ProcessRecorder:
         return self._rusage
 
     @property
-    def error(self) -> Exception | None:
-        """The error that stopped the recording, or None."""
-        return self._error
-
-    @property
     def paths(self) -> list[Path]:
         """Files created so far, in order (the last one may still be open)."""
         return list(self._child.get("files", []))
@@ -322,13 +297,11 @@ class ProcessRecorder:
     @property
     def stats(self) -> RecorderStats:
         c = self._child
-        err = self._error
         return RecorderStats(
             enqueued=self._enqueued, written=c.get("written", 0), dropped=self._dropped + c.get("dropped", 0),
             queue_high_water=self._high_water, bytes_written=c.get("bytes_written", 0),
             files=list(c.get("files", [])), current_file=c.get("current_file"),
-            error=None if err is None else f"{type(err).__name__}: {err}",
-            rejected=self._rejected + c.get("rejected", 0))
+            error=self._error_text(), rejected=self._rejected + c.get("rejected", 0))
 
     # -- caller side (under the lock) ----------------------------------------------------------------
     def _define(self, topic: str, typed: int) -> int:
@@ -349,7 +322,7 @@ class ProcessRecorder:
         if self._enqueued and not critical and \
                 (len(buf) + self._backlog_bytes + self._pipe_bytes) >= self._limit_bytes:
             self._dropped += 1
-            self._log_drops()
+            self._drops.poll(self._dropped, time.monotonic())
             return False
         try:
             head = _REC.pack(OP_MSG, tid, log_time, publish_time, len(data), sequence)
@@ -373,13 +346,6 @@ class ProcessRecorder:
     def _reject(self, topic: str, err: Exception) -> None:
         with self._lock:
             self._reject_locked(topic, err)
-
-    def _reject_locked(self, topic: str, err: Exception) -> None:
-        self._rejected += 1
-        self._dropped += 1  # unrecorded is unrecorded, whatever the reason
-        n = self._rejected
-        if n <= 10 or n % 1000 == 0:
-            log.error("cannot record a %s message (%d rejected so far): %s", topic, n, err)
 
     def _flush(self) -> None:
         if self._rotate_requested:
@@ -448,16 +414,7 @@ class ProcessRecorder:
                             "overloaded or the disk slow; drops follow if it does not catch up",
                             backlog, self.config.queue_size)
             self._limit_bytes = self.config.queue_size * per_msg
-        self._log_drops()
-
-    def _log_drops(self) -> None:
-        if self._dropped != self._dropped_logged:
-            now = time.monotonic()
-            if now - self._last_drop_log >= 1.0:
-                log.warning("recorder dropped %d items in the last %.1f s (backlog full, closed or "
-                            "unencodable; %d dropped in total)", self._dropped - self._dropped_logged,
-                            now - self._last_drop_log, self._dropped)
-                self._dropped_logged, self._last_drop_log = self._dropped, now
+        self._drops.poll(self._dropped, time.monotonic())
 
     def _discard_unsent(self) -> int:
         """Drop everything not yet in the pipe; returns the number of messages in it."""
@@ -516,21 +473,15 @@ class ProcessRecorder:
 
     def _fail(self, err: Exception) -> None:
         with self._lock:
-            if self._error is not None:
+            if not self._failed_locked(err):
                 return
-            self._error = err
-            self._accepting = False
             if not self._final.is_set() and self._child.get("kind") != "error":
                 # the child died: everything not confirmed written is lost
                 lost = self._enqueued - self._child.get("written", 0) - self._child.get("dropped", 0)
                 self._dropped += max(0, lost)
                 self._discard_unsent()
         log.error("recording stopped: %s (later writes are dropped)", err)
-        if self._on_error is not None:
-            try:
-                self._on_error(err)
-            except Exception:
-                log.exception("recorder on_error callback raised")
+        self._report(err)
 
     def _abort_start(self) -> None:
         for fd in (self._fd, self._status_fd):
@@ -568,15 +519,17 @@ def _read_exact(fd: int, n: int, timeout: float | None = None) -> bytes:
 
 # -- the child ---------------------------------------------------------------------------------------
 class _Child:
-    """The recorder process: reads records from the parent and runs the recorder's writer on them."""
+    """The recorder process: reads records from the parent and hands them to the writer core."""
 
     def __init__(self, data_fd: int, status_fd: int) -> None:
         self.fd = data_fd
         self.status_fd = status_fd
         self.status_ok = True
-        self.failed = False
-        self.lost_after_failure = 0  # messages received after the recording failed
+        self.error: Exception | None = None  # the failure that stopped the recording
+        self.dropped = 0  # rejected, lost with a failed chunk, or received after the failure
+        self.rejected = 0
         self.topics: dict[int, tuple[str, object]] = {}
+        self.drops = DropLog(log, "rejected, or lost with the recording")
 
     def send(self, msg: dict) -> None:
         if not self.status_ok:
@@ -588,13 +541,17 @@ class _Child:
             self.status_ok = False
 
     def status(self, kind: str, **extra) -> None:
-        s = self.rec.stats
-        self.send({"kind": kind, "written": s.written, "dropped": s.dropped + self.lost_after_failure,
-                   "bytes_written": s.bytes_written, "files": s.files, "current_file": s.current_file,
-                   "rejected": s.rejected, **extra})
+        w = self.writer
+        self.send({"kind": kind, "written": w.written, "dropped": self.dropped, "bytes_written": w.bytes_written,
+                   "files": list(w.files), "current_file": w.current_file, "rejected": self.rejected, **extra})
 
-    def on_error(self, err: Exception) -> None:
-        self.failed = True
+    def fail(self, err: Exception) -> None:
+        """The recording stopped: keep what can be kept, tell the parent; later records are dropped."""
+        if self.error is not None:
+            return
+        self.error = err
+        log.error("recording stopped: %s (later writes are dropped)", err)
+        self.dropped += self.writer.abort()
         self.status("error", error=err)
 
     def run(self) -> int:
@@ -605,17 +562,15 @@ class _Child:
         cfg: RecorderConfig = init["config"]
         cfg.prefix = init["prefix"]
         _set_priority(cfg.process_priority)
-        self.rec = rec = Recorder(cfg, init["metadata"], init["attachments"], on_error=self.on_error)
+        self.writer = w = RecordingWriter(cfg, init["metadata"], init["attachments"])
         try:
-            rec._begin()
+            w.open()
         except Exception as err:
             self.send({"kind": "start_failed", "error": err if isinstance(err, RecorderError)
                        else RecorderError(f"{type(err).__name__}: {err}")})
             return 1
         self.status("started")
-        now = time.monotonic()
-        rec._last_space = rec._last_drop_log = now
-        last_status = now
+        last_status = time.monotonic()
         pending = bytearray()
         eof = closing = False
         while not (eof or closing):
@@ -633,11 +588,8 @@ class _Child:
             consumed, closing = self.handle(pending)
             del pending[:consumed]
             now = time.monotonic()
-            if not self.failed:
-                try:
-                    rec._periodic(now)
-                except Exception as err:
-                    rec._fail(err)
+            self.guarded(w.tick, now)
+            self.drops.poll(self.dropped, now)
             if now - last_status >= STATUS_PERIOD_S:
                 last_status = now
                 self.status("stats")
@@ -647,21 +599,24 @@ class _Child:
             log.error("recorder process: %d bytes of a torn record at the end of the pipe", len(pending))
         if eof and not closing:
             log.warning("the recording's pipe closed without a close request (parent gone?): finishing the file")
-        if not self.failed:
-            try:
-                rec._end()
-            except Exception as err:
-                rec._fail(err)
+        self.guarded(w.finish)
         self.status("final", cpu_s=time.process_time())
         return 0
 
+    def guarded(self, step, *args) -> None:
+        """Run one writer step unless the recording has failed; a failure stops the recording."""
+        if self.error is None:
+            try:
+                step(*args)
+            except Exception as err:
+                self.fail(err)
+
     def handle(self, buf: bytearray) -> tuple[int, bool]:
         """Parse and write the complete records in `buf`; returns (bytes consumed, close requested)."""
-        rec = self.rec
-        q = rec._queue
         view = memoryview(buf)
         pos, end, size = 0, len(view), _REC.size
         unpack = _REC.unpack_from
+        write = self.writer.write
         closing = False
         while pos + size <= end:
             op, tid, t_log, t_pub, length, seq = unpack(view, pos)
@@ -670,27 +625,24 @@ class _Child:
             body = pos + size
             pos = body + length
             if op == OP_MSG:
-                if self.failed:
-                    self.lost_after_failure += 1
+                if self.error is not None:
+                    self.dropped += 1
                     continue
                 topic, schema = self.topics[tid]
-                q.append(("p", topic, bytes(view[body:pos]), t_log, t_pub, schema, None if seq < 0 else seq))
-                rec._enqueued += 1
-                if len(q) > rec._high_water:
-                    rec._high_water = len(q)
-                if len(q) >= 256:
-                    self.drain()
+                try:
+                    write(topic, bytes(view[body:pos]), t_log, t_pub, schema, None if seq < 0 else seq)
+                except (TypeError, ValueError, OverflowError) as err:  # a bad record: counted, logged
+                    self.rejected += 1
+                    self.dropped += 1
+                    self.drops.rejected(topic, self.rejected, err)
+                except Exception as err:
+                    self.fail(err)
             elif op == OP_TOPIC:
                 name = bytes(view[body:pos]).decode()
                 self.topics[tid] = (name, topics.SCHEMAS[name] if t_pub else None)
             elif op == OP_ROTATE:
-                self.drain()
-                if not self.failed:
-                    try:
-                        rec._rotate_now()
-                    except Exception as err:
-                        rec._fail(err)
-                    self.status("stats")
+                self.guarded(self.writer.rotate)
+                self.status("stats")
             elif op == OP_CLOSE:
                 closing = True
                 break
@@ -698,19 +650,7 @@ class _Child:
                 view.release()
                 raise RecorderError(f"unknown record op {op} from the parent")
         view.release()
-        self.drain()
         return pos, closing
-
-    def drain(self) -> None:
-        rec = self.rec
-        if self.failed:
-            rec._queue.clear()
-            return
-        try:
-            while rec._queue:
-                rec._drain(1 << 30)
-        except Exception as err:
-            rec._fail(err)
 
 
 def _set_priority(how: str) -> None:
