@@ -371,17 +371,18 @@ def test_sigkill_loses_at_most_the_last_second(tmp_path):
 
 
 def test_disk_full_stops_recording_and_the_arm(tmp_path):
-    """Recording onto a 3 MiB tmpfs: when it fills, recording stops with a clear error, the daemon
+    """Recording onto a 1 MiB tmpfs: when it fills, recording stops with a clear error, the daemon
     brings the arm to a safe stop (FAULT: zero set-points) and what was written stays readable."""
-    with tmpfs(tmp_path / "tiny", "size=3m") as mnt:
+    with tmpfs(tmp_path / "tiny", "size=1m") as mnt:
         out = mnt / "logs"
         cfg = write_config(tmp_path, "[recording]\nmin_free_bytes = 0\n")
         with SimulatorProcess(scenario="reach", rate_hz=500, baud=921600, seed=1, extra=SIM_RELAXED) as sim:
-            d = DaemonProcess(sim.device, out, cfg, ["--duration", "40"]).start()
-            assert wait_for(lambda: "recording" in d.log and ("No space" in d.log or "disk" in d.log.lower()),
-                            45), d.log[-3000:]
+            d = DaemonProcess(sim.device, out, cfg, ["--duration", "60"]).start()
+            # the error itself: tmp_path (in every log line naming the file) holds the word "disk" too
+            assert wait_for(lambda: "recording stopped: disk full writing" in d.log, 55), d.log[-3000:]
             time.sleep(0.5)
             assert d.proc.poll() is None, "the daemon died on a full disk"
+            assert "-> FAULT" in d.log, d.log[-3000:]
             d.signal(signal.SIGTERM)
             rc = d.wait(20)
         assert rc == 0, d.log[-2000:]

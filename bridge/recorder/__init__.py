@@ -29,7 +29,8 @@ from bridge.recorder.thread import ThreadRecorder
 from bridge.recorder.process import FLUSH_PERIOD_NS, ProcessRecorder
 
 __all__ = [
-    "FLUSH_PERIOD_NS", "LIBRARY", "OUT_DIR_REASONS", "PROFILE", "BaseSink", "DiskFullError", "McapFile", "MiB", "OutDirError",
+    "FLUSH_PERIOD_NS", "LIBRARY", "OUT_DIR_REASONS", "PROFILE", "BaseSink", "DiskFullError", "McapFile", "MiB",
+    "OutDirError",
     "ProcessRecorder", "RecorderConfig", "RecorderError", "RecorderStats", "RecordingWriter", "Sink",
     "ThreadRecorder", "check_metadata", "check_out_dir", "default_prefix", "part_path",
 ]

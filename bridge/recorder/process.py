@@ -83,12 +83,12 @@ class ProcessRecorder(BaseSink):
     """Records raw MAVLink frames and typed topics to MCAP in a child process.
 
     The contract of `bridge.recorder.Sink`, as `ThreadRecorder` keeps it, with these differences: a typed
-    message is encoded when `write()` is called (so the caller may reuse the dict; an unencodable one is rejected there:
-    counted in `stats.rejected` and `stats.dropped`, logged); `flush()` should be called regularly (at
-    least every few ms; `close()` flushes everything); `queue_high_water` is the largest backlog seen at
-    a flush, in messages, estimated from the bytes waiting in the local buffer and the pipe; `written`,
-    `bytes_written`, `files` and `current_file` are the child's figures as of its last status (within
-    STATUS_PERIOD_S, exact after `close()`); `on_error` is called on the status thread.
+    message is encoded when `write()` is called (so the caller may reuse the dict; an unencodable one is
+    rejected there: counted in `stats.rejected` and `stats.dropped`, logged); `flush()` should be called
+    regularly (at least every few ms; `close()` flushes everything); `queue_high_water` is the largest
+    backlog seen at a flush, in messages, estimated from the bytes waiting in the local buffer and the
+    pipe; `written`, `bytes_written`, `files` and `current_file` are the child's figures as of its last
+    status (within STATUS_PERIOD_S, exact after `close()`); `on_error` is called on the status thread.
     """
 
     def __init__(self, config: RecorderConfig, metadata: dict[str, dict[str, str]],

@@ -8,8 +8,9 @@ summary (when its CRC matches) as well as from every chunk, so losing the chunk 
 loses only that chunk's messages; a chunk declaring more than `--max-chunk-mib` uncompressed is
 skipped, never inflated. Every record read (schemas, channels, messages, metadata, attachments) is
 written in file order by the recorder's own writer core (`bridge.recorder.writer.McapFile`), which adds
-chunk and message indexes, statistics and the summary. The output is checked before it is put in place: its statistics (read by
-mcap's reader) must count every record read, and with --in-place every message is read back.
+chunk and message indexes, statistics and the summary. The output is checked before it is put in place:
+its statistics (read by mcap's reader) must count every record read, and with --in-place every message
+is read back.
 
 The source is never modified. `--in-place` keeps the original beside FILE as `<stem>.original.mcap`
 (a hard link: no copy, no window in which neither exists), then moves the verified result into FILE's

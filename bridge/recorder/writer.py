@@ -114,7 +114,7 @@ def part_path(out_dir: Path, prefix: str, part: int) -> Path:
     return Path(out_dir) / (f"{prefix}.mcap" if part == 0 else f"{prefix}-{part:03d}.mcap")
 
 
-def time_ns(t) -> int:
+def mcap_timestamp(t) -> int:
     """An MCAP timestamp: integer ns in [0, 2**64) (ValueError / TypeError otherwise)."""
     t = int(t)
     if not 0 <= t < 2**64:
@@ -418,7 +418,7 @@ class RecordingWriter:
         None for raw MAVLink; sequence: the MCAP sequence (a raw frame's read id, taken mod 2**32), None
         for the per-topic counter. A bad time or sequence raises ValueError / TypeError and changes
         nothing; a failed write raises RecorderError."""
-        log_time, publish_time = time_ns(log_time), time_ns(publish_time)
+        log_time, publish_time = mcap_timestamp(log_time), mcap_timestamp(publish_time)
         if sequence is not None:
             sequence = int(sequence) & 0xFFFFFFFF  # MCAP's u32: a read id wraps after 2**32 reads
         f = self._file
