@@ -267,12 +267,12 @@ def write_whatif(session, config, ticks: Ticks, outs: dict, active: np.ndarray, 
     the daemon's metadata for that config (bridge.publish) and `replay_of`."""
     from bridge import publish, topics
     from bridge.daemon.clock import Clock
-    from bridge.recorder import Recorder, RecorderConfig
+    from bridge.recorder import RecorderConfig, ThreadRecorder
 
     meta = publish.metadata(config, Clock().utc_label(), replay_of=",".join(session.paths))
     stem = Path(session.paths[0]).stem + "-whatif"
-    rec = Recorder(RecorderConfig(out_dir=out_dir, prefix=stem), metadata=meta,
-                   attachments=publish.attachments(config))
+    rec = ThreadRecorder(RecorderConfig(out_dir=out_dir, prefix=stem), metadata=meta,
+                         attachments=publish.attachments(config))
     rec.start()
     try:
         for t_ns, link, direction, data, read_id in session.iter_raw(read_ids=True):

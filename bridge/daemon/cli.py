@@ -8,7 +8,7 @@ ACTIVE. Every frame in and out goes to the recorder (raw bytes, host times in ns
 from one place: the recorder is each link's tap (drivers.link.Link.add_tap), registered once per link,
 so the link's own HEARTBEATs are recorded like every other frame; plus the typed topics of
 logs/README.md. The control loop never waits on disk: the recorder runs in its own process
-(bridge.recorder_process); the loop only appends encoded records to a buffer that it hands to a
+(bridge.recorder.process); the loop only appends encoded records to a buffer that it hands to a
 non-blocking pipe once per loop turn.
 """
 

@@ -9,7 +9,6 @@ bridge.publish; `armbridge run` is bridge.daemon.cli.
 
 from __future__ import annotations
 
-import functools
 import logging
 import math
 import threading
@@ -24,6 +23,7 @@ from bridge.daemon import scheduling
 from bridge.daemon.authority import command_source, trusted
 from bridge.daemon.clock import Clock
 from bridge.daemon.inputs import InputAssembler
+from bridge.recorder import Sink
 from bridge.daemon.monitor import (FRESH, RESTART, DriveGuard, JointPlausibility, PlausibilityLimits,
                                    SetpointEcho, StreamFreshness, describe, instant_neutral)
 from bridge.daemon.safety import Observation, State, Supervisor, Transition
@@ -132,10 +132,9 @@ class Daemon:
                         "checked against [encoders]; a joint may move against its command")
         self.board = TransducerBoard(self.arm_link, source=TRANSDUCER)
 
-        self.recorder = None
+        self.recorder: Sink | None = None
         if self.record:
-            from bridge.recorder import RecorderConfig
-            from bridge.recorder_process import FLUSH_PERIOD_NS, ProcessRecorder
+            from bridge.recorder import FLUSH_PERIOD_NS, ProcessRecorder, RecorderConfig
             self._flush_period_ns = FLUSH_PERIOD_NS
             self.recorder = ProcessRecorder(
                 RecorderConfig(out_dir=Path(out_dir or rec_cfg.dir), prefix=prefix,
@@ -148,7 +147,7 @@ class Daemon:
             # one place records every frame of every link: the link itself (its tap sees each accepted
             # frame in and each written frame out, its own HEARTBEATs included); no call site can forget
             for name, link in list(self.links.items()) + ([("operator", self.operator)] if self.operator else []):
-                link.add_tap(functools.partial(self.recorder.write_raw, name))
+                link.add_tap(self.recorder.tap(name))
         self._recorder_failed = ""
         self.live_view = None
         if rerun:

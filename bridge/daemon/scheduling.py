@@ -5,7 +5,7 @@ from holding a tick off.
     realtime(priority)        # SCHED_FIFO for the calling thread ([daemon] realtime_priority)
 
 docs/daemon.md "Scheduling" has the figures. The recorder process picks its own policy
-(`[recording] process_priority`, bridge.recorder_process).
+(`[recording] process_priority`, bridge.recorder.process).
 """
 
 from __future__ import annotations
