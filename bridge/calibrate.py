@@ -27,10 +27,10 @@ from pathlib import Path
 
 import numpy as np
 
+from drivers.names import HOST, TRANSDUCER_BOARD
+
 log = logging.getLogger("armbridge.calibrate")
 
-HOST = (1, 191)
-TRANSDUCER = (1, 158)
 #: fraction of excursion samples at/beyond the valid range (a rail) above which a channel is rejected
 RAIL_FRACTION = 0.01
 #: keys written per channel; the others (gain, cutoff, saturation, valid range) are kept as configured
@@ -158,7 +158,7 @@ def updated_config_text(text: str, calibrations: dict[int, object], stamp: str =
 class _Collector:
     """ARM_TRANSDUCER samples from the transducer board, read off a link."""
 
-    def __init__(self, link, source=TRANSDUCER):
+    def __init__(self, link, source=TRANSDUCER_BOARD):
         from drivers import armlink
         self.link = link
         self.source = source
@@ -205,7 +205,7 @@ def _parser(prog: str) -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog=prog, description=(
         "Guide a neutral hold and one excursion per mapped transducer channel; compute neutral, deadband "
         "and full scale; write them under [synergy.mapping.chN]."))
-    ap.add_argument("--link", required=True, metavar="URL", help="link to the transducer board (1, 158)")
+    ap.add_argument("--link", required=True, metavar="URL", help=f"link to the transducer board {TRANSDUCER_BOARD}")
     ap.add_argument("--config", metavar="FILE", help="the daemon's TOML (mapping and base values); "
                     "default: the built-in defaults")
     g = ap.add_mutually_exclusive_group()
@@ -259,9 +259,9 @@ def cli(argv: list[str], prog: str = "armbridge calibrate") -> int:
         return 1
     try:
         collector = _Collector(link)
-        print(f"waiting for transducer samples from {TRANSDUCER} on {args.link} ...", flush=True)
+        print(f"waiting for transducer samples from {TRANSDUCER_BOARD} on {args.link} ...", flush=True)
         if not collector.wait_first(args.wait_s):
-            print(f"{prog}: no samples: no ARM_TRANSDUCER from {TRANSDUCER} within {args.wait_s:g} s "
+            print(f"{prog}: no samples: no ARM_TRANSDUCER from {TRANSDUCER_BOARD} within {args.wait_s:g} s "
                   "(is the board powered and the link right?)", file=sys.stderr)
             return 1
         phase(f"Hold still: neutral for {args.quiet_s:g} s")

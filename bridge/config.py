@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from drivers import names
 from drivers.dialect import JOINT_SLOTS
 
 
@@ -88,9 +89,6 @@ class DaemonConfig:
                                     "needs root or CAP_SYS_NICE, else a warning and normal scheduling")
 
 
-#: The (sysid, compid) `armbridge arm` sends as (MAV_COMP_ID_USER1: not a ground station's 190, so the daemon
-#: can tell the two apart by their ids).
-CLI_SENDER = (255, 25)
 #: Links a COMMAND_LONG may arrive on, by the daemon's names for them.
 COMMAND_LINKS = ("operator", "arm", "transducer")
 
@@ -102,10 +100,11 @@ class CommandsConfig:
 
     links: tuple = _f(("operator",), doc="links on which an arm request is obeyed (operator, arm, transducer); "
                                          "from any other link it is refused, counted and logged")
-    cli_senders: tuple = _f((CLI_SENDER,), doc="[sysid, compid] pairs whose arm requests are source 'cli' "
-                                               "(`armbridge arm` sends as 255, 25)")
-    command_senders: tuple = _f(((255, 190),), doc="[sysid, compid] pairs whose arm requests are source "
-                                                    "'command' (a ground station: 255, 190)")
+    cli_senders: tuple = _f((names.CLI,), doc="[sysid, compid] pairs whose arm requests are source 'cli' "
+                                              f"(`armbridge arm` sends as {names.CLI.sysid}, {names.CLI.compid})")
+    command_senders: tuple = _f((names.GROUND_STATION,), doc="[sysid, compid] pairs whose arm requests are "
+                                f"source 'command' (a ground station: {names.GROUND_STATION.sysid}, "
+                                f"{names.GROUND_STATION.compid})")
 
 
 @dataclass(frozen=True)

@@ -20,16 +20,15 @@ import sys
 import time
 import urllib.parse
 
-from bridge.config import CLI_SENDER
 from drivers import armlink
+from drivers.names import CLI, HOST
 
 DEFAULT_URL = "udp://127.0.0.1:14560"
-DAEMON = (1, 191)
 RESULTS = {v: k for k, v in vars(armlink).items() if k.startswith("MAV_RESULT_") and isinstance(v, int)}
 
 
 def send_arm_command(url: str, arm: bool, timeout_s: float = 2.0, *, signing=None,
-                     sender: tuple[int, int] = CLI_SENDER) -> tuple[int | None, list[str]]:
+                     sender: tuple[int, int] = CLI) -> tuple[int | None, list[str]]:
     """Send an arm (or disarm) request as `sender`, signed with `signing` (a drivers.signing.SigningConfig)
     if given; return the daemon's ACK result (None on timeout) and its status texts."""
     from drivers.link import open_link
@@ -38,7 +37,7 @@ def send_arm_command(url: str, arm: bool, timeout_s: float = 2.0, *, signing=Non
     with open_link(url, source_system=sender[0], source_component=sender[1], signing=signing,
                    heartbeat=False, name="operator") as link:
         # param3 carries nothing: the daemon knows the sender by its link, ids and signature
-        cmd = armlink.MAVLink_command_long_message(DAEMON[0], DAEMON[1], armlink.MAV_CMD_COMPONENT_ARM_DISARM,
+        cmd = armlink.MAVLink_command_long_message(HOST.sysid, HOST.compid, armlink.MAV_CMD_COMPONENT_ARM_DISARM,
                                                    0, 1.0 if arm else 0.0, 0, 0, 0, 0, 0, 0)
         link.send(cmd)
         result = None
@@ -46,7 +45,7 @@ def send_arm_command(url: str, arm: bool, timeout_s: float = 2.0, *, signing=Non
         settle = None
         while time.monotonic() < (settle or deadline):
             rx = link.recv(timeout=0.05)
-            if rx is None or (rx.msg.get_srcSystem(), rx.msg.get_srcComponent()) != DAEMON:
+            if rx is None or (rx.msg.get_srcSystem(), rx.msg.get_srcComponent()) != HOST:
                 continue
             if signing is not None and not rx.signed:
                 continue  # with a key, only the daemon's signed replies count
@@ -68,7 +67,7 @@ def _client_url(operator_url: str) -> str:
 
 
 ARM_HELP = ("Ask a running daemon to arm: COMMAND_LONG MAV_CMD_COMPONENT_ARM_DISARM param1=1 to the daemon "
-            "(1, 191) on its operator link. The daemon arms only from DISARMED, with the patient's inputs at "
+            f"{HOST} on its operator link. The daemon arms only from DISARMED, with the patient's inputs at "
             "neutral, the calibration confirmed and this sender allowed ([commands] cli_senders, signed when "
             "signing is on); its STATUSTEXT replies say why not.")
 DISARM_HELP = ("Ask a running daemon to disarm: COMMAND_LONG MAV_CMD_COMPONENT_ARM_DISARM param1=0. Stop wins: "
@@ -84,8 +83,8 @@ def cli(argv: list[str], prog: str = "armbridge arm") -> int:
                     help=f"daemon's operator link (default: [links] operator of --config, else {DEFAULT_URL})")
     ap.add_argument("--config", metavar="FILE", help="the daemon's TOML config: its signing key and operator link")
     ap.add_argument("--key-file", metavar="PATH", help="sign with this key (default: [signing] key_file of --config)")
-    ap.add_argument("--sysid", type=int, default=CLI_SENDER[0], help=f"sender sysid (default {CLI_SENDER[0]})")
-    ap.add_argument("--compid", type=int, default=CLI_SENDER[1], help=f"sender compid (default {CLI_SENDER[1]})")
+    ap.add_argument("--sysid", type=int, default=CLI.sysid, help=f"sender sysid (default {CLI.sysid})")
+    ap.add_argument("--compid", type=int, default=CLI.compid, help=f"sender compid (default {CLI.compid})")
     ap.add_argument("--timeout", type=float, default=2.0, metavar="S", help="wait this long for the ACK")
     args = ap.parse_args(argv)
     try:

@@ -28,12 +28,10 @@ import numpy as np
 
 from drivers import armlink
 from drivers.dialect import JOINT_SLOTS
+from drivers.names import MOTOR_CONTROLLER as CONTROLLER, TRANSDUCER_BOARD as TRANSDUCER
 
 
 log = logging.getLogger("armbridge.replay")
-
-CONTROLLER = (1, 1)
-TRANSDUCER = (1, 158)
 
 
 @dataclass

@@ -1,7 +1,7 @@
 """The link layer: one MAVLink 2 stream over serial, UDP, TCP or an in-process pair, chosen by URL.
 
     from drivers.link import open_link
-    with open_link("serial:///dev/ttyUSB0?baud=921600", source_system=1, source_component=191) as link:
+    with open_link("serial:///dev/ttyUSB0?baud=921600") as link:   # as drivers.names.HOST
         link.send(msg)                    # -> Sent(raw, t_ns, written)
         rx = link.recv(timeout=0.01)      # -> Received(msg, raw, t_ns, signed) or None
         link.stats, link.is_up(), link.peers
@@ -47,13 +47,12 @@ from dataclasses import dataclass, field
 from typing import Callable, Iterator
 
 from drivers import armlink, codec
+from drivers.names import HOST
 from drivers.signing import (KIND_FRAME, KIND_NOISE, KIND_SIGNATURE, KIND_UNKNOWN, KIND_UNSIGNED,
                              ArmlinkMAVLink, SigningConfig, SigningError, signing_timestamp_now)
 
 logger = logging.getLogger(__name__)
 
-HOST_SYSTEM = 1
-HOST_COMPONENT = armlink.MAV_COMP_ID_ONBOARD_COMPUTER  # 191
 HEARTBEAT_PERIOD_S = 1.0
 DEFAULT_MAX_AGE_S = 3.0
 RECONNECT_MIN_S = 0.05
@@ -306,7 +305,7 @@ class Link(abc.ABC):
     #: Whether reopen attempts make sense after the transport is lost.
     reconnectable = True
 
-    def __init__(self, url: str, *, source_system: int = HOST_SYSTEM, source_component: int = HOST_COMPONENT,
+    def __init__(self, url: str, *, source_system: int = HOST.sysid, source_component: int = HOST.compid,
                  signing: SigningConfig | str | os.PathLike | None = None,
                  heartbeat: bool | Callable[[], armlink.MAVLink_message] = True,
                  name: str | None = None, reconnect_min_s: float = RECONNECT_MIN_S,

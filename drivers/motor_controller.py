@@ -19,10 +19,9 @@ from typing import Callable, Sequence
 from drivers import armlink
 from drivers.dialect import N_SLOTS
 from drivers.link import Link, LinkTimeoutError, Received, Sent
+from drivers.names import MOTOR_CONTROLLER
 
 logger = logging.getLogger(__name__)
-
-MOTOR_CONTROLLER = (1, armlink.MAV_COMP_ID_AUTOPILOT1)
 
 
 @dataclass(frozen=True)

@@ -15,6 +15,7 @@ import tty
 
 from drivers import armlink
 from drivers.link import Link, open_link
+from drivers.names import HOST, MOTOR_CONTROLLER
 from drivers.signing import SigningConfig, KEY_LEN
 
 
@@ -23,7 +24,7 @@ def sample_messages() -> list[armlink.MAVLink_message]:
         armlink.MAVLink_arm_joint_state_message(1_000_000, 999_000, [1, -2, 3, -4, 5, -6],
                                                 [0.5, -0.5, 1.5, -1.5, 2.5, 0.0], 10, 9, [1] * 6),
         armlink.MAVLink_arm_setpoint_message(2_000_000, 1_000_000, [0.25, -0.25, 0.5, -0.5, 0.75, 0.0],
-                                             11, 10, 1, 1),
+                                             11, 10, *MOTOR_CONTROLLER),
         armlink.MAVLink_arm_transducer_message(3_000_000, [32768, 49152, 16384, 0], 12, 1, 1),
         armlink.MAVLink_arm_controller_status_message(4_000_000, 0, 0, 0, 1, [1] * 6),
     ]
@@ -59,8 +60,10 @@ def run(signed: bool = False) -> int:
     path = os.ttyname(slave)
     os.close(slave)
     signing = SigningConfig(os.urandom(KEY_LEN)) if signed else None
-    host = open_link(path, source_system=1, source_component=191, signing=signing, name="host")
-    firmware = open_link(f"fd://{master}", source_system=1, source_component=1, signing=signing,
+    host = open_link(path, source_system=HOST.sysid, source_component=HOST.compid, signing=signing,
+                     name="host")
+    firmware = open_link(f"fd://{master}", source_system=MOTOR_CONTROLLER.sysid,
+                         source_component=MOTOR_CONTROLLER.compid, signing=signing,
                          name="firmware")
     ok = True
     with host, firmware:

@@ -7,8 +7,7 @@ from dataclasses import dataclass
 
 from drivers import armlink
 from drivers.link import Link
-
-TRANSDUCER_BOARD = (1, armlink.MAV_COMP_ID_PERIPHERAL)
+from drivers.names import TRANSDUCER_BOARD
 
 
 @dataclass(frozen=True)

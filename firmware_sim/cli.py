@@ -12,6 +12,7 @@ import logging
 import signal
 import sys
 
+from drivers.names import MOTOR_CONTROLLER, TRANSDUCER_BOARD
 from firmware_sim.params import ParamError
 from firmware_sim.rig import profile_names
 from firmware_sim.scenarios import ScenarioError, scenario_names
@@ -70,7 +71,7 @@ def _pose(text: str) -> tuple[float, ...]:
 
 def build_parser(prog: str) -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog=prog, description="Loopback firmware simulator: motor controller "
-                                 "(sysid 1, compid 1) and transducer board (compid 158) over one paced link. "
+                                 f"{MOTOR_CONTROLLER} and transducer board {TRANSDUCER_BOARD} (sysid, compid) over one paced link. "
                                  "Exit 0 stopped by SIGINT/SIGTERM, 1 stopped on an error, 2 bad options.")
     link = ap.add_mutually_exclusive_group()
     link.add_argument("--pty", action="store_true", help="a PTY pair (default)")

@@ -26,6 +26,7 @@ import math
 from typing import Sequence
 
 from drivers import armlink as al
+from drivers.names import MOTOR_CONTROLLER
 from firmware_sim import dynamics as dyn
 from firmware_sim.faults import JUMP_COUNTS, JUMP_PERIOD_FRAMES, FaultInjector
 from firmware_sim.params import SLOTS, ParamError, ParamTable
@@ -33,9 +34,6 @@ from firmware_sim.plant import N_JOINTS, S4, Encoders, Plant, PlantParams, gravi
 from firmware_sim.rig import PLAIN, JointEncoder
 
 log = logging.getLogger(__name__)
-
-SYSID = 1
-COMPID = 1  # MAV_COMP_ID_AUTOPILOT1
 
 WD_REST_V = 0.01   # rad/s
 WD_HOLD_S = 0.05   # s
@@ -49,7 +47,7 @@ DISABLED, ENABLED, ESTOP, FAULT = (al.ARM_CONTROLLER_STATE_DISABLED, al.ARM_CONT
 
 
 def _for_me(target_system: int, target_component: int) -> bool:
-    return target_system in (0, SYSID) and target_component in (0, COMPID)
+    return target_system in (0, MOTOR_CONTROLLER.sysid) and target_component in (0, MOTOR_CONTROLLER.compid)
 
 
 class MotorController:

@@ -35,9 +35,9 @@ from dataclasses import dataclass, field
 
 from drivers import armlink as al
 from drivers import codec
+from drivers.names import MOTOR_CONTROLLER, TRANSDUCER_BOARD
 from firmware_sim import controller as ctl
 from firmware_sim import signing as sig
-from firmware_sim import transducer as trd
 from firmware_sim.controller import MotorController
 from firmware_sim.faults import FaultInjector
 from firmware_sim.params import ParamTable
@@ -136,8 +136,8 @@ class Simulator:
                                           calibration=flashed.joints)
         self.board = TransducerBoard(self.scenario, cfg.seed, cfg.noise_std, cfg.tremor_amp, cfg.tremor_hz)
         self.transport: Transport = make_transport(cfg.transport, cfg.link_path, cfg.port)
-        self._mav_ctl = al.MAVLink(None, ctl.SYSID, ctl.COMPID)
-        self._mav_trd = al.MAVLink(None, trd.SYSID, trd.COMPID)
+        self._mav_ctl = al.MAVLink(None, *MOTOR_CONTROLLER)
+        self._mav_trd = al.MAVLink(None, *TRANSDUCER_BOARD)
         # decodes without a key (self.verifier checks signatures); robust: bad input comes back tagged
         self._parser = codec.FastMAVLink(None, 1, 0)
         self.verifier: sig.SignatureVerifier | None = None

@@ -16,8 +16,7 @@ import tty
 
 from drivers import armlink as al
 from drivers import codec
-
-HOST_SYSID, HOST_COMPID = 1, 191
+from drivers.names import HOST, MOTOR_CONTROLLER
 
 
 class HostGone(OSError):
@@ -25,7 +24,7 @@ class HostGone(OSError):
 
 
 class ScriptedHost:
-    def __init__(self, device: str, sysid: int = HOST_SYSID, compid: int = HOST_COMPID, spin_s: float = 0.0):
+    def __init__(self, device: str, sysid: int = HOST.sysid, compid: int = HOST.compid, spin_s: float = 0.0):
         self.device = device
         self.spin_s = spin_s
         self.mav = codec.FastMAVLink(None, sysid, compid)
@@ -99,12 +98,12 @@ class ScriptedHost:
         self.command(al.MAV_CMD_ARM_ESTOP)
 
     def param_set(self, name: str, value: float) -> None:
-        self.send(al.MAVLink_param_set_message(1, 1, name.encode(), float(value), al.MAV_PARAM_TYPE_REAL32))
+        self.send(al.MAVLink_param_set_message(*MOTOR_CONTROLLER, name.encode(), float(value), al.MAV_PARAM_TYPE_REAL32))
 
     def setpoint(self, state, velocity) -> None:
         """ARM_SETPOINT answering `state`; host time is the state's device time, so runs reproduce."""
         self.send(al.MAVLink_arm_setpoint_message(state.time_usec, state.time_usec, [float(v) for v in velocity],
-                                                  self.setpoint_seq, state.seq, 1, 1))
+                                                  self.setpoint_seq, state.seq, *MOTOR_CONTROLLER))
         self.setpoint_seq += 1
 
     def read_raw(self, timeout: float) -> bytes:

@@ -14,8 +14,6 @@ import numpy as np
 from drivers import armlink as al
 from firmware_sim.scenarios import Scenario
 
-SYSID = 1
-COMPID = 158  # MAV_COMP_ID_PERIPHERAL
 RAW_ZERO = 32768
 RAW_SCALE = 16384
 NOISE_BLOCK = 512

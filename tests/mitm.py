@@ -38,12 +38,10 @@ from dataclasses import dataclass, field
 from typing import Callable
 
 from drivers import armlink
+from drivers.names import HOST, MOTOR_CONTROLLER as CONTROLLER, TRANSDUCER_BOARD as BOARD
 
 TO_DAEMON = "to_daemon"
 TO_SIM = "to_sim"
-CONTROLLER = (1, 1)
-BOARD = (1, 158)
-HOST = (1, 191)
 
 
 def parser() -> armlink.MAVLink:

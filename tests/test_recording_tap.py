@@ -17,10 +17,10 @@ import time
 from mcap.reader import make_reader
 
 from drivers import armlink
+from drivers.names import HOST
 from tests.e2e import ARMBRIDGE, DaemonProcess, SimulatorProcess, recordings, wait_for, write_config
 from tests.link_helpers import free_udp_port
 
-HOST = (1, 191)
 SETPOINT = armlink.MAVLINK_MSG_ID_ARM_SETPOINT
 
 

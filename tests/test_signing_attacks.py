@@ -19,6 +19,7 @@ from mcap.reader import make_reader
 from drivers import armlink as al
 from drivers.link import open_link
 from drivers.motor_controller import MotorController
+from drivers.names import HOST
 from drivers.signing import SigningConfig, signing_timestamp_now
 from firmware_sim import SimConfig, Simulator
 from firmware_sim import signing as simsig
@@ -27,7 +28,6 @@ from tests.e2e import (ARMBRIDGE, DaemonProcess, SimulatorProcess, read_recordin
 
 KEY = bytes(range(1, 33))
 WRONG_KEY = bytes(range(101, 133))
-HOST = (1, 191)
 S1_V = 0.5                      # rad/s, the real host's set-point on S1
 ATTACK_V = -1.2                 # rad/s, what the forged set-points ask for (in range: only signing stops it)
 FAR_FUTURE = 50 * 365 * 86400 * 100_000   # 50 years in signing units (10 us); fits in 48 bits

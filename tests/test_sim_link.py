@@ -143,8 +143,8 @@ def test_input_is_paced_to_the_line():
 
 
 def test_simulator_shares_only_the_dialect():
-    """firmware_sim imports the protocol (drivers.armlink, the dialect, and drivers.codec, its fast path)
-    and nothing of bridge/, drivers.link or drivers.signing: checked on the source (every import
+    """firmware_sim imports the protocol (drivers.armlink, the dialect, drivers.codec, its fast path, and
+    drivers.names, its component ids) and nothing of bridge/, drivers.link or drivers.signing: checked on the source (every import
     statement) and on sys.modules of a fresh interpreter."""
     import ast
     import subprocess
@@ -163,7 +163,7 @@ def test_simulator_shares_only_the_dialect():
                 names = []
             for n in names:
                 assert not n.startswith("bridge"), f"{path.name} imports {n}"
-                assert not n.startswith("drivers.") or n in ("drivers.armlink", "drivers.codec"), f"{path.name} imports {n}"
+                assert not n.startswith("drivers.") or n in ("drivers.armlink", "drivers.codec", "drivers.names"), f"{path.name} imports {n}"
     code = ("import sys, firmware_sim, firmware_sim.cli, firmware_sim.testhost; "
             "bad = [m for m in sys.modules if m.startswith('bridge') or m in ('drivers.link', 'drivers.signing')]; "
             "assert not bad, bad")

@@ -1,0 +1,106 @@
+"""Each protocol and contract name is defined once: no production module spells one out again.
+
+Cheap (the source is parsed, nothing runs): the production packages' syntax trees are searched for the
+values that belong to one home module. Strings in docstrings and comments are prose and not looked at;
+tests may keep literals where they assert the contract as a user sees it.
+"""
+
+from __future__ import annotations
+
+import ast
+import functools
+import sys
+from pathlib import Path
+
+import pytest
+
+from drivers import armlink, names
+
+ROOT = Path(__file__).resolve().parents[1]
+PRODUCTION = ("bridge", "drivers", "firmware_sim")
+GENERATED = {"drivers/armlink.py"}  # mavgen's output (tests/test_dialect.py checks it against the XML)
+
+
+@functools.cache
+def _trees() -> dict[str, ast.Module]:
+    out = {}
+    for pkg in PRODUCTION:
+        for path in sorted((ROOT / pkg).rglob("*.py")):
+            rel = path.relative_to(ROOT).as_posix()
+            if rel not in GENERATED:
+                out[rel] = ast.parse(path.read_text(), rel)
+    return out
+
+
+def _int(node) -> int | None:
+    return node.value if isinstance(node, ast.Constant) and type(node.value) is int else None
+
+
+@functools.cache
+def _all_nodes() -> list[tuple[str, ast.AST]]:
+    return [(rel, node) for rel, tree in _trees().items() for node in ast.walk(tree)]
+
+
+def _nodes(home: str):
+    """(module, node) for every node of every production module but `home`."""
+    return ((rel, node) for rel, node in _all_nodes() if rel != home)
+
+
+def _where(rel: str, node) -> str:
+    return f"{rel}:{node.lineno}"
+
+
+# ---- component ids: drivers/names.py ----------------------------------------------------------------
+ID_HOME = "drivers/names.py"
+ID_PAIRS = {tuple(c) for c in names.COMPONENTS.values()}
+ID_NAMES = ("sysid", "compid", "system", "component")
+ID_KEYWORDS = {"source_system", "source_component", "srcSystem", "srcComponent", "target_system",
+               "target_component", "sysid", "compid"}
+
+
+def test_component_ids_are_the_dialects():
+    """The compids are the MAV_COMP_ID_* the docs name (docs/interfaces.md), every sysid a valid one."""
+    assert names.MOTOR_CONTROLLER.compid == armlink.MAV_COMP_ID_AUTOPILOT1
+    assert names.TRANSDUCER_BOARD.compid == armlink.MAV_COMP_ID_PERIPHERAL
+    assert names.HOST.compid == armlink.MAV_COMP_ID_ONBOARD_COMPUTER
+    assert names.GROUND_STATION.compid == armlink.MAV_COMP_ID_MISSIONPLANNER
+    assert names.CLI.compid == armlink.MAV_COMP_ID_USER1
+    assert all(1 <= c.sysid <= 255 for c in names.COMPONENTS.values())
+    assert len(ID_PAIRS) == len(names.COMPONENTS)
+    # a plain tuple to everything that compares or hashes it (peers dicts, header sources, TOML lists)
+    assert names.HOST == (1, 191) and {(1, 191): "x"}[names.HOST] == "x" and repr(names.HOST) == "(1, 191)"
+
+
+def _id_redefinitions() -> list[str]:
+    found = []
+    for rel, node in _nodes(ID_HOME):
+        if isinstance(node, ast.Tuple) and len(node.elts) == 2:
+            pair = tuple(_int(e) for e in node.elts)
+            if pair in ID_PAIRS:
+                found.append(f"{_where(rel, node)} the id pair {pair}")
+        elif isinstance(node, (ast.Assign, ast.AnnAssign)) and node.value is not None:
+            targets = node.targets if isinstance(node, ast.Assign) else [node.target]
+            spelled = [t.id for target in targets for t in ast.walk(target) if isinstance(t, ast.Name)
+                       and any(k in t.id.lower() for k in ID_NAMES)]
+            values = node.value.elts if isinstance(node.value, ast.Tuple) else [node.value]
+            if spelled and any(_int(v) for v in values):
+                found.append(f"{_where(rel, node)} {spelled[0]} = a number")
+        elif isinstance(node, ast.keyword) and node.arg in ID_KEYWORDS and _int(node.value):
+            found.append(f"{_where(rel, node.value)} {node.arg}={_int(node.value)}")
+        elif isinstance(node, ast.Attribute) and node.attr.startswith("MAV_COMP_ID_"):
+            found.append(f"{_where(rel, node)} {node.attr}")
+    return sorted(found)
+
+
+def test_component_ids_are_defined_once():
+    """Every (sysid, compid) comes from drivers.names: no id pair, `*SYSID = 1`, `source_system=1` or
+    MAV_COMP_ID_* anywhere else in bridge/, drivers/ or firmware_sim/."""
+    assert _id_redefinitions() == []
+
+
+def test_the_id_check_sees_a_redefinition(monkeypatch):
+    """The check above can fail: a module defining an id again is reported, with its line."""
+    tree = ast.parse("TRANSDUCER = (1, 158)\nHOST_SYSID, HOST_COMPID = 1, 191\nopen(u, source_component=1)\n")
+    monkeypatch.setattr(sys.modules[__name__], "_all_nodes", lambda: [("bridge/x.py", n) for n in ast.walk(tree)])
+    assert _id_redefinitions() == ["bridge/x.py:1 the id pair (1, 158)", "bridge/x.py:2 HOST_SYSID = a number",
+                                   "bridge/x.py:2 the id pair (1, 191)", "bridge/x.py:3 source_component=1"]
