@@ -29,6 +29,7 @@ import numpy as np
 
 from bridge.recording import MAGIC, RecordingError, Session, load_session
 from bridge.topics import normalize_times
+from drivers.names import MovementType
 
 log = logging.getLogger(__name__)
 
@@ -268,12 +269,12 @@ def _wrist(session: Session, threshold: float) -> dict:
     out: dict = {"path_length_m": float(seg.sum()),
                  "speed_mps": {"mean": float(moving.mean()) if len(moving) else None,
                                "max": float(moving.max()) if len(moving) else None}}
-    tang = (mode == "TANGENTIAL") & (speed > threshold)
+    tang = (mode == MovementType.TANGENTIAL.name) & (speed > threshold)
     err = _angle_deg(hand[tang], vel[tang])
     out["tangential_colinearity_deg"] = {"median": _pct(err, 50), "p95": _pct(err, 95),
                                          "samples": int(tang.sum()), "speed_threshold_mps": threshold}
     segs = []
-    for a0, a1 in _runs(mode == "TRANSLATORY"):
+    for a0, a1 in _runs(mode == MovementType.TRANSLATORY.name):
         drift = _angle_deg(hand[a0:a1], np.repeat(hand[a0:a0 + 1], a1 - a0, axis=0))
         segs.append({"start_s": float((js["log_time_ns"][ok][a0] - session.time_range_ns[0]) / 1e9),
                      "duration_s": float(tsec[a1 - 1] - tsec[a0]), "max_deg": float(drift.max())})

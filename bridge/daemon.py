@@ -44,7 +44,7 @@ from drivers.dialect import JOINT_SLOTS, dialect_hash
 from drivers.link import RateLimitedLog
 from drivers.calibration_check import WAITING, CalibrationCheck
 from drivers.motor_controller import command_long
-from drivers.names import HOST, MOTOR_CONTROLLER as CONTROLLER, TRANSDUCER_BOARD as TRANSDUCER
+from drivers.names import HOST, MOTOR_CONTROLLER as CONTROLLER, TRANSDUCER_BOARD as TRANSDUCER, MovementType
 
 log = logging.getLogger("armbridge.daemon")
 
@@ -53,7 +53,7 @@ SUPERVISE_PERIOD_NS = 5_000_000  # between ticks: a silent link is noticed withi
 #: Frames taken from a non-control link per loop turn: a flood on one link cannot hold the tick off
 #: (what it does not take waits in the OS buffer, where the kernel drops it when full).
 OTHER_LINK_FRAMES_PER_TURN = 8
-SELECTOR_NAMES = {0: "STOP", 1: "TANGENTIAL", 2: "TRANSLATORY", 3: "FIXED_HAND"}
+SELECTOR_NAMES = {m.value: m.name for m in MovementType}
 _FAULT_BITS = {
     armlink.ARM_FAULT_WATCHDOG: "set-point watchdog",
     armlink.ARM_FAULT_ESTOP: "e-stop",

@@ -28,7 +28,7 @@ import numpy as np
 
 from drivers import armlink
 from drivers.dialect import JOINT_SLOTS
-from drivers.names import MOTOR_CONTROLLER as CONTROLLER, TRANSDUCER_BOARD as TRANSDUCER
+from drivers.names import MOTOR_CONTROLLER as CONTROLLER, TRANSDUCER_BOARD as TRANSDUCER, MovementType
 
 
 log = logging.getLogger("armbridge.replay")
@@ -283,8 +283,8 @@ def write_whatif(session, config, ticks: Ticks, outs: dict, active: np.ndarray, 
             rec.write("/arm/setpoint", t, {"seq": k + 1, "state_seq": int(ticks.state_seq[k]),
                                            "velocity": [float(x) for x in qd[k]], "zero": bool(not active[k])})
             rec.write("/synergy/status", t, {
-                "mode": ("STOP", "TANGENTIAL", "TRANSLATORY", "FIXED_HAND")[int(outs["mode"][k])]
-                if 0 <= int(outs["mode"][k]) <= 3 else "STOP",
+                "mode": MovementType(int(outs["mode"][k])).name
+                if 0 <= int(outs["mode"][k]) <= 3 else MovementType.STOP.name,
                 "memory": {"phi": _num(outs["memory_phi"][k]), "theta": _num(outs["memory_theta"][k]),
                            "alpha_s": _num(outs["memory_alpha_s"][k]), "gamma_w": _num(outs["memory_gamma_w"][k])},
                 "references": {"alpha_s": _num(outs["ref_alpha_s"][k]), "gamma_w": _num(outs["ref_gamma_w"][k])},

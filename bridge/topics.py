@@ -22,6 +22,8 @@ import math
 from pathlib import Path
 from typing import Any
 
+from drivers.names import MovementType
+
 # ---- topic names -----------------------------------------------------------------------------------
 MAVLINK_RX_PREFIX = "/mavlink/rx/"
 MAVLINK_TX_PREFIX = "/mavlink/tx/"
@@ -48,7 +50,8 @@ METADATA_GEOMETRY = "geometry"
 ATTACHMENT_CONFIG = "config.toml"
 ATTACHMENT_CONFIG_MEDIA_TYPE = "application/toml"
 
-SELECTORS = ["STOP", "TANGENTIAL", "TRANSLATORY", "FIXED_HAND"]
+#: movement-type names, as recorded (the selector of /patient/signals, the mode of /synergy/status)
+SELECTORS = [m.name for m in MovementType]
 BRIDGE_STATES = ["DISCONNECTED", "DISARMED", "ACTIVE", "FAULT"]
 TF_FRAMES = ["world", "s1", "s2", "s3", "elbow", "wrist", "hand"]
 
@@ -177,7 +180,7 @@ _REFERENCES = {
 }
 
 SYNERGY_STATUS_SCHEMA = _obj("armbridge.SynergyStatus", "The artificial synergy level's output, one per tick", {
-    "mode": _str("movement type", ["TANGENTIAL", "TRANSLATORY", "FIXED_HAND", "STOP"]),
+    "mode": _str("movement type", SELECTORS),
     "memory": _MEMORY,
     "references": _REFERENCES,
     "wrist_velocity": _nums(3, "commanded wrist velocity (x, y, z) after scaling, m/s"),

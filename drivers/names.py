@@ -1,18 +1,20 @@
-"""The protocol's names, each defined here once: who is who on the armlink network.
+"""The protocol's names, each defined here once: who is who on the armlink network, and what the
+patient's selector chooses.
 
-Component ids are part of the protocol (docs/interfaces.md, "System and component ids"), used by the host
-and the firmware simulator alike, so they live beside the dialect and import nothing: the recorder's
-process, the offline tools and the simulator import this module without pulling in the generated codec.
-tests/test_names.py checks the compids against the dialect's MAV_COMP_ID_* and that no other module
-spells one of them out again.
+Both are part of the protocol (docs/interfaces.md: "System and component ids", ARM_SELECTOR), used by the
+host and the firmware simulator alike, so they live beside the dialect and import nothing: the recorder's
+process, the offline tools and the simulator import this module without pulling in the generated codec
+or numba. tests/test_names.py checks them against the dialect (MAV_COMP_ID_*, ARM_SELECTOR_*) and that no
+other module spells one of them out again.
 
-    from drivers.names import HOST, MOTOR_CONTROLLER
+    from drivers.names import HOST, MOTOR_CONTROLLER, MovementType
     open_link(url, source_system=HOST.sysid, source_component=HOST.compid)
     if (msg.get_srcSystem(), msg.get_srcComponent()) == MOTOR_CONTROLLER: ...
 """
 
 from __future__ import annotations
 
+import enum
 from typing import NamedTuple
 
 
@@ -48,3 +50,14 @@ COMPONENTS: dict[str, ComponentId] = {
     "GROUND_STATION": GROUND_STATION,
     "CLI": CLI,
 }
+
+
+class MovementType(enum.IntEnum):
+    """The movement types of the artificial synergy level (bridge/synergy/switching.py says what each
+    does); the values are ARM_SELECTOR's, the names are what /synergy/status and /patient/signals record.
+    bridge.synergy exports it as its own."""
+
+    STOP = 0
+    TANGENTIAL = 1
+    TRANSLATORY = 2
+    FIXED_HAND = 3

@@ -28,7 +28,10 @@ import math
 from dataclasses import dataclass
 from pathlib import Path
 
-STOP, TANGENTIAL, TRANSLATORY, FIXED_HAND = 0, 1, 2, 3
+from drivers.names import MovementType
+
+STOP, TANGENTIAL, TRANSLATORY, FIXED_HAND = (MovementType.STOP, MovementType.TANGENTIAL, MovementType.TRANSLATORY,
+                                           MovementType.FIXED_HAND)
 ARM, STOPBTN = 1, 2
 KEYS = ("t_s", "u1", "u2", "u3", "buttons", "selector")
 

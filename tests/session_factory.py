@@ -35,6 +35,7 @@ from mcap.writer import CompressionType, Writer
 
 from bridge.topics import seconds_nanos
 from drivers import armlink
+from drivers.names import MovementType
 
 A_M = 0.04  # shoulder phalanx length a, m
 L_M = 0.28  # upper arm / forearm length l, m
@@ -331,7 +332,6 @@ def write_session(path: str | Path, spec: SessionSpec | None = None, *, chunk_si
         for name, (a0, a1) in spec.limited.items():
             lim[a0:min(a1, n)] = name
         mode = g["mode"]
-        sel_code = {"STOP": 0, "TANGENTIAL": 1, "TRANSLATORY": 2, "FIXED_HAND": 3}
         for k in range(n):
             th = int(t_host[k])
             st = states[k]
@@ -382,7 +382,7 @@ def write_session(path: str | Path, spec: SessionSpec | None = None, *, chunk_si
             sel = mode[k]
             if spec.raw:
                 frame = tdb.pack(armlink.MAVLink_arm_transducer_message(
-                    int(t_dev[k] // 1000), raw, k, 0, sel_code[sel]))
+                    int(t_dev[k] // 1000), raw, k, 0, MovementType[sel]))
                 put("/mavlink/rx/transducer", ts, frame)
                 stats["transducer"]["frames_in"] += 1
                 stats["transducer"]["bytes_in"] += len(frame)

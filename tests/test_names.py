@@ -104,3 +104,50 @@ def test_the_id_check_sees_a_redefinition(monkeypatch):
     monkeypatch.setattr(sys.modules[__name__], "_all_nodes", lambda: [("bridge/x.py", n) for n in ast.walk(tree)])
     assert _id_redefinitions() == ["bridge/x.py:1 the id pair (1, 158)", "bridge/x.py:2 HOST_SYSID = a number",
                                    "bridge/x.py:2 the id pair (1, 191)", "bridge/x.py:3 source_component=1"]
+
+
+# ---- movement types: drivers.names.MovementType (bridge.synergy exports it) ---------------------------
+MODE_HOME = "drivers/names.py"
+MODE_NAMES = {m.name for m in names.MovementType}
+
+
+def test_movement_types_are_the_selectors():
+    """MovementType is ARM_SELECTOR, value for value and name for name, and bridge.synergy's own."""
+    from bridge import synergy
+
+    selector = {k[len("ARM_SELECTOR_"):]: v for k, v in vars(armlink).items()
+                if k.startswith("ARM_SELECTOR_") and not k.endswith("ENUM_END")}
+    assert {m.name: m.value for m in names.MovementType} == selector
+    assert synergy.MovementType is names.MovementType
+
+
+def _mode_redefinitions() -> list[str]:
+    found = []
+    docstrings = {id(n.body[0].value) for _, n in _all_nodes()
+                  if isinstance(n, (ast.Module, ast.ClassDef, ast.FunctionDef)) and n.body
+                  and isinstance(n.body[0], ast.Expr) and isinstance(n.body[0].value, ast.Constant)}
+    for rel, node in _nodes(MODE_HOME):
+        if isinstance(node, ast.Constant) and node.value in MODE_NAMES and id(node) not in docstrings:
+            found.append(f"{_where(rel, node)} the string {node.value!r}")
+        elif isinstance(node, (ast.Assign, ast.AnnAssign)) and node.value is not None:
+            targets = node.targets if isinstance(node, ast.Assign) else [node.target]
+            spelled = [t.id for target in targets for t in ast.walk(target) if isinstance(t, ast.Name)
+                       and t.id.removeprefix("M_") in MODE_NAMES | {"FIXED"}]
+            values = node.value.elts if isinstance(node.value, ast.Tuple) else [node.value]
+            if spelled and any(_int(v) is not None for v in values):
+                found.append(f"{_where(rel, node)} {spelled[0]} = a number")
+        elif isinstance(node, ast.ClassDef) and node.name == "MovementType":
+            found.append(f"{_where(rel, node)} class MovementType")
+    return sorted(found)
+
+
+def test_movement_types_are_defined_once():
+    """No module but drivers/names.py names a movement type by its string or number: no "TANGENTIAL",
+    no `STOP, TANGENTIAL, ... = 0, 1, ...`, no second MovementType class."""
+    assert _mode_redefinitions() == []
+
+
+def test_the_mode_check_sees_a_redefinition(monkeypatch):
+    tree = ast.parse('"""TANGENTIAL in prose is fine"""\nM_STOP, M_FIXED = 0, 3\nNAMES = {1: "TANGENTIAL"}\n')
+    monkeypatch.setattr(sys.modules[__name__], "_all_nodes", lambda: [("bridge/x.py", n) for n in ast.walk(tree)])
+    assert _mode_redefinitions() == ["bridge/x.py:2 M_STOP = a number", "bridge/x.py:3 the string 'TANGENTIAL'"]

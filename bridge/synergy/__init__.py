@@ -18,7 +18,8 @@ from bridge.synergy.step import (
     BATCH_FIELDS, SynergyInputs, SynergyOutput, SynergyState, pack_batch, pack_inputs, step, step_batch,
     step_batch_raw, unpack_batch, warmup,
 )
-from bridge.synergy.switching import Gains, MovementType
+from bridge.synergy.switching import Gains
+from drivers.names import MovementType
 
 __all__ = [
     "ArmGeometry", "BATCH_FIELDS", "ChannelCalibration", "FRAME_NAMES", "Gains", "JointLimit", "JointLimits",

@@ -47,8 +47,11 @@ from bridge.synergy.limits import (
 )
 from bridge.synergy.signals import lowpass_alpha, normalise_scalar, rest_deadband
 from bridge.synergy.switching import blend_toward_zero, hand_angles_scalar, selector_to_mode
+from drivers.names import MovementType
 
-M_STOP, M_TANGENTIAL, M_TRANSLATORY, M_FIXED = 0, 1, 2, 3
+# plain ints: numba compiles module-level ints into the kernel as constants
+M_STOP, M_TANGENTIAL, M_TRANSLATORY, M_FIXED = (int(MovementType.STOP), int(MovementType.TANGENTIAL),
+                                                int(MovementType.TRANSLATORY), int(MovementType.FIXED_HAND))
 HALF_PI = 0.5 * math.pi
 
 

@@ -20,7 +20,7 @@ from bridge.synergy import _layout as L
 from bridge.synergy.config import SynergyConfig
 from bridge.synergy.kernel import run_batch, tick
 from bridge.synergy.limits import LIMIT_NAMES
-from bridge.synergy.switching import MovementType
+from drivers.names import MovementType
 
 log = logging.getLogger(__name__)
 

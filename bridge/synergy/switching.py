@@ -16,20 +16,12 @@ element holds alpha_s, gamma_w in every type, so nothing moves at neutral.
 
 from __future__ import annotations
 
-import enum
 import math
 from dataclasses import dataclass, field
 
 from numba import njit
 
-
-class MovementType(enum.IntEnum):
-    """Movement types; the values are ARM_SELECTOR's (docs/interfaces.md)."""
-
-    STOP = 0
-    TANGENTIAL = 1
-    TRANSLATORY = 2
-    FIXED_HAND = 3
+from drivers.names import MovementType  # noqa: F401  (defined with the protocol; bridge.synergy exports it)
 
 
 def _m(default, unit, lo, hi, doc):

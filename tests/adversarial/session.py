@@ -30,12 +30,13 @@ from mcap.reader import make_reader
 
 from bridge.demo import SimulatorProcess
 from drivers import armlink
-from drivers.names import GROUND_STATION as OPERATOR, HOST as DAEMON
+from drivers.names import GROUND_STATION as OPERATOR, HOST as DAEMON, MovementType
 from tests.e2e import DaemonProcess, RELAXED_CONFIG, recordings, write_config
 from tests.link_helpers import free_udp_port
 from tests.mitm import Relay, pack_as
 
-STOP, TANGENTIAL, TRANSLATORY, FIXED_HAND = 0, 1, 2, 3
+STOP, TANGENTIAL, TRANSLATORY, FIXED_HAND = (MovementType.STOP, MovementType.TANGENTIAL, MovementType.TRANSLATORY,
+                                           MovementType.FIXED_HAND)
 ARM, STOPBTN = 1, 2
 
 STALE_S = 0.2   # stale_state_s / stale_transducer_s of the tests about staleness
