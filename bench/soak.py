@@ -39,6 +39,8 @@ sys.path.insert(0, str(REPO))
 
 from mcap.reader import make_reader  # noqa: E402
 
+from bridge import topics  # noqa: E402
+
 ARMBRIDGE = [sys.executable, "-m", "bridge.cli"]
 
 CONFIG = """
@@ -84,7 +86,7 @@ def count_recorded(parts: list[Path]) -> tuple[int, int, dict]:
         with open(p, "rb") as f:
             reader = make_reader(f)
             for _, channel, message in reader.iter_messages(log_time_order=False):
-                if channel.topic.startswith("/mavlink/rx/"):
+                if channel.topic.startswith(topics.MAVLINK_RX_PREFIX):
                     recorded += 1
                     raw = message.data
                     key = (raw[5], raw[6])
@@ -94,7 +96,7 @@ def count_recorded(parts: list[Path]) -> tuple[int, int, dict]:
                     if key in last_seq and seen[key] > 100:
                         gaps += (raw[4] - last_seq[key] - 1) % 256
                     last_seq[key] = raw[4]
-                elif channel.topic == "/link/stats":
+                elif channel.topic == topics.LINK_STATS:
                     d = json.loads(message.data)
                     if d["link"] == "arm":
                         last_stats = d

@@ -28,22 +28,23 @@ from pathlib import Path
 import numpy as np
 
 from bridge.recording import MAGIC, RecordingError, Session, load_session
+from bridge import topics
 from bridge.topics import normalize_times
 from drivers.names import MovementType
 
 log = logging.getLogger(__name__)
 
 #: The typed topics analysis needs (raw /mavlink frames are skipped: they are most of the file).
-ANALYSIS_TOPICS = ("/arm/joint_state", "/arm/setpoint", "/patient/signals", "/synergy/status",
-                   "/bridge/state", "/bridge/timing", "/link/stats")
+ANALYSIS_TOPICS = (topics.JOINT_STATE, topics.SETPOINT, topics.PATIENT_SIGNALS, topics.SYNERGY_STATUS,
+                   topics.BRIDGE_STATE, topics.BRIDGE_TIMING, topics.LINK_STATS)
 #: The fields analysis reads (load_session decodes only these; the other topics are read whole).
 ANALYSIS_FIELDS = {
     # t_device: the time object; t_device_ns: the integer of recordings made before it (topics.TIME_FIELDS)
-    "/arm/joint_state": ["seq", "t_device", "t_device_ns", "position", "velocity", "s4_velocity"],
-    "/arm/setpoint": ["state_seq", "velocity", "zero"],
-    "/patient/signals": ["u", "v_w", "phi", "theta"],
-    "/synergy/status": ["mode", "limit"],
-    "/bridge/timing": ["latency_ns", "late"],
+    topics.JOINT_STATE: ["seq", "t_device", "t_device_ns", "position", "velocity", "s4_velocity"],
+    topics.SETPOINT: ["state_seq", "velocity", "zero"],
+    topics.PATIENT_SIGNALS: ["u", "v_w", "phi", "theta"],
+    topics.SYNERGY_STATUS: ["mode", "limit"],
+    topics.BRIDGE_TIMING: ["latency_ns", "late"],
 }
 SLOTS = ("S1", "S2", "S3", "E", "W", "S4")
 Q_NAMES = ("gamma_s", "beta_s", "alpha_s", "gamma_e", "gamma_w")
@@ -158,7 +159,7 @@ def _flag(col, n: int) -> np.ndarray:
 
 
 def _latency(session: Session) -> dict:
-    tm = session.topics.get("/bridge/timing")
+    tm = session.topics.get(topics.BRIDGE_TIMING)
     if tm is None or not len(tm["log_time_ns"]):
         return {"ticks": 0}
     lat_us = _num(tm.get("latency_ns"), len(tm["log_time_ns"])) / 1e3
@@ -179,7 +180,7 @@ def _latency(session: Session) -> dict:
 
 
 def _links(session: Session) -> dict:
-    st = session.topics.get("/link/stats")
+    st = session.topics.get(topics.LINK_STATS)
     out: dict = {}
     if st is None or not len(st["log_time_ns"]):
         return out
@@ -202,7 +203,7 @@ def _links(session: Session) -> dict:
 
 
 def _states(session: Session, t_end: int) -> tuple[dict, list, list]:
-    bs = session.topics.get("/bridge/state")
+    bs = session.topics.get(topics.BRIDGE_STATE)
     if bs is None or not len(bs["log_time_ns"]):
         return {}, [], []
     t = bs["log_time_ns"]
@@ -239,7 +240,7 @@ def _state_time(js: dict) -> np.ndarray:
 
 
 def _wrist(session: Session, threshold: float) -> dict:
-    js = session.topics.get("/arm/joint_state")
+    js = session.topics.get(topics.JOINT_STATE)
     g = session.geometry
     if js is None or len(js["log_time_ns"]) < 2:
         return {"note": "fewer than 2 joint states"}
@@ -264,7 +265,7 @@ def _wrist(session: Session, threshold: float) -> dict:
         vel[-1] = (wrist[-1] - wrist[-2]) / (tsec[-1] - tsec[-2])
     vel[~np.all(np.isfinite(vel), axis=1)] = np.nan
     speed = np.linalg.norm(vel, axis=1)
-    mode = _mode_at(session.topics.get("/synergy/status"), js["log_time_ns"][ok])
+    mode = _mode_at(session.topics.get(topics.SYNERGY_STATUS), js["log_time_ns"][ok])
     moving = speed[np.isfinite(speed)]
     out: dict = {"path_length_m": float(seg.sum()),
                  "speed_mps": {"mean": float(moving.mean()) if len(moving) else None,
@@ -283,7 +284,7 @@ def _wrist(session: Session, threshold: float) -> dict:
 
 
 def _tracking(session: Session) -> dict:
-    sp, js = session.topics.get("/arm/setpoint"), session.topics.get("/arm/joint_state")
+    sp, js = session.topics.get(topics.SETPOINT), session.topics.get(topics.JOINT_STATE)
     if sp is None or js is None or not len(sp["log_time_ns"]) or not len(js["log_time_ns"]):
         return {"pairs": 0}
     use = ~_flag(sp.get("zero"), len(sp["log_time_ns"]))
@@ -323,10 +324,10 @@ def analyze(session: Session, speed_threshold: float = DEFAULT_SPEED_THRESHOLD) 
         return out
     out["duration_s"] = (rng[1] - rng[0]) / 1e9
     lat = _latency(session)
-    out["ticks"] = lat.pop("ticks") or session.count("/arm/joint_state")
+    out["ticks"] = lat.pop("ticks") or session.count(topics.JOINT_STATE)
     out.update(lat)
     out["links"] = _links(session)
-    status = session.topics.get("/synergy/status")
+    status = session.topics.get(topics.SYNERGY_STATUS)
     if status is not None and len(status["log_time_ns"]):
         w = _interval_weights(status["log_time_ns"])
         out["time_in_mode_s"] = _time_by(_labels(status.get("mode"), len(w)), w)
@@ -416,7 +417,7 @@ def make_plots(session: Session, result: dict, out_dir: Path, stem: str) -> dict
 
     files: dict[str, str] = {}
     t0 = session.time_range_ns[0] if session.time_range_ns else 0
-    js = session.topics.get("/arm/joint_state")
+    js = session.topics.get(topics.JOINT_STATE)
     if js is not None and len(js["log_time_ns"]):
         s = _decimate(len(js["log_time_ns"]))
         t = (js["log_time_ns"][s] - t0) / 1e9
@@ -437,7 +438,7 @@ def make_plots(session: Session, result: dict, out_dir: Path, stem: str) -> dict
             ax.set_xlabel("x (m)"), ax.set_ylabel("y (m)"), ax.set_zlabel("z (m)")
             ax.set_title("wrist path (FK of measured q)")
             files["wrist"] = _save(fig, out_dir / f"{stem}-wrist.png", plt)
-    ps = session.topics.get("/patient/signals")
+    ps = session.topics.get(topics.PATIENT_SIGNALS)
     if ps is not None and len(ps["log_time_ns"]):
         s = _decimate(len(ps["log_time_ns"]))
         t = (ps["log_time_ns"][s] - t0) / 1e9
@@ -484,8 +485,8 @@ def format_markdown(r: dict, plots: dict[str, str], report_dir: Path) -> str:
 
 def load_for_analysis(path, jobs: int = 1, progress: bool = False, plots: bool = False) -> Session:
     """The topics and fields `analyze` (and, with plots, the report's plots) need, nothing else."""
-    topics = ANALYSIS_TOPICS if plots else tuple(t for t in ANALYSIS_TOPICS if t != "/patient/signals")
-    return load_session(path, topics=topics, fields=ANALYSIS_FIELDS, jobs=jobs, progress=progress)
+    wanted = ANALYSIS_TOPICS if plots else tuple(t for t in ANALYSIS_TOPICS if t != topics.PATIENT_SIGNALS)
+    return load_session(path, topics=wanted, fields=ANALYSIS_FIELDS, jobs=jobs, progress=progress)
 
 
 def _job(path: str, report_dir: str | None, plots: bool, threshold: float, progress: bool, jobs: int = 1):

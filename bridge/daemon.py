@@ -667,7 +667,7 @@ class Daemon:
             sm.faults.append(t.reason)
         if self.recorder:
             # the reserved lane: a transition is never dropped, whatever the backlog (a flood, a slow disk)
-            self.recorder.write("/bridge/state", t.now_ns, {
+            self.recorder.write(topics.BRIDGE_STATE, t.now_ns, {
                 "state": t.state.value, "previous": t.previous.value, "event": t.event, "reason": t.reason},
                 critical=True)
         self._notify.send(f"STATUS={t.state.value}: {t.reason}")
@@ -691,14 +691,14 @@ class Daemon:
         if self._recorder_failed:
             self._fault_now(f"recording failed: {self._recorder_failed}")
         dev = js.time_ns
-        rec.write("/arm/joint_state", t_rx, {
+        rec.write(topics.JOINT_STATE, t_rx, {
             "seq": js.seq, "t_device": topics.seconds_nanos(dev), "position": list(q), "velocity": list(qdot),
             "s4_position": s4, "s4_velocity": float(js.velocity_rad_s[5]),
             "flags": list(js.flags), "setpoint_seq": js.setpoint_seq}, publish_time_ns=_stamp(dev, t_rx))
-        rec.write("/arm/setpoint", sent.t_ns, {
+        rec.write(topics.SETPOINT, sent.t_ns, {
             "seq": self._seq, "state_seq": js.seq, "velocity": list(vel), "zero": not active})
         if sample is not None:
-            rec.write("/patient/signals", t_rx, {
+            rec.write(topics.PATIENT_SIGNALS, t_rx, {
                 "seq": sample.seq, "t_device": topics.seconds_nanos(sample.time_ns), "raw": list(sample.channels),
                 "u": [float(x) for x in out.u], "v_w": float(out.v_w), "phi": float(out.phi),
                 "theta": float(out.theta), "buttons": sample.buttons,
@@ -707,19 +707,19 @@ class Daemon:
                 publish_time_ns=_stamp(sample.time_ns, t_rx))
         mem = out.memory or {}
         ref = out.references or {}
-        rec.write("/synergy/status", t_rx, {
+        rec.write(topics.SYNERGY_STATUS, t_rx, {
             "mode": mode,
             "memory": {k: _num(mem.get(k)) for k in ("phi", "theta", "alpha_s", "gamma_w")},
             "references": {k: _num(ref.get(k)) for k in ("alpha_s", "gamma_w")},
             "wrist_velocity": [float(x) for x in out.wrist_velocity], "scale": float(out.scale),
             "limit": out.limit, "reason": out.reason})
-        rec.write("/bridge/timing", sent.t_ns, {
+        rec.write(topics.BRIDGE_TIMING, sent.t_ns, {
             "state_seq": js.seq, "t_rx": topics.seconds_nanos(t_rx), "t_tx": topics.seconds_nanos(sent.t_ns),
             "latency_ns": latency, "late": bool(late)})
         rate = self.config.daemon.tf_rate_hz
         if rate > 0 and t_rx - self._last_tf_ns >= 1e9 / rate:
             self._last_tf_ns = t_rx
-            rec.write("/tf", t_rx, _frame_transforms(self.syn, np.asarray(q), self.syn_config.geometry, t_rx))
+            rec.write(topics.TF, t_rx, _frame_transforms(self.syn, np.asarray(q), self.syn_config.geometry, t_rx))
 
     def _write_stats(self, now_ns: int) -> None:
         rec = self.recorder
@@ -732,7 +732,7 @@ class Daemon:
                  "reconnects": st.reconnects, "dropped_by_recorder": dropped,
                  "stale_rejects": self._stale_by_link.get(name, 0), "rate_limited": self._rate_limited.get(name, 0)}
             if rec:
-                rec.write("/link/stats", now_ns, d)
+                rec.write(topics.LINK_STATS, now_ns, d)
         if rec and self._recorder_failed:
             self._fault_now(f"recording failed: {self._recorder_failed}")
 

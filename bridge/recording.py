@@ -37,7 +37,7 @@ from typing import Any, Iterable, Iterator, Sequence
 import numpy as np
 from mcap.records import Attachment, Channel, Header, Metadata, Schema
 
-from bridge.topics import RAW_READ_ID_METADATA
+from bridge.topics import MAVLINK_ENCODING, MAVLINK_PREFIX, RAW_READ_ID_METADATA
 
 from bridge.mcap_scan import (
     CHUNK,
@@ -451,7 +451,7 @@ def _concat_columns(pieces: list[dict]) -> dict[str, np.ndarray]:
 
 
 def _is_raw(topic: str, enc: str) -> bool:
-    return enc == "mavlink" or topic.startswith("/mavlink/")
+    return enc == MAVLINK_ENCODING or topic.startswith(MAVLINK_PREFIX)
 
 
 def _piece(info: tuple, log_t: np.ndarray, pub_t: np.ndarray, seq: np.ndarray, datas: list, fields_by_topic,

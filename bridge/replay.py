@@ -26,6 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
+from bridge import topics
 from drivers import armlink
 from drivers.dialect import JOINT_SLOTS
 from drivers.names import MOTOR_CONTROLLER as CONTROLLER, TRANSDUCER_BOARD as TRANSDUCER, MovementType
@@ -183,10 +184,10 @@ def replay(path_or_paths, config_path: str | None = None) -> tuple[ReplayResult,
     from bridge import synergy as syn
     from bridge.recording import load_session
 
-    session = load_session(path_or_paths, topics=["/mavlink/*", "/arm/setpoint"])
+    session = load_session(path_or_paths, topics=[topics.RAW_TOPICS, topics.SETPOINT])
     config = _config_for(session, config_path)
     ticks = reconstruct_ticks(session, config, syn)
-    sp = session.topics.get("/arm/setpoint")
+    sp = session.topics.get(topics.SETPOINT)
     notes = [str(e) for e in session.errors]
     n = len(ticks.state_seq)
     if sp is None or n == 0:
@@ -233,7 +234,7 @@ def _velocity_matrix(sp) -> np.ndarray:
 
 def _compare_wire(session, replayed, state_seq, sp) -> bool | None:
     """The float32 set-points on the wire (raw tx frames) against float32 of the replay."""
-    rc = session.raw.get("/mavlink/tx/arm")
+    rc = session.raw.get(topics.raw_topic("arm", "tx"))
     if rc is None:
         return None
     mav = armlink.MAVLink(None, 0, 0)
@@ -280,9 +281,9 @@ def write_whatif(session, config, ticks: Ticks, outs: dict, active: np.ndarray, 
         qd = np.where(active[:, None], outs["qdot_cmd"], 0.0)
         for k in range(len(qd)):
             t = int(ticks.rx_ns[k])
-            rec.write("/arm/setpoint", t, {"seq": k + 1, "state_seq": int(ticks.state_seq[k]),
+            rec.write(topics.SETPOINT, t, {"seq": k + 1, "state_seq": int(ticks.state_seq[k]),
                                            "velocity": [float(x) for x in qd[k]], "zero": bool(not active[k])})
-            rec.write("/synergy/status", t, {
+            rec.write(topics.SYNERGY_STATUS, t, {
                 "mode": MovementType(int(outs["mode"][k])).name
                 if 0 <= int(outs["mode"][k]) <= 3 else MovementType.STOP.name,
                 "memory": {"phi": _num(outs["memory_phi"][k]), "theta": _num(outs["memory_theta"][k]),
@@ -376,7 +377,7 @@ def cli(argv: list[str], prog: str = "armbridge replay") -> int:
             return 2
     try:
         if args.to:
-            session = load_session(args.files, topics=["/mavlink/*"])
+            session = load_session(args.files, topics=[topics.RAW_TOPICS])
             n = feed(session, args.to, args.rate)
             print(f"sent {n} transducer frames to {args.to}")
             return 0 if n else 1
@@ -387,7 +388,7 @@ def cli(argv: list[str], prog: str = "armbridge replay") -> int:
     for note in res.notes:
         print(f"note: {note}", file=sys.stderr)
     if args.config:
-        active = ~np.asarray(session.topics["/arm/setpoint"]["zero"], dtype=bool)[: res.compared]
+        active = ~np.asarray(session.topics[topics.SETPOINT]["zero"], dtype=bool)[: res.compared]
         paths = write_whatif(session, config, ticks, res.outputs, active, Path(args.out or "logs"))
         print(f"what-if replay with {args.config}: {res.compared} ticks, "
               f"{res.diverging_ticks} differ from the recording (max |diff| {res.max_abs_diff:.3g} rad/s)")

@@ -25,8 +25,11 @@ from typing import Any
 from drivers.names import MovementType
 
 # ---- topic names -----------------------------------------------------------------------------------
-MAVLINK_RX_PREFIX = "/mavlink/rx/"
-MAVLINK_TX_PREFIX = "/mavlink/tx/"
+MAVLINK_PREFIX = "/mavlink/"
+MAVLINK_RX_PREFIX = MAVLINK_PREFIX + "rx/"
+MAVLINK_TX_PREFIX = MAVLINK_PREFIX + "tx/"
+#: Every raw-frame topic, as a pattern for bridge.recording.load_session(topics=...).
+RAW_TOPICS = MAVLINK_PREFIX + "*"
 MAVLINK_ENCODING = "mavlink"
 #: Channel metadata of a raw channel whose MCAP `sequence` is the link's read id (drivers.link.Link.read_id:
 #: frames of one read share it) rather than a per-topic counter (recordings made before the link's tap).

@@ -26,12 +26,13 @@ from pathlib import Path
 
 import numpy as np
 
+from bridge import topics
 from bridge.recording import RecordingError, Session, load_session
 
 log = logging.getLogger(__name__)
 
-VIEW_TOPICS = ("/arm/joint_state", "/arm/setpoint", "/patient/signals", "/synergy/status", "/bridge/state",
-               "/bridge/timing")
+VIEW_TOPICS = (topics.JOINT_STATE, topics.SETPOINT, topics.PATIENT_SIGNALS, topics.SYNERGY_STATUS,
+               topics.BRIDGE_STATE, topics.BRIDGE_TIMING)
 Q_NAMES = ("gamma_s", "beta_s", "alpha_s", "gamma_e", "gamma_w")
 SLOTS = ("S1", "S2", "S3", "E", "W", "S4")
 HAND_LENGTH_M = 0.1
@@ -69,7 +70,7 @@ def build(session: Session, rec, rate_3d_hz: float = 50.0) -> dict[str, int]:
             rr.send_columns(path, indexes=tcol(t_ns), columns=rr.Scalars.columns(scalars=values), recording=rec)
             rows[path] = len(values)
 
-    js = session.topics.get("/arm/joint_state")
+    js = session.topics.get(topics.JOINT_STATE)
     g = session.geometry
     if js is not None and len(js["log_time_ns"]):
         t = js["log_time_ns"]
@@ -98,7 +99,7 @@ def build(session: Session, rec, rate_3d_hz: float = 50.0) -> dict[str, int]:
             for k in ("arm/links", "arm/wrist", "arm/velocity", "arm/hand"):
                 rows[k] = len(sel)
             rows["arm/wrist_path"] = 1
-    ps = session.topics.get("/patient/signals")
+    ps = session.topics.get(topics.PATIENT_SIGNALS)
     if ps is not None and len(ps["log_time_ns"]):
         t = ps["log_time_ns"]
         if "u" in ps:
@@ -107,17 +108,17 @@ def build(session: Session, rec, rate_3d_hz: float = 50.0) -> dict[str, int]:
         for k in ("v_w", "phi", "theta"):
             if k in ps:
                 scalars(f"signals/{k}", t, ps[k])
-    sp = session.topics.get("/arm/setpoint")
+    sp = session.topics.get(topics.SETPOINT)
     if sp is not None and len(sp["log_time_ns"]):
         for i in range(min(6, sp["velocity"].shape[1])):
             scalars(f"setpoint/{SLOTS[i]}", sp["log_time_ns"], sp["velocity"][:, i])
-    tm = session.topics.get("/bridge/timing")
+    tm = session.topics.get(topics.BRIDGE_TIMING)
     if tm is not None and len(tm["log_time_ns"]):
         scalars("timing/latency_us", tm["log_time_ns"], tm["latency_ns"] / 1e3)
-    st = session.topics.get("/synergy/status")
+    st = session.topics.get(topics.SYNERGY_STATUS)
     if st is not None and len(st["log_time_ns"]) and "scale" in st:
         scalars("synergy/scale", st["log_time_ns"], st["scale"])
-    bs = session.topics.get("/bridge/state")
+    bs = session.topics.get(topics.BRIDGE_STATE)
     if bs is not None and len(bs["log_time_ns"]):
         text = [f"{p} -> {s} ({e}): {r}" for p, s, e, r in zip(bs["previous"], bs["state"], bs["event"], bs["reason"])]
         levels = ["ERROR" if s == "FAULT" or e == "fault" else "INFO" for s, e in zip(bs["state"], bs["event"])]

@@ -50,6 +50,13 @@ def _where(rel: str, node) -> str:
     return f"{rel}:{node.lineno}"
 
 
+def _docstring_ids() -> set[int]:
+    """The string constants that are docstrings (prose, not looked at)."""
+    return {id(n.body[0].value) for _, n in _all_nodes()
+            if isinstance(n, (ast.Module, ast.ClassDef, ast.FunctionDef, ast.AsyncFunctionDef)) and n.body
+            and isinstance(n.body[0], ast.Expr) and isinstance(n.body[0].value, ast.Constant)}
+
+
 # ---- component ids: drivers/names.py ----------------------------------------------------------------
 ID_HOME = "drivers/names.py"
 ID_PAIRS = {tuple(c) for c in names.COMPONENTS.values()}
@@ -123,9 +130,7 @@ def test_movement_types_are_the_selectors():
 
 def _mode_redefinitions() -> list[str]:
     found = []
-    docstrings = {id(n.body[0].value) for _, n in _all_nodes()
-                  if isinstance(n, (ast.Module, ast.ClassDef, ast.FunctionDef)) and n.body
-                  and isinstance(n.body[0], ast.Expr) and isinstance(n.body[0].value, ast.Constant)}
+    docstrings = _docstring_ids()
     for rel, node in _nodes(MODE_HOME):
         if isinstance(node, ast.Constant) and node.value in MODE_NAMES and id(node) not in docstrings:
             found.append(f"{_where(rel, node)} the string {node.value!r}")
@@ -151,3 +156,37 @@ def test_the_mode_check_sees_a_redefinition(monkeypatch):
     tree = ast.parse('"""TANGENTIAL in prose is fine"""\nM_STOP, M_FIXED = 0, 3\nNAMES = {1: "TANGENTIAL"}\n')
     monkeypatch.setattr(sys.modules[__name__], "_all_nodes", lambda: [("bridge/x.py", n) for n in ast.walk(tree)])
     assert _mode_redefinitions() == ["bridge/x.py:2 M_STOP = a number", "bridge/x.py:3 the string 'TANGENTIAL'"]
+
+
+# ---- topic names: bridge/topics.py ------------------------------------------------------------------
+TOPIC_HOME = "bridge/topics.py"
+
+
+def _topic_roots() -> set[str]:
+    from bridge import topics
+
+    return {"/" + t.split("/")[1] for t in list(topics.SCHEMAS) + [topics.MAVLINK_PREFIX]}
+
+
+def _topic_literals() -> list[str]:
+    roots, docstrings = _topic_roots(), _docstring_ids()
+    found = []
+    for rel, node in _nodes(TOPIC_HOME):
+        if isinstance(node, ast.Constant) and isinstance(node.value, str) and id(node) not in docstrings:
+            v = node.value
+            if any(v == r or v.startswith(r + "/") for r in roots):
+                found.append(f"{_where(rel, node)} {v!r}")
+    return sorted(found)
+
+
+def test_topic_names_are_defined_once():
+    """No production module spells a topic (or a topic prefix or pattern: "/mavlink/rx/", "/mavlink/*")
+    out: each comes from bridge.topics. Prose (docstrings, comments) may name them."""
+    assert _topic_literals() == []
+
+
+def test_the_topic_check_sees_a_literal(monkeypatch):
+    tree = ast.parse('"""writes /bridge/state"""\nrec.write("/bridge/state", t, d)\nt = f"/mavlink/tx/{link}"\n'
+                     'x = "/tfx"\n')
+    monkeypatch.setattr(sys.modules[__name__], "_all_nodes", lambda: [("bridge/x.py", n) for n in ast.walk(tree)])
+    assert _topic_literals() == ["bridge/x.py:2 '/bridge/state'", "bridge/x.py:3 '/mavlink/tx/'"]
