@@ -40,6 +40,7 @@ sys.path.insert(0, str(REPO))
 from mcap.reader import make_reader  # noqa: E402
 
 from bridge import topics  # noqa: E402
+from drivers.codec import parse_header  # noqa: E402
 
 ARMBRIDGE = [sys.executable, "-m", "bridge.cli"]
 
@@ -88,14 +89,14 @@ def count_recorded(parts: list[Path]) -> tuple[int, int, dict]:
             for _, channel, message in reader.iter_messages(log_time_order=False):
                 if channel.topic.startswith(topics.MAVLINK_RX_PREFIX):
                     recorded += 1
-                    raw = message.data
-                    key = (raw[5], raw[6])
+                    h = parse_header(message.data)
+                    key = h.source
                     seen[key] = seen.get(key, 0) + 1
                     # the first 100 frames per component are skipped: the stream restarts its sequence
                     # when the simulator's streaming gate opens, which looks like a gap and is not one
                     if key in last_seq and seen[key] > 100:
-                        gaps += (raw[4] - last_seq[key] - 1) % 256
-                    last_seq[key] = raw[4]
+                        gaps += (h.seq - last_seq[key] - 1) % 256
+                    last_seq[key] = h.seq
                 elif channel.topic == topics.LINK_STATS:
                     d = json.loads(message.data)
                     if d["link"] == "arm":

@@ -28,6 +28,7 @@ import numpy as np
 
 from bridge import topics
 from drivers import armlink
+from drivers.codec import parse_header
 from drivers.dialect import JOINT_SLOTS
 from drivers.names import MOTOR_CONTROLLER as CONTROLLER, TRANSDUCER_BOARD as TRANSDUCER, MovementType
 
@@ -109,7 +110,7 @@ def reconstruct_ticks(session, config, syn) -> Ticks:
         # with signing on the daemon acts on signed frames only (bridge.authority.trusted; frames with a
         # bad signature never reach the recording): the unsigned ones it let through for liveness are
         # skipped here too. One recorded record holds one frame; its incompat flags say "signed".
-        unsigned = signing_on and not (len(data) > 2 and data[0] == 0xFD and data[2] & 0x01)
+        unsigned = signing_on and not ((h := parse_header(data)) is not None and h.signed)
         for msg in msgs:
             if msg.get_type() == "BAD_DATA":
                 bad += 1

@@ -15,11 +15,17 @@ separate on each side on purpose (drivers/signing.py, firmware_sim/signing.py).
     mav = FastMAVLink(None, srcSystem, srcComponent)
     msgs = mav.parse_buffer(data)     # messages and tagged MAVLink_bad_data (m._kind: KIND_*)
     frame = pack(msg, mav)            # == msg.pack(mav), bytes
+    h = parse_header(raw)             # FrameHeader(magic, length, ..., sysid, compid, msgid) or None
+    s = parse_signature(raw)          # FrameSignature(link_id, timestamp, signature) of a signed frame
+
+`parse_header` is the one reader of a frame's header bytes on the host: the framing here, the link's
+log lines, the signature check, replay and the tools that read recorded raw frames all go through it.
 """
 
 from __future__ import annotations
 
 import struct
+from typing import NamedTuple
 
 from drivers import armlink
 
@@ -31,9 +37,84 @@ KIND_SIGNATURE = "signature"  # signed, but the signature is wrong or the timest
 KIND_UNSIGNED = "unsigned"    # unsigned, and this message type must be signed
 
 _crc = armlink.mcrf4xx  # fastcrc (a pymavlink dependency); None -> generated decode only
-_V2_HEADER = struct.Struct("<xBxBBBBHB")
 _plans: dict[int, tuple | None] = {}
 _MISSING = object()
+
+
+# --- the frame header --------------------------------------------------------------------------------
+V1, V2 = armlink.PROTOCOL_MARKER_V1, armlink.PROTOCOL_MARKER_V2
+_V1_MARK, _V2_MARK = bytes([V1]), bytes([V2])
+_SIGNED = armlink.MAVLINK_IFLAG_SIGNED
+CRC_LEN = 2
+SIGNATURE_LEN = armlink.MAVLINK_SIGNATURE_BLOCK_LEN  # link id (1), timestamp (6), signature (6)
+_V2_HEADER = struct.Struct("<BBBBBBBHB")  # magic, len, incompat, compat, seq, sysid, compid, msgid (24 bit)
+_V1_HEADER = struct.Struct("<BBBBBB")     # magic, len, seq, sysid, compid, msgid
+_SIGNATURE = struct.Struct("<BIH6s")      # link id, timestamp (48 bit, 10 us units), signature
+# bytes around the payload: header + CRC, and with the signature block (MAVLink 2 only)
+_V1_OVERHEAD = _V1_HEADER.size + CRC_LEN
+_V2_OVERHEAD = _V2_HEADER.size + CRC_LEN
+_V2_SIGNED_OVERHEAD = _V2_OVERHEAD + SIGNATURE_LEN
+_unpack_v2, _unpack_v1 = _V2_HEADER.unpack_from, _V1_HEADER.unpack_from
+_new_header = tuple.__new__  # a NamedTuple without its Python-level __new__: parse_header runs per frame
+#: What pymavlink's parser waits for before it looks at a header (its state after a reset).
+_EXPECT_ANY = armlink.HEADER_LEN_V1 + 2
+
+
+class FrameHeader(NamedTuple):
+    """The header of one MAVLink 1 or 2 frame, by its fields' wire names (MAVLink 1: no flags), and the
+    length of the whole frame it announces."""
+
+    magic: int            # V2 (0xFD) or V1 (0xFE)
+    length: int           # payload bytes
+    incompat_flags: int
+    compat_flags: int
+    seq: int
+    sysid: int
+    compid: int
+    msgid: int
+    frame_len: int        # bytes of the whole frame: header, payload, CRC and signature block
+
+    @property
+    def signed(self) -> bool:
+        """The frame carries a MAVLink 2 signature block (not: the signature is right)."""
+        return bool(self.incompat_flags & _SIGNED)
+
+    @property
+    def source(self) -> tuple[int, int]:
+        """(sysid, compid) of the sender, as drivers.names spells components."""
+        return self.sysid, self.compid
+
+
+def parse_header(buf, offset: int = 0) -> FrameHeader | None:
+    """The header of the frame that starts at `buf[offset]`; None when no start marker is there or the
+    header is not all there yet. Nothing else is checked (length, flags, CRC: that is decoding)."""
+    n = len(buf) - offset
+    if n >= _V2_HEADER.size and buf[offset] == V2:
+        m, mlen, incompat, compat, seq, sysid, compid, lo, hi = _unpack_v2(buf, offset)
+        return _new_header(FrameHeader, (m, mlen, incompat, compat, seq, sysid, compid, lo | hi << 16,
+                                         mlen + (_V2_SIGNED_OVERHEAD if incompat & _SIGNED else _V2_OVERHEAD)))
+    if n >= _V1_HEADER.size and buf[offset] == V1:
+        m, mlen, seq, sysid, compid, msgid = _unpack_v1(buf, offset)
+        return _new_header(FrameHeader, (m, mlen, 0, 0, seq, sysid, compid, msgid, mlen + _V1_OVERHEAD))
+    return None
+
+
+class FrameSignature(NamedTuple):
+    """The signature block at the end of a signed MAVLink 2 frame."""
+
+    link_id: int
+    timestamp: int        # 10 us units since 2015-01-01 (drivers.signing.signing_timestamp_now)
+    signature: bytes      # 6 bytes: the first 6 of sha256(key + the frame up to this field)
+
+
+def parse_signature(frame) -> FrameSignature | None:
+    """The signature block of a whole signed MAVLink 2 frame; None for anything else (unsigned, MAVLink
+    1, not one whole frame)."""
+    h = parse_header(frame)
+    if h is None or not h.signed or len(frame) != h.frame_len:
+        return None
+    link_id, tlow, thigh, signature = _SIGNATURE.unpack_from(frame, len(frame) - SIGNATURE_LEN)
+    return FrameSignature(link_id, tlow | thigh << 32, signature)
 
 
 def _plan(msg_id: int):
@@ -86,7 +167,6 @@ def _header(msg_id: int, compat: int, mlen: int, seq: int, sysid: int, compid: i
 
 
 # --- encoding ----------------------------------------------------------------------------------------
-_V2_HEADER_PACK = struct.Struct("<BBBBBBBHB")
 _pack_plans: dict[type, tuple | None] = {}
 
 
@@ -122,8 +202,8 @@ def pack(msg: armlink.MAVLink_message, mav: armlink.MAVLink) -> bytes:
     # MAVLink 2 truncates trailing zero bytes, keeping at least one.
     body = payload.rstrip(b"\x00") or payload[:1]
     mlen = len(body)
-    header = _V2_HEADER_PACK.pack(253, mlen, 0, 0, mav.seq, mav.srcSystem, mav.srcComponent,
-                                  msg_id & 0xFFFF, msg_id >> 16)
+    header = _V2_HEADER.pack(V2, mlen, 0, 0, mav.seq, mav.srcSystem, mav.srcComponent,
+                             msg_id & 0xFFFF, msg_id >> 16)
     frame = header + body
     crc = _crc(crc_extra, _crc(memoryview(frame)[1:], 0xFFFF))
     frame += crc.to_bytes(2, "little")
@@ -169,27 +249,25 @@ class FastMAVLink(armlink.MAVLink):
         i, n = 0, len(buf)
         while i < n:
             b = buf[i]
-            if b != 0xFD and b != 0xFE:
-                j2, j1 = buf.find(b"\xfd", i), buf.find(b"\xfe", i)
+            if b != V2 and b != V1:
+                j2, j1 = buf.find(_V2_MARK, i), buf.find(_V1_MARK, i)
                 j = n if j1 < 0 and j2 < 0 else (j2 if j1 < 0 else j1 if j2 < 0 else min(j1, j2))
                 bad = armlink.MAVLink_bad_data(buf[i:j], "Bad prefix")
                 bad._kind = KIND_NOISE
                 out.append(bad)
                 i = j
                 continue
-            if n - i < 3:
-                break
-            if b == 0xFD:
-                flen = buf[i + 1] + 12 + (armlink.MAVLINK_SIGNATURE_BLOCK_LEN if buf[i + 2] & 1 else 0)
-            else:
-                flen = buf[i + 1] + 8
+            h = parse_header(buf, i)
+            if h is None:
+                break  # a header still arriving
+            flen = h.frame_len
             if n - i < flen:
                 break
             mbuf = buf[i:i + flen]
             i += flen
-            m = fast(mbuf) if fast is not None else None
+            m = fast(mbuf, h) if fast is not None else None
             if m is None:
-                m = self._decode_tagged(mbuf)
+                m = self._decode_tagged(mbuf, h)
                 kind = getattr(m, "_kind", None)
                 if kind == KIND_FRAME or kind == KIND_UNKNOWN:
                     i -= flen - 1  # the start byte was noise: rescan from the byte after it
@@ -198,19 +276,19 @@ class FastMAVLink(armlink.MAVLink):
             self.total_packets_received += 1
             out.append(m)
         del buf[:i]
-        self.expected_length = armlink.HEADER_LEN_V1 + 2
+        self.expected_length = _EXPECT_ANY
         return out or None
 
-    def _decode_tagged(self, mbuf: bytearray):
+    def _decode_tagged(self, mbuf: bytearray, h: FrameHeader):
         try:
-            if mbuf[0] == 0xFD and mbuf[2] & ~armlink.MAVLINK_IFLAG_SIGNED:
-                raise armlink.MAVError(f"invalid incompat_flags 0x{mbuf[2]:x}")
+            if h.incompat_flags & ~_SIGNED:
+                raise armlink.MAVError(f"invalid incompat_flags 0x{h.incompat_flags:x}")
             m = self.decode(mbuf)
         except armlink.MAVError as err:
             bad = armlink.MAVLink_bad_data(mbuf, err.message)
             self.total_receive_errors += 1
             if err.message.startswith("Invalid signature"):
-                bad._kind = KIND_SIGNATURE if mbuf[0] == 0xFD and mbuf[2] & 1 else KIND_UNSIGNED
+                bad._kind = KIND_SIGNATURE if h.signed else KIND_UNSIGNED
                 self._last_signature_failed = False
             else:
                 bad._kind = KIND_FRAME
@@ -221,8 +299,7 @@ class FastMAVLink(armlink.MAVLink):
             self.total_receive_errors += 1
             return bad
         if isinstance(m, armlink.MAVLink_unknown):
-            msg_id = mbuf[7] | mbuf[8] << 8 | mbuf[9] << 16 if mbuf[0] == 0xFD else mbuf[5]
-            bad = armlink.MAVLink_bad_data(mbuf, f"unknown message id {msg_id}")
+            bad = armlink.MAVLink_bad_data(mbuf, f"unknown message id {h.msgid}")
             bad._kind = KIND_UNKNOWN
             return bad
         return m
@@ -232,13 +309,17 @@ class FastMAVLink(armlink.MAVLink):
         return m if m is not None else super().decode(msgbuf)
 
     @staticmethod
-    def _fast(msgbuf: bytearray):
+    def _fast(msgbuf: bytearray, h: FrameHeader | None = None):
         """An unsigned MAVLink 2 frame of a known type without char fields, decoded; None for anything
-        else or anything wrong with it (the generated decoder then says what)."""
-        if msgbuf[0] != 0xFD or msgbuf[2]:
+        else or anything wrong with it (the generated decoder then says what). `h`: its header, when the
+        caller parsed it already."""
+        if h is None:
+            h = parse_header(msgbuf)
+            if h is None:
+                return None
+        magic, mlen, incompat, compat, seq, sysid, compid, msg_id, _ = h
+        if magic != V2 or incompat:
             return None
-        mlen, compat, seq, sysid, compid, lo, hi = _V2_HEADER.unpack_from(msgbuf)
-        msg_id = lo | hi << 16
         plan = _plans.get(msg_id, _MISSING)
         if plan is _MISSING:
             plan = _plan(msg_id)
@@ -277,16 +358,15 @@ class FastMAVLink(armlink.MAVLink):
                 m._kind = KIND_NOISE
                 return m
             if reason.startswith("Invalid signature"):
-                signed = len(m.data) > 2 and bool(m.data[0] == armlink.PROTOCOL_MARKER_V2
-                                                  and m.data[2] & armlink.MAVLINK_IFLAG_SIGNED)
-                m._kind = KIND_SIGNATURE if signed else KIND_UNSIGNED
+                h = parse_header(m.data)
+                m._kind = KIND_SIGNATURE if h is not None and h.signed else KIND_UNSIGNED
                 self._last_signature_failed = False
                 return m
             m._kind = KIND_FRAME
         elif isinstance(m, armlink.MAVLink_unknown):
             d = m.data
-            msg_id = d[7] | d[8] << 8 | d[9] << 16 if len(d) >= 10 and d[0] == armlink.PROTOCOL_MARKER_V2 else -1
-            m = armlink.MAVLink_bad_data(d, f"unknown message id {msg_id}")
+            h = parse_header(d)
+            m = armlink.MAVLink_bad_data(d, f"unknown message id {h.msgid if h is not None else -1}")
             m._kind = KIND_UNKNOWN
         else:
             return m
@@ -294,5 +374,14 @@ class FastMAVLink(armlink.MAVLink):
         # frame that the bogus length swallowed is still found.
         self.buf = bytearray(m.data[1:]) + self.buf[self.buf_index:]
         self.buf_index = 0
-        self.expected_length = armlink.HEADER_LEN_V1 + 2
+        self.expected_length = _EXPECT_ANY
         return m
+
+    def clear(self) -> int:
+        """Drop the bytes buffered for a frame not yet complete (a partial frame from before a link
+        dropped must not be glued to the bytes after it); returns how many were dropped."""
+        dropped = self.buf_len()
+        self.buf = bytearray()
+        self.buf_index = 0
+        self.expected_length = _EXPECT_ANY
+        return dropped

@@ -25,7 +25,7 @@ import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
-from drivers import armlink
+from drivers import armlink, codec
 
 HERE = Path(__file__).resolve().parent
 XML_PATH = HERE / "armlink.xml"
@@ -51,10 +51,10 @@ ARMLINK_MSG_IDS = {
     "ARM_CONTROLLER_STATUS": armlink.MAVLINK_MSG_ID_ARM_CONTROLLER_STATUS,
 }
 
-# MAVLink 2 framing: STX, len, incompat, compat, seq, sysid, compid, msgid(3) = 10 bytes; CRC 2 bytes.
-MAVLINK2_HEADER = 10
-MAVLINK2_CRC = 2
-MAVLINK2_SIGNATURE = 13
+# MAVLink 2 framing (drivers.codec: header, CRC, signature block), for the budget below.
+MAVLINK2_HEADER = armlink.HEADER_LEN_V2
+MAVLINK2_CRC = codec.CRC_LEN
+MAVLINK2_SIGNATURE = codec.SIGNATURE_LEN
 BITS_PER_BYTE_8N1 = 10  # start + 8 data + stop
 
 

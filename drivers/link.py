@@ -744,13 +744,7 @@ class Link(abc.ABC):
 
     def _reset_parser(self) -> None:
         # A partial frame from before the drop must not be glued to bytes after it.
-        mav = self._mav
-        pending = mav.buf_len()
-        if pending:
-            self._c["bytes_discarded"] += pending
-        mav.buf = bytearray()
-        mav.buf_index = 0
-        mav.expected_length = armlink.HEADER_LEN_V1 + 2
+        self._c["bytes_discarded"] += self._mav.clear()
 
     # --- state ---
 
@@ -795,12 +789,10 @@ def _describe(err: BaseException) -> str:
 
 
 def _src(data) -> tuple[int, int]:
-    if len(data) >= 7 and data[0] == armlink.PROTOCOL_MARKER_V2:
-        return data[5], data[6]
-    return -1, -1
+    h = codec.parse_header(data)
+    return h.source if h is not None else (-1, -1)
 
 
 def _msgid(data) -> int:
-    if len(data) >= 10 and data[0] == armlink.PROTOCOL_MARKER_V2:
-        return data[7] | data[8] << 8 | data[9] << 16
-    return -1
+    h = codec.parse_header(data)
+    return h.msgid if h is not None else -1

@@ -25,7 +25,6 @@ import hmac
 import logging
 import os
 import stat
-import struct
 import sys
 import time
 from dataclasses import dataclass, field
@@ -211,12 +210,15 @@ class ArmlinkMAVLink(codec.FastMAVLink):
         """Verify the signature, then the timestamp; only a verified frame advances the stream."""
         assert self.signing.secret_key is not None
         self._last_signature_failed = True
-        expected = hashlib.sha256(self.signing.secret_key + bytes(msgbuf[:-6])).digest()[:6]
-        if not hmac.compare_digest(expected, bytes(msgbuf[-6:])):
+        sig = codec.parse_signature(msgbuf)
+        if sig is None:
             return False
-        tlow, thigh = struct.unpack("<IH", msgbuf[-12:-6])
-        timestamp = tlow + (thigh << 32)
-        stream_key = (msgbuf[-13], srcSystem, srcComponent)
+        # the MAC covers the whole frame up to the signature itself
+        expected = hashlib.sha256(self.signing.secret_key + bytes(msgbuf[:-len(sig.signature)])).digest()[:6]
+        if not hmac.compare_digest(expected, sig.signature):
+            return False
+        timestamp = sig.timestamp
+        stream_key = (sig.link_id, srcSystem, srcComponent)
         last = self.signing.stream_timestamps.get(stream_key)
         if last is not None:
             if timestamp <= last:

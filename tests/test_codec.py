@@ -81,3 +81,44 @@ def test_packed_stream_decodes_back_to_the_same_fields(parser):
     got = p.parse_buffer(b"".join(f for _, _, f in sent))
     assert [m.get_type() for m in got] == [t for t, _, _ in sent]
     assert [repr(m.to_dict()) for m in got] == [d for _, d, _ in sent]
+
+
+def test_parse_header_reads_what_the_generated_decoder_reads():
+    """parse_header gives, for MAVLink 1, 2 and signed 2 frames of every kind of message, the fields the
+    generated decoder puts in MAVLink_header and the frame's whole length; parse_signature the link id
+    and timestamp the frame was signed with. None where there is no header (yet)."""
+    rng = random.Random(13)
+    key = bytes(range(32))
+    seen = set()
+    for k, msg in enumerate(_messages(14)):
+        mav = al.MAVLink(None, 1 + k % 250, k % 256)
+        mav.seq = (k * 37) % 256
+        version = (1, 2, 2)[k % 3]
+        if version == 1 and msg.get_msgId() > 255:
+            continue  # MAVLink 1 has 8-bit ids
+        signed = k % 3 == 2
+        if signed:
+            mav.signing.secret_key, mav.signing.sign_outgoing = key, True
+            mav.signing.link_id, mav.signing.timestamp = k % 256, rng.randrange(1, 2**47)
+        frame = bytearray(msg.pack(mav, force_mavlink1=version == 1))
+        ref = al.MAVLink(None)
+        ref.signing.secret_key = key if signed else None
+        want = ref.decode(bytearray(frame)).get_header()
+        h = codec.parse_header(bytes(3) + frame, 3)
+        assert h is not None and h == codec.parse_header(frame)
+        assert (h.msgid, h.incompat_flags, h.compat_flags, h.length, h.seq, h.sysid, h.compid) == \
+            (want.msgId, want.incompat_flags, want.compat_flags, want.mlen, want.seq, want.srcSystem,
+             want.srcComponent), msg.get_type()
+        assert h.frame_len == len(frame) and h.signed is signed and h.source == (mav.srcSystem, mav.srcComponent)
+        assert h.magic == (al.PROTOCOL_MARKER_V1 if version == 1 else al.PROTOCOL_MARKER_V2)
+        sig = codec.parse_signature(frame)
+        if signed:
+            assert (sig.link_id, sig.timestamp, sig.signature) == (k % 256, mav.signing.timestamp - 1,
+                                                                    bytes(frame[-6:]))
+        else:
+            assert sig is None
+        assert codec.parse_header(frame[:6 if version == 2 else 5]) is None  # header not all there yet
+        seen.add((version, signed))
+    assert seen == {(1, False), (2, False), (2, True)}
+    assert codec.parse_header(b"\x55" * 20) is None and codec.parse_header(b"") is None
+    assert codec.parse_signature(frame[:-1]) is None  # not one whole frame

@@ -190,3 +190,42 @@ def test_the_topic_check_sees_a_literal(monkeypatch):
                      'x = "/tfx"\n')
     monkeypatch.setattr(sys.modules[__name__], "_all_nodes", lambda: [("bridge/x.py", n) for n in ast.walk(tree)])
     assert _topic_literals() == ["bridge/x.py:2 '/bridge/state'", "bridge/x.py:3 '/mavlink/tx/'"]
+
+
+# ---- frame headers: drivers.codec.parse_header / parse_signature ------------------------------------
+HEADER_HOME = "drivers/codec.py"
+#: firmware_sim frames with its own code on purpose (docs/interfaces.md, "Host/simulator boundary").
+HEADER_EXEMPT = ("firmware_sim/",)
+HEADER_CONSTANTS = {"PROTOCOL_MARKER_V1", "PROTOCOL_MARKER_V2", "MAVLINK_IFLAG_SIGNED", "MAVLINK_SIGNATURE_BLOCK_LEN"}
+MARKERS = {0xFD, 0xFE}
+
+
+def _header_parsing() -> list[str]:
+    found = []
+    for rel, node in _nodes(HEADER_HOME):
+        if rel.startswith(HEADER_EXEMPT):
+            continue
+        if isinstance(node, ast.Attribute) and node.attr in HEADER_CONSTANTS:
+            found.append(f"{_where(rel, node)} {node.attr}")
+        elif isinstance(node, ast.Compare) and any(_int(c) in MARKERS for c in [node.left, *node.comparators]):
+            found.append(f"{_where(rel, node)} a comparison with a start marker")
+        elif isinstance(node, ast.BinOp) and isinstance(node.op, ast.LShift) and isinstance(node.left, ast.Subscript) \
+                and _int(node.left.slice) in (8, 9):
+            found.append(f"{_where(rel, node)} a message id assembled from header bytes")
+    return sorted(found)
+
+
+def test_frame_headers_are_parsed_in_one_place():
+    """Outside drivers/codec.py no host module reads a MAVLink header by hand: no start-marker
+    comparison, no incompat-flag or signature constant, no msgid built from bytes 7..9 (firmware_sim/
+    keeps its own framing on purpose)."""
+    assert _header_parsing() == []
+
+
+def test_the_header_check_sees_hand_parsing(monkeypatch):
+    tree = ast.parse("signed = data[0] == 0xFD and data[2] & al.MAVLINK_IFLAG_SIGNED\n"
+                     "msgid = d[7] | d[8] << 8 | d[9] << 16\n")
+    monkeypatch.setattr(sys.modules[__name__], "_all_nodes", lambda: [("bridge/x.py", n) for n in ast.walk(tree)])
+    assert _header_parsing() == ["bridge/x.py:1 MAVLINK_IFLAG_SIGNED", "bridge/x.py:1 a comparison with a start marker",
+                                 "bridge/x.py:2 a message id assembled from header bytes",
+                                 "bridge/x.py:2 a message id assembled from header bytes"]

@@ -17,6 +17,7 @@ import time
 from mcap.reader import make_reader
 
 from drivers import armlink
+from drivers.codec import parse_header
 from drivers.names import HOST
 from tests.e2e import ARMBRIDGE, DaemonProcess, SimulatorProcess, recordings, wait_for, write_config
 from tests.link_helpers import free_udp_port
@@ -25,7 +26,7 @@ SETPOINT = armlink.MAVLINK_MSG_ID_ARM_SETPOINT
 
 
 def _msgid(frame: bytes) -> int:
-    return frame[7] | frame[8] << 8 | frame[9] << 16  # MAVLink 2 header (every frame here is v2)
+    return parse_header(frame).msgid
 
 
 
