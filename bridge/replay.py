@@ -26,14 +26,14 @@ from pathlib import Path
 
 import numpy as np
 
+from bridge import topics
 from drivers import armlink
+from drivers.codec import parse_header
 from drivers.dialect import JOINT_SLOTS
+from drivers.names import MOTOR_CONTROLLER as CONTROLLER, TRANSDUCER_BOARD as TRANSDUCER
 
 
 log = logging.getLogger("armbridge.replay")
-
-CONTROLLER = (1, 1)
-TRANSDUCER = (1, 158)
 
 
 @dataclass
@@ -110,7 +110,7 @@ def reconstruct_ticks(session, config, syn) -> Ticks:
         # with signing on the daemon acts on signed frames only (bridge.daemon.authority.trusted; frames with a
         # bad signature never reach the recording): the unsigned ones it let through for liveness are
         # skipped here too. One recorded record holds one frame; its incompat flags say "signed".
-        unsigned = signing_on and not (len(data) > 2 and data[0] == 0xFD and data[2] & 0x01)
+        unsigned = signing_on and not ((h := parse_header(data)) is not None and h.signed)
         for msg in msgs:
             if msg.get_type() == "BAD_DATA":
                 bad += 1
@@ -185,10 +185,10 @@ def replay(path_or_paths, config_path: str | None = None) -> tuple[ReplayResult,
     from bridge import synergy as syn
     from bridge.recording import load_session
 
-    session = load_session(path_or_paths, topics=["/mavlink/*", "/arm/setpoint"])
+    session = load_session(path_or_paths, topics=[topics.RAW_TOPICS, topics.SETPOINT])
     config = _config_for(session, config_path)
     ticks = reconstruct_ticks(session, config, syn)
-    sp = session.topics.get("/arm/setpoint")
+    sp = session.topics.get(topics.SETPOINT)
     notes = [str(e) for e in session.errors]
     n = len(ticks.state_seq)
     if sp is None or n == 0:
@@ -241,7 +241,7 @@ def _velocity_matrix(sp) -> np.ndarray:
 
 def _compare_wire(session, replayed, state_seq, sp) -> bool | None:
     """The float32 set-points on the wire (raw tx frames) against float32 of the replay."""
-    rc = session.raw.get("/mavlink/tx/arm")
+    rc = session.raw.get(topics.raw_topic("arm", "tx"))
     if rc is None:
         return None
     mav = armlink.MAVLink(None, 0, 0)
@@ -364,7 +364,7 @@ def cli(argv: list[str], prog: str = "armbridge replay") -> int:
             return 2
     try:
         if args.to:
-            session = load_session(args.files, topics=["/mavlink/*"])
+            session = load_session(args.files, topics=[topics.RAW_TOPICS])
             n = feed(session, args.to, args.rate)
             print(f"sent {n} transducer frames to {args.to}")
             return 0 if n else 1
@@ -375,7 +375,7 @@ def cli(argv: list[str], prog: str = "armbridge replay") -> int:
     for note in res.notes:
         print(f"note: {note}", file=sys.stderr)
     if args.config:
-        active = ~np.asarray(session.topics["/arm/setpoint"]["zero"], dtype=bool)[: res.compared]
+        active = ~np.asarray(session.topics[topics.SETPOINT]["zero"], dtype=bool)[: res.compared]
         paths = write_whatif(session, config, ticks, res.outputs, active, Path(args.out or "logs"))
         print(f"what-if replay with {args.config}: {res.compared} ticks, "
               f"{res.diverging_ticks} differ from the recording (max |diff| {res.max_abs_diff:.3g} rad/s)")

@@ -22,9 +22,14 @@ import math
 from pathlib import Path
 from typing import Any
 
+from drivers.names import MovementType
+
 # ---- topic names -----------------------------------------------------------------------------------
-MAVLINK_RX_PREFIX = "/mavlink/rx/"
-MAVLINK_TX_PREFIX = "/mavlink/tx/"
+MAVLINK_PREFIX = "/mavlink/"
+MAVLINK_RX_PREFIX = MAVLINK_PREFIX + "rx/"
+MAVLINK_TX_PREFIX = MAVLINK_PREFIX + "tx/"
+#: Every raw-frame topic, as a pattern for bridge.recording.load_session(topics=...).
+RAW_TOPICS = MAVLINK_PREFIX + "*"
 MAVLINK_ENCODING = "mavlink"
 #: Channel metadata of a raw channel whose MCAP `sequence` is the link's read id (drivers.link.Link.read_id:
 #: frames of one read share it) rather than a per-topic counter (recordings made before the link's tap).
@@ -48,7 +53,8 @@ METADATA_GEOMETRY = "geometry"
 ATTACHMENT_CONFIG = "config.toml"
 ATTACHMENT_CONFIG_MEDIA_TYPE = "application/toml"
 
-SELECTORS = ["STOP", "TANGENTIAL", "TRANSLATORY", "FIXED_HAND"]
+#: movement-type names, as recorded (the selector of /patient/signals, the mode of /synergy/status)
+SELECTORS = [m.name for m in MovementType]
 BRIDGE_STATES = ["DISCONNECTED", "DISARMED", "ACTIVE", "FAULT"]
 TF_FRAMES = ["world", "s1", "s2", "s3", "elbow", "wrist", "hand"]
 
@@ -177,7 +183,7 @@ _REFERENCES = {
 }
 
 SYNERGY_STATUS_SCHEMA = _obj("armbridge.SynergyStatus", "The artificial synergy level's output, one per tick", {
-    "mode": _str("movement type", ["TANGENTIAL", "TRANSLATORY", "FIXED_HAND", "STOP"]),
+    "mode": _str("movement type", SELECTORS),
     "memory": _MEMORY,
     "references": _REFERENCES,
     "wrist_velocity": _nums(3, "commanded wrist velocity (x, y, z) after scaling, m/s"),

@@ -1,7 +1,7 @@
 """The link layer: one MAVLink 2 stream over serial, UDP, TCP or an in-process pair, chosen by URL.
 
     from drivers.link import open_link
-    with open_link("serial:///dev/ttyUSB0?baud=921600", source_system=1, source_component=191) as link:
+    with open_link("serial:///dev/ttyUSB0?baud=921600") as link:   # as drivers.names.HOST
         link.send(msg)                    # -> Sent(raw, t_ns, written)
         rx = link.recv(timeout=0.01)      # -> Received(msg, raw, t_ns, signed) or None
         link.stats, link.is_up(), link.peers
@@ -47,13 +47,12 @@ from dataclasses import dataclass, field
 from typing import Callable, Iterator
 
 from drivers import armlink, codec
+from drivers.names import HOST
 from drivers.signing import (KIND_FRAME, KIND_NOISE, KIND_SIGNATURE, KIND_UNKNOWN, KIND_UNSIGNED,
                              ArmlinkMAVLink, SigningConfig, SigningError, signing_timestamp_now)
 
 logger = logging.getLogger(__name__)
 
-HOST_SYSTEM = 1
-HOST_COMPONENT = armlink.MAV_COMP_ID_ONBOARD_COMPUTER  # 191
 HEARTBEAT_PERIOD_S = 1.0
 DEFAULT_MAX_AGE_S = 3.0
 RECONNECT_MIN_S = 0.05
@@ -306,7 +305,7 @@ class Link(abc.ABC):
     #: Whether reopen attempts make sense after the transport is lost.
     reconnectable = True
 
-    def __init__(self, url: str, *, source_system: int = HOST_SYSTEM, source_component: int = HOST_COMPONENT,
+    def __init__(self, url: str, *, source_system: int = HOST.sysid, source_component: int = HOST.compid,
                  signing: SigningConfig | str | os.PathLike | None = None,
                  heartbeat: bool | Callable[[], armlink.MAVLink_message] = True,
                  name: str | None = None, reconnect_min_s: float = RECONNECT_MIN_S,
@@ -745,13 +744,7 @@ class Link(abc.ABC):
 
     def _reset_parser(self) -> None:
         # A partial frame from before the drop must not be glued to bytes after it.
-        mav = self._mav
-        pending = mav.buf_len()
-        if pending:
-            self._c["bytes_discarded"] += pending
-        mav.buf = bytearray()
-        mav.buf_index = 0
-        mav.expected_length = armlink.HEADER_LEN_V1 + 2
+        self._c["bytes_discarded"] += self._mav.clear()
 
     # --- state ---
 
@@ -796,12 +789,10 @@ def _describe(err: BaseException) -> str:
 
 
 def _src(data) -> tuple[int, int]:
-    if len(data) >= 7 and data[0] == armlink.PROTOCOL_MARKER_V2:
-        return data[5], data[6]
-    return -1, -1
+    h = codec.parse_header(data)
+    return h.source if h is not None else (-1, -1)
 
 
 def _msgid(data) -> int:
-    if len(data) >= 10 and data[0] == armlink.PROTOCOL_MARKER_V2:
-        return data[7] | data[8] << 8 | data[9] << 16
-    return -1
+    h = codec.parse_header(data)
+    return h.msgid if h is not None else -1
