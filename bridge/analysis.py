@@ -27,14 +27,17 @@ from pathlib import Path
 
 import numpy as np
 
+from bridge import loop_timing
 from bridge.recording import MAGIC, RecordingError, Session, load_session
 from bridge.topics import normalize_times
 
 log = logging.getLogger(__name__)
 
-#: The typed topics analysis needs (raw /mavlink frames are skipped: they are most of the file).
+#: The topics analysis needs: typed ones, and the arm link's raw frames (the loop as the controller saw
+#: it, bridge.loop_timing); the other links' raw frames are skipped.
 ANALYSIS_TOPICS = ("/arm/joint_state", "/arm/setpoint", "/patient/signals", "/synergy/status",
-                   "/bridge/state", "/bridge/timing", "/link/stats")
+                   "/bridge/state", "/bridge/timing", "/link/stats", "/mavlink/rx/arm", "/mavlink/tx/arm")
+DEFAULT_BAUD = 921600  # the floor's line rate when neither --baud nor the recorded [links] arm URL says
 #: The fields analysis reads (load_session decodes only these; the other topics are read whole).
 ANALYSIS_FIELDS = {
     # t_device: the time object; t_device_ns: the integer of recordings made before it (topics.TIME_FIELDS)
@@ -309,8 +312,43 @@ def _tracking(session: Session) -> dict:
     return {"pairs": int(ok.sum()), "rms_radps": {SLOTS[i]: float(rms[i]) for i in range(len(rms))}}
 
 
-def analyze(session: Session, speed_threshold: float = DEFAULT_SPEED_THRESHOLD) -> dict:
-    """All per-session figures as a JSON-ready dict (SI units; names carry the unit)."""
+def _recorded_baud(session: Session) -> int | None:
+    """The baud of the arm link's URL in the recorded config ([links] arm = "serial://...?baud=N")."""
+    import tomllib
+    try:
+        url = tomllib.loads(session.config_toml or "").get("links", {}).get("arm", "")
+        q = url.partition("?")[2]
+        for kv in q.split("&"):
+            k, _, v = kv.partition("=")
+            if k == "baud":
+                return int(v)
+    except (tomllib.TOMLDecodeError, ValueError, AttributeError):
+        pass
+    return None
+
+
+def _wire(session: Session, host_s: float | None, baud: int | None) -> dict:
+    """The loop from the controller's side (bridge.loop_timing) and the floor beside it."""
+    rx, tx = session.raw.get("/mavlink/rx/arm"), session.raw.get("/mavlink/tx/arm")
+    if rx is None or tx is None:
+        return {"note": "no raw frames of the arm link (/mavlink/rx/arm, /mavlink/tx/arm) in the recording"}
+    w = loop_timing.wire_lag_from_frames(rx.data, tx.data)
+    period_us = w.get("period_us")
+    if period_us:
+        b, source = (baud, "--baud") if baud else (_recorded_baud(session), "recorded [links] arm URL")
+        if not b:
+            b, source = DEFAULT_BAUD, "assumed (no baud in the recording; --baud)"
+        sizes = loop_timing.frame_sizes(signed=bool(w.get("signed")))
+        f = loop_timing.loop_floor(1e6 / period_us, b, sizes["state"], sizes["transducer"], sizes["setpoint"],
+                                   host_s or 0.0)
+        w["floor"] = {**f.as_dict(), "baud_source": source,
+                      "host_source": "daemon receive->send p50" if host_s is not None else "none recorded (0)"}
+    return w
+
+
+def analyze(session: Session, speed_threshold: float = DEFAULT_SPEED_THRESHOLD, baud: int | None = None) -> dict:
+    """All per-session figures as a JSON-ready dict (SI units; names carry the unit). `baud`: the arm
+    link's line rate for the floor (default: the recorded [links] arm URL's, else 921600)."""
     normalize_times(session.topics)  # absolute times as int64 ns columns, whichever form the file has
     rng = session.time_range_ns
     out: dict = {"files": list(session.paths), "version": session.version,
@@ -324,6 +362,8 @@ def analyze(session: Session, speed_threshold: float = DEFAULT_SPEED_THRESHOLD) 
     lat = _latency(session)
     out["ticks"] = lat.pop("ticks") or session.count("/arm/joint_state")
     out.update(lat)
+    out["wire"] = _wire(session, (lat["latency_us"]["p50"] or 0) / 1e6 if lat.get("latency_us") and
+                        lat["latency_us"]["p50"] is not None else None, baud)
     out["links"] = _links(session)
     status = session.topics.get("/synergy/status")
     if status is not None and len(status["log_time_ns"]):
@@ -367,9 +407,11 @@ def format_text(r: dict) -> str:
     for e in r["read_errors"]:
         lines.append(f"   READ ERROR: {e}")
     lines.append(f"duration {_f(r['duration_s'], '.3f', ' s')}, ticks {r['ticks']}")
+    lines.extend(format_wire(r.get("wire") or {}))
     if "latency_us" in r:
         L = r["latency_us"]
-        lines.append(f"latency rx->tx: p50 {_f(L['p50'], '.1f')} us, p99 {_f(L['p99'], '.1f')} us, "
+        lines.append(f"daemon receive->send (host side only, not what the controller sees): p50 "
+                     f"{_f(L['p50'], '.1f')} us, p99 {_f(L['p99'], '.1f')} us, "
                      f"max {_f(L['max'], '.1f')} us; late ticks {r['late_ticks']['count']} "
                      f"({r['late_ticks']['percent']:.3f} %)")
     for name, s in r.get("links", {}).items():
@@ -401,6 +443,38 @@ def format_text(r: dict) -> str:
         lines.append(f"set-point tracking RMS ({t['pairs']} pairs): "
                      + ", ".join(f"{k} {v:.5f}" for k, v in t["rms_radps"].items()) + " rad/s")
     return "\n".join(lines)
+
+
+def format_wire(w: dict) -> list[str]:
+    """The loop-from-the-wire lines of the text output (analyze, bench)."""
+    if "note" in w:
+        return [f"loop from the wire: {w['note']}"]
+    if not w:
+        return []
+    lp, lm, rt, mi = w.get("lag_periods"), w.get("lag_ms") or {}, w.get("round_trip_us"), w["misses"]
+    lines = []
+    if lp:
+        lines.append(f"loop from the wire (the controller's view), {w['judged']} states: lag = 1 period "
+                     f"{100 * lp['share_1']:.2f} %, <= 2 {100 * lp['share_le2']:.2f} %, p99 {lp['p99']:g}, "
+                     f"p99.9 {lp['p999']:g}, max {lp['max']} periods (max {_f(lm.get('max'), '.1f', ' ms')})")
+    else:
+        lines.append(f"loop from the wire: no state answered ({w['states']} states, {w['setpoints']} set-points)")
+    if rt:
+        lines.append(f"device-side round trip (state -> its answer applied, device time, upper bound, "
+                     f"resolution {_f(rt['resolution_us'], '.0f', ' us')}): p50 {rt['p50']:.0f} us, "
+                     f"p99 {rt['p99']:.0f} us, max {rt['max']:.0f} us")
+    trips = w.get("watchdog_trips")
+    lines.append(f"misses: {mi['skipped']} skipped (received, never answered), {mi['lost']} lost (never "
+                 f"received); firmware watchdog trips {'n/a' if trips is None else trips} "
+                 f"({w['watchdog_states']} states flagged)")
+    f = w.get("floor")
+    if f:
+        lag = "the line cannot carry the stream" if f["lag_periods"] is None else \
+            f"lag >= {f['lag_periods']} ({f['lag_ms']:.2f} ms)"
+        lines.append(f"floor at {f['rate_hz']:g} Hz, {f['baud']} baud ({f['baud_source']}): {lag}; round trip "
+                     f"{f['round_trip_us']:.0f} us = state {f['state_us']:.0f} + host {f['host_us']:.0f} "
+                     f"({f['host_source']}) + set-point {f['setpoint_us']:.0f} us, period {f['period_us']:.0f} us")
+    return lines
 
 
 def _decimate(n: int, most: int = 20000) -> slice:
@@ -487,13 +561,14 @@ def load_for_analysis(path, jobs: int = 1, progress: bool = False, plots: bool =
     return load_session(path, topics=topics, fields=ANALYSIS_FIELDS, jobs=jobs, progress=progress)
 
 
-def _job(path: str, report_dir: str | None, plots: bool, threshold: float, progress: bool, jobs: int = 1):
+def _job(path: str, report_dir: str | None, plots: bool, threshold: float, progress: bool, jobs: int = 1,
+         baud: int | None = None):
     """One file, in a worker process: (result | None, markdown | None, fatal error | None)."""
     try:
         session = load_for_analysis(path, jobs=jobs, progress=progress, plots=report_dir is not None and plots)
     except RecordingError as err:
         return None, None, str(err)
-    r = analyze(session, speed_threshold=threshold)
+    r = analyze(session, speed_threshold=threshold, baud=baud)
     md = None
     if report_dir is not None:
         files = make_plots(session, r, Path(report_dir), Path(path).stem) if plots else {}
@@ -528,8 +603,13 @@ def cli(argv: list[str], prog: str = "armbridge analyze") -> int:
     ap.add_argument("--jobs", type=int, default=os.cpu_count() or 1, help="parallel processes (default: cores)")
     ap.add_argument("--speed-threshold", type=float, default=DEFAULT_SPEED_THRESHOLD, metavar="M_PER_S",
                     help="wrist speed below which colinearity is not evaluated (default %(default)s m/s)")
+    ap.add_argument("--baud", type=int, metavar="N",
+                    help="the arm link's line rate for the floor (default: the recorded [links] arm URL's, "
+                         f"else {DEFAULT_BAUD})")
     args = ap.parse_args(argv)
     bad = [m for m in (_check_file(f) for f in args.files) if m]
+    if args.baud is not None and args.baud <= 0:
+        bad.append(f"--baud must be > 0 (got {args.baud})")
     if args.jobs < 1:
         bad.append(f"--jobs must be >= 1 (got {args.jobs})")
     if not (args.speed_threshold >= 0):
@@ -552,11 +632,11 @@ def cli(argv: list[str], prog: str = "armbridge analyze") -> int:
     if jobs == 1:
         for i, f in enumerate(args.files):
             results[i] = _job(f, str(report_dir) if report_dir else None, not args.no_plots,
-                              args.speed_threshold, progress, jobs=args.jobs)
+                              args.speed_threshold, progress, jobs=args.jobs, baud=args.baud)
     else:
         with ProcessPoolExecutor(max_workers=jobs) as ex:
             futs = {ex.submit(_job, f, str(report_dir) if report_dir else None, not args.no_plots,
-                              args.speed_threshold, False): i for i, f in enumerate(args.files)}
+                              args.speed_threshold, False, 1, args.baud): i for i, f in enumerate(args.files)}
             for k, fut in enumerate(as_completed(futs), 1):
                 results[futs[fut]] = fut.result()
                 print(f"{prog}: [{k}/{len(futs)}] {args.files[futs[fut]]}", file=sys.stderr)
