@@ -165,13 +165,15 @@ def _increase(v: np.ndarray) -> int:
     return int(np.where(d >= 0, d, v[1:]).sum())
 
 
-def wire_lag(state_seq, state_t_dev_us, state_setpoint_seq, sp_seq, sp_state_seq, *,
+def wire_lag(state_seq, state_t_dev_us, state_setpoint_seq, sp_seq, sp_state_seq, *, sp_state_t_dev_us=None,
              state_watchdog=None, status_watchdog_trips=None) -> dict:
     """Figures of the loop from the controller's side. Pure, vectorised.
 
     state_*: the controller's ARM_JOINT_STATE frames in receive order (seq, device time_usec,
     setpoint_seq; `state_watchdog` bool per state: any joint's WATCHDOG flag); sp_*: the host's
-    ARM_SETPOINT frames in send order (seq, state_seq); `status_watchdog_trips`: the
+    ARM_SETPOINT frames in send order (seq, state_seq, and `sp_state_t_dev_us`: state_time_usec, the
+    device time of the state answered, which gives the lag in ms on the device's clock; without it the
+    lag in periods times the period); `status_watchdog_trips`: the
     ARM_CONTROLLER_STATUS counter, in receive order.
 
     Judged: states whose set-point in force is among the recorded ones (so not those before the host's
@@ -188,12 +190,15 @@ def wire_lag(state_seq, state_t_dev_us, state_setpoint_seq, sp_seq, sp_state_seq
     q = np.asarray(sp_seq, np.int64)
     r = np.asarray(sp_state_seq, np.int64)
     out: dict = {"states": int(len(s)), "setpoints": int(len(q))}
+    out["period_us"] = None
     if len(s) >= 2:
         ds, dt = np.diff(s), np.diff(t)
-        one = (ds == 1) & (dt > 0)
-        out["period_us"] = float(np.median(dt[one])) if one.any() else None
-    else:
-        out["period_us"] = None
+        dt = dt[(ds == 1) & (dt > 0)]
+        if len(dt):
+            # the most common step: a controller (or simulator) that skipped periods it could not send
+            # steps by several periods now and then, its clock by exactly one period otherwise
+            vals, cnt = np.unique(dt, return_counts=True)
+            out["period_us"] = float(vals[np.argmax(cnt)])
     period_us = out["period_us"]
     wd = np.zeros(len(s), bool) if state_watchdog is None else np.asarray(state_watchdog, bool)
     out["watchdog_states"] = int(wd.sum())
@@ -213,6 +218,8 @@ def wire_lag(state_seq, state_t_dev_us, state_setpoint_seq, sp_seq, sp_state_seq
     pos = np.minimum(np.searchsorted(qs, a), len(qs) - 1)
     found = qs[pos] == a
     answered = np.where(found, rs[pos], -1)
+    answered_t = None if sp_state_t_dev_us is None else \
+        np.asarray(sp_state_t_dev_us, np.int64)[order][last_of][pos]
     first_ans, last_ans = int(r.min()), int(r.max())
     lag = s - answered
     judged = found & (lag >= 1) & (s <= last_ans + 1)
@@ -227,8 +234,15 @@ def wire_lag(state_seq, state_t_dev_us, state_setpoint_seq, sp_seq, sp_state_seq
         out["lag_periods"] = {"share_1": _share(lj == 1), "share_le2": _share(lj <= 2), "p50": _q(lj, 50),
                               "p99": _q(lj, 99), "p999": _q(lj, 99.9), "max": int(lj.max()), "counts": counts}
         lp = out["lag_periods"]
-        out["lag_ms"] = None if period_us is None else \
-            {k: lp[k] * period_us / 1e3 for k in ("p50", "p99", "p999", "max")}
+        if answered_t is not None:  # the age of the answer in force, on the device's clock
+            ms = (t[judged] - answered_t[judged]) / 1e3
+            out["lag_ms"] = {"p50": float(np.median(ms)), "p99": float(np.percentile(ms, 99)),
+                             "p999": float(np.percentile(ms, 99.9)), "max": float(ms.max()), "source": "device time"}
+        elif period_us is not None:
+            out["lag_ms"] = {**{k: lp[k] * period_us / 1e3 for k in ("p50", "p99", "p999", "max")},
+                             "source": "periods x period"}
+        else:
+            out["lag_ms"] = None
     else:
         out["lag_periods"] = out["lag_ms"] = None
     # round trip: first later state whose applied answer covers this one (running max: answers only advance)
@@ -259,6 +273,6 @@ def wire_lag_from_frames(rx_frames: Sequence[bytes], tx_frames: Sequence[bytes])
     sp, _ = decode_frames(tx_frames, armlink.MAVLINK_MSG_ID_ARM_SETPOINT, src=None)
     wd = (js["flags"] & armlink.ARM_JOINT_FLAGS_WATCHDOG).any(axis=1) if len(js) else np.zeros(0, bool)
     out = wire_lag(js["seq"], js["time_usec"], js["setpoint_seq"], sp["seq"], sp["state_seq"],
-                   state_watchdog=wd, status_watchdog_trips=st["watchdog_trips"] if len(st) else None)
+                   sp_state_t_dev_us=sp["state_time_usec"], state_watchdog=wd, status_watchdog_trips=st["watchdog_trips"] if len(st) else None)
     out["signed"] = bool(len(idx) and rx_frames[idx[0]][2] & armlink.MAVLINK_IFLAG_SIGNED)
     return out

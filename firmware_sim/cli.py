@@ -8,7 +8,9 @@ stopped on an error, 2 on bad options.
 from __future__ import annotations
 
 import argparse
+import json
 import logging
+import os
 import signal
 import sys
 
@@ -131,8 +133,31 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
     f.add_argument("--at", type=_at, action="append", default=[], metavar="T:NAME=VALUE",
                    help="set parameter NAME at scenario time T s (e.g. --at 4:FLT_FW=1); repeatable")
     f.add_argument("--garbage", type=_n_at_t, metavar="N[@T]", help="burst of N garbage bytes at T s")
+    t = ap.add_argument_group("timing (docs/simulator.md, \"Loop timing\")")
+    t.add_argument("--realtime-priority", type=int, default=0, metavar="N",
+                   help="run the simulator under SCHED_FIFO at priority N (1..99; needs root or CAP_SYS_NICE; "
+                        "0 = normal scheduling, the default): a real controller is never held up by the host's "
+                        "other processes, and this keeps the simulator from being one")
+    t.add_argument("--stats-json", metavar="PATH",
+                   help="at exit, write the counters and the timing status (per-period answers, stalls, "
+                        "lateness) to PATH as JSON")
     ap.add_argument("-v", "--verbose", action="count", default=0)
     return ap
+
+
+def set_realtime(priority: int, log: logging.Logger) -> bool:
+    """SCHED_FIFO for this process at `priority` (0: leave it); False, with a log line saying why, where
+    the OS refuses."""
+    if priority <= 0:
+        return False
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except (OSError, AttributeError, ValueError) as err:
+        log.warning("--realtime-priority %d: cannot switch to SCHED_FIFO (%s); running with normal scheduling "
+                    "(needs root or CAP_SYS_NICE)", priority, err)
+        return False
+    log.info("simulator runs SCHED_FIFO, priority %d", priority)
+    return True
 
 
 def config_from_args(args: argparse.Namespace) -> SimConfig:
@@ -161,6 +186,8 @@ def cli(argv: list[str], prog: str = "armbridge sim") -> int:
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     if args.link_path and (args.udp is not None or args.tcp is not None):
         ap.error("--link-path only applies to --pty")
+    if not 0 <= args.realtime_priority <= 99:
+        ap.error(f"--realtime-priority must be within 0..99 (got {args.realtime_priority})")
     try:
         sim = Simulator(config_from_args(args))
         device = sim.open()
@@ -172,6 +199,8 @@ def cli(argv: list[str], prog: str = "armbridge sim") -> int:
         sim.request_stop()
 
     old = {s: signal.signal(s, _stop) for s in (signal.SIGINT, signal.SIGTERM)}
+    log = logging.getLogger(__name__)
+    set_realtime(args.realtime_priority, log)
     try:
         print(f"device: {device}", flush=True)
         sim.run()
@@ -180,9 +209,22 @@ def cli(argv: list[str], prog: str = "armbridge sim") -> int:
             signal.signal(s, h)
         sim.stop()
         counts = sim.fault_counts
-        logging.getLogger(__name__).log(logging.WARNING if counts else logging.INFO,
-                                        "stopped at t=%.3f s; stats %s; faults injected %s", sim.time_s,
-                                        dict(sim.stats), counts)
+        log.log(logging.WARNING if counts else logging.INFO,
+                "stopped at t=%.3f s; stats %s; faults injected %s", sim.time_s, dict(sim.stats), counts)
+        timing = sim.timing_status()
+        a = timing["answers"]
+        log.log(logging.WARNING if a["late"] or a["unanswered"] or timing["stalls"] else logging.INFO,
+                "loop timing: %d periods judged, %d with the answer to the previous state in force, %d late "
+                "(longest lag %s periods), %d states never answered; watchdog trips %d; simulator stalls %d "
+                "(%d periods skipped), states sent late by p99 %s us, max %.0f us", a["periods"], a["in_time"],
+                a["late"], a["lag_max"], a["unanswered"], timing["watchdog_trips"], timing["stalls"],
+                timing["stall_periods"], timing["tick_late_us"]["p99"], timing["tick_late_us"]["max"])
+        if args.stats_json:
+            try:
+                with open(args.stats_json, "w") as fh:
+                    json.dump({"stats": dict(sim.stats), "faults": counts, "timing": timing}, fh)
+            except OSError as err:
+                log.error("cannot write --stats-json %s: %s", args.stats_json, err.strerror or err)
     if sim.error is not None:
         return 1
     return 0

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import logging
 import math
+from collections import Counter
 from typing import Sequence
 
 from drivers import armlink as al
@@ -46,6 +47,43 @@ _F_SAT, _F_STALLED = al.ARM_JOINT_FLAGS_TORQUE_SATURATED, al.ARM_JOINT_FLAGS_STA
 _F_ENC, _F_WATCHDOG = al.ARM_JOINT_FLAGS_ENCODER_FAULT, al.ARM_JOINT_FLAGS_WATCHDOG
 DISABLED, ENABLED, ESTOP, FAULT = (al.ARM_CONTROLLER_STATE_DISABLED, al.ARM_CONTROLLER_STATE_ENABLED,
                                    al.ARM_CONTROLLER_STATE_ESTOP, al.ARM_CONTROLLER_STATE_FAULT)
+
+
+class AnswerTiming:
+    """Per period, how old the host's answer in force is when a state is sampled (pure, no I/O).
+
+    lag of state k = k - the state answered by the set-point in force (1: the answer to the previous
+    state arrived in time). Periods are held as pending until the next set-point arrives and then
+    committed, so the periods after the host's last set-point (it stopped, or this run ends) are not
+    counted as late: they are `pending`. `unanswered`: states no applied set-point ever answered (the
+    host skipped them, or they were lost), counted when a later answer arrives."""
+
+    def __init__(self) -> None:
+        self.lag: Counter[int] = Counter()
+        self._pending: Counter[int] = Counter()
+        self.unanswered = 0
+        self.last_answered: int | None = None
+
+    def on_setpoint(self, state_seq: int) -> None:
+        last = self.last_answered
+        if last is None or state_seq > last:
+            if last is not None:
+                self.unanswered += state_seq - last - 1
+            self.last_answered = state_seq
+        if self._pending:
+            self.lag.update(self._pending)
+            self._pending.clear()
+
+    def on_state(self, seq: int) -> None:
+        if self.last_answered is not None:
+            self._pending[seq - self.last_answered] += 1
+
+    def summary(self) -> dict:
+        n = sum(self.lag.values())
+        return {"periods": n, "in_time": self.lag.get(1, 0), "late": n - self.lag.get(1, 0),
+                "lag_max": max(self.lag) if self.lag else None, "unanswered": self.unanswered,
+                "pending": sum(self._pending.values()),
+                "lag_counts": {str(k): v for k, v in sorted(self.lag.items())}}
 
 
 def _for_me(target_system: int, target_component: int) -> bool:
@@ -94,6 +132,7 @@ class MotorController:
         self._wd_hold_s = 0.0
         self.joint_flags = [0] * N_JOINTS
         self.state_seq = 0
+        self.answers = AnswerTiming()  # per period: was the answer to the previous state in force
         self._stuck_counts: list[int | None] = [None] * N_JOINTS
         self._any_stuck = False
         self._enc_key: tuple | None = None
@@ -236,6 +275,7 @@ class MotorController:
         self.setpoint_seq = msg.seq
         self.setpoint_time_usec = msg.time_usec
         self.last_setpoint_us = now_us
+        self.answers.on_setpoint(msg.state_seq)
         if self.watchdog:
             log.info("watchdog cleared by set-point seq %d", msg.seq)
         self.watchdog = False
@@ -308,6 +348,15 @@ class MotorController:
         if stalled:
             self.fault_flags |= al.ARM_FAULT_STALL
 
+    def silent_period(self, now_us: int, period_s: float, n_sub: int) -> None:
+        """A period whose state is not sent (the simulator was held up and skips it instead of sending a
+        burst): the regulators and the plant run, the encoders are sampled (so the next velocity and
+        plausibility check span one period, as in firmware that samples every period)."""
+        self.advance(now_us, period_s, n_sub)
+        counts, _ = self.encoders.sample(self._x[dyn.Q].tolist(), period_s)
+        if self._prev_reported is not None:
+            self._prev_reported = counts
+
     @property
     def stall_s(self) -> list[float]:
         """Seconds each joint has been stalled (commanded to move, not moving, not on a stop)."""
@@ -356,6 +405,7 @@ class MotorController:
         if True in enc_bad:
             flags = [b | (_F_ENC if bad else 0) for b, bad in zip(flags, enc_bad)]
         self.joint_flags = flags
+        self.answers.on_state(self.state_seq)
         msg = al.MAVLink_arm_joint_state_message(now_us, self.setpoint_time_usec, counts, vel,
                                                  self.state_seq & 0xFFFFFFFF,
                                                  self.setpoint_seq, flags)

@@ -11,8 +11,12 @@ goes out, at 1 Hz; pyserial flushes its input on open, so anything earlier would
 closes again on a new PTY (reconnect), a new TCP client or a new UDP peer.
 
 Real-time mode: device time follows the monotonic clock; one stream period at a time, the regulator and
-plant run REG_HZ/STREAM_HZ internal steps. If the loop falls behind by more than 0.2 s it re-anchors
-(counted in stats["overruns"]) instead of racing to catch up.
+plant run REG_HZ/STREAM_HZ internal steps. A real controller never falls behind; this process can (the
+OS let something else run). When it wakes more than a period late it does not catch up in a burst of
+stale states (which the host would have to skip, and which would be counted against the host): the
+periods it slept through run silently (regulators, plant, encoders; no frames) and one state goes out,
+device time moving on with the clock. Each such stall is counted (`timing_status()["stalls"]`, and
+stats["overruns"] for one longer than 0.2 s), with how late each state went out (`tick_late_us`).
 
 Lockstep mode: device time (integer us) advances one stream period per ARM_SETPOINT received, or after
 `lockstep_timeout_s` of wall time without one (so a dead host still sees the watchdog). It stays at 0
@@ -175,6 +179,12 @@ class Simulator:
         self._thread: threading.Thread | None = None
         self.error: BaseException | None = None
         self.on_state = None  # optional callback(msg) for each ARM_JOINT_STATE generated (tests, bench)
+        # real time: how late each state went out (µs, 100 µs bins) and the stalls (periods slept through)
+        self._late_hist: Counter[int] = Counter()
+        self._late_max_us = 0.0
+        self._stalls = 0
+        self._stall_periods = 0
+        self._stall_max_periods = 0
 
     # -- public ---------------------------------------------------------------------------------------
     @property
@@ -189,6 +199,30 @@ class Simulator:
     def time_s(self) -> float:
         """Device time, s."""
         return self._t_us / 1e6
+
+    def timing_status(self) -> dict:
+        """The loop as this controller saw it: per period whether the answer to the previous state was in
+        force (`answers`: firmware_sim.controller.AnswerTiming), and the simulator's own lateness: stalls
+        (wakes more than a period late; the periods slept through ran silently) and how late each state
+        went out after its due time (real time only)."""
+        lat = self._late_hist
+        n = sum(lat.values())
+
+        def pct(p: float):
+            if not n:
+                return None
+            need, acc = p / 100.0 * n, 0
+            for b in sorted(lat):
+                acc += lat[b]
+                if acc >= need:
+                    return (b + 1) * 100.0  # upper edge of the bin
+            return None
+
+        return {"answers": self.controller.answers.summary(), "watchdog_trips": self.controller.watchdog_trips,
+                "stalls": self._stalls, "stall_periods": self._stall_periods,
+                "stall_max_periods": self._stall_max_periods,
+                "tick_late_us": {"p50": pct(50), "p99": pct(99), "p999": pct(99.9), "max": self._late_max_us,
+                                 "ticks": n}}
 
     def open(self) -> str:
         """Open the transport; returns the device (PTY path, symlink, or udp://, tcp:// address)."""
@@ -432,15 +466,16 @@ class Simulator:
         self._next_hb = self._t_us / 1e6 if self.config.lockstep else self._now()
         log.info("host heard at t=%.3f s: streaming", self._t_us / 1e6)
 
-    def _dispatch(self, msgs: list, lockstep: bool) -> int:
-        """Hand messages to the controller; in lockstep, advance one period per set-point."""
+    def _dispatch(self, msgs: list, lockstep: bool, now_us: int | None = None) -> int:
+        """Hand messages to the controller (received at device time now_us, default the current period's);
+        in lockstep, advance one period per set-point."""
         advanced = 0
         for m in msgs:
             setpoint = m.get_type() == "ARM_SETPOINT"
             if setpoint:
                 self.stats["setpoints"] += 1
             try:
-                replies = self.controller.handle(m, self._t_us)
+                replies = self.controller.handle(m, self._t_us if now_us is None else now_us)
             except Exception:  # hostile field values: log and count, keep running
                 self.stats["rx_rejected"] += 1
                 log.exception("message %s rejected", m.get_type())
@@ -541,16 +576,23 @@ class Simulator:
         while not self._stop.is_set():
             now = self._now()
             self._timed_faults(now)
+            period_us, period_s, n_sub = self._period()
+            missed = int((now - self._t_us / 1e6) / period_s) - 1  # periods slept through, beyond the due one
             msgs = self._read(now, paced=True)
             if msgs:
-                self._dispatch(msgs, lockstep=False)
-            period_us, _, _ = self._period()
-            lag = now - self._t_us / 1e6
-            if lag > 0.2:
-                self.stats["overruns"] += 1
-                self._wall0 += lag - period_us / 1e6  # re-anchor: device time slows down, never jumps
-                now = self._now()
-            while now >= (self._t_us + period_us) / 1e6:
+                # after a stall, what the host sent meanwhile counts as received now: the stall is this
+                # process's, not the host's, so it must not run the watchdog down
+                self._dispatch(msgs, lockstep=False,
+                               now_us=self._t_us + missed * period_us if missed > 0 else None)
+            if missed > 0:
+                self._stall(missed, period_us, period_s, n_sub)
+            due = (self._t_us + period_us) / 1e6
+            if now >= due:
+                if self._gate:
+                    late_us = (now - due) * 1e6
+                    self._late_hist[int(late_us // 100)] += 1
+                    if late_us > self._late_max_us:
+                        self._late_max_us = late_us
                 self._tick()
             self._heartbeats(now)
             wait_tx = self._flush(now)
@@ -564,6 +606,26 @@ class Simulator:
                     select.select(fds, [], [], wait)
                 else:
                     time.sleep(wait)
+
+    def _stall(self, missed: int, period_us: int, period_s: float, n_sub: int) -> None:
+        """Woken `missed` periods after the due one: run them silently (no burst of stale states)."""
+        if missed * period_s > 0.2:
+            self.stats["overruns"] += 1
+        if self._gate:  # counted while streaming: before the host is heard nobody waits for a state
+            self._stalls += 1
+            self._stall_periods += missed
+            self._stall_max_periods = max(self._stall_max_periods, missed)
+        if self._gate and (self._stalls in (1, 10, 100, 1000) or self._stalls % 10000 == 0):
+            log.warning("simulator held up: %d period(s) skipped instead of sent in a burst (%d stalls so "
+                        "far, longest %d periods; run it with --realtime-priority)", missed, self._stalls,
+                        self._stall_max_periods)
+        c = self.controller
+        for _ in range(missed):
+            self._t_us += period_us
+            c.silent_period(self._t_us, period_s, n_sub)
+            self.stats["ticks"] += 1
+            self.stats["silent_periods"] += 1
+            self._tick_index += 1
 
     # -- lockstep -------------------------------------------------------------------------------------
     def _run_lockstep(self) -> None:

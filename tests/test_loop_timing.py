@@ -49,8 +49,15 @@ def test_known_lags_skips_and_losses():
     assert w["lag_periods"]["max"] == 2 and w["lag_periods"]["share_le2"] == 1.0
     assert w["lag_periods"]["share_1"] == pytest.approx(6 / 8)
     assert w["lag_periods"]["p50"] == 1 and w["lag_periods"]["p99"] == 2
-    assert w["lag_ms"]["max"] == pytest.approx(2 * T_US / 1e3)
+    assert w["lag_ms"]["max"] == pytest.approx(2 * T_US / 1e3) and w["lag_ms"]["source"] == "periods x period"
     assert w["misses"] == {"skipped": 1, "lost": 1, "first_skipped": [3]}
+    # with the answered state's device time (ARM_SETPOINT.state_time_usec) the lag in ms is on the device's
+    # clock: a controller that skipped two periods before state 9 (its clock went on) shows it
+    t = s * T_US
+    t[-1] += 2 * T_US
+    v = wire_lag(s, t, applied, sp_seq, sp_state, sp_state_t_dev_us=sp_state * T_US)
+    assert v["lag_periods"] == w["lag_periods"] and v["period_us"] == T_US
+    assert v["lag_ms"]["max"] == pytest.approx(3 * T_US / 1e3) and v["lag_ms"]["source"] == "device time"
     # each answered state's answer shows in the next state, except 5's: state 6 was lost, 7 shows it
     assert w["round_trip_us"]["samples"] == 7
     assert w["round_trip_us"]["max"] == 2 * T_US and w["round_trip_us"]["p50"] == T_US
