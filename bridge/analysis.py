@@ -327,12 +327,32 @@ def _recorded_baud(session: Session) -> int | None:
     return None
 
 
+def _arrival(rx) -> dict:
+    """Inter-arrival statistics of the arm link's reads, from its raw frames (those of one read share a
+    read id, or in older recordings a receive time) and the bursty-delivery verdict (drivers.arrival)."""
+    from drivers.arrival import classify
+    ids = rx.sequence if rx.read_ids and rx.sequence is not None else rx.log_time_ns
+    if len(ids) < 2:
+        return {"reads": int(len(ids)), "bursty": False, "message": ""}
+    starts = np.nonzero(np.r_[True, ids[1:] != ids[:-1]])[0]
+    frames = np.diff(np.r_[starts, len(ids)])[1:]
+    nbytes = np.add.reduceat(np.fromiter(map(len, rx.data), np.int64, len(rx.data)), starts)[1:]
+    gaps = np.diff(rx.log_time_ns[starts]) / 1e3
+    g50 = float(np.median(gaps)) if len(gaps) else None
+    f50 = float(np.median(frames)) if len(frames) else None
+    bursty, ms, msg = classify(len(gaps), g50, f50)
+    return {"reads": int(len(gaps)), "gap_p50_us": g50, "gap_p90_us": _pct(gaps, 90), "frames_per_read_p50": f50,
+            "bytes_per_read_p50": float(np.median(nbytes)) if len(nbytes) else None, "bursty": bursty,
+            "burst_ms": ms, "message": msg}
+
+
 def _wire(session: Session, host_s: float | None, baud: int | None) -> dict:
     """The loop from the controller's side (bridge.loop_timing) and the floor beside it."""
     rx, tx = session.raw.get("/mavlink/rx/arm"), session.raw.get("/mavlink/tx/arm")
     if rx is None or tx is None:
         return {"note": "no raw frames of the arm link (/mavlink/rx/arm, /mavlink/tx/arm) in the recording"}
     w = loop_timing.wire_lag_from_frames(rx.data, tx.data)
+    w["arrival"] = _arrival(rx)
     period_us = w.get("period_us")
     if period_us:
         b, source = (baud, "--baud") if baud else (_recorded_baud(session), "recorded [links] arm URL")
@@ -467,6 +487,12 @@ def format_wire(w: dict) -> list[str]:
     lines.append(f"misses: {mi['skipped']} skipped (received, never answered), {mi['lost']} lost (never "
                  f"received); firmware watchdog trips {'n/a' if trips is None else trips} "
                  f"({w['watchdog_states']} states flagged)")
+    a = w.get("arrival") or {}
+    if a.get("bursty"):
+        lines.append(f"arrival: {a['message']}")
+    elif a.get("reads"):
+        lines.append(f"arrival: a read every {_f(a['gap_p50_us'], '.0f', ' us')} (median), "
+                     f"{_f(a['frames_per_read_p50'], 'g')} frames a read: not bursty")
     f = w.get("floor")
     if f:
         lag = "the line cannot carry the stream" if f["lag_periods"] is None else \

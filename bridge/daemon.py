@@ -732,7 +732,8 @@ class Daemon:
                  "frames_in": st.frames_in, "frames_out": st.frames_out, "crc_errors": st.crc_errors,
                  "seq_gaps": st.seq_gaps, "signature_rejects": st.signature_rejects,
                  "reconnects": st.reconnects, "dropped_by_recorder": dropped,
-                 "stale_rejects": self._stale_by_link.get(name, 0), "rate_limited": self._rate_limited.get(name, 0)}
+                 "stale_rejects": self._stale_by_link.get(name, 0), "rate_limited": self._rate_limited.get(name, 0),
+                 "arrival": st.arrival}
             if rec:
                 rec.write("/link/stats", now_ns, d)
         if rec and self._recorder_failed:

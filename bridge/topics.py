@@ -218,7 +218,11 @@ LINK_STATS_SCHEMA = _obj("armbridge.LinkStats", "Link counters, 1 Hz per link (c
     "stale_rejects": _int("device frames not acted on: not fresh by content (repeated or backwards seq, "
                           "device time frozen, backwards or jumping)"),
     "rate_limited": _int("frames read but not acted on because this link exceeded its command rate"),
+    "arrival": {"type": "object", "description": "inter-arrival statistics of the link's last reads and the "
+                "bursty-delivery verdict (drivers.arrival.ArrivalSummary: reads, gap_p50_us, gap_p90_us, "
+                "frames_per_read_p50, bytes_per_read_p50, bursty, burst_ms, message)"},
 })
+LINK_STATS_SCHEMA["required"].remove("arrival")  # recordings made before it have none
 
 # The official foxglove JSON Schema document, verbatim (bridge/schemas/README.md: source, version), stored
 # byte for byte as the /tf schema, so Foxglove's 3D panel shows the arm without a converter.

@@ -47,6 +47,7 @@ from dataclasses import dataclass, field
 from typing import Callable, Iterator
 
 from drivers import armlink, codec
+from drivers.arrival import ArrivalMonitor
 from drivers.signing import (KIND_FRAME, KIND_NOISE, KIND_SIGNATURE, KIND_UNKNOWN, KIND_UNSIGNED,
                              ArmlinkMAVLink, SigningConfig, SigningError, signing_timestamp_now)
 
@@ -144,6 +145,8 @@ class LinkStats:
     link_down_events: int = 0
     reconnects: int = 0
     tap_errors: int = 0              # calls of a tap (add_tap) that raised; the frame itself went through
+    # inter-arrival statistics of the last reads and the bursty-delivery verdict (drivers.arrival)
+    arrival: dict = field(default_factory=dict)
     seq_gaps_by_component: dict = field(default_factory=dict)   # (sysid, compid) -> gaps
     last_heard_ns: dict = field(default_factory=dict)           # (sysid, compid) -> the link's clock, ns
     connected: bool = False          # the transport is open (not the same as is_up())
@@ -358,6 +361,8 @@ class Link(abc.ABC):
         self._ratelog = _RateLimitedLog(logger)
         self._taps: tuple[Callable[[str, bytes, int, int], object], ...] = ()
         self._read_id = 0  # completed reads with data, counted from open; frames of one read share it
+        # bursty delivery (USB-serial adapters); the device path is known only once opened
+        self._arrival = ArrivalMonitor(lambda: getattr(self, "device_path", None))
 
     # --- transport hooks (one set per back-end) ---
 
@@ -645,15 +650,19 @@ class Link(abc.ABC):
         c["bytes_in"] += len(data)
         self._read_id += 1
         msgs = self._mav.parse_buffer(data)
-        if not msgs:
-            return
-        mono = time.monotonic()
-        for m in msgs:
-            kind = getattr(m, "_kind", None)
-            if kind is None:
-                self._accept(m, t_ns, mono)
-            else:
-                self._reject(m, kind)
+        accepted = 0
+        if msgs:
+            mono = time.monotonic()
+            for m in msgs:
+                kind = getattr(m, "_kind", None)
+                if kind is None:
+                    self._accept(m, t_ns, mono)
+                    accepted += 1
+                else:
+                    self._reject(m, kind)
+        burst = self._arrival.on_read(t_ns, len(data), accepted)
+        if burst is not None:  # logged once per link
+            logger.warning("%s: %s", self.name, burst.message)
 
     def _accept(self, m: armlink.MAVLink_message, t_ns: int, mono: float) -> None:
         c = self._c
@@ -763,6 +772,7 @@ class Link(abc.ABC):
                                  "unknown_frames", "bytes_discarded", "seq_gaps", "signature_rejects",
                                  "unsigned_rejected", "tx_dropped", "link_down_events", "reconnects",
                                  "tap_errors")},
+            arrival=self._arrival.summary.as_dict(),
             seq_gaps_by_component={k: p.seq_gaps for k, p in self._peers.items()},
             last_heard_ns={k: p.last_heard_ns for k, p in self._peers.items()},
             connected=self._connected,

@@ -133,6 +133,16 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
     f.add_argument("--at", type=_at, action="append", default=[], metavar="T:NAME=VALUE",
                    help="set parameter NAME at scenario time T s (e.g. --at 4:FLT_FW=1); repeatable")
     f.add_argument("--garbage", type=_n_at_t, metavar="N[@T]", help="burst of N garbage bytes at T s")
+    u = ap.add_argument_group("USB-serial adapter between the UART and the host (real time only; docs/simulator.md)")
+    u.add_argument("--adapter", choices=("ftdi", "cdc"),
+                   help="ftdi: bytes held until a USB packet is full or the latency timer expires; cdc: bytes "
+                        "delivered at the end of each USB frame (default: none, as the UART delivers them)")
+    u.add_argument("--latency-timer", type=float, default=16.0, metavar="MS",
+                   help="ftdi: latency timer, 1..255 ms (default 16, the chip's default)")
+    u.add_argument("--ftdi-packet", type=int, default=62, metavar="BYTES",
+                   help="ftdi: data bytes per USB packet (default 62; 510 for high-speed FT232H/FT2232H)")
+    u.add_argument("--usb-frame-us", type=float, default=1000.0, metavar="US",
+                   help="cdc: USB frame, 125..10000 us (default 1000, full speed)")
     t = ap.add_argument_group("timing (docs/simulator.md, \"Loop timing\")")
     t.add_argument("--realtime-priority", type=int, default=0, metavar="N",
                    help="run the simulator under SCHED_FIFO at priority N (1..99; needs root or CAP_SYS_NICE; "
@@ -176,6 +186,8 @@ def config_from_args(args: argparse.Namespace) -> SimConfig:
         garbage_bytes=g_n, garbage_at_s=g_t, params=dict(args.param), schedule=tuple(args.at),
         signing_key=load_key(args.key_file) if args.key_file else None,
         signing_allow_unsigned=check_allow_unsigned(n for n in args.allow_unsigned.split(",") if n.strip()),
+        adapter=args.adapter, latency_timer_ms=args.latency_timer, ftdi_packet_bytes=args.ftdi_packet,
+        usb_frame_us=args.usb_frame_us,
     )
 
 

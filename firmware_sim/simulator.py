@@ -87,6 +87,12 @@ class SimConfig:
     tremor_amp: float | None = None        # normalised units; None = the scenario's
     tremor_hz: float | None = None
     tx_queue_s: float = 0.05               # transmit queue bound, seconds of line time
+    # a USB-serial adapter between the UART and the host (firmware_sim/usb_serial.py; real time only):
+    # None, "ftdi" (held until packet_bytes or the latency timer) or "cdc" (delivered in USB frames)
+    adapter: str | None = None
+    latency_timer_ms: float = 16.0
+    ftdi_packet_bytes: int = 62
+    usb_frame_us: float = 1000.0
     # fault switches (initial values of FLT_*)
     drop_rate: float = 0.0
     corrupt_rate: float = 0.0
@@ -122,6 +128,24 @@ class SimConfig:
         return p
 
 
+def _adapter(cfg: SimConfig):
+    """The USB-serial adapter the config names (None: bytes reach the host as the UART pacing writes them)."""
+    if cfg.adapter is None:
+        return None
+    from firmware_sim.usb_serial import Adapter
+    if cfg.lockstep:
+        raise ValueError("a USB-serial adapter (--adapter) needs real-time mode, not --lockstep")
+    if cfg.adapter not in ("ftdi", "cdc"):
+        raise ValueError(f"unknown USB-serial adapter {cfg.adapter!r} (ftdi, cdc)")
+    if not 1.0 <= cfg.latency_timer_ms <= 255.0:  # FTDI's own range
+        raise ValueError(f"latency timer must be within 1..255 ms, got {cfg.latency_timer_ms!r}")
+    if not 1 <= cfg.ftdi_packet_bytes <= 4096:
+        raise ValueError(f"FTDI packet must be within 1..4096 bytes, got {cfg.ftdi_packet_bytes!r}")
+    if not 125.0 <= cfg.usb_frame_us <= 10000.0:
+        raise ValueError(f"USB frame must be within 125..10000 us, got {cfg.usb_frame_us!r}")
+    return Adapter(cfg.adapter, cfg.latency_timer_ms / 1e3, int(cfg.ftdi_packet_bytes), cfg.usb_frame_us / 1e6)
+
+
 class Simulator:
     def __init__(self, config: SimConfig | None = None):
         self.config = cfg = config or SimConfig()
@@ -139,7 +163,7 @@ class Simulator:
                                           s4_actuated=cfg.s4_actuated, encoders=self.rig.joints,
                                           calibration=flashed.joints)
         self.board = TransducerBoard(self.scenario, cfg.seed, cfg.noise_std, cfg.tremor_amp, cfg.tremor_hz)
-        self.transport: Transport = make_transport(cfg.transport, cfg.link_path, cfg.port)
+        self.transport: Transport = make_transport(cfg.transport, cfg.link_path, cfg.port, _adapter(cfg))
         self._mav_ctl = al.MAVLink(None, ctl.SYSID, ctl.COMPID)
         self._mav_trd = al.MAVLink(None, trd.SYSID, trd.COMPID)
         # decodes without a key (self.verifier checks signatures); robust: bad input comes back tagged
@@ -571,6 +595,7 @@ class Simulator:
 
     # -- real time ------------------------------------------------------------------------------------
     def _run_realtime(self) -> None:
+        self._pump = getattr(self.transport, "pump", None)  # a USB-serial adapter's release (usb_serial)
         self._wall0 = time.monotonic()
         self._ready.set()
         while not self._stop.is_set():
@@ -578,6 +603,7 @@ class Simulator:
             self._timed_faults(now)
             period_us, period_s, n_sub = self._period()
             missed = int((now - self._t_us / 1e6) / period_s) - 1  # periods slept through, beyond the due one
+            streaming = self._gate  # a stall counts only if the host was already waiting for states
             msgs = self._read(now, paced=True)
             if msgs:
                 # after a stall, what the host sent meanwhile counts as received now: the stall is this
@@ -585,7 +611,7 @@ class Simulator:
                 self._dispatch(msgs, lockstep=False,
                                now_us=self._t_us + missed * period_us if missed > 0 else None)
             if missed > 0:
-                self._stall(missed, period_us, period_s, n_sub)
+                self._stall(missed, period_us, period_s, n_sub, streaming)
             due = (self._t_us + period_us) / 1e6
             if now >= due:
                 if self._gate:
@@ -596,6 +622,8 @@ class Simulator:
                 self._tick()
             self._heartbeats(now)
             wait_tx = self._flush(now)
+            if self._pump is not None and self._up:
+                wait_tx = min(wait_tx, self._pump())  # the adapter's next release
             wait = min((self._t_us + period_us) / 1e6 - now, wait_tx, 0.05)
             fds = self.transport.fds() if self._up else []
             if fds and not self._in.unpaced and self._in.available(now) < 64:
@@ -607,15 +635,15 @@ class Simulator:
                 else:
                     time.sleep(wait)
 
-    def _stall(self, missed: int, period_us: int, period_s: float, n_sub: int) -> None:
+    def _stall(self, missed: int, period_us: int, period_s: float, n_sub: int, streaming: bool) -> None:
         """Woken `missed` periods after the due one: run them silently (no burst of stale states)."""
         if missed * period_s > 0.2:
             self.stats["overruns"] += 1
-        if self._gate:  # counted while streaming: before the host is heard nobody waits for a state
+        if streaming:  # counted while streaming: before the host is heard nobody waits for a state
             self._stalls += 1
             self._stall_periods += missed
             self._stall_max_periods = max(self._stall_max_periods, missed)
-        if self._gate and (self._stalls in (1, 10, 100, 1000) or self._stalls % 10000 == 0):
+        if streaming and (self._stalls in (1, 10, 100, 1000) or self._stalls % 10000 == 0):
             log.warning("simulator held up: %d period(s) skipped instead of sent in a burst (%d stalls so "
                         "far, longest %d periods; run it with --realtime-priority)", missed, self._stalls,
                         self._stall_max_periods)

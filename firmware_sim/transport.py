@@ -257,14 +257,17 @@ class TcpTransport(Transport):
             return len(data)
 
 
-def make_transport(kind: str, link_path: str | None = None, port: int = 0) -> Transport:
+def make_transport(kind: str, link_path: str | None = None, port: int = 0, adapter=None) -> Transport:
+    """`adapter`: a firmware_sim.usb_serial.Adapter (or None) whose delivery shapes what the host reads."""
     if kind == "pty":
-        return PtyTransport(link_path)
-    if kind == "udp":
-        return UdpTransport(port)
-    if kind == "tcp":
-        return TcpTransport(port)
-    raise ValueError(f"unknown transport {kind!r} (pty, udp, tcp)")
+        t: Transport = PtyTransport(link_path)
+    elif kind == "udp":
+        t = UdpTransport(port)
+    elif kind == "tcp":
+        t = TcpTransport(port)
+    else:
+        raise ValueError(f"unknown transport {kind!r} (pty, udp, tcp)")
+    return t if adapter is None else adapter.wrap(t)
 
 
 class TokenBucket:

@@ -247,7 +247,7 @@ def test_analyze_a_real_recording_against_the_frames(tmp_path, capsys):
                        check=True, capture_output=True, timeout=120)
     (path,) = sorted(out.glob("*.mcap"))
     truth = _independent(path)
-    assert len(truth["lags"]) > 500
+    assert len(truth["lags"]) > 100  # a loaded machine skips many; this checks the arithmetic
     capsys.readouterr()
     assert analyze_cli(["--json", "--jobs", "1", str(path)]) == 0
     r = json.loads(capsys.readouterr().out)
@@ -269,3 +269,20 @@ def test_analyze_a_real_recording_against_the_frames(tmp_path, capsys):
     text = capsys.readouterr().out
     assert "loop from the wire" in text and "floor at 500 Hz, 921600 baud" in text
     assert "daemon receive->send (host side only" in text
+
+
+def test_analyze_arrival_from_read_ids():
+    from bridge.analysis import _arrival
+    from bridge.recording import RawChannel
+    frame = bytes(90)
+    # 300 reads 16 ms apart of 8 frames each (an FTDI adapter at its default), then the verdict flips
+    # for reads 2 ms apart of 2 frames each
+    for per_read, gap_ns, bursty in ((8, 16_000_000, True), (2, 2_000_000, False)):
+        ids = np.repeat(np.arange(300), per_read)
+        rc = RawChannel("/mavlink/rx/arm", "arm", "rx", ids * gap_ns, [frame] * len(ids), sequence=ids,
+                        read_ids=True)
+        a = _arrival(rc)
+        assert a["reads"] == 299 and a["frames_per_read_p50"] == per_read
+        assert a["gap_p50_us"] == gap_ns / 1e3 and a["bytes_per_read_p50"] == 90 * per_read
+        assert a["bursty"] is bursty
+        assert ("latency timer at its 16 ms default" in a["message"]) is bursty

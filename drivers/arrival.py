@@ -1,0 +1,125 @@
+"""Bursty delivery, detected from a link's inter-arrival statistics (pure; no I/O, no clock of its own).
+
+A device that streams one state per period reaches the host one period apart, a frame or two (state,
+transducer) per read. A USB-serial adapter that holds bytes back delivers them in lumps: an FTDI chip
+at its 16 ms latency-timer default hands over ~16 ms of stream at once, a CDC-ACM device a USB frame's
+worth (1 ms). So: many frames per read, reads a burst period apart. The link feeds `ArrivalMonitor`
+once per read that delivered bytes (drivers/link.py); `armbridge analyze` feeds the same `classify`
+with the figures of a recording's raw frames (their read ids).
+
+`classify` says "bursty" when, over the last reads (at least MIN_READS), the median read carried at
+least BURST_FRAMES frames and the median gap between reads is at least BURST_MIN_GAP_US: a host that is
+merely late now and then reads several periods at once only now and then, which moves neither median.
+"""
+
+from __future__ import annotations
+
+import os
+from collections import deque
+from dataclasses import asdict, dataclass
+
+WINDOW_READS = 512          # the reads the statistics are taken over
+SUMMARY_EVERY_READS = 128   # how often the online summary is recomputed
+MIN_READS = 64
+BURST_FRAMES = 3.0          # median frames per read at or above this: frames come in lumps
+BURST_MIN_GAP_US = 500.0    # ... a lump at least this far apart (a 2 kHz stream read per frame is not bursty)
+
+
+@dataclass(frozen=True)
+class ArrivalSummary:
+    reads: int                       # reads (with bytes) the figures are over
+    gap_p50_us: float | None         # median time between consecutive reads
+    gap_p90_us: float | None
+    frames_per_read_p50: float | None
+    bytes_per_read_p50: float | None
+    bursty: bool
+    burst_ms: float | None           # the burst period (median gap) when bursty
+    message: str                     # what it means, "" when not bursty
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+
+def _median(xs) -> float | None:
+    return _pct(xs, 50)
+
+
+def _pct(xs, p: float) -> float | None:
+    s = sorted(xs)
+    if not s:
+        return None
+    k = (len(s) - 1) * p / 100.0
+    lo = int(k)
+    hi = min(lo + 1, len(s) - 1)
+    return float(s[lo] + (s[hi] - s[lo]) * (k - lo))
+
+
+def latency_timer_path(device: str | None) -> str:
+    """The sysfs latency timer of a USB-serial device (its tty name; ttyUSBn when it is not one)."""
+    name = os.path.basename(os.path.realpath(device)) if device else ""
+    return f"/sys/bus/usb-serial/devices/{name if name.startswith('ttyUSB') else 'ttyUSBn'}/latency_timer"
+
+
+def classify(reads: int, gap_p50_us: float | None, frames_per_read_p50: float | None,
+             device: str | None = None) -> tuple[bool, float | None, str]:
+    """(bursty, burst period in ms, what it means) from the arrival figures. Pure."""
+    if reads < MIN_READS or gap_p50_us is None or frames_per_read_p50 is None:
+        return False, None, ""
+    if frames_per_read_p50 < BURST_FRAMES or gap_p50_us < BURST_MIN_GAP_US:
+        return False, None, ""
+    ms = gap_p50_us / 1e3
+    head = f"frames arrive in bursts of ~{ms:.0f} ms ({frames_per_read_p50:g} frames a read)" if ms >= 1.5 else \
+        f"frames arrive in bursts of ~{ms:.1f} ms ({frames_per_read_p50:g} frames a read)"
+    if 8.0 <= ms <= 24.0:
+        why = ("is the adapter's latency timer at its 16 ms default? set it to 1 ms "
+               f"(echo 1 > {latency_timer_path(device)}, or low_latency=1 on the serial link URL)")
+    elif ms <= 1.5:
+        why = "a CDC-ACM device's 1 ms USB frames, or an adapter holding bytes for a frame: up to 1 ms added per state"
+    else:
+        why = ("something between the device and this host holds bytes back (a USB-serial adapter's "
+               f"latency timer or packet size: {latency_timer_path(device)}; a relay)")
+    return True, ms, f"{head}: {why}"
+
+
+def summarize(gaps_us, frames, nbytes, device: str | None = None) -> ArrivalSummary:
+    """The summary of one window of reads (gaps between reads in µs, frames and bytes per read)."""
+    n = len(frames)
+    g50, f50 = _median(gaps_us), _median(frames)
+    bursty, ms, msg = classify(n, g50, f50, device)
+    return ArrivalSummary(n, g50, _pct(gaps_us, 90), f50, _median(nbytes), bursty, ms, msg)
+
+
+class ArrivalMonitor:
+    """Online (the link's): fed once per read with bytes; `summary` is recomputed every SUMMARY_EVERY_READS
+    reads (or every second of the link's clock, once MIN_READS are in) over the last WINDOW_READS. `on_read` returns the summary the first time the link turns bursty (for the
+    link to log it once), else None."""
+
+    def __init__(self, device=None) -> None:
+        self.device = device  # the device path, or a callable giving it (it may change on reopen)
+        self._win: deque[tuple[int, int, int]] = deque(maxlen=WINDOW_READS)  # (gap ns, frames, bytes)
+        self._last_ns: int | None = None
+        self._n = 0
+        self._next_n = SUMMARY_EVERY_READS   # recompute at this read count ...
+        self._next_ns = 0                    # ... or at this time, whichever comes first
+        self.summary = ArrivalSummary(0, None, None, None, None, False, None, "")
+        self.reported = False
+
+    def on_read(self, t_ns: int, n_bytes: int, n_frames: int) -> ArrivalSummary | None:
+        # on every read of the control loop: a tuple append and two comparisons (~1 µs)
+        last, self._last_ns = self._last_ns, t_ns
+        if last is None:
+            self._next_ns = t_ns + 1_000_000_000
+            return None
+        self._win.append((t_ns - last, n_frames, n_bytes))
+        self._n += 1
+        if self._n < self._next_n and (t_ns < self._next_ns or len(self._win) < MIN_READS):
+            return None
+        self._next_n = self._n + SUMMARY_EVERY_READS
+        self._next_ns = t_ns + 1_000_000_000
+        gaps, frames, nbytes = zip(*self._win)
+        self.summary = summarize([g / 1e3 for g in gaps], frames, nbytes,
+                                 self.device() if callable(self.device) else self.device)
+        if self.summary.bursty and not self.reported:
+            self.reported = True
+            return self.summary
+        return None
