@@ -1,6 +1,6 @@
 """The control loop as the motor controller sees it, from the raw frames, and the floor the UART sets.
 
-Pure (numpy over arrays, no I/O): `armbridge analyze` and bench/bench_loop.py feed it the frames of a
+Pure (numpy over arrays, no I/O): `armbridge analyze` and bench/bench_wire.py feed it the frames of a
 recording (/mavlink/rx/arm, /mavlink/tx/arm); the tests feed it synthetic sequences.
 
 The device's view: every ARM_JOINT_STATE k says which set-point the controller last applied

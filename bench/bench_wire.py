@@ -1,6 +1,6 @@
 """The control loop measured from the controller's side, quiet and under a competing load (issue 12).
 
-    .venv/bin/python bench/bench_loop.py [--seconds 60] [--rates 250,500,1000] [--loads quiet,busy]
+    .venv/bin/python bench/bench_wire.py [--seconds 60] [--rates 250,500,1000] [--loads quiet,busy]
                                          [--sim-priority 50] [--daemon-priority 0] [--json OUT.jsonl]
 
 For each load and rate: the simulator (`armbridge sim`, 921600 baud at 250 and 500 Hz, 2 Mbaud at 1 kHz,
@@ -9,8 +9,8 @@ up) and the daemon (`armbridge run`, recording on) as separate processes for --s
 busy-looping process per core beside them for the whole row. Figures, from the recording's raw frames
 (`armbridge analyze`'s `wire`, bridge/loop_timing.py): lag in periods (share at 1, <= 2, p99, p99.9,
 max) and in ms on the device's clock, states skipped (received, never answered) and lost, firmware
-watchdog trips; the daemon control process's CPU (% of one core, from /proc over the steady part,
-bench_daemon.CpuSampler); the simulator's own stalls (it reports them: a figure is the host's only if
+watchdog trips; the daemon control process's CPU (% of one core, from /proc, over the loop's own
+span: from 1 s after its first tick to its last); the simulator's own stalls (it reports them: a figure is the host's only if
 they are few); and the floor beside each row (bridge.loop_timing.loop_floor with the measured median
 receive -> send time of the daemon). Prints a Markdown table, not a pass/fail verdict.
 """
@@ -23,6 +23,7 @@ import os
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 
@@ -30,11 +31,56 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / "bench"))
 
-from bench_daemon import CONFIG, CpuSampler  # noqa: E402
+from bench_daemon import CONFIG, _cpu_s  # noqa: E402
 from bridge.analysis import analyze, load_for_analysis  # noqa: E402
 from bridge.demo import SimulatorProcess  # noqa: E402
 
 BUSY = "while True:\n    pass\n"
+
+
+class CpuTrace(threading.Thread):
+    """(monotonic s, CPU s) of one process every `period` s, so its CPU can be taken over the control
+    loop's own window afterwards: under load, start-up (imports, compiled kernels) and shutdown take far
+    longer than the loop, and must not dilute or inflate the figure."""
+
+    def __init__(self, pid: int, period: float = 0.2) -> None:
+        super().__init__(daemon=True)
+        self.pid, self.period, self.samples = pid, period, []
+        self.stop = threading.Event()
+
+    def run(self) -> None:
+        while True:
+            cpu = _cpu_s(self.pid)
+            if cpu is None:
+                return
+            self.samples.append((time.monotonic(), cpu))
+            if self.stop.wait(self.period):
+                return
+
+    def percent(self, t0: float, t1: float) -> float | None:
+        """CPU % of one core between monotonic times t0 and t1 (interpolated between samples)."""
+        if len(self.samples) < 2 or t1 - t0 < 1.0:
+            return None
+        t, c = zip(*self.samples)
+        import numpy as np
+        c0, c1 = np.interp([t0, t1], t, c)
+        return float((c1 - c0) / (t1 - t0) * 100)
+
+
+def _loop_window(files) -> tuple[float, float] | None:
+    """Monotonic (s) span of the daemon's ticks: /bridge/timing log times are its monotonic clock offset
+    once to read as UTC (bridge.clock), and this process's offset is the same to a few µs."""
+    from mcap.reader import make_reader
+    first = last = None
+    for f in files:
+        with open(f, "rb") as fh:
+            for _, _, m in make_reader(fh).iter_messages(topics=["/bridge/timing"]):
+                first = m.log_time if first is None else first
+                last = m.log_time
+    if first is None:
+        return None
+    offset = time.time_ns() - time.monotonic_ns()
+    return (first - offset) / 1e9, (last - offset) / 1e9
 
 
 def baud_for(rate: float) -> int:
@@ -55,19 +101,20 @@ def run_row(rate: float, seconds: float, load: str, tmp: Path, sim_priority: int
                               extra=["--stats-json", str(sim_json), "--realtime-priority", str(sim_priority)]) as sim:
             cmd = [sys.executable, "-m", "bridge.cli", "run", "--link", sim.device, "--config", str(cfg),
                    "--out", str(row / "rec"), "--duration", str(seconds), "--log-level", "warning"]
-            t0 = time.monotonic()
             p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
-            sampler = CpuSampler(p.pid, t0)
-            sampler.start()
+            trace = CpuTrace(p.pid)
+            trace.start()
             out, err = p.communicate()
-            sampler.stop.set()
-            sampler.join()
+            trace.stop.set()
+            trace.join()
     finally:
         for b in busy:  # only the processes started here, by their own handle
             b.kill()
             b.wait()
-    ctl_cpu, _ = sampler.percent()
     files = sorted((row / "rec").glob("*.mcap"))
+    win = _loop_window(files) if files else None
+    # from 1 s into the loop (the first ticks still page in code) to its last tick
+    ctl_cpu = trace.percent(win[0] + 1.0, win[1]) if win else None
     r = analyze(load_for_analysis(files, jobs=1), baud=baud) if files else {}
     w = r.get("wire", {})
     try:
@@ -119,7 +166,7 @@ def main() -> int:
     loads = [x.strip() for x in args.loads.split(",")]
     if not set(loads) <= {"quiet", "busy"} or args.seconds <= 0:
         ap.error("--loads takes quiet and/or busy; --seconds must be > 0")
-    print("command: " + " ".join([Path(sys.executable).name, "bench/bench_loop.py"] + sys.argv[1:]))
+    print("command: " + " ".join([Path(sys.executable).name, "bench/bench_wire.py"] + sys.argv[1:]))
     print(f"load average at start: {' '.join(f'{x:.2f}' for x in os.getloadavg())}; {os.cpu_count()} cores")
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
