@@ -139,7 +139,8 @@ def link_stats(name: str, up: bool, st, *, dropped_by_recorder: int, stale_rejec
             "frames_in": st.frames_in, "frames_out": st.frames_out, "crc_errors": st.crc_errors,
             "seq_gaps": st.seq_gaps, "signature_rejects": st.signature_rejects,
             "reconnects": st.reconnects, "dropped_by_recorder": dropped_by_recorder,
-            "stale_rejects": stale_rejects, "rate_limited": rate_limited}
+            "stale_rejects": stale_rejects, "rate_limited": rate_limited,
+            "arrival": st.arrival}  # drivers.arrival: inter-arrival statistics, bursty delivery named
 
 
 # ---- the recording's metadata and attachment ---------------------------------------------------------
