@@ -263,8 +263,10 @@ def test_analyze_a_real_recording_against_the_frames(tmp_path, capsys):
     assert f["baud"] == 921600 and f["host_us"] == pytest.approx(r["latency_us"]["p50"])
     assert f["state_us"] == pytest.approx(976.5625) and f["setpoint_us"] == pytest.approx(672.743, abs=1e-3)
     assert f["lag_periods"] == max(1, math.ceil(f["round_trip_us"] / 2000))
-    assert w == {k: v for k, v in wire_lag_from_frames(truth["rx"], truth["tx"]).items()
-                 if k != "signed"} | {"floor": w["floor"], "signed": False}
+    assert w["arrival"]["reads"] > 0  # the read-id statistics (tests/test_link_arrival.py checks them)
+    assert {k: v for k, v in w.items() if k != "arrival"} == {
+        k: v for k, v in wire_lag_from_frames(truth["rx"], truth["tx"]).items()
+        if k != "signed"} | {"floor": w["floor"], "signed": False}
     assert analyze_cli(["--jobs", "1", str(path)]) == 0
     text = capsys.readouterr().out
     assert "loop from the wire" in text and "floor at 500 Hz, 921600 baud" in text
