@@ -33,8 +33,8 @@ sys.path.insert(0, str(ROOT / "tests"))
 sys.path.insert(0, str(ROOT))
 
 import session_factory as sf  # noqa: E402
-from bridge.analysis import analyze, load_for_analysis  # noqa: E402
-from bridge.recording import MAGIC, load_session  # noqa: E402
+from bridge.offline.analysis import analyze, load_for_analysis  # noqa: E402
+from bridge.offline.recording import MAGIC, load_session  # noqa: E402
 from drivers import armlink  # noqa: E402
 
 

@@ -3,7 +3,7 @@
     .venv/bin/python bench/bench_replay.py [FILE.mcap] [--repeat 20] [--reps 5]
 
 Without FILE it records one `armbridge demo` session first (~20 s). The recorded ticks' inputs are
-reconstructed once (bridge.replay.reconstruct_ticks), tiled `--repeat` times, and run through
+reconstructed once (bridge.offline.replay.reconstruct_ticks), tiled `--repeat` times, and run through
 (a) `step_batch` in one call and (b) a Python loop of `step`, in the same run; both results are
 checked to be bit-identical. Also timed: the whole `armbridge replay` path (load + decode + batch +
 compare) on the file itself.
@@ -25,7 +25,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from bridge import synergy as syn  # noqa: E402
-from bridge.replay import replay  # noqa: E402
+from bridge.offline.replay import replay  # noqa: E402
 
 
 def main() -> int:

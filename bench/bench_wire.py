@@ -7,11 +7,11 @@ For each load and rate: the simulator (`armbridge sim`, 921600 baud at 250 and 5
 SCHED_FIFO at --sim-priority where permitted, so that it, like a real controller, is not the one held
 up) and the daemon (`armbridge run`, recording on) as separate processes for --seconds. "busy" runs one
 busy-looping process per core beside them for the whole row. Figures, from the recording's raw frames
-(`armbridge analyze`'s `wire`, bridge/loop_timing.py): lag in periods (share at 1, <= 2, p99, p99.9,
+(`armbridge analyze`'s `wire`, bridge/offline/loop_timing.py): lag in periods (share at 1, <= 2, p99, p99.9,
 max) and in ms on the device's clock, states skipped (received, never answered) and lost, firmware
 watchdog trips; the daemon control process's CPU (% of one core, from /proc, over the loop's own
 span: from 1 s after its first tick to its last); the simulator's own stalls (it reports them: a figure is the host's only if
-they are few); and the floor beside each row (bridge.loop_timing.loop_floor with the measured median
+they are few); and the floor beside each row (bridge.offline.loop_timing.loop_floor with the measured median
 receive -> send time of the daemon). Prints a Markdown table, not a pass/fail verdict.
 """
 
@@ -32,7 +32,7 @@ sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / "bench"))
 
 from bench_daemon import CONFIG, _cpu_s  # noqa: E402
-from bridge.analysis import analyze, load_for_analysis  # noqa: E402
+from bridge.offline.analysis import analyze, load_for_analysis  # noqa: E402
 from bridge.demo import SimulatorProcess  # noqa: E402
 
 BUSY = "while True:\n    pass\n"

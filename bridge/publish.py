@@ -1,6 +1,6 @@
 """What a recording holds, built in one place: pure functions from a tick's data to the typed topics'
 messages, and the recording's metadata, used by the daemon (bridge.daemon.loop) and by replay's what-if
-recordings (bridge.replay), so the two cannot drift apart.
+recordings (bridge.offline.replay), so the two cannot drift apart.
 
     for topic, log_time_ns, message, publish_time_ns in tick_messages(js, sample, out, ...):
         recorder.write(topic, log_time_ns, message, publish_time_ns=publish_time_ns)

@@ -28,7 +28,7 @@ from drivers.names import MovementType
 MAVLINK_PREFIX = "/mavlink/"
 MAVLINK_RX_PREFIX = MAVLINK_PREFIX + "rx/"
 MAVLINK_TX_PREFIX = MAVLINK_PREFIX + "tx/"
-#: Every raw-frame topic, as a pattern for bridge.recording.load_session(topics=...).
+#: Every raw-frame topic, as a pattern for bridge.offline.recording.load_session(topics=...).
 RAW_TOPICS = MAVLINK_PREFIX + "*"
 MAVLINK_ENCODING = "mavlink"
 #: Channel metadata of a raw channel whose MCAP `sequence` is the link's read id (drivers.link.Link.read_id:
@@ -364,7 +364,7 @@ def message_time_ns(topic: str, message: dict, field: str) -> int | None:
 
 
 def ns_columns(topic: str, cols: dict) -> dict:
-    """Columns of one topic (as bridge.recording.load_session makes them: a time object becomes "f.sec" and
+    """Columns of one topic (as bridge.offline.recording.load_session makes them: a time object becomes "f.sec" and
     "f.nsec") with each absolute time as one int64 ns column under its TIME_FIELDS name, in the time
     object's place, for files of either form. A message without the time gets NaN (the column is then
     float64)."""

@@ -48,7 +48,7 @@ with atheris.instrument_imports():
     from firmware_sim import controller as _controller, params as _params
     from firmware_sim.faults import FaultInjector
     try:
-        from bridge import recording as _recording
+        from bridge.offline import recording as _recording
     except ImportError:  # pragma: no cover - not yet in the tree
         _recording = None
 

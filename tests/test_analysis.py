@@ -15,8 +15,8 @@ import pytest
 from mcap.reader import make_reader
 
 from bridge.topics import JOINT_STATE, message_time_ns
-from bridge.analysis import analyze
-from bridge.recording import load_session
+from bridge.offline.analysis import analyze
+from bridge.offline.recording import load_session
 from session_factory import A_M, L_M, SessionSpec, write_session
 
 ARMBRIDGE = str(Path(sys.executable).with_name("armbridge"))

@@ -850,7 +850,7 @@ def _check_mcap_readers(data: bytes, d: Path) -> None:
                 assert summary.statistics.message_count == report.messages_recovered
             assert src.read_bytes() == data, "recover modified its source"
         try:
-            from bridge.recording import RecordingError, load_session
+            from bridge.offline.recording import RecordingError, load_session
         except ImportError:
             return
         try:

@@ -1,4 +1,4 @@
-"""bridge.loop_timing: the loop from the controller's side (lag, round trip, misses, watchdog) against
+"""bridge.offline.loop_timing: the loop from the controller's side (lag, round trip, misses, watchdog) against
 sequences with known answers and an independent event model, the floor against hand-computed numbers,
 the frame decoder against pymavlink, and `armbridge analyze` on a real short recording (simulator and
 daemon as processes) against a plain loop over the frames read with the reference mcap reader."""
@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 
-from bridge.loop_timing import decode_frames, frame_sizes, loop_floor, wire_lag, wire_lag_from_frames
+from bridge.offline.loop_timing import decode_frames, frame_sizes, loop_floor, wire_lag, wire_lag_from_frames
 from drivers import armlink as al
 
 T_US = 2000  # 500 Hz
@@ -236,7 +236,7 @@ def _independent(path: Path) -> dict:
 
 
 def test_analyze_a_real_recording_against_the_frames(tmp_path, capsys):
-    from bridge.analysis import cli as analyze_cli
+    from bridge.offline.analysis import cli as analyze_cli
     from bridge.demo import SimulatorProcess
     cfg = tmp_path / "c.toml"
     cfg.write_text("[daemon]\nstale_state_s = 0.5\nstale_transducer_s = 0.5\n[synergy.mapping]\nmax_age_s = 0.5\n")
@@ -274,8 +274,8 @@ def test_analyze_a_real_recording_against_the_frames(tmp_path, capsys):
 
 
 def test_analyze_arrival_from_read_ids():
-    from bridge.analysis import _arrival
-    from bridge.recording import RawChannel
+    from bridge.offline.analysis import _arrival
+    from bridge.offline.recording import RawChannel
     frame = bytes(90)
     # 300 reads 16 ms apart of 8 frames each (an FTDI adapter at its default), then the verdict flips
     # for reads 2 ms apart of 2 frames each

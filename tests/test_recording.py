@@ -1,4 +1,4 @@
-"""bridge.recording: MCAP session -> numpy columns, checked against mcap's reference reader."""
+"""bridge.offline.recording: MCAP session -> numpy columns, checked against mcap's reference reader."""
 
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ from mcap.records import Message
 from mcap.writer import CompressionType
 
 from bridge import topics
-from bridge.recording import RecordingError, load_session
+from bridge.offline.recording import RecordingError, load_session
 from drivers import armlink
 from session_factory import SessionSpec, write_session
 
@@ -300,7 +300,7 @@ def test_nulls_and_mixed_numbers(tmp_path):
 
 def test_memory_mapped_read_is_identical(small, tmp_path, monkeypatch):
     """Large files are memory-mapped instead of read; the result is the same, truncated files included."""
-    import bridge.recording as recording
+    import bridge.offline.recording as recording
     plain = load_session(small)
     cut = tmp_path / "cut.mcap"
     cut.write_bytes(small.read_bytes()[:-5000])

@@ -37,7 +37,7 @@ from mcap.stream_reader import StreamReader, breakup_chunk
 import bridge
 from bridge import topics
 from bridge.recorder import ProcessRecorder, RecorderConfig
-from bridge.recording import load_session
+from bridge.offline.recording import load_session
 from session_factory import SessionSpec, write_session
 
 REPO = Path(bridge.__file__).resolve().parents[1]  # the tree under test, even from a copy of this file

@@ -210,8 +210,8 @@ def test_replay_skips_a_state_only_when_a_newer_one_came_in_the_same_read(tmp_pa
     and both states were acted on; a recording without read ids (made before the tap) keeps the old rule,
     one read per receive time, where the first state of the pair was skipped."""
     from bridge import synergy as syn
-    from bridge.recording import load_session
-    from bridge.replay import _config_for, reconstruct_ticks
+    from bridge.offline.recording import load_session
+    from bridge.offline.replay import _config_for, reconstruct_ticks
 
     rec = ThreadRecorder(RecorderConfig(out_dir=tmp_path, prefix="r"), metadata=META)
     rec.start()

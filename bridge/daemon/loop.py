@@ -671,7 +671,7 @@ def newer_state_queued(queued, fresh: StreamFreshness) -> bool:
     """True if a controller ARM_JOINT_STATE that would be fresh (bridge.daemon.monitor.StreamFreshness.peek,
     against the state in hand) is among `queued` (frames of the same read, not yet handled): the daemon
     then skips the state in hand. A repeated, older or implausibly "newer" frame queued behind it does
-    not count. bridge.replay applies the same rule to a recording."""
+    not count. bridge.offline.replay applies the same rule to a recording."""
     for q in queued:
         m = q.msg
         if m.get_msgId() == armlink.MAVLINK_MSG_ID_ARM_JOINT_STATE and \

@@ -1,6 +1,6 @@
 """The one MCAP record scanner: what is readable in a recording, whole or damaged.
 
-Both readers of recordings walk files with it: the session reader (`bridge.recording.load_session`,
+Both readers of recordings walk files with it: the session reader (`bridge.offline.recording.load_session`,
 behind `analyze`, `replay`, `export`, `view`) and `armbridge recover` (`bridge.recorder.recover`). It yields
 what it finds in file order; what to keep is the caller's business:
 

@@ -31,7 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
-from bridge.recording import RecordingError, Session, load_session
+from bridge.offline.recording import RecordingError, Session, load_session
 from bridge.topics import ns_columns
 
 log = logging.getLogger(__name__)
@@ -102,7 +102,7 @@ def cli(argv: list[str], prog: str = "armbridge export") -> int:
     ap.add_argument("files", nargs="+", metavar="FILE", help="MCAP recording(s)")
     ap.add_argument("--parquet", required=True, metavar="DIR", help="output directory (created if missing)")
     args = ap.parse_args(argv)
-    from bridge.analysis import _check_file
+    from bridge.offline.analysis import _check_file
     bad = [m for m in (_check_file(f) for f in args.files) if m]
     if bad:
         for m in bad:

@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from bridge import topics
-from bridge.recording import RecordingError, Session, load_session
+from bridge.offline.recording import RecordingError, Session, load_session
 
 log = logging.getLogger(__name__)
 

@@ -1,7 +1,7 @@
 """Per-session figures of a recording (`armbridge analyze`), plots and a Markdown report.
 
-    from bridge.recording import load_session
-    from bridge.analysis import analyze
+    from bridge.offline.recording import load_session
+    from bridge.offline.analysis import analyze
     figures = analyze(load_session("logs/x.mcap", topics=ANALYSIS_TOPICS))
 
 `analyze` is pure and vectorised over the loaded columns; every figure, its definition and unit is in
@@ -27,8 +27,8 @@ from pathlib import Path
 
 import numpy as np
 
-from bridge import loop_timing
-from bridge.recording import MAGIC, RecordingError, Session, load_session
+from bridge.offline import loop_timing
+from bridge.offline.recording import MAGIC, RecordingError, Session, load_session
 from bridge import topics
 from bridge.topics import normalize_times
 from drivers.names import MovementType
@@ -36,7 +36,7 @@ from drivers.names import MovementType
 log = logging.getLogger(__name__)
 
 #: The topics analysis needs: typed ones, and the arm link's raw frames (the loop as the controller saw
-#: it, bridge.loop_timing); the other links' raw frames are skipped.
+#: it, bridge.offline.loop_timing); the other links' raw frames are skipped.
 ANALYSIS_TOPICS = (topics.JOINT_STATE, topics.SETPOINT, topics.PATIENT_SIGNALS, topics.SYNERGY_STATUS,
                    topics.BRIDGE_STATE, topics.BRIDGE_TIMING, topics.LINK_STATS,
                    topics.raw_topic("arm", "rx"), topics.raw_topic("arm", "tx"))
@@ -350,8 +350,8 @@ def _arrival(rx) -> dict:
 
 
 def _wire(session: Session, host_s: float | None, baud: int | None) -> dict:
-    """The loop from the controller's side (bridge.loop_timing) and the floor beside it."""
-    rx, tx = session.raw.get("/mavlink/rx/arm"), session.raw.get("/mavlink/tx/arm")
+    """The loop from the controller's side (bridge.offline.loop_timing) and the floor beside it."""
+    rx, tx = session.raw.get(topics.raw_topic("arm", "rx")), session.raw.get(topics.raw_topic("arm", "tx"))
     if rx is None or tx is None:
         return {"note": "no raw frames of the arm link (/mavlink/rx/arm, /mavlink/tx/arm) in the recording"}
     w = loop_timing.wire_lag_from_frames(rx.data, tx.data)

@@ -183,7 +183,7 @@ def _newer_state_in_read(frames, i: int, fresh) -> bool:
 def replay(path_or_paths, config_path: str | None = None) -> tuple[ReplayResult, object, object, Ticks]:
     """Re-run a recording; returns (result, session, config, ticks)."""
     from bridge import synergy as syn
-    from bridge.recording import load_session
+    from bridge.offline.recording import load_session
 
     session = load_session(path_or_paths, topics=[topics.RAW_TOPICS, topics.SETPOINT])
     config = _config_for(session, config_path)
@@ -346,7 +346,7 @@ def cli(argv: list[str], prog: str = "armbridge replay") -> int:
     ap.add_argument("--rate", type=float, default=1.0, metavar="X", help="--to: playback speed (default 1.0)")
     args = ap.parse_args(argv)
     from bridge.config import ConfigError
-    from bridge.recording import RecordingError, load_session
+    from bridge.offline.recording import RecordingError, load_session
 
     if not (args.rate > 0 and math.isfinite(args.rate)):
         print(f"{prog}: --rate must be a positive number", file=sys.stderr)
