@@ -33,6 +33,8 @@ def _trees() -> dict[str, ast.Module]:
 
 
 def _int(node) -> int | None:
+    if isinstance(node, ast.UnaryOp) and isinstance(node.op, ast.USub) and _int(node.operand) is not None:
+        return -_int(node.operand)
     return node.value if isinstance(node, ast.Constant) and type(node.value) is int else None
 
 
@@ -165,7 +167,7 @@ TOPIC_HOME = "bridge/topics.py"
 def _topic_roots() -> set[str]:
     from bridge import topics
 
-    return {"/" + t.split("/")[1] for t in list(topics.SCHEMAS) + [topics.MAVLINK_PREFIX]}
+    return {"/" + t.split("/")[1] for t in [*topics.SCHEMAS, topics.MAVLINK_RX_PREFIX, topics.MAVLINK_TX_PREFIX]}
 
 
 def _topic_literals() -> list[str]:
@@ -198,6 +200,7 @@ HEADER_HOME = "drivers/codec.py"
 HEADER_EXEMPT = ("firmware_sim/",)
 HEADER_CONSTANTS = {"PROTOCOL_MARKER_V1", "PROTOCOL_MARKER_V2", "MAVLINK_IFLAG_SIGNED", "MAVLINK_SIGNATURE_BLOCK_LEN"}
 MARKERS = {0xFD, 0xFE}
+SIGNATURE_OFFSETS = {-13, -12, -6}  # link id, timestamp, signature: counted from a signed frame's end
 
 
 def _header_parsing() -> list[str]:
@@ -212,20 +215,26 @@ def _header_parsing() -> list[str]:
         elif isinstance(node, ast.BinOp) and isinstance(node.op, ast.LShift) and isinstance(node.left, ast.Subscript) \
                 and _int(node.left.slice) in (8, 9):
             found.append(f"{_where(rel, node)} a message id assembled from header bytes")
+        elif isinstance(node, ast.Subscript):
+            s = node.slice
+            bounds = [s.lower, s.upper] if isinstance(s, ast.Slice) else [s]
+            if any(b is not None and _int(b) in SIGNATURE_OFFSETS for b in bounds):
+                found.append(f"{_where(rel, node)} the signature block read by offset")
     return sorted(found)
 
 
 def test_frame_headers_are_parsed_in_one_place():
     """Outside drivers/codec.py no host module reads a MAVLink header by hand: no start-marker
-    comparison, no incompat-flag or signature constant, no msgid built from bytes 7..9 (firmware_sim/
-    keeps its own framing on purpose)."""
+    comparison, no incompat-flag or signature constant, no msgid built from bytes 7..9, no signature
+    block read at -13/-12/-6 (firmware_sim/ keeps its own framing on purpose)."""
     assert _header_parsing() == []
 
 
 def test_the_header_check_sees_hand_parsing(monkeypatch):
     tree = ast.parse("signed = data[0] == 0xFD and data[2] & al.MAVLINK_IFLAG_SIGNED\n"
-                     "msgid = d[7] | d[8] << 8 | d[9] << 16\n")
+                     "msgid = d[7] | d[8] << 8 | d[9] << 16\nstream = (msgbuf[-13], s, c)\n")
     monkeypatch.setattr(sys.modules[__name__], "_all_nodes", lambda: [("bridge/x.py", n) for n in ast.walk(tree)])
     assert _header_parsing() == ["bridge/x.py:1 MAVLINK_IFLAG_SIGNED", "bridge/x.py:1 a comparison with a start marker",
                                  "bridge/x.py:2 a message id assembled from header bytes",
-                                 "bridge/x.py:2 a message id assembled from header bytes"]
+                                 "bridge/x.py:2 a message id assembled from header bytes",
+                                 "bridge/x.py:3 the signature block read by offset"]
