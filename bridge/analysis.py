@@ -351,9 +351,10 @@ def _arrival(rx) -> dict:
 
 def _wire(session: Session, host_s: float | None, baud: int | None) -> dict:
     """The loop from the controller's side (bridge.loop_timing) and the floor beside it."""
-    rx, tx = session.raw.get("/mavlink/rx/arm"), session.raw.get("/mavlink/tx/arm")
+    rx_topic, tx_topic = topics.raw_topic("arm", "rx"), topics.raw_topic("arm", "tx")
+    rx, tx = session.raw.get(rx_topic), session.raw.get(tx_topic)
     if rx is None or tx is None:
-        return {"note": "no raw frames of the arm link (/mavlink/rx/arm, /mavlink/tx/arm) in the recording"}
+        return {"note": f"no raw frames of the arm link ({rx_topic}, {tx_topic}) in the recording"}
     w = loop_timing.wire_lag_from_frames(rx.data, tx.data)
     w["arrival"] = _arrival(rx)
     period_us = w.get("period_us")

@@ -23,9 +23,9 @@ from typing import Sequence
 
 import numpy as np
 
-from drivers import armlink, dialect
+from drivers import armlink, codec, dialect
+from drivers.names import MOTOR_CONTROLLER
 
-CONTROLLER = (1, 1)          # (sysid, compid) of the motor controller (docs/interfaces.md)
 LAG_HISTOGRAM_MAX = 10       # lag counts are kept one by one up to this many periods, the rest in ">10"
 _NP_CODES = {"Q": "u8", "q": "i8", "I": "u4", "i": "i4", "H": "u2", "h": "i2", "B": "u1", "b": "i1",
              "f": "f4", "d": "f8"}
@@ -46,7 +46,7 @@ def payload_dtype(cls) -> np.dtype:
     return dt
 
 
-def decode_frames(frames: Sequence[bytes], msg_id: int, src: tuple[int, int] | None = CONTROLLER):
+def decode_frames(frames: Sequence[bytes], msg_id: int, src: tuple[int, int] | None = MOTOR_CONTROLLER):
     """The frames of one message type among raw MAVLink 2 frames (recorded accepted frames: CRC and
     signature already checked), vectorised: (records, index) with records a numpy record array of the
     payload (trailing-zero truncation undone) and index the positions in `frames`. `src`: keep only
@@ -61,13 +61,12 @@ def decode_frames(frames: Sequence[bytes], msg_id: int, src: tuple[int, int] | N
     blob = np.frombuffer(b"".join(frames) + bytes(16), np.uint8)
     off = np.concatenate([[0], np.cumsum(lens)[:-1]])
     ok = lens >= dialect.MAVLINK2_HEADER + dialect.MAVLINK2_CRC
-    head = np.where(ok, off, 0)
-    mid = blob[head + 7].astype(np.int64) | blob[head + 8].astype(np.int64) << 8 | blob[head + 9].astype(np.int64) << 16
-    ok &= (blob[head] == armlink.PROTOCOL_MARKER_V2) & (mid == msg_id)
+    h = codec.parse_headers(blob, np.where(ok, off, 0))
+    ok &= (h.magic == codec.V2) & (h.msgid == msg_id)
     if src is not None:
-        ok &= (blob[head + 5] == src[0]) & (blob[head + 6] == src[1])
+        ok &= (h.sysid == src[0]) & (h.compid == src[1])
     idx = np.nonzero(ok)[0]
-    plen = blob[off[idx] + 1].astype(np.int64)
+    plen = h.length[idx]
     width = dt.itemsize
     col = np.arange(width)
     # gather each payload into a zero-padded row (MAVLink 2 drops trailing zero bytes on the wire)
@@ -274,5 +273,5 @@ def wire_lag_from_frames(rx_frames: Sequence[bytes], tx_frames: Sequence[bytes])
     wd = (js["flags"] & armlink.ARM_JOINT_FLAGS_WATCHDOG).any(axis=1) if len(js) else np.zeros(0, bool)
     out = wire_lag(js["seq"], js["time_usec"], js["setpoint_seq"], sp["seq"], sp["state_seq"],
                    sp_state_t_dev_us=sp["state_time_usec"], state_watchdog=wd, status_watchdog_trips=st["watchdog_trips"] if len(st) else None)
-    out["signed"] = bool(len(idx) and rx_frames[idx[0]][2] & armlink.MAVLINK_IFLAG_SIGNED)
+    out["signed"] = bool(len(idx) and codec.parse_header(rx_frames[idx[0]]).signed)
     return out

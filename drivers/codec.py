@@ -16,10 +16,12 @@ separate on each side on purpose (drivers/signing.py, firmware_sim/signing.py).
     msgs = mav.parse_buffer(data)     # messages and tagged MAVLink_bad_data (m._kind: KIND_*)
     frame = pack(msg, mav)            # == msg.pack(mav), bytes
     h = parse_header(raw)             # FrameHeader(magic, length, ..., sysid, compid, msgid) or None
+    hs = parse_headers(blob, offsets) # the same for many frames at once, one numpy array per field
     s = parse_signature(raw)          # FrameSignature(link_id, timestamp, signature) of a signed frame
 
 `parse_header` is the one reader of a frame's header bytes on the host: the framing here, the link's
-log lines, the signature check, replay and the tools that read recorded raw frames all go through it.
+log lines, the signature check, replay and the tools that read recorded raw frames (`parse_headers`, many
+at once) all go through it.
 """
 
 from __future__ import annotations
@@ -97,6 +99,26 @@ def parse_header(buf, offset: int = 0) -> FrameHeader | None:
         m, mlen, seq, sysid, compid, msgid = _unpack_v1(buf, offset)
         return _new_header(FrameHeader, (m, mlen, 0, 0, seq, sysid, compid, msgid, mlen + _V1_OVERHEAD))
     return None
+
+
+def parse_headers(blob, offsets) -> FrameHeader:
+    """`parse_header` of many frames at once, for the offline tools that read a recording's raw frames:
+    `blob` the bytes (a numpy uint8 array, readable a whole MAVLink 2 header past every offset: pad it),
+    `offsets` where each frame starts. A FrameHeader of int64 arrays, one element per offset; where no
+    start marker is, `magic` is neither V1 nor V2 and the other fields mean nothing."""
+    import numpy as np
+
+    def at(k):
+        return blob[offsets + k].astype(np.int64)
+
+    magic, length = at(0), at(1)
+    v1 = magic == V1
+    incompat = np.where(v1, 0, at(2))
+    compat = np.where(v1, 0, at(3))
+    seq, sysid, compid = np.where(v1, at(2), at(4)), np.where(v1, at(3), at(5)), np.where(v1, at(4), at(6))
+    msgid = np.where(v1, at(5), at(7) | at(8) << 8 | at(9) << 16)
+    overhead = np.where(v1, _V1_OVERHEAD, np.where(incompat & _SIGNED, _V2_SIGNED_OVERHEAD, _V2_OVERHEAD))
+    return FrameHeader(magic, length, incompat, compat, seq, sysid, compid, msgid, length + overhead)
 
 
 class FrameSignature(NamedTuple):

@@ -122,3 +122,25 @@ def test_parse_header_reads_what_the_generated_decoder_reads():
     assert seen == {(1, False), (2, False), (2, True)}
     assert codec.parse_header(b"\x55" * 20) is None and codec.parse_header(b"") is None
     assert codec.parse_signature(frame[:-1]) is None  # not one whole frame
+
+
+def test_parse_headers_is_parse_header_for_many_frames():
+    """The vectorised reader gives, frame for frame, what parse_header gives (MAVLink 1, 2, signed), and a
+    magic that is neither start marker where the offset points at noise."""
+    np = pytest.importorskip("numpy")
+    frames = []
+    for k, msg in enumerate(m for m in _messages(15) if m.get_msgId() <= 255):
+        mav = al.MAVLink(None, 1 + k % 250, k % 256)
+        mav.seq = k % 256
+        if k % 3 == 2:
+            mav.signing.secret_key, mav.signing.sign_outgoing, mav.signing.link_id = bytes(32), True, 7
+        frames.append(msg.pack(mav, force_mavlink1=k % 3 == 0))
+    frames.append(b"\x55" * 12)  # noise
+    lens = np.array([len(f) for f in frames])
+    offsets = np.concatenate([[0], np.cumsum(lens)[:-1]])
+    blob = np.frombuffer(b"".join(frames) + bytes(16), np.uint8)
+    hs = codec.parse_headers(blob, offsets)
+    for k, f in enumerate(frames[:-1]):
+        assert tuple(int(a[k]) for a in hs) == codec.parse_header(f), k
+    assert int(hs.magic[-1]) not in (codec.V1, codec.V2)
+    assert {int(m) for m in hs.magic[:-1]} == {codec.V1, codec.V2} and hs.incompat_flags.any()
