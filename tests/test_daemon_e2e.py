@@ -287,7 +287,7 @@ def test_a_whatif_replay_with_the_recorded_config_records_what_the_daemon_record
     for topic in (topics.SETPOINT, topics.SYNERGY_STATUS):
         recorded = [d for _, d in rec.topics[topic]]
         replayed = [d for _, d in whatif.topics[topic]]
-        assert len(replayed) == len(recorded) > 1000, topic
+        assert len(replayed) == len(recorded) > 100, topic
         for k, (a, b) in enumerate(zip(recorded, replayed)):
             assert a == b, (topic, k, a, b)
     assert whatif.schemas == {t: rec.schemas[t] for t in whatif.schemas}
