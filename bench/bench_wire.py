@@ -94,11 +94,13 @@ def run_row(rate: float, seconds: float, load: str, tmp: Path, sim_priority: int
     cfg = row / "bench.toml"
     cfg.write_text(CONFIG.replace("[daemon]\n", f"[daemon]\nrealtime_priority = {daemon_priority}\n", 1))
     sim_json = row / "sim.json"
-    busy = [subprocess.Popen([sys.executable, "-c", BUSY]) for _ in range(os.cpu_count() or 1)] \
-        if load == "busy" else []
+    busy: list[subprocess.Popen] = []
     try:
-        with SimulatorProcess(scenario="tremor", rate_hz=rate, baud=baud, seed=3,
+        # the load starts once the simulator is up (its start-up is not what is measured)
+        with SimulatorProcess(scenario="tremor", rate_hz=rate, baud=baud, seed=3, startup_timeout_s=120.0,
                               extra=["--stats-json", str(sim_json), "--realtime-priority", str(sim_priority)]) as sim:
+            if load == "busy":
+                busy = [subprocess.Popen([sys.executable, "-c", BUSY]) for _ in range(os.cpu_count() or 1)]
             cmd = [sys.executable, "-m", "bridge.cli", "run", "--link", sim.device, "--config", str(cfg),
                    "--out", str(row / "rec"), "--duration", str(seconds), "--log-level", "warning"]
             p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE)

@@ -340,10 +340,33 @@ def _arrival(rx) -> dict:
     gaps = np.diff(rx.log_time_ns[starts]) / 1e3
     g50 = float(np.median(gaps)) if len(gaps) else None
     f50 = float(np.median(frames)) if len(frames) else None
-    bursty, ms, msg = classify(len(gaps), g50, f50)
+    cause, ms, msg = classify(len(gaps), g50, f50)
     return {"reads": int(len(gaps)), "gap_p50_us": g50, "gap_p90_us": _pct(gaps, 90), "frames_per_read_p50": f50,
-            "bytes_per_read_p50": float(np.median(nbytes)) if len(nbytes) else None, "bursty": bursty,
-            "burst_ms": ms, "message": msg}
+            "bytes_per_read_p50": float(np.median(nbytes)) if len(nbytes) else None, "bursty": cause == "adapter",
+            "burst_ms": ms, "message": msg, "source": "raw frames"}
+
+
+def _recorded_arrival(session: Session) -> dict | None:
+    """The arm link's own last verdict (/link/stats.arrival, recorded by the daemon), which also knows how
+    long the reading thread waited for a CPU: it tells a late host from a bursty adapter, the raw frames
+    alone cannot."""
+    st = session.topics.get("/link/stats")
+    if st is None or "arrival.cause" not in st or not len(st["log_time_ns"]):
+        return None
+    links = _labels(st.get("link"), len(st["log_time_ns"]))
+    sel = np.nonzero(links == "arm")[0]
+    if not len(sel):
+        return None
+    i = sel[-1]
+    out = {}
+    for k in st:
+        if k.startswith("arrival."):
+            v = st[k][i]
+            out[k[len("arrival."):]] = v.item() if hasattr(v, "item") else v
+    if not out.get("reads"):
+        return None
+    out["source"] = "/link/stats (the link's last verdict)"
+    return out
 
 
 def _wire(session: Session, host_s: float | None, baud: int | None) -> dict:
@@ -352,7 +375,7 @@ def _wire(session: Session, host_s: float | None, baud: int | None) -> dict:
     if rx is None or tx is None:
         return {"note": "no raw frames of the arm link (/mavlink/rx/arm, /mavlink/tx/arm) in the recording"}
     w = loop_timing.wire_lag_from_frames(rx.data, tx.data)
-    w["arrival"] = _arrival(rx)
+    w["arrival"] = _recorded_arrival(session) or _arrival(rx)
     period_us = w.get("period_us")
     if period_us:
         b, source = (baud, "--baud") if baud else (_recorded_baud(session), "recorded [links] arm URL")
@@ -488,8 +511,8 @@ def format_wire(w: dict) -> list[str]:
                  f"received); firmware watchdog trips {'n/a' if trips is None else trips} "
                  f"({w['watchdog_states']} states flagged)")
     a = w.get("arrival") or {}
-    if a.get("bursty"):
-        lines.append(f"arrival: {a['message']}")
+    if a.get("message"):
+        lines.append(f"arrival ({a.get('source', '?')}): {a['message']}")
     elif a.get("reads"):
         lines.append(f"arrival: a read every {_f(a['gap_p50_us'], '.0f', ' us')} (median), "
                      f"{_f(a['frames_per_read_p50'], 'g')} frames a read: not bursty")

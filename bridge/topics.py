@@ -220,7 +220,7 @@ LINK_STATS_SCHEMA = _obj("armbridge.LinkStats", "Link counters, 1 Hz per link (c
     "rate_limited": _int("frames read but not acted on because this link exceeded its command rate"),
     "arrival": {"type": "object", "description": "inter-arrival statistics of the link's last reads and the "
                 "bursty-delivery verdict (drivers.arrival.ArrivalSummary: reads, gap_p50_us, gap_p90_us, "
-                "frames_per_read_p50, bytes_per_read_p50, bursty, burst_ms, message)"},
+                "frames_per_read_p50, bytes_per_read_p50, bursty, burst_ms, message, run_wait_per_read_us, cause)"},
 })
 LINK_STATS_SCHEMA["required"].remove("arrival")  # recordings made before it have none
 

@@ -274,6 +274,19 @@ class _RateLimitedLog:
 RateLimitedLog = _RateLimitedLog  # for other parts that log per bad input (the daemon's refused commands)
 
 
+_SCHEDSTAT = "/proc/thread-self/schedstat"
+
+
+def _thread_run_wait_ns() -> int | None:
+    """The calling thread's cumulative time waiting for a CPU (Linux schedstat), ns; None where absent.
+    Read about once a second by the arrival monitor, to tell a late host from a bursty adapter."""
+    try:
+        with open(_SCHEDSTAT) as fh:
+            return int(fh.read().split()[1])
+    except (OSError, ValueError, IndexError):
+        return None
+
+
 class _TransportLost(Exception):
     """Raised by a transport hook when the device or connection is gone."""
 
@@ -362,7 +375,7 @@ class Link(abc.ABC):
         self._taps: tuple[Callable[[str, bytes, int, int], object], ...] = ()
         self._read_id = 0  # completed reads with data, counted from open; frames of one read share it
         # bursty delivery (USB-serial adapters); the device path is known only once opened
-        self._arrival = ArrivalMonitor(lambda: getattr(self, "device_path", None))
+        self._arrival = ArrivalMonitor(lambda: getattr(self, "device_path", None), _thread_run_wait_ns)
 
     # --- transport hooks (one set per back-end) ---
 

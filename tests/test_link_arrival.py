@@ -95,8 +95,32 @@ def test_16_ms_bursts_name_the_latency_timer():
     assert s.message.startswith("frames arrive in bursts of ~16 ms (8 frames a read): is the adapter's latency "
                                 "timer at its 16 ms default? set it to 1 ms")
     assert "/sys/bus/usb-serial/devices/ttyUSB3/latency_timer" in s.message
-    assert classify(10, 16000.0, 8.0) == (False, None, "")  # too few reads to say
+    assert classify(10, 16000.0, 8.0) == ("", None, "")  # too few reads to say
     assert "CDC-ACM" in classify(100, 1000.0, 4.0)[2]
+
+
+def test_lumps_of_a_late_host_are_not_blamed_on_the_adapter():
+    # the same lumps, but the reading thread waited 4 ms a read for a CPU: the host is late
+    cause, ms, msg = classify(200, 6000.0, 6.0, "/dev/ttyUSB0", run_wait_per_read_us=4000.0)
+    assert cause == "host" and ms == 6.0
+    assert "this host reads late" in msg and "4.0 ms a read for a CPU" in msg and "latency" not in msg
+    assert classify(200, 6000.0, 6.0, run_wait_per_read_us=50.0)[0] == "adapter"
+    s = summarize([6000.0] * 200, [6] * 200, [750] * 200, run_wait_per_read_us=4000.0)
+    assert not s.bursty and s.cause == "host" and s.run_wait_per_read_us == 4000.0
+
+
+def test_monitor_takes_the_run_queue_wait_per_read():
+    wait = [0]
+
+    def run_wait_ns():
+        return wait[0]
+
+    m = ArrivalMonitor("/dev/ttyUSB0", run_wait_ns)
+    for k in range(1000):
+        wait[0] += 5_000_000   # 5 ms a read waiting for a CPU, reads 6 ms apart with 6 frames each
+        m.on_read(k * 6_000_000, 750, 6)
+    assert m.summary.cause == "host" and not m.summary.bursty
+    assert m.summary.run_wait_per_read_us == pytest.approx(5000.0)
 
 
 def test_monitor_reports_once():

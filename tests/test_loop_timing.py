@@ -263,8 +263,9 @@ def test_analyze_a_real_recording_against_the_frames(tmp_path, capsys):
     assert f["baud"] == 921600 and f["host_us"] == pytest.approx(r["latency_us"]["p50"])
     assert f["state_us"] == pytest.approx(976.5625) and f["setpoint_us"] == pytest.approx(672.743, abs=1e-3)
     assert f["lag_periods"] == max(1, math.ceil(f["round_trip_us"] / 2000))
-    assert w == {k: v for k, v in wire_lag_from_frames(truth["rx"], truth["tx"]).items()
-                 if k != "signed"} | {"floor": w["floor"], "signed": False}
+    assert {k: v for k, v in w.items() if k not in ("floor", "arrival")} == \
+        json.loads(json.dumps(wire_lag_from_frames(truth["rx"], truth["tx"])))
+    assert w["arrival"]["source"].startswith("/link/stats") and w["arrival"]["reads"] > 0
     assert analyze_cli(["--jobs", "1", str(path)]) == 0
     text = capsys.readouterr().out
     assert "loop from the wire" in text and "floor at 500 Hz, 921600 baud" in text
@@ -286,3 +287,17 @@ def test_analyze_arrival_from_read_ids():
         assert a["gap_p50_us"] == gap_ns / 1e3 and a["bytes_per_read_p50"] == 90 * per_read
         assert a["bursty"] is bursty
         assert ("latency timer at its 16 ms default" in a["message"]) is bursty
+
+
+def test_analyze_prefers_the_links_recorded_verdict():
+    from bridge.analysis import _recorded_arrival
+    from bridge.recording import Session
+    n = 3
+    st = {"log_time_ns": np.arange(n) * 10**9, "link": np.array(["arm", "transducer", "arm"]),
+          "arrival.reads": np.array([0, 512, 512]), "arrival.cause": np.array(["", "adapter", "host"]),
+          "arrival.bursty": np.array([False, True, False]), "arrival.message": np.array(["", "x", "late host"]),
+          "arrival.gap_p50_us": np.array([np.nan, 16000.0, 6000.0])}
+    a = _recorded_arrival(Session(paths=[], topics={"/link/stats": st}))
+    assert a["cause"] == "host" and a["message"] == "late host" and a["bursty"] is False and a["reads"] == 512
+    assert a["source"].startswith("/link/stats")
+    assert _recorded_arrival(Session(paths=[], topics={})) is None
