@@ -194,10 +194,10 @@ def test_enospc_stops_recording_cleanly(tmp_path, monkeypatch, transient):
         assert summary(tmp_path / "recovered.mcap").statistics.message_count == st.written
 
 
-def test_free_space_below_minimum_stops_and_finishes_the_file(tmp_path, monkeypatch):
-    """When free space drops below min_free_bytes (checked about once a second) recording stops with a
-    DiskFullError, on_error is called once, and the file is finished (summary, index) while there is
-    still room."""
+def test_free_space_below_minimum_stops_and_the_file_is_finished(tmp_path, monkeypatch):
+    """When free space drops below min_free_bytes (checked every SPACE_PERIOD_S) the writer core raises
+    DiskFullError naming it, and abort() still finishes the file (summary, index) while there is room.
+    (What a sink does with a failure: test_enospc_stops_recording_cleanly and the contract suite.)"""
     free = {"bytes": 10**12}
     real = os.statvfs
 
@@ -206,18 +206,18 @@ def test_free_space_below_minimum_stops_and_finishes_the_file(tmp_path, monkeypa
             self.f_frsize, self.f_bavail, self.f_flag = 1, free["bytes"], st.f_flag
 
     monkeypatch.setattr(writer, "statvfs", lambda p: _Vfs(real(p)))
-    errors = []
-    cfg = RecorderConfig(out_dir=tmp_path / "logs", prefix="s", min_free_bytes=64 * 2**20)
-    rec = ThreadRecorder(cfg, METADATA, ATTACHMENTS, on_error=errors.append).start()
+    w = RecordingWriter(RecorderConfig(out_dir=tmp_path / "logs", prefix="s", min_free_bytes=64 * 2**20), METADATA)
+    w.open()
     for i in range(100):
-        rec.write_raw("arm", "rx", b"\xfd", i)
-    assert wait_for(lambda: rec.stats.written == 100)
+        w.write("/mavlink/rx/arm", b"\xfd", i, i)
+    now = time.monotonic()
+    w.tick(now + writer.SPACE_PERIOD_S)  # checked: enough
     free["bytes"] = 10 * 2**20
-    assert wait_for(lambda: rec.error is not None)
-    rec.close()
-    assert isinstance(rec.error, DiskFullError) and "min_free_bytes" in str(rec.error)
-    assert len(errors) == 1
-    assert summary(rec.paths[0]).statistics.message_count == 100
+    w.tick(now + writer.SPACE_PERIOD_S * 1.5)  # not checked again yet
+    with pytest.raises(DiskFullError, match="min_free_bytes"):
+        w.tick(now + writer.SPACE_PERIOD_S * 2)
+    assert w.abort() == 0
+    assert summary(w.files[0]).statistics.message_count == 100 == w.written
 
 
 def test_unexpected_exception_on_recorder_thread_is_reported(tmp_path, monkeypatch):

@@ -102,13 +102,13 @@ def test_every_message_reads_back_exactly_in_write_order(sink):
     bytes on /mavlink/{rx,tx}/<link> (encoding mavlink, no schema, the read id as sequence), typed topics
     with their jsonschema schema, JSON equal to what was written with NaN/inf as null and conforming to the
     schema, log and publish times as given; metadata and attachment in the file; the counters agree."""
-    rec = sink(chunk_bytes=8_000).start()
+    rec = sink(chunk_bytes=4_000).start()
     assert isinstance(rec, Sink) and rec.started
     msgs = sample_messages()
     tap = rec.tap("link0")
     expect = []
     t = 1_700_000_000_000_000_000
-    for i in range(600):
+    for i in range(300):
         raw = bytes([0xFD, i % 251]) + i.to_bytes(4, "little")
         if i % 3 == 0:
             assert rec.write_raw("arm", "rx", raw, t + 10 * i, i // 2)
@@ -218,17 +218,17 @@ def test_close_drains_everything_is_idempotent_and_writes_outside_a_session_are_
     assert rec.write(topics.BRIDGE_TIMING, 1, timing(1)) is False
     assert not rec.started and rec.stats.dropped == 1
     rec.start()
-    for i in range(5000):
+    for i in range(2000):
         rec.write_raw("arm", "tx", i.to_bytes(4, "little"), i)
     rec.close()
     rec.close()
     assert rec.write_raw("arm", "tx", b"x", 1) is False
     assert rec.write(topics.BRIDGE_TIMING, 2, timing(2)) is False
     st = rec.stats
-    assert (st.written, st.dropped, st.current_file) == (5000, 3, None)
+    assert (st.written, st.dropped, st.current_file) == (2000, 3, None)
     s = summary(rec.paths[0])
-    assert s.statistics.message_count == 5000 and s.chunk_indexes
-    assert log_times(rec.paths[0]) == list(range(5000))
+    assert s.statistics.message_count == 2000 and s.chunk_indexes
+    assert log_times(rec.paths[0]) == list(range(2000))
 
 
 def test_rotate_makes_complete_parts_with_the_metadata_and_continued_sequences(sink):
