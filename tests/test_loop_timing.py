@@ -290,7 +290,7 @@ def test_analyze_arrival_from_read_ids():
 
 
 def test_analyze_prefers_the_links_recorded_verdict():
-    from bridge.analysis import _recorded_arrival
+    from bridge.offline.analysis import _recorded_arrival
     from bridge.recording import Session
     n = 3
     st = {"log_time_ns": np.arange(n) * 10**9, "link": np.array(["arm", "transducer", "arm"]),
