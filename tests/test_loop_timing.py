@@ -291,7 +291,7 @@ def test_analyze_arrival_from_read_ids():
 
 def test_analyze_prefers_the_links_recorded_verdict():
     from bridge.offline.analysis import _recorded_arrival
-    from bridge.recording import Session
+    from bridge.offline.recording import Session
     n = 3
     st = {"log_time_ns": np.arange(n) * 10**9, "link": np.array(["arm", "transducer", "arm"]),
           "arrival.reads": np.array([0, 512, 512]), "arrival.cause": np.array(["", "adapter", "host"]),
