@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import json
 import math
-import types
 
 import numpy as np
 import pytest
@@ -93,8 +92,11 @@ def test_every_message_of_a_tick_is_valid_against_its_schema():
     assert [m[0] for m in publish.tick_messages(js, None, out, seq=9, velocity=(0.0,) * 6, active=False,
                                                 t_rx_ns=t_rx, t_tx_ns=t_rx, late=True)] == [
         topics.JOINT_STATE, topics.SETPOINT, topics.SYNERGY_STATUS, topics.BRIDGE_TIMING]
-    stats = types.SimpleNamespace(bytes_in=1, bytes_out=2, frames_in=3, frames_out=4, crc_errors=0, seq_gaps=0,
-                                  signature_rejects=0, reconnects=1)
+    from drivers.link import LinkStats  # the real counters: a field the link adds reaches the schema check
+    stats = LinkStats(bytes_in=1, bytes_out=2, frames_in=3, frames_out=4, crc_errors=0, seq_gaps=0,
+                      signature_rejects=0, reconnects=1,
+                      arrival={"reads": 10, "gap_p50_us": 2000.0, "gap_p90_us": 2100.0, "frames_per_read_p50": 2.0,
+                               "bytes_per_read_p50": 125.0, "bursty": False, "burst_ms": None, "message": ""})
     _validate(topics.LINK_STATS, publish.link_stats("arm", True, stats, dropped_by_recorder=0, stale_rejects=2,
                                                     rate_limited=0))
 
