@@ -6,11 +6,15 @@ same work with bytes.find/slicing, precomputed per-message plans and fastcrc (a 
 and falls back to the generated code for everything it does not handle (signed frames, a signing key
 set, MAVLink 1, unknown ids, char fields on encode). tests/test_codec.py and
 tests/test_link_conformance.py check that both give byte-identical frames and identical messages for
-every message of the dialect.
+every message of the dialect; tests/test_codec_resync.py that its resync on damaged streams yields
+frame for frame what the generated parser does, but for its one intended difference (a broken candidate
+frame is rescanned from the byte after its start marker).
 
-It is protocol code, like drivers/armlink.py: the host's links (drivers.signing.ArmlinkMAVLink builds
-on `FastMAVLink`) and the firmware simulator both use it. Signature policy is not here: that stays
-separate on each side on purpose (drivers/signing.py, firmware_sim/signing.py).
+It is the host's codec (drivers.signing.ArmlinkMAVLink builds on `FastMAVLink`, under every link). The
+firmware simulator and its scripted test host deliberately use the generated code instead
+(firmware_sim/wire.py), so a bug here cannot hide behind the same bug on the other side
+(docs/interfaces.md, "Host/simulator boundary"). Signature policy is not here either: it is separate
+on each side (drivers/signing.py, firmware_sim/signing.py).
 
     mav = FastMAVLink(None, srcSystem, srcComponent)
     msgs = mav.parse_buffer(data)     # messages and tagged MAVLink_bad_data (m._kind: KIND_*)

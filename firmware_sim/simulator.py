@@ -34,10 +34,10 @@ from collections import Counter, deque
 from dataclasses import dataclass, field
 
 from drivers import armlink as al
-from drivers import codec
 from firmware_sim import controller as ctl
 from firmware_sim import signing as sig
 from firmware_sim import transducer as trd
+from firmware_sim import wire
 from firmware_sim.controller import MotorController
 from firmware_sim.faults import FaultInjector
 from firmware_sim.params import ParamTable
@@ -138,8 +138,7 @@ class Simulator:
         self.transport: Transport = make_transport(cfg.transport, cfg.link_path, cfg.port)
         self._mav_ctl = al.MAVLink(None, ctl.SYSID, ctl.COMPID)
         self._mav_trd = al.MAVLink(None, trd.SYSID, trd.COMPID)
-        # decodes without a key (self.verifier checks signatures); robust: bad input comes back tagged
-        self._parser = codec.FastMAVLink(None, 1, 0)
+        self._parser = wire.parser()
         self.verifier: sig.SignatureVerifier | None = None
         if cfg.signing_key is not None:
             self.verifier = sig.SignatureVerifier(cfg.signing_key, cfg.signing_allow_unsigned)
@@ -272,7 +271,7 @@ class Simulator:
             # pymavlink adds 1 per frame; keep the signing clock at or after wall time (also in lockstep),
             # so the host never sees this stream as a minute in the past after a restart.
             mav.signing.timestamp = max(mav.signing.timestamp, sig.timestamp_now())
-        frame = codec.pack(msg, mav)
+        frame = msg.pack(mav)
         mav.seq = (mav.seq + 1) % 256
         self.stats["frames_generated"] += 1
         if not self._up:  # no line: the bytes go nowhere
@@ -386,12 +385,12 @@ class Simulator:
         except Exception as err:  # a codec corner case must not take the firmware down
             self.stats["rx_bad"] += 1
             log.warning("undecodable input (%s): %d bytes discarded", err, len(data))
-            self._parser = codec.FastMAVLink(None, 1, 0)
+            self._parser = wire.parser()
             return []
         good = []
         verifier = self.verifier
         for m in msgs:
-            if m.get_type() == "BAD_DATA":
+            if wire.rejected(m):
                 self.stats["rx_bad"] += 1
                 continue
             if verifier is not None:

@@ -15,7 +15,7 @@ import time
 import tty
 
 from drivers import armlink as al
-from drivers import codec
+from firmware_sim import wire
 
 HOST_SYSID, HOST_COMPID = 1, 191
 
@@ -28,7 +28,7 @@ class ScriptedHost:
     def __init__(self, device: str, sysid: int = HOST_SYSID, compid: int = HOST_COMPID, spin_s: float = 0.0):
         self.device = device
         self.spin_s = spin_s
-        self.mav = codec.FastMAVLink(None, sysid, compid)
+        self.mav = wire.parser(sysid, compid)
         self.sock = None
         self.fd = None
         if device.startswith("udp://") or device.startswith("tcp://"):
@@ -80,7 +80,7 @@ class ScriptedHost:
             self.sock.send(data)
 
     def send(self, msg) -> bytes:
-        raw = codec.pack(msg, self.mav)
+        raw = msg.pack(self.mav)
         self.mav.seq = (self.mav.seq + 1) % 256
         self.write(raw)
         return raw
@@ -148,7 +148,7 @@ class ScriptedHost:
         data = self.read_raw(timeout)
         out = []
         for m in self.mav.parse_buffer(data) or []:
-            if m.get_type() == "BAD_DATA":
+            if wire.rejected(m):
                 self.bad_frames += 1
                 self.bad_bytes += len(m.data)
             else:

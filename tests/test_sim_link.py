@@ -143,9 +143,9 @@ def test_input_is_paced_to_the_line():
 
 
 def test_simulator_shares_only_the_dialect():
-    """firmware_sim imports the protocol (drivers.armlink, the dialect, and drivers.codec, its fast path)
-    and nothing of bridge/, drivers.link or drivers.signing: checked on the source (every import
-    statement) and on sys.modules of a fresh interpreter."""
+    """firmware_sim imports the dialect (drivers.armlink) and nothing else of the host: not bridge/, not
+    the host's codec (drivers.codec), drivers.link or drivers.signing: checked on the source (every
+    import statement) and on sys.modules of a fresh interpreter."""
     import ast
     import subprocess
     import sys
@@ -163,9 +163,9 @@ def test_simulator_shares_only_the_dialect():
                 names = []
             for n in names:
                 assert not n.startswith("bridge"), f"{path.name} imports {n}"
-                assert not n.startswith("drivers.") or n in ("drivers.armlink", "drivers.codec"), f"{path.name} imports {n}"
+                assert not n.startswith("drivers.") or n == "drivers.armlink", f"{path.name} imports {n}"
     code = ("import sys, firmware_sim, firmware_sim.cli, firmware_sim.testhost; "
-            "bad = [m for m in sys.modules if m.startswith('bridge') or m in ('drivers.link', 'drivers.signing')]; "
+            "bad = [m for m in sys.modules if m.startswith('bridge') or m.startswith('drivers.') and m != 'drivers.armlink']; "
             "assert not bad, bad")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert r.returncode == 0, r.stderr
