@@ -1,5 +1,5 @@
-"""A minimal scripted host for tests and benchmarks, written directly on the codec (drivers.armlink and
-its fast path drivers.codec).
+"""A minimal scripted host for tests and benchmarks, written directly on pymavlink's generated code
+(drivers.armlink, through firmware_sim.wire), never on the host's own codec.
 
 It opens the simulator's device itself (a PTY path, `udp://HOST:PORT` or `tcp://HOST:PORT`) without
 drivers.link, so the simulator's tests exercise the simulator and nothing of the host's link layer.
@@ -15,8 +15,8 @@ import time
 import tty
 
 from drivers import armlink as al
-from drivers import codec
 from drivers.names import HOST, MOTOR_CONTROLLER
+from firmware_sim import wire
 
 
 class HostGone(OSError):
@@ -27,7 +27,7 @@ class ScriptedHost:
     def __init__(self, device: str, sysid: int = HOST.sysid, compid: int = HOST.compid, spin_s: float = 0.0):
         self.device = device
         self.spin_s = spin_s
-        self.mav = codec.FastMAVLink(None, sysid, compid)
+        self.mav = wire.parser(sysid, compid)
         self.sock = None
         self.fd = None
         if device.startswith("udp://") or device.startswith("tcp://"):
@@ -79,7 +79,7 @@ class ScriptedHost:
             self.sock.send(data)
 
     def send(self, msg) -> bytes:
-        raw = codec.pack(msg, self.mav)
+        raw = msg.pack(self.mav)
         self.mav.seq = (self.mav.seq + 1) % 256
         self.write(raw)
         return raw
@@ -147,7 +147,7 @@ class ScriptedHost:
         data = self.read_raw(timeout)
         out = []
         for m in self.mav.parse_buffer(data) or []:
-            if m.get_type() == "BAD_DATA":
+            if wire.rejected(m):
                 self.bad_frames += 1
                 self.bad_bytes += len(m.data)
             else:
