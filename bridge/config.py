@@ -84,9 +84,15 @@ class DaemonConfig:
     check_calibration: bool = _f(True, doc="read the motor controller's ENC_* parameters back and refuse to "
                                           "arm until they match [encoders] (false: a controller without "
                                           "them, at the operator's own risk; a warning at start-up)")
-    realtime_priority: int = _f(0, min=0, max=99,
+    realtime_priority: int = _f(50, min=0, max=99,
                                 doc="SCHED_FIFO priority of the control loop, 1..99 (0: normal scheduling); "
-                                    "needs root or CAP_SYS_NICE, else a warning and normal scheduling")
+                                    "needs root, CAP_SYS_NICE or LimitRTPRIO, else a warning and normal "
+                                    "scheduling")
+    lock_memory: bool = _f(True, doc="lock the daemon's memory (mlockall): no tick waits on a page the "
+                                     "kernel paged out; needs root or LimitMEMLOCK=infinity, else a warning")
+    cpus: tuple[int, ...] = _f((), min=0, max=1023,
+                               doc="CPUs the control thread may run on (empty: any); e.g. [1] on a rig "
+                                   "whose CPU 1 is kept free of other work")
 
 
 #: Links a COMMAND_LONG may arrive on, by the daemon's names for them.
@@ -118,8 +124,9 @@ class RecordingConfig:
     queue_size: int = _f(65536, min=256, max=2**24, doc="recorder queue length (items)")
     min_free_bytes: int = _f(64 * 1024 * 1024, unit="bytes", min=0, max=2**50,
                              doc="stop recording (and stop the arm) below this much free disk")
-    process_priority: str = _f("idle", choices=("idle", "batch", "normal"),
-                               doc="CPU policy of the recorder process: idle (SCHED_IDLE, only spare CPU), "
+    process_priority: str = _f("auto", choices=("auto", "idle", "batch", "normal"),
+                               doc="CPU policy of the recorder process: auto (normal when the control loop "
+                                   "runs SCHED_FIFO, else idle), idle (SCHED_IDLE, only spare CPU), "
                                    "batch (SCHED_BATCH, nice 10) or normal")
 
 
@@ -292,6 +299,8 @@ def from_mapping(data: dict, source: str = "<config>", text: str = "") -> Config
     _reject_unknown(data, known, source, "")
     links = build(LinksConfig, data.get("links", {}), source, "links")
     daemon = build(DaemonConfig, data.get("daemon", {}), source, "daemon")
+    if not all(type(c) is int for c in daemon.cpus):
+        raise ConfigError(f"{source}: [daemon] cpus: CPU numbers are integers, got {list(daemon.cpus)}")
     for s in daemon.sources:
         if not isinstance(s, str) or s not in ("button", "command", "cli"):
             raise ConfigError(f"{source}: [daemon] sources: unknown source {s!r} "

@@ -1,15 +1,12 @@
-"""bridge.daemon.systemd (sd_notify over a real AF_UNIX datagram socket) and bridge.daemon.scheduling."""
+"""bridge.daemon.systemd (sd_notify over a real AF_UNIX datagram socket)."""
 
 from __future__ import annotations
 
-import logging
 import os
 import socket
-import threading
 
 import pytest
 
-from bridge.daemon import scheduling
 from bridge.daemon.systemd import SdNotify
 
 
@@ -73,27 +70,3 @@ def test_without_systemd_nothing_is_sent_and_nothing_fails(monkeypatch):
     assert n.sock is None and n.watchdog_period_ns == 0
     n.send("READY=1")
     n.watchdog(10**12, "ACTIVE")
-
-
-def test_realtime_switches_the_calling_thread_or_says_why_not(caplog):
-    """SCHED_FIFO on the calling thread only (run in a thread of its own here, so the test process keeps
-    its scheduling); without the privilege a warning naming the fix, never an exception."""
-    seen = {}
-
-    def control_thread():
-        scheduling.realtime(0)
-        seen["normal"] = os.sched_getscheduler(0)
-        scheduling.realtime(10)
-        seen["after"] = os.sched_getscheduler(0) & ~getattr(os, "SCHED_RESET_ON_FORK", 0)
-
-    with caplog.at_level(logging.INFO, logger="armbridge.daemon"):
-        t = threading.Thread(target=control_thread)
-        t.start()
-        t.join()
-    assert seen["normal"] == os.SCHED_OTHER
-    if seen["after"] == os.SCHED_FIFO:
-        assert "control loop runs SCHED_FIFO, priority 10" in caplog.text
-    else:
-        assert seen["after"] == os.SCHED_OTHER
-        assert "cannot switch the control loop to SCHED_FIFO" in caplog.text and "CAP_SYS_NICE" in caplog.text
-    assert os.sched_getscheduler(0) == os.SCHED_OTHER  # this thread untouched

@@ -138,7 +138,8 @@ class Daemon:
                 RecorderConfig(out_dir=Path(out_dir or rec_cfg.dir), prefix=prefix,
                                rotate_bytes=rec_cfg.rotate_bytes, rotate_seconds=rec_cfg.rotate_seconds,
                                queue_size=rec_cfg.queue_size, min_free_bytes=rec_cfg.min_free_bytes,
-                               process_priority=rec_cfg.process_priority),
+                               process_priority="idle" if rec_cfg.process_priority == "auto"
+                               else rec_cfg.process_priority),  # auto: decided in run()
                 metadata=publish.metadata(config, self.clock.utc_label()),
                 attachments=publish.attachments(config),
                 on_error=self._on_recorder_error)
@@ -198,6 +199,7 @@ class Daemon:
         self.syn.warmup()
         scheduling.quiet_interpreter()
         opened = []
+        sched = None
         try:
             for link in self.links.values():
                 link.open()
@@ -205,14 +207,21 @@ class Daemon:
             if self.operator:
                 self.operator.open()
                 opened.append(self.operator)
+            dc = self.config.daemon
+            sched = scheduling.realtime(dc.realtime_priority, lock_memory=dc.lock_memory, cpus=dc.cpus)
             if self.recorder:
+                if self.config.recording.process_priority == "auto":
+                    # a SCHED_FIFO loop cannot be held off by the recorder, which must then keep up under
+                    # a CPU load (SCHED_IDLE gets no CPU on a busy machine: its backlog fills, it drops)
+                    self.recorder.config.process_priority = "normal" if sched.priority else "idle"
                 self.recorder.start()
             self._t0_ns = self.clock.host_ns()
-            scheduling.realtime(self.config.daemon.realtime_priority)
             self._notify.send("READY=1", f"STATUS=armbridge {__version__}: {self.supervisor.state.value}")
             self._loop(duration_s)
         finally:
             self._shutdown(opened)
+            if sched is not None:
+                scheduling.restore(sched)  # the thread outlives the loop (a test, an embedding process)
         return self.summary
 
     # -- the loop --------------------------------------------------------------------------------

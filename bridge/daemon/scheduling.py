@@ -1,21 +1,46 @@
-"""Scheduling of the daemon's control thread: what keeps another process, thread or the garbage collector
-from holding a tick off.
+"""Scheduling of the control thread: what keeps another process, the kernel's pager or the garbage
+collector from holding a tick off.
 
-    quiet_interpreter()       # short GIL switch interval; start-up objects out of the collector's sight
-    realtime(priority)        # SCHED_FIFO for the calling thread ([daemon] realtime_priority)
+    quiet_interpreter()                         # short GIL switch interval; start-up objects out of the GC's sight
+    applied = realtime(priority, lock_memory=True, cpus=())   # SCHED_FIFO, mlockall, CPU affinity
+    ...
+    restore(applied)                            # the thread and process as they were (the loop ended)
 
-docs/daemon.md "Scheduling" has the figures. The recorder process picks its own policy
-(`[recording] process_priority`, bridge.recorder.process).
+`realtime` asks for each where it is permitted and says in one log line what it got (INFO) and, when
+anything was refused, in one WARNING line what was refused, why, and what would permit it. Nothing here
+raises: a daemon without the privileges runs with normal scheduling. docs/daemon.md "Scheduling" has the
+figures. The recorder process picks its own policy (`[recording] process_priority`, bridge.recorder.process).
 """
 
 from __future__ import annotations
 
+import ctypes
+import ctypes.util
+import errno
 import gc
 import logging
 import os
+import resource
 import sys
+from dataclasses import dataclass, field
 
 log = logging.getLogger("armbridge.daemon")
+
+# <sys/mman.h>
+MCL_CURRENT, MCL_FUTURE, MCL_ONFAULT = 1, 2, 4
+
+
+@dataclass
+class Applied:
+    """What `realtime` got: the SCHED_FIFO priority (0: normal scheduling), whether memory is locked, the
+    CPUs the thread may run on (None: not pinned), and one entry per refused request."""
+
+    priority: int = 0
+    memory_locked: bool = False
+    cpus: tuple[int, ...] | None = None
+    refused: list[str] = field(default_factory=list)
+    # what to put back (restore): the policy and priority, the affinity before
+    previous: tuple | None = None
 
 
 def quiet_interpreter() -> None:
@@ -29,20 +54,89 @@ def quiet_interpreter() -> None:
     gc.freeze()
 
 
-def realtime(priority: int) -> None:
-    """Run this (the control) thread under SCHED_FIFO at `priority`, as ros2_control's update loop
-    does: a frame that arrives while another process holds the CPU is then served at once instead of
-    after that process's time slice. SCHED_RESET_ON_FORK: threads and processes started from here
-    (the recorder's, the live view's) get normal scheduling. The loop sleeps between frames, and the
-    kernel's RT throttling (sched_rt_runtime_us) still bounds it if it ever spun."""
-    if priority <= 0:
-        return
+def realtime(priority: int, *, lock_memory: bool = True, cpus=()) -> Applied:
+    """For the calling (control) thread: SCHED_FIFO at `priority` (0: leave it alone), the process's
+    memory locked (`lock_memory`), the thread pinned to `cpus` (empty: not pinned). Logs what it got."""
+    got = Applied()
     try:
-        os.sched_setscheduler(0, os.SCHED_FIFO | getattr(os, "SCHED_RESET_ON_FORK", 0),
-                              os.sched_param(priority))
+        got.previous = (os.sched_getscheduler(0), os.sched_getparam(0).sched_priority,
+                        os.sched_getaffinity(0) if cpus else None)
+    except (OSError, AttributeError):
+        got.previous = None
+    if priority > 0:
+        try:
+            # SCHED_RESET_ON_FORK: threads and processes started from here get normal scheduling
+            os.sched_setscheduler(0, os.SCHED_FIFO | getattr(os, "SCHED_RESET_ON_FORK", 0),
+                                  os.sched_param(priority))
+            got.priority = priority
+        except (OSError, AttributeError) as err:
+            got.refused.append(f"SCHED_FIFO priority {priority} ({_why(err)}; needs root, CAP_SYS_NICE or "
+                               f"an RLIMIT_RTPRIO of {priority}: systemd's LimitRTPRIO={priority})")
+    if lock_memory:
+        why = _lock_memory()
+        if why:
+            got.refused.append(f"locked memory ({why})")
+        else:
+            got.memory_locked = True
+    if cpus:
+        want = tuple(sorted({int(c) for c in cpus}))
+        try:
+            os.sched_setaffinity(0, want)
+            got.cpus = tuple(sorted(os.sched_getaffinity(0)))
+        except (OSError, ValueError, AttributeError) as err:
+            got.refused.append(f"CPU affinity {list(want)} ({_why(err)}; the CPUs this process may use: "
+                               f"{sorted(os.sched_getaffinity(0)) if hasattr(os, 'sched_getaffinity') else '?'})")
+    parts = [f"SCHED_FIFO priority {got.priority}" if got.priority else "normal scheduling"]
+    if got.memory_locked:
+        parts.append("memory locked")
+    if got.cpus is not None:
+        parts.append(f"CPUs {list(got.cpus)}")
+    log.info("control loop: %s", ", ".join(parts))
+    if got.refused:
+        log.warning("control loop: not permitted: %s; a busy machine can then hold ticks off (docs/daemon.md "
+                    "\"Scheduling\")", "; ".join(got.refused))
+    return got
+
+
+def restore(got: Applied) -> None:
+    """Undo `realtime` (the daemon's loop ended; in a test process the thread lives on). Never raises."""
+    try:
+        if got.memory_locked:
+            ctypes.CDLL(ctypes.util.find_library("c") or None, use_errno=True).munlockall()
+            got.memory_locked = False
+        if got.previous is not None:
+            policy, prio, affinity = got.previous
+            if got.priority:
+                os.sched_setscheduler(0, policy, os.sched_param(prio))  # lowering is always permitted
+                got.priority = 0
+            if got.cpus is not None and affinity is not None:
+                os.sched_setaffinity(0, affinity)
+                got.cpus = None
     except (OSError, AttributeError) as err:
-        log.warning("[daemon] realtime_priority = %d: cannot switch the control loop to SCHED_FIFO (%s); "
-                    "running with normal scheduling (needs root or CAP_SYS_NICE, e.g. systemd's "
-                    "CPUSchedulingPolicy=fifo or AmbientCapabilities=CAP_SYS_NICE)", priority, err)
-        return
-    log.info("control loop runs SCHED_FIFO, priority %d", priority)
+        log.warning("control loop: cannot restore the scheduling it started with: %s", err)
+
+
+def _lock_memory() -> str:
+    """mlockall the process (pages locked as they are touched); "" on success, else why not."""
+    soft, _ = resource.getrlimit(resource.RLIMIT_MEMLOCK)
+    if soft != resource.RLIM_INFINITY and os.geteuid() != 0:
+        # with a finite limit, MCL_FUTURE would make every allocation past it fail (MemoryError)
+        return (f"RLIMIT_MEMLOCK is {soft} bytes, not unlimited: systemd's LimitMEMLOCK=infinity, or run as "
+                "root")
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or None, use_errno=True)
+        fn = libc.mlockall
+    except (OSError, AttributeError) as err:
+        return f"no mlockall: {err}"
+    # MCL_ONFAULT (Linux 4.4): lock pages as they are touched, instead of faulting in every mapping now
+    for flags in (MCL_CURRENT | MCL_FUTURE | MCL_ONFAULT, MCL_CURRENT | MCL_FUTURE):
+        if fn(flags) == 0:
+            return ""
+        e = ctypes.get_errno()
+        if e != errno.EINVAL:
+            break
+    return f"mlockall: {os.strerror(e)}"
+
+
+def _why(err: BaseException) -> str:
+    return err.strerror if isinstance(err, OSError) and err.strerror else str(err)
