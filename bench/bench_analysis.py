@@ -33,9 +33,9 @@ sys.path.insert(0, str(ROOT / "tests"))
 sys.path.insert(0, str(ROOT))
 
 import session_factory as sf  # noqa: E402
-from bridge.offline.analysis import analyze, load_for_analysis  # noqa: E402
-from bridge.offline.recording import MAGIC, load_session  # noqa: E402
-from drivers import armlink  # noqa: E402
+from armbridge.offline.analysis import analyze, load_for_analysis  # noqa: E402
+from armbridge.offline.recording import MAGIC, load_session  # noqa: E402
+from armbridge.drivers import armlink  # noqa: E402
 
 
 def _s(x: str) -> bytes:

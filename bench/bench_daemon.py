@@ -30,7 +30,7 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from bridge.demo import SimulatorProcess  # noqa: E402
+from armbridge.demo import SimulatorProcess  # noqa: E402
 from mcap.reader import make_reader  # noqa: E402
 
 CONFIG = """
@@ -84,7 +84,7 @@ class CpuSampler(threading.Thread):
                 for c in _children(self.pid):
                     try:
                         with open(f"/proc/{c}/cmdline", "rb") as fh:
-                            if b"bridge.recorder.process" in fh.read():
+                            if b"armbridge.recorder.process" in fh.read():
                                 self.rec_pid = c
                                 self.first = None  # measure both over the same window
                     except OSError:
@@ -112,7 +112,7 @@ def run_once(rate: float, seconds: float, tmp: Path, realtime_priority: int = 0)
     cfg = tmp / "bench.toml"
     cfg.write_text(CONFIG.replace("[daemon]\n", f"[daemon]\nrealtime_priority = {realtime_priority}\n", 1))
     with SimulatorProcess(scenario="tremor", rate_hz=rate, baud=baud, seed=3) as sim:
-        cmd = [sys.executable, "-m", "bridge.cli", "run", "--link", sim.device, "--config", str(cfg),
+        cmd = [sys.executable, "-m", "armbridge.cli", "run", "--link", sim.device, "--config", str(cfg),
                "--out", str(out), "--duration", str(seconds), "--log-level", "warning"]
         t0 = time.monotonic()
         p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE)

@@ -24,7 +24,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from drivers import armlink as al  # noqa: E402
+from armbridge.drivers import armlink as al  # noqa: E402
 from tests.fake_rig import FakeRig  # noqa: E402
 from tests.test_daemon_safety import ARM_AT, MOVE_AT, Session, _move_after, _press, _wait  # noqa: E402
 

@@ -5,7 +5,7 @@
 1. decode: ARM_JOINT_STATE frames/s through the link's codec (`ArmlinkMAVLink.parse_buffer`) on a large
    pre-built buffer, and through the plain generated `armlink.MAVLink.parse_buffer`;
 2. encode: ARM_JOINT_STATE packs/s;
-3. the same frames pushed through a PTY and read by (a) a drivers.link serial link (`recv()`) and
+3. the same frames pushed through a PTY and read by (a) a armbridge.drivers.link serial link (`recv()`) and
    (b) `mavutil.mavlink_connection(pty, dialect="armlink")` + `recv_match(type="ARM_JOINT_STATE")`,
    and the ratio of the parse_buffer path to recv_match (target >= 5x);
 4. round trip over a PTY: ARM_SETPOINT out, ARM_JOINT_STATE back from an echo link in a child process
@@ -30,9 +30,9 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from drivers import armlink  # noqa: E402
-from drivers.link import open_link  # noqa: E402
-from drivers.signing import ArmlinkMAVLink  # noqa: E402
+from armbridge.drivers import armlink  # noqa: E402
+from armbridge.drivers.link import open_link  # noqa: E402
+from armbridge.drivers.signing import ArmlinkMAVLink  # noqa: E402
 
 
 def joint_state(i: int) -> armlink.MAVLink_arm_joint_state_message:
@@ -247,7 +247,7 @@ def main() -> int:
     print(f"  decode, ArmlinkMAVLink.parse_buffer, same buffer in 4 KiB reads:  {med['dec_chunked']:>9,.0f} msgs/s")
     print(f"  decode, armlink.MAVLink.parse_buffer (generated, unmodified):    {med['dec_plain']:>9,.0f} msgs/s")
     print(f"  encode, msg.pack:                                                {med['enc']:>9,.0f} msgs/s")
-    print(f"  over a PTY, drivers.link recv():                                 {med['pty_link']:>9,.0f} msgs/s"
+    print(f"  over a PTY, armbridge.drivers.link recv():                                 {med['pty_link']:>9,.0f} msgs/s"
           f"  (wall {med['pty_link_wall']:,.0f})")
     print(f"  over a PTY, mavutil recv_match(type='ARM_JOINT_STATE'):          {med['pty_mavutil']:>9,.0f} msgs/s"
           f"  (wall {med['pty_mavutil_wall']:,.0f})")

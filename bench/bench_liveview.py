@@ -14,8 +14,8 @@ from pathlib import Path
 
 import numpy as np
 
-from bridge.liveview import LiveView
-from bridge.synergy import ArmGeometry, SynergyConfig, SynergyInputs, SynergyState, step
+from armbridge.liveview import LiveView
+from armbridge.synergy import ArmGeometry, SynergyConfig, SynergyInputs, SynergyState, step
 
 
 def loop(seconds: float, view) -> tuple[np.ndarray, np.ndarray]:

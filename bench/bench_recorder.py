@@ -1,4 +1,4 @@
-"""Recorder benchmark, thread sink (bridge.recorder.ThreadRecorder): caller-side enqueue cost, and sustained
+"""Recorder benchmark, thread sink (armbridge.recorder.ThreadRecorder): caller-side enqueue cost, and sustained
 recording at a 1 kHz session's load.
 
     .venv/bin/python bench/bench_recorder.py [--seconds 5] [--burst-ticks 20000]
@@ -23,9 +23,9 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from bridge import topics  # noqa: E402
-from bridge.recorder import RecorderConfig, ThreadRecorder  # noqa: E402
-from drivers import armlink  # noqa: E402
+from armbridge import topics  # noqa: E402
+from armbridge.recorder import RecorderConfig, ThreadRecorder  # noqa: E402
+from armbridge.drivers import armlink  # noqa: E402
 
 METADATA = {"armbridge": {"version": "bench"}, "geometry": {"a": "0.04", "l": "0.28"}}
 

@@ -3,7 +3,7 @@
     .venv/bin/python bench/bench_replay.py [FILE.mcap] [--repeat 20] [--reps 5]
 
 Without FILE it records one `armbridge demo` session first (~20 s). The recorded ticks' inputs are
-reconstructed once (bridge.offline.replay.reconstruct_ticks), tiled `--repeat` times, and run through
+reconstructed once (armbridge.offline.replay.reconstruct_ticks), tiled `--repeat` times, and run through
 (a) `step_batch` in one call and (b) a Python loop of `step`, in the same run; both results are
 checked to be bit-identical. Also timed: the whole `armbridge replay` path (load + decode + batch +
 compare) on the file itself.
@@ -24,8 +24,8 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from bridge import synergy as syn  # noqa: E402
-from bridge.offline.replay import replay  # noqa: E402
+from armbridge import synergy as syn  # noqa: E402
+from armbridge.offline.replay import replay  # noqa: E402
 
 
 def main() -> int:
@@ -38,7 +38,7 @@ def main() -> int:
     path = args.file
     if path is None:
         tmp = tempfile.TemporaryDirectory()
-        subprocess.run([sys.executable, "-m", "bridge.cli", "demo", "--out", tmp.name], check=True,
+        subprocess.run([sys.executable, "-m", "armbridge.cli", "demo", "--out", tmp.name], check=True,
                        stdout=subprocess.DEVNULL)
         path = str(next(Path(tmp.name).glob("*.mcap")))
     syn.warmup()

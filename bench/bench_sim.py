@@ -29,14 +29,14 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from firmware_sim import SimConfig, Simulator  # noqa: E402
-from firmware_sim.testhost import ScriptedHost  # noqa: E402
+from armbridge.firmware_sim import SimConfig, Simulator  # noqa: E402
+from armbridge.firmware_sim.testhost import ScriptedHost  # noqa: E402
 
 ANSWER = [0.0, 0.05, 0.0, 0.2, 0.1, 0.0]
 
 
 def _start_process(*args):
-    p = subprocess.Popen([sys.executable, "-m", "bridge.cli", "sim", *args], stdout=subprocess.PIPE,
+    p = subprocess.Popen([sys.executable, "-m", "armbridge.cli", "sim", *args], stdout=subprocess.PIPE,
                          stderr=subprocess.DEVNULL, text=True, cwd=ROOT)
     line = p.stdout.readline()
     if not line.startswith("device: "):

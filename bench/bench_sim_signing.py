@@ -1,4 +1,4 @@
-"""Cost of the simulator's signature check (firmware_sim.signing.SignatureVerifier) per incoming frame.
+"""Cost of the simulator's signature check (armbridge.firmware_sim.signing.SignatureVerifier) per incoming frame.
 
 Prints checks per CPU-second (median of --reps) for genuine ARM_SETPOINT frames (accepted: hash +
 timestamp) and for forged ones (bad signature: hash only), against 1 kHz of set-points."""
@@ -9,8 +9,8 @@ import argparse
 import statistics
 import time
 
-from drivers import armlink as al
-from firmware_sim.signing import SignatureVerifier, configure_outgoing
+from armbridge.drivers import armlink as al
+from armbridge.firmware_sim.signing import SignatureVerifier, configure_outgoing
 
 KEY = bytes(range(32))
 

@@ -18,11 +18,11 @@ import time
 
 import numpy as np
 
-from bridge.synergy import (
+from armbridge.synergy import (
     ArmGeometry, SynergyConfig, SynergyInputs, SynergyState, c0, frames, step, step_batch,
     step_batch_raw, warmup,
 )
-from bridge.synergy.converters import c0_scalar
+from armbridge.synergy.converters import c0_scalar
 
 GEO = ArmGeometry()
 
@@ -105,7 +105,7 @@ def main(argv=None) -> int:
     q = np.tile([0.1, -0.3, 0.4, 1.6, 0.2], (n, 1)) + 0.2 * np.sin(t)[:, None]
     batch = {"dt_s": np.full(n, 0.001), "q_measured": q, "raw_channels": raw, "sample_age_s": np.full(n, 0.001),
              "selector": np.repeat([1, 2, 3, 1], n // 4 + 1)[:n], "active": np.ones(n, bool)}
-    from bridge.synergy.step import pack_batch
+    from armbridge.synergy.step import pack_batch
     rows = pack_batch(batch)
     step_batch_raw(cfg, SynergyState.initial(), rows[:1000])
     # 5 runs on a shared machine: best (least disturbed) and median; each run allocates its output

@@ -20,8 +20,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from drivers import armlink  # noqa: E402
-from drivers.link import open_link  # noqa: E402
+from armbridge.drivers import armlink  # noqa: E402
+from armbridge.drivers.link import open_link  # noqa: E402
 
 BURST = 16
 
@@ -80,7 +80,7 @@ def main() -> None:
     ap.add_argument("--frames", type=int, default=20000)
     ap.add_argument("--reps", type=int, default=5)
     args = ap.parse_args()
-    from drivers.link import Link
+    from armbridge.drivers.link import Link
     has_tap = hasattr(Link, "add_tap")
 
     def noop(direction, raw, t_ns, read_id):

@@ -11,7 +11,7 @@ busy-looping process per core beside them for the whole row. Figures, from the r
 max) and in ms on the device's clock, states skipped (received, never answered) and lost, firmware
 watchdog trips; the daemon control process's CPU (% of one core, from /proc, over the loop's own
 span: from 1 s after its first tick to its last); the simulator's own stalls (it reports them: a figure is the host's only if
-they are few); and the floor beside each row (bridge.offline.loop_timing.loop_floor with the measured median
+they are few); and the floor beside each row (armbridge.offline.loop_timing.loop_floor with the measured median
 receive -> send time of the daemon). Prints a Markdown table, not a pass/fail verdict.
 """
 
@@ -32,8 +32,8 @@ sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / "bench"))
 
 from bench_daemon import CONFIG, _cpu_s  # noqa: E402
-from bridge.offline.analysis import analyze, load_for_analysis  # noqa: E402
-from bridge.demo import SimulatorProcess  # noqa: E402
+from armbridge.offline.analysis import analyze, load_for_analysis  # noqa: E402
+from armbridge.demo import SimulatorProcess  # noqa: E402
 
 BUSY = "while True:\n    pass\n"
 
@@ -101,7 +101,7 @@ def run_row(rate: float, seconds: float, load: str, tmp: Path, sim_priority: int
                               extra=["--stats-json", str(sim_json), "--realtime-priority", str(sim_priority)]) as sim:
             if load == "busy":
                 busy = [subprocess.Popen([sys.executable, "-c", BUSY]) for _ in range(os.cpu_count() or 1)]
-            cmd = [sys.executable, "-m", "bridge.cli", "run", "--link", sim.device, "--config", str(cfg),
+            cmd = [sys.executable, "-m", "armbridge.cli", "run", "--link", sim.device, "--config", str(cfg),
                    "--out", str(row / "rec"), "--duration", str(seconds), "--log-level", "warning"]
             p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
             trace = CpuTrace(p.pid)

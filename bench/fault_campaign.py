@@ -47,9 +47,9 @@ sys.path.insert(0, str(REPO))
 
 from mcap.reader import make_reader  # noqa: E402
 
-from bridge.topics import JOINT_STATE, message_time_ns  # noqa: E402
+from armbridge.topics import JOINT_STATE, message_time_ns  # noqa: E402
 
-ARMBRIDGE = [sys.executable, "-m", "bridge.cli"]
+ARMBRIDGE = [sys.executable, "-m", "armbridge.cli"]
 RATE_HZ = 250.0
 PERIOD_S = 1.0 / RATE_HZ
 WD_S = 0.050                      # firmware set-point watchdog (default WD_TIMEOUT_MS)

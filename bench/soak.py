@@ -39,10 +39,10 @@ sys.path.insert(0, str(REPO))
 
 from mcap.reader import make_reader  # noqa: E402
 
-from bridge import topics  # noqa: E402
-from drivers.codec import parse_header  # noqa: E402
+from armbridge import topics  # noqa: E402
+from armbridge.drivers.codec import parse_header  # noqa: E402
 
-ARMBRIDGE = [sys.executable, "-m", "bridge.cli"]
+ARMBRIDGE = [sys.executable, "-m", "armbridge.cli"]
 
 CONFIG = """
 [daemon]

@@ -8,7 +8,7 @@ Phases: the operator holds still at neutral for --quiet-s (all channels recorded
 source of u1, u2, u3 (their raw channels from [synergy.mapping]) through its full range, one channel at
 a time, for --excursion-s each. On a TTY each phase waits for Enter; with --yes or without a TTY the
 phases run back to back on a timer (that is how it runs against `armbridge sim --scenario calibration`).
-The numbers come from the synergy level's own routine (`bridge.synergy.calibrate_channel`); this module
+The numbers come from the synergy level's own routine (`armbridge.synergy.calibrate_channel`); this module
 adds the checks an operator needs (no samples, channel not moving, railed, neutral outside the
 excursion), the table and the TOML edit (tomlkit: comments and layout kept). docs/calibration.md.
 """
@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from drivers.names import HOST, TRANSDUCER_BOARD
+from armbridge.drivers.names import HOST, TRANSDUCER_BOARD
 
 log = logging.getLogger("armbridge.calibrate")
 
@@ -64,7 +64,7 @@ def calibrate_checked(channel: int, quiet, excursion, base) -> object:
     check, excursion > 1.5 deadband); the neutral inside the excursion's span (otherwise the hold was
     not at rest or the channel drifted between phases).
     """
-    from bridge.synergy import calibrate_channel
+    from armbridge.synergy import calibrate_channel
 
     quiet = np.asarray(quiet, dtype=float).ravel()
     exc = np.asarray(excursion, dtype=float).ravel()
@@ -159,7 +159,7 @@ class _Collector:
     """ARM_TRANSDUCER samples from the transducer board, read off a link."""
 
     def __init__(self, link, source=TRANSDUCER_BOARD):
-        from drivers import armlink
+        from armbridge.drivers import armlink
         self.link = link
         self.source = source
         self.msg_id = armlink.MAVLINK_MSG_ID_ARM_TRANSDUCER
@@ -224,8 +224,8 @@ def _parser(prog: str) -> argparse.ArgumentParser:
 def cli(argv: list[str], prog: str = "armbridge calibrate") -> int:
     args = _parser(prog).parse_args(argv)
     logging.basicConfig(level=args.log_level.upper(), format="%(levelname)s %(name)s: %(message)s")
-    from bridge.config import ConfigError, from_mapping, load_config
-    from drivers.link import LinkError, open_link
+    from armbridge.config import ConfigError, from_mapping, load_config
+    from armbridge.drivers.link import LinkError, open_link
 
     if args.write and not args.config:
         print(f"{prog}: --write needs --config FILE", file=sys.stderr)

@@ -11,24 +11,24 @@ import argparse
 import importlib
 import sys
 
-from bridge import __version__
+from armbridge import __version__
 
 #: name -> (module, one-line help). Order is the order shown by --help.
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
-    "demo": ("bridge.demo", "run the simulator and the daemon with a scripted patient, record to logs/"),
-    "run": ("bridge.daemon.cli", "the daemon: links -> synergy level -> set-points, with recording"),
-    "sim": ("firmware_sim.cli", "the loopback firmware simulator (motor controller + transducer board)"),
-    "arm": ("bridge.daemon.operator", "ask a running daemon to arm (COMMAND_LONG on its operator link)"),
-    "disarm": ("bridge.daemon.operator", "ask a running daemon to disarm"),
-    "calibrate": ("bridge.calibrate", "guide a neutral hold and excursions, write the calibration"),
-    "replay": ("bridge.offline.replay", "re-run the synergy level over a recording and compare"),
-    "analyze": ("bridge.offline.analysis", "per-session figures, plots and a report"),
-    "view": ("bridge.offline.view", "a Rerun recording of a session (3D arm, trails, time series)"),
-    "export": ("bridge.offline.export", "one Parquet table per topic"),
-    "recover": ("bridge.recorder.recover", "restore a valid, indexed MCAP from a truncated recording"),
-    "keygen": ("drivers.signing", "create a MAVLink 2 signing key file (mode 0600)"),
-    "dialect": ("drivers.dialect", "install the armlink dialect for pymavlink's tools and MAVProxy"),
-    "selftest": ("drivers.selftest", "loopback self-test of the link layer over a PTY pair"),
+    "demo": ("armbridge.demo", "run the simulator and the daemon with a scripted patient, record to logs/"),
+    "run": ("armbridge.daemon.cli", "the daemon: links -> synergy level -> set-points, with recording"),
+    "sim": ("armbridge.firmware_sim.cli", "the loopback firmware simulator (motor controller + transducer board)"),
+    "arm": ("armbridge.daemon.operator", "ask a running daemon to arm (COMMAND_LONG on its operator link)"),
+    "disarm": ("armbridge.daemon.operator", "ask a running daemon to disarm"),
+    "calibrate": ("armbridge.calibrate", "guide a neutral hold and excursions, write the calibration"),
+    "replay": ("armbridge.offline.replay", "re-run the synergy level over a recording and compare"),
+    "analyze": ("armbridge.offline.analysis", "per-session figures, plots and a report"),
+    "view": ("armbridge.offline.view", "a Rerun recording of a session (3D arm, trails, time series)"),
+    "export": ("armbridge.offline.export", "one Parquet table per topic"),
+    "recover": ("armbridge.recorder.recover", "restore a valid, indexed MCAP from a truncated recording"),
+    "keygen": ("armbridge.drivers.signing", "create a MAVLink 2 signing key file (mode 0600)"),
+    "dialect": ("armbridge.drivers.dialect", "install the armlink dialect for pymavlink's tools and MAVProxy"),
+    "selftest": ("armbridge.drivers.selftest", "loopback self-test of the link layer over a PTY pair"),
 }
 
 

@@ -17,8 +17,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from drivers import names
-from drivers.dialect import JOINT_SLOTS
+from armbridge.drivers import names
+from armbridge.drivers.dialect import JOINT_SLOTS
 
 
 class ConfigError(ValueError):
@@ -102,7 +102,7 @@ COMMAND_LINKS = ("operator", "arm", "transducer")
 @dataclass(frozen=True)
 class CommandsConfig:
     """Who may command the daemon: the link a COMMAND_LONG arrived on and its sender's ids (signed, when
-    signing is on) decide; nothing inside the command does. bridge.daemon.authority applies it."""
+    signing is on) decide; nothing inside the command does. armbridge.daemon.authority applies it."""
 
     links: tuple = _f(("operator",), doc="links on which an arm request is obeyed (operator, arm, transducer); "
                                          "from any other link it is refused, counted and logged")
@@ -156,7 +156,7 @@ class Config:
     recording: RecordingConfig = field(default_factory=RecordingConfig)
     signing: SigningConfig = field(default_factory=SigningConfig)
     encoders: dict = field(default_factory=_encoders_default)  # slot name -> EncoderConfig
-    synergy: Any = None  # bridge.synergy.SynergyConfig
+    synergy: Any = None  # armbridge.synergy.SynergyConfig
     source: str = ""     # the file it came from ("" for defaults)
     text: str = ""       # the file's text, recorded in every recording
 
@@ -227,7 +227,7 @@ class RunPlan:
 
     links: tuple          # ((name, url), ...): "arm" first, then "transducer", "link2", ...
     operator_url: str     # "" for none
-    signing: Any          # drivers.signing.SigningConfig, or None when signing is off
+    signing: Any          # armbridge.drivers.signing.SigningConfig, or None when signing is off
     warnings: tuple       # things that are allowed but probably not meant, one line each
 
 
@@ -237,10 +237,10 @@ def validate_for_run(config: Config, link_urls: list[str], operator_url: str = "
     alike, so the two cannot disagree: at least one link; each URL through its link handler's own parsing
     (scheme, declared options and their values); the signing key file (exists, regular file, mode 0600,
     size, followed through symlinks) loaded by the code the links use; the recording folder `out_dir`
-    (None: nothing is recorded) by bridge.recorder.check_out_dir, which creates it if missing. Raises
+    (None: nothing is recorded) by armbridge.recorder.check_out_dir, which creates it if missing. Raises
     ConfigError naming the key (`rig.toml: [signing] key_file: ...`, `--link: ...`); returns the plan."""
-    from drivers.link import LinkError, check_url
-    from drivers.signing import SigningConfig, SigningError
+    from armbridge.drivers.link import LinkError, check_url
+    from armbridge.drivers.signing import SigningConfig, SigningError
 
     src = config.source or "<config>"
     if not link_urls:
@@ -265,7 +265,7 @@ def validate_for_run(config: Config, link_urls: list[str], operator_url: str = "
         except SigningError as err:
             raise ConfigError(f"{src}: [signing] key_file: {err}") from err
     if out_dir is not None:
-        from bridge.recorder import OutDirError, check_out_dir
+        from armbridge.recorder import OutDirError, check_out_dir
         try:
             check_out_dir(out_dir, config.recording.min_free_bytes)
         except OutDirError as err:
@@ -282,7 +282,7 @@ def _authority_warnings(config: Config, operator_url: str, signed: bool) -> list
         if source in sources and not getattr(cmd, key):
             out.append(f"[daemon] sources allows {source!r} but [commands] {key} is empty: no sender has it")
     if operator_url and "operator" in cmd.links and not signed:
-        from drivers.link import parse_url
+        from armbridge.drivers.link import parse_url
         host = parse_url(operator_url).netloc.rpartition(":")[0].strip("[]")
         if host not in ("127.0.0.1", "localhost", "::1", ""):
             out.append(f"the operator link {operator_url} is not on loopback and signing is off: anyone who "
@@ -291,7 +291,7 @@ def _authority_warnings(config: Config, operator_url: str, signed: bool) -> list
 
 
 def from_mapping(data: dict, source: str = "<config>", text: str = "") -> Config:
-    from bridge.synergy import SynergyConfig  # the synergy level owns its own option set
+    from armbridge.synergy import SynergyConfig  # the synergy level owns its own option set
 
     if not isinstance(data, dict):
         raise ConfigError(f"{source}: the top level must be a table")
@@ -338,7 +338,7 @@ NEVER_UNSIGNED = {
 
 
 def _check_message_names(names, source: str) -> None:
-    from drivers import armlink
+    from armbridge.drivers import armlink
 
     for i, name in enumerate(names):
         key = f"[signing] allow_unsigned[{i}]"

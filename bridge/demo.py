@@ -27,7 +27,7 @@ class SimulatorProcess:
 
     def __init__(self, *, scenario: str, rate_hz: float, baud: int, seed: int, lockstep: bool = False,
                  extra: list[str] | None = None, startup_timeout_s: float = 20.0):
-        cmd = [sys.executable, "-m", "bridge.cli", "sim", "--pty", "--scenario", scenario,
+        cmd = [sys.executable, "-m", "armbridge.cli", "sim", "--pty", "--scenario", scenario,
                "--rate", str(rate_hz), "--baud", str(baud), "--seed", str(seed)]
         if lockstep:
             cmd.append("--lockstep")
@@ -92,9 +92,9 @@ def cli(argv: list[str], prog: str = "armbridge demo") -> int:
     ap.add_argument("--log-level", default="warning", choices=["debug", "info", "warning", "error"])
     args = ap.parse_args(argv)
 
-    from bridge.config import ConfigError, load_config
-    from bridge.daemon import Daemon
-    from bridge.daemon.cli import install_signal_handlers, setup_logging
+    from armbridge.config import ConfigError, load_config
+    from armbridge.daemon import Daemon
+    from armbridge.daemon.cli import install_signal_handlers, setup_logging
 
     setup_logging(args.log_level)
     try:
@@ -108,7 +108,7 @@ def cli(argv: list[str], prog: str = "armbridge demo") -> int:
     if not duration or duration <= 0:
         print(f"{prog}: --duration must be > 0", file=sys.stderr)
         return 2
-    from bridge.recorder import OutDirError, check_out_dir
+    from armbridge.recorder import OutDirError, check_out_dir
     try:
         out_dir = check_out_dir(args.out or config.recording.dir, config.recording.min_free_bytes)
     except OutDirError as err:
@@ -133,7 +133,7 @@ def cli(argv: list[str], prog: str = "armbridge demo") -> int:
 
 def _scenario_duration(name: str) -> float:
     try:
-        from firmware_sim.scenarios import get_scenario
+        from armbridge.firmware_sim.scenarios import get_scenario
         return float(get_scenario(name).duration_s) + 0.5  # + the time to connect
     except Exception:  # unknown scenario or bad file: the simulator will say so; run a default time
         return 20.0

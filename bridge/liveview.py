@@ -188,7 +188,7 @@ class LiveView:
             self.logged += 1
 
     def _log_tick(self, rr, t_ns: int, joints, out) -> None:
-        from bridge.synergy import frames
+        from armbridge.synergy import frames
 
         rec = self._rec
         rec.set_time("time", timestamp=np.datetime64(int(t_ns), "ns"))

@@ -1,12 +1,12 @@
 """What a recording holds, built in one place: pure functions from a tick's data to the typed topics'
-messages, and the recording's metadata, used by the daemon (bridge.daemon.loop) and by replay's what-if
-recordings (bridge.offline.replay), so the two cannot drift apart.
+messages, and the recording's metadata, used by the daemon (armbridge.daemon.loop) and by replay's what-if
+recordings (armbridge.offline.replay), so the two cannot drift apart.
 
     for topic, log_time_ns, message, publish_time_ns in tick_messages(js, sample, out, ...):
         recorder.write(topic, log_time_ns, message, publish_time_ns=publish_time_ns)
 
-bridge.topics holds the names and schemas, logs/README.md what every field means. Floats that may be
-non-finite are left to the encoder (bridge.topics.encode writes them as null).
+armbridge.topics holds the names and schemas, logs/README.md what every field means. Floats that may be
+non-finite are left to the encoder (armbridge.topics.encode writes them as null).
 """
 
 from __future__ import annotations
@@ -15,10 +15,10 @@ import json
 import math
 from typing import Iterator
 
-from bridge import __version__, topics
-from bridge.config import to_toml
-from bridge.synergy import FRAME_NAMES, MovementType, relative_frames
-from drivers.dialect import dialect_hash
+from armbridge import __version__, topics
+from armbridge.config import to_toml
+from armbridge.synergy import FRAME_NAMES, MovementType, relative_frames
+from armbridge.drivers.dialect import dialect_hash
 
 MEMORY_KEYS = ("phi", "theta", "alpha_s", "gamma_w")
 REFERENCE_KEYS = ("alpha_s", "gamma_w")
@@ -48,7 +48,7 @@ def _num(x):
 
 # ---- one tick --------------------------------------------------------------------------------------
 def joint_state(js) -> dict:
-    """/arm/joint_state of a drivers.motor_controller.JointState."""
+    """/arm/joint_state of a armbridge.drivers.motor_controller.JointState."""
     pos, vel = js.position_rad, js.velocity_rad_s
     return {"seq": js.seq, "t_device": topics.seconds_nanos(js.time_ns), "position": list(pos[:5]),
             "velocity": list(vel[:5]), "s4_position": pos[5], "s4_velocity": float(vel[5]),
@@ -61,7 +61,7 @@ def setpoint(seq: int, state_seq: int, velocity, zero: bool) -> dict:
 
 
 def patient_signals(sample, out) -> dict:
-    """/patient/signals: a drivers.transducer_board sample and what the synergy level made of it."""
+    """/patient/signals: a armbridge.drivers.transducer_board sample and what the synergy level made of it."""
     return {"seq": sample.seq, "t_device": topics.seconds_nanos(sample.time_ns), "raw": list(sample.channels),
             "u": [float(x) for x in out.u], "v_w": float(out.v_w), "phi": float(out.phi),
             "theta": float(out.theta), "buttons": sample.buttons, "selector": movement_name(sample.selector),
@@ -76,13 +76,13 @@ def _status(mode: str, memory, references, wrist_velocity, scale, limit: str, re
 
 
 def synergy_status(out) -> dict:
-    """/synergy/status of one bridge.synergy.SynergyOutput."""
+    """/synergy/status of one armbridge.synergy.SynergyOutput."""
     return _status(movement_name(out.mode), out.memory or {}, out.references or {}, out.wrist_velocity,
                    out.scale, out.limit, out.reason)
 
 
 def synergy_status_rows(outs: dict) -> Iterator[dict]:
-    """/synergy/status of each tick of bridge.synergy.step_batch's named output arrays: the same messages
+    """/synergy/status of each tick of armbridge.synergy.step_batch's named output arrays: the same messages
     `synergy_status` makes of the same ticks stepped one by one."""
     for k in range(len(outs["mode"])):
         yield _status(movement_name(int(outs["mode"][k])),
@@ -114,7 +114,7 @@ def tick_messages(js, sample, out, *, seq: int, velocity, active: bool, t_rx_ns:
 
 def frame_transforms(q, geometry, t_ns: int) -> dict:
     """/tf: the arm as a foxglove.FrameTransforms chain world -> s1 -> ... -> hand at joint angles q
-    (bridge.synergy.relative_frames), stamped t_ns."""
+    (armbridge.synergy.relative_frames), stamped t_ns."""
     rel_p, quats = relative_frames(q, geometry)
     quats = quats.tolist()
     rel_p = rel_p.tolist()
@@ -128,19 +128,19 @@ def frame_transforms(q, geometry, t_ns: int) -> dict:
 
 # ---- events and counters ---------------------------------------------------------------------------
 def bridge_state(t) -> dict:
-    """/bridge/state of a bridge.daemon.safety.Transition."""
+    """/bridge/state of a armbridge.daemon.safety.Transition."""
     return {"state": t.state.value, "previous": t.previous.value, "event": t.event, "reason": t.reason}
 
 
 def link_stats(name: str, up: bool, st, *, dropped_by_recorder: int, stale_rejects: int,
                rate_limited: int) -> dict:
-    """/link/stats of one link: its drivers.link counters `st` and the daemon's own counts for it."""
+    """/link/stats of one link: its armbridge.drivers.link counters `st` and the daemon's own counts for it."""
     return {"link": name, "up": bool(up), "bytes_in": st.bytes_in, "bytes_out": st.bytes_out,
             "frames_in": st.frames_in, "frames_out": st.frames_out, "crc_errors": st.crc_errors,
             "seq_gaps": st.seq_gaps, "signature_rejects": st.signature_rejects,
             "reconnects": st.reconnects, "dropped_by_recorder": dropped_by_recorder,
             "stale_rejects": stale_rejects, "rate_limited": rate_limited,
-            "arrival": st.arrival}  # drivers.arrival: inter-arrival statistics, bursty delivery named
+            "arrival": st.arrival}  # armbridge.drivers.arrival: inter-arrival statistics, bursty delivery named
 
 
 # ---- the recording's metadata and attachment ---------------------------------------------------------

@@ -22,16 +22,16 @@ import math
 from pathlib import Path
 from typing import Any
 
-from drivers.names import MovementType
+from armbridge.drivers.names import MovementType
 
 # ---- topic names -----------------------------------------------------------------------------------
 MAVLINK_PREFIX = "/mavlink/"
 MAVLINK_RX_PREFIX = MAVLINK_PREFIX + "rx/"
 MAVLINK_TX_PREFIX = MAVLINK_PREFIX + "tx/"
-#: Every raw-frame topic, as a pattern for bridge.offline.recording.load_session(topics=...).
+#: Every raw-frame topic, as a pattern for armbridge.offline.recording.load_session(topics=...).
 RAW_TOPICS = MAVLINK_PREFIX + "*"
 MAVLINK_ENCODING = "mavlink"
-#: Channel metadata of a raw channel whose MCAP `sequence` is the link's read id (drivers.link.Link.read_id:
+#: Channel metadata of a raw channel whose MCAP `sequence` is the link's read id (armbridge.drivers.link.Link.read_id:
 #: frames of one read share it) rather than a per-topic counter (recordings made before the link's tap).
 RAW_READ_ID_METADATA = {"sequence": "read_id"}
 
@@ -225,7 +225,7 @@ LINK_STATS_SCHEMA = _obj("armbridge.LinkStats", "Link counters, 1 Hz per link (c
                           "device time frozen, backwards or jumping)"),
     "rate_limited": _int("frames read but not acted on because this link exceeded its command rate"),
     "arrival": {"type": "object", "description": "inter-arrival statistics of the link's last reads and the "
-                "bursty-delivery verdict (drivers.arrival.ArrivalSummary: reads, gap_p50_us, gap_p90_us, "
+                "bursty-delivery verdict (armbridge.drivers.arrival.ArrivalSummary: reads, gap_p50_us, gap_p90_us, "
                 "frames_per_read_p50, bytes_per_read_p50, bursty, burst_ms, message, run_wait_per_read_us, cause)"},
 })
 LINK_STATS_SCHEMA["required"].remove("arrival")  # recordings made before it have none
@@ -364,7 +364,7 @@ def message_time_ns(topic: str, message: dict, field: str) -> int | None:
 
 
 def ns_columns(topic: str, cols: dict) -> dict:
-    """Columns of one topic (as bridge.offline.recording.load_session makes them: a time object becomes "f.sec" and
+    """Columns of one topic (as armbridge.offline.recording.load_session makes them: a time object becomes "f.sec" and
     "f.nsec") with each absolute time as one int64 ns column under its TIME_FIELDS name, in the time
     object's place, for files of either form. A message without the time gets NaN (the column is then
     float64)."""

@@ -18,9 +18,9 @@ import logging
 import math
 from typing import Sequence
 
-from drivers import armlink
-from drivers.dialect import JOINT_SLOTS
-from drivers.motor_controller import EncoderCalibration, calibrations
+from armbridge.drivers import armlink
+from armbridge.drivers.dialect import JOINT_SLOTS
+from armbridge.drivers.motor_controller import EncoderCalibration, calibrations
 
 log = logging.getLogger(__name__)
 
@@ -47,7 +47,7 @@ def _fmt(v: float, signed: bool = False) -> str:
 
 class CalibrationCheck:
     """Which of the controller's ENC_* parameters have arrived, and whether they agree with `host_cal`
-    (one EncoderCalibration per slot, in drivers.dialect.JOINT_SLOTS order)."""
+    (one EncoderCalibration per slot, in armbridge.drivers.dialect.JOINT_SLOTS order)."""
 
     def __init__(self, host_cal: Sequence[EncoderCalibration], rel_tol: float = REL_TOL):
         self.host = calibrations(host_cal)

@@ -10,7 +10,7 @@ every message of the dialect; tests/test_codec_resync.py that its resync on dama
 frame for frame what the generated parser does, but for its one intended difference (a broken candidate
 frame is rescanned from the byte after its start marker).
 
-It is the host's codec (drivers.signing.ArmlinkMAVLink builds on `FastMAVLink`, under every link). The
+It is the host's codec (armbridge.drivers.signing.ArmlinkMAVLink builds on `FastMAVLink`, under every link). The
 firmware simulator and its scripted test host deliberately use the generated code instead
 (firmware_sim/wire.py), so a bug here cannot hide behind the same bug on the other side
 (docs/interfaces.md, "Host/simulator boundary"). Signature policy is not here either: it is separate
@@ -33,7 +33,7 @@ from __future__ import annotations
 import struct
 from typing import NamedTuple
 
-from drivers import armlink
+from armbridge.drivers import armlink
 
 # Kinds of rejected input, attached as `_kind` to the MAVLink_bad_data the codec returns.
 KIND_NOISE = "noise"          # bytes before any start marker
@@ -87,7 +87,7 @@ class FrameHeader(NamedTuple):
 
     @property
     def source(self) -> tuple[int, int]:
-        """(sysid, compid) of the sender, as drivers.names spells components."""
+        """(sysid, compid) of the sender, as armbridge.drivers.names spells components."""
         return self.sysid, self.compid
 
 
@@ -129,7 +129,7 @@ class FrameSignature(NamedTuple):
     """The signature block at the end of a signed MAVLink 2 frame."""
 
     link_id: int
-    timestamp: int        # 10 us units since 2015-01-01 (drivers.signing.signing_timestamp_now)
+    timestamp: int        # 10 us units since 2015-01-01 (armbridge.drivers.signing.signing_timestamp_now)
     signature: bytes      # 6 bytes: the first 6 of sha256(key + the frame up to this field)
 
 

@@ -1,7 +1,7 @@
 """The link layer: one MAVLink 2 stream over serial, UDP, TCP or an in-process pair, chosen by URL.
 
-    from drivers.link import open_link
-    with open_link("serial:///dev/ttyUSB0?baud=921600") as link:   # as drivers.names.HOST
+    from armbridge.drivers.link import open_link
+    with open_link("serial:///dev/ttyUSB0?baud=921600") as link:   # as armbridge.drivers.names.HOST
         link.send(msg)                    # -> Sent(raw, t_ns, written)
         rx = link.recv(timeout=0.01)      # -> Received(msg, raw, t_ns, signed) or None
         link.stats, link.is_up(), link.peers
@@ -11,7 +11,7 @@ Design (python-can style): `Link` is a small abstract class; each URL scheme has
 `drivers/transports/` implementing a handful of private hooks (`_open_transport`, `_close_transport`,
 `_fileno`, `_read`, `_write`). There is no background thread: `recv()` waits on the file descriptor
 with select(), reads what is there with os.read / sock.recv, and decodes it with the dialect's
-`parse_buffer` (through `drivers.signing.ArmlinkMAVLink`, which verifies signatures properly and
+`parse_buffer` (through `armbridge.drivers.signing.ArmlinkMAVLink`, which verifies signatures properly and
 re-synchronises after bad frames). Heartbeats go out from within `send()` / `recv()` when due.
 
 After `open()` nothing raises into the caller's loop: a vanished device or a dropped connection is a
@@ -46,10 +46,10 @@ import urllib.parse
 from dataclasses import dataclass, field
 from typing import Callable, Iterator
 
-from drivers import armlink, codec
-from drivers.names import HOST
-from drivers.arrival import ArrivalMonitor
-from drivers.signing import (KIND_FRAME, KIND_NOISE, KIND_SIGNATURE, KIND_UNKNOWN, KIND_UNSIGNED,
+from armbridge.drivers import armlink, codec
+from armbridge.drivers.names import HOST
+from armbridge.drivers.arrival import ArrivalMonitor
+from armbridge.drivers.signing import (KIND_FRAME, KIND_NOISE, KIND_SIGNATURE, KIND_UNKNOWN, KIND_UNSIGNED,
                              ArmlinkMAVLink, SigningConfig, SigningError, signing_timestamp_now)
 
 logger = logging.getLogger(__name__)
@@ -144,7 +144,7 @@ class LinkStats:
     link_down_events: int = 0
     reconnects: int = 0
     tap_errors: int = 0              # calls of a tap (add_tap) that raised; the frame itself went through
-    # inter-arrival statistics of the last reads and the bursty-delivery verdict (drivers.arrival)
+    # inter-arrival statistics of the last reads and the bursty-delivery verdict (armbridge.drivers.arrival)
     arrival: dict = field(default_factory=dict)
     seq_gaps_by_component: dict = field(default_factory=dict)   # (sysid, compid) -> gaps
     last_heard_ns: dict = field(default_factory=dict)           # (sysid, compid) -> the link's clock, ns
@@ -155,11 +155,11 @@ class LinkStats:
 
 #: scheme -> (module, class). A bare path (no scheme) is the serial handler.
 SCHEMES = {
-    "serial": ("drivers.transports.serial", "SerialLink"),
-    "udp": ("drivers.transports.udp", "UdpLink"),
-    "tcp": ("drivers.transports.tcp", "TcpLink"),
-    "loop": ("drivers.transports.loop", "LoopLink"),
-    "fd": ("drivers.transports.fd", "FdLink"),
+    "serial": ("armbridge.drivers.transports.serial", "SerialLink"),
+    "udp": ("armbridge.drivers.transports.udp", "UdpLink"),
+    "tcp": ("armbridge.drivers.transports.tcp", "TcpLink"),
+    "loop": ("armbridge.drivers.transports.loop", "LoopLink"),
+    "fd": ("armbridge.drivers.transports.fd", "FdLink"),
 }
 
 
@@ -329,7 +329,7 @@ class Link(abc.ABC):
                  clock_ns: Callable[[], int] | None = None) -> None:
         self.url = url
         # host time stamped on frames in and out (Received.t_ns, Sent.t_ns); the daemon passes its
-        # monotonic bridge.daemon.clock.Clock.host_ns so a wall-clock step cannot age or freshen a frame
+        # monotonic armbridge.daemon.clock.Clock.host_ns so a wall-clock step cannot age or freshen a frame
         self._clock_ns: Callable[[], int] = clock_ns or time.time_ns
         self.name = name or url
         self._parsed = parse_url(url, self.url_options)

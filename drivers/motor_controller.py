@@ -16,10 +16,10 @@ import time
 from dataclasses import dataclass
 from typing import Callable, Sequence
 
-from drivers import armlink
-from drivers.dialect import N_SLOTS
-from drivers.link import Link, LinkTimeoutError, Received, Sent
-from drivers.names import MOTOR_CONTROLLER
+from armbridge.drivers import armlink
+from armbridge.drivers.dialect import N_SLOTS
+from armbridge.drivers.link import Link, LinkTimeoutError, Received, Sent
+from armbridge.drivers.names import MOTOR_CONTROLLER
 
 logger = logging.getLogger(__name__)
 

@@ -7,7 +7,7 @@ process, the offline tools and the simulator import this module without pulling 
 or numba. tests/test_names.py checks them against the dialect (MAV_COMP_ID_*, ARM_SELECTOR_*) and that no
 other module spells one of them out again.
 
-    from drivers.names import HOST, MOTOR_CONTROLLER, MovementType
+    from armbridge.drivers.names import HOST, MOTOR_CONTROLLER, MovementType
     open_link(url, source_system=HOST.sysid, source_component=HOST.compid)
     if (msg.get_srcSystem(), msg.get_srcComponent()) == MOTOR_CONTROLLER: ...
 """
@@ -55,7 +55,7 @@ COMPONENTS: dict[str, ComponentId] = {
 class MovementType(enum.IntEnum):
     """The movement types of the artificial synergy level (bridge/synergy/switching.py says what each
     does); the values are ARM_SELECTOR's, the names are what /synergy/status and /patient/signals record.
-    bridge.synergy exports it as its own."""
+    armbridge.synergy exports it as its own."""
 
     STOP = 0
     TANGENTIAL = 1

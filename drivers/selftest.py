@@ -13,10 +13,10 @@ import os
 import time
 import tty
 
-from drivers import armlink
-from drivers.link import Link, open_link
-from drivers.names import HOST, MOTOR_CONTROLLER
-from drivers.signing import SigningConfig, KEY_LEN
+from armbridge.drivers import armlink
+from armbridge.drivers.link import Link, open_link
+from armbridge.drivers.names import HOST, MOTOR_CONTROLLER
+from armbridge.drivers.signing import SigningConfig, KEY_LEN
 
 
 def sample_messages() -> list[armlink.MAVLink_message]:

@@ -30,7 +30,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from drivers import armlink, codec
+from armbridge.drivers import armlink, codec
 
 logger = logging.getLogger(__name__)
 
@@ -41,7 +41,7 @@ DEFAULT_ALLOW_UNSIGNED = frozenset({"HEARTBEAT"})
 #: Never accepted unsigned while signing is on: a forged set-point moves the arm.
 NEVER_UNSIGNED = frozenset({"ARM_SETPOINT"})
 
-# Kinds of rejected input (drivers.codec tags each MAVLink_bad_data with one), re-exported here.
+# Kinds of rejected input (armbridge.drivers.codec tags each MAVLink_bad_data with one), re-exported here.
 KIND_NOISE, KIND_FRAME, KIND_UNKNOWN = codec.KIND_NOISE, codec.KIND_FRAME, codec.KIND_UNKNOWN
 KIND_SIGNATURE, KIND_UNSIGNED = codec.KIND_SIGNATURE, codec.KIND_UNSIGNED
 
@@ -177,7 +177,7 @@ class SigningConfig:
 
 
 class ArmlinkMAVLink(codec.FastMAVLink):
-    """The fast codec (drivers.codec: robust parsing, bad input tagged with `_kind`) with signature-first
+    """The fast codec (armbridge.drivers.codec: robust parsing, bad input tagged with `_kind`) with signature-first
     verification. With a key set, every frame goes through the generated decoder, which calls
     `check_signature` below."""
 

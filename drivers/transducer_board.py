@@ -5,9 +5,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from drivers import armlink
-from drivers.link import Link
-from drivers.names import TRANSDUCER_BOARD
+from armbridge.drivers import armlink
+from armbridge.drivers.link import Link
+from armbridge.drivers.names import TRANSDUCER_BOARD
 
 
 @dataclass(frozen=True)

@@ -14,13 +14,13 @@ import os
 import signal
 import sys
 
-from drivers.names import MOTOR_CONTROLLER, TRANSDUCER_BOARD
-from firmware_sim.params import ParamError
-from firmware_sim.rig import profile_names
-from firmware_sim.scenarios import ScenarioError, scenario_names
-from firmware_sim.signing import DEFAULT_ALLOW_UNSIGNED, KeyFileError, check_allow_unsigned, load_key
-from firmware_sim.simulator import DEFAULT_POSE, SimConfig, Simulator
-from firmware_sim.transport import TransportError
+from armbridge.drivers.names import MOTOR_CONTROLLER, TRANSDUCER_BOARD
+from armbridge.firmware_sim.params import ParamError
+from armbridge.firmware_sim.rig import profile_names
+from armbridge.firmware_sim.scenarios import ScenarioError, scenario_names
+from armbridge.firmware_sim.signing import DEFAULT_ALLOW_UNSIGNED, KeyFileError, check_allow_unsigned, load_key
+from armbridge.firmware_sim.simulator import DEFAULT_POSE, SimConfig, Simulator
+from armbridge.firmware_sim.transport import TransportError
 
 
 def _name_value(text: str) -> tuple[str, float]:

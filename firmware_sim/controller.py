@@ -26,13 +26,13 @@ import math
 from collections import Counter
 from typing import Sequence
 
-from drivers import armlink as al
-from drivers.names import MOTOR_CONTROLLER
-from firmware_sim import dynamics as dyn
-from firmware_sim.faults import JUMP_COUNTS, JUMP_PERIOD_FRAMES, FaultInjector
-from firmware_sim.params import SLOTS, ParamError, ParamTable
-from firmware_sim.plant import N_JOINTS, S4, Encoders, Plant, PlantParams, gravity_torques
-from firmware_sim.rig import PLAIN, JointEncoder
+from armbridge.drivers import armlink as al
+from armbridge.drivers.names import MOTOR_CONTROLLER
+from armbridge.firmware_sim import dynamics as dyn
+from armbridge.firmware_sim.faults import JUMP_COUNTS, JUMP_PERIOD_FRAMES, FaultInjector
+from armbridge.firmware_sim.params import SLOTS, ParamError, ParamTable
+from armbridge.firmware_sim.plant import N_JOINTS, S4, Encoders, Plant, PlantParams, gravity_torques
+from armbridge.firmware_sim.rig import PLAIN, JointEncoder
 
 log = logging.getLogger(__name__)
 
@@ -92,7 +92,7 @@ class MotorController:
     def __init__(self, params: ParamTable, faults: FaultInjector, q0: list[float], *,
                  s4_actuated: bool = False, encoders: Sequence[JointEncoder] = PLAIN.joints,
                  calibration: Sequence[JointEncoder] | None = None, plant_params: PlantParams | None = None):
-        """`encoders`: the rig's encoders as mounted (firmware_sim.rig); `calibration`: the firmware's
+        """`encoders`: the rig's encoders as mounted (armbridge.firmware_sim.rig); `calibration`: the firmware's
         own idea of them, as flashed (None: right for the rig), which its ENC_* parameters report."""
         self.params = params
         self.faults = faults
@@ -105,7 +105,7 @@ class MotorController:
         self._k_own = [j.counts_per_rad for j in calibration] if calibration is not None else \
             list(self.encoders.counts_per_rad)
         self._ref_scale = [ko / km for ko, km in zip(self._k_own, self.encoders.counts_per_rad)]
-        # The regulators and the plant run in firmware_sim.dynamics, one compiled call per period; _x is
+        # The regulators and the plant run in armbridge.firmware_sim.dynamics, one compiled call per period; _x is
         # their state, _prm their parameters.
         self._x = dyn.new_state()
         # The plant's state is the first rows of the kernel's (its q, qd, at_low, at_high read it).

@@ -1,6 +1,6 @@
 """One stream period of the regulator level, compiled: PI regulators + plant for n internal steps.
 
-The laws are `firmware_sim.regulator.pi_update` and `firmware_sim.plant.gravity_into` / `plant_step`,
+The laws are `armbridge.firmware_sim.regulator.pi_update` and `armbridge.firmware_sim.plant.gravity_into` / `plant_step`,
 each in its own file; this kernel runs them for every joint and internal step of a period in one
 compiled call, because doing it from Python (PIRegulator and Plant objects, one call per joint and step)
 costs ~12 µs per 500 Hz period and the lockstep simulator's whole budget per period is ~50 µs.
@@ -8,7 +8,7 @@ tests/test_sim_dynamics.py checks that the kernel gives bit-identical trajectori
 from Python, over saturation, hard stops, the watchdog ramp, brakes and a stalled joint.
 
 Pure computation, no I/O. State and parameters are float64 arrays indexed [row, slot] (slots as in
-drivers.dialect.JOINT_SLOTS); the row names are below. SI units: rad, rad/s, N*m, kg*m^2, s.
+armbridge.drivers.dialect.JOINT_SLOTS); the row names are below. SI units: rad, rad/s, N*m, kg*m^2, s.
 """
 
 from __future__ import annotations
@@ -16,10 +16,10 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from drivers import armlink as al
-from firmware_sim import plant as _plant
-from firmware_sim.plant import N_JOINTS, PlantParams, gravity_into, plant_step
-from firmware_sim.regulator import pi_update
+from armbridge.drivers import armlink as al
+from armbridge.firmware_sim import plant as _plant
+from armbridge.firmware_sim.plant import N_JOINTS, PlantParams, gravity_into, plant_step
+from armbridge.firmware_sim.regulator import pi_update
 
 #: A joint counts as stalled when commanded faster than STALL_REF but moving slower than STALL_V for
 #: STALL_S (and not on a hard stop).

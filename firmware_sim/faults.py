@@ -14,7 +14,7 @@ from collections import Counter
 
 import numpy as np
 
-from firmware_sim.params import ParamTable
+from armbridge.firmware_sim.params import ParamTable
 
 log = logging.getLogger(__name__)
 

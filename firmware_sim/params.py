@@ -5,7 +5,7 @@ non-finite value, of an unknown name or of a read-only parameter is rejected (co
 known name the controller answers with the unchanged value so a ground station sees the set did not take.
 
 The controller's encoder calibration (ENC_CPR_, ENC_GEAR_, ENC_SIGN_, ENC_ZERO_<slot>) is read-only: it is
-the firmware's own (as flashed for the rig, firmware_sim.rig), reported so the host can check that its
+the firmware's own (as flashed for the rig, armbridge.firmware_sim.rig), reported so the host can check that its
 idea of each joint's sign, gear and zero agrees before it arms.
 """
 
@@ -42,7 +42,7 @@ class Param:
 
 def calibration_params(joints) -> list[Param]:
     """ENC_* (read-only) for one encoder calibration per slot (objects with counts_per_rev, gear_ratio,
-    sign, zero_offset, e.g. firmware_sim.rig.JointEncoder)."""
+    sign, zero_offset, e.g. armbridge.firmware_sim.rig.JointEncoder)."""
     ps: list[Param] = []
     for s, j in zip(SLOTS, joints, strict=True):
         ps += [

@@ -1,7 +1,7 @@
 """The arm's mechanics per joint: inertia, viscous and Coulomb friction, gravity, hard stops; encoders.
 
 Pure computation, no I/O; the laws are compiled (numba) so the simulator's period kernel
-(firmware_sim.dynamics) runs the very same code. Slots follow drivers.dialect.JOINT_SLOTS (0 S1 gamma_s, 1 S2 beta_s,
+(armbridge.firmware_sim.dynamics) runs the very same code. Slots follow armbridge.drivers.dialect.JOINT_SLOTS (0 S1 gamma_s, 1 S2 beta_s,
 2 S3 alpha_s, 3 E gamma_e, 4 W gamma_w, 5 S4). SI units: rad, rad/s, N*m, kg*m^2.
 
 Gravity: the body frame (Oxyz)_0 has z up (z_ow = -sin(beta_s)*R, so beta_s > 0 lowers the wrist, and
@@ -20,7 +20,7 @@ from typing import Sequence
 import numpy as np
 from numba import njit
 
-from firmware_sim.rig import PLAIN, JointEncoder
+from armbridge.firmware_sim.rig import PLAIN, JointEncoder
 
 A_PHALANX = 0.05   # m, shoulder phalanx length a
 L_SEGMENT = 0.30   # m, upper arm and forearm length l
@@ -128,7 +128,7 @@ def plant_step(q, qd, low, high, tau, grav, inertia, viscous, coulomb, pmin, pma
         qd[S4] = -0.5 * qd[E]
 
 
-# rows of a plant state array (shape (4, N_JOINTS)); firmware_sim.dynamics keeps the same rows first
+# rows of a plant state array (shape (4, N_JOINTS)); armbridge.firmware_sim.dynamics keeps the same rows first
 Q, QD, AT_LOW, AT_HIGH = range(4)
 
 
@@ -190,7 +190,7 @@ class Plant:
 
 
 class Encoders:
-    """Quantized joint encoders as mounted on the rig (firmware_sim.rig.JointEncoder, one per slot):
+    """Quantized joint encoders as mounted on the rig (armbridge.firmware_sim.rig.JointEncoder, one per slot):
     counts = zero_offset + round(sign * angle * counts_per_rev * gear_ratio / 2 pi).
 
     The velocity is the count difference over the sample period (counts/s), as firmware computes it.

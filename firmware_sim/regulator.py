@@ -5,7 +5,7 @@ the error would push it further into saturation, and while the joint sits on a h
 pushes into the stop. So a step that needs more than the torque limit does not wind the integrator up,
 and the response does not overshoot once the output leaves saturation.
 
-`pi_update` is the law, compiled (numba) so the simulator's period kernel (firmware_sim.dynamics) runs
+`pi_update` is the law, compiled (numba) so the simulator's period kernel (armbridge.firmware_sim.dynamics) runs
 the very same code; `PIRegulator` holds one joint's state for callers that step a joint by hand.
 """
 

@@ -1,13 +1,13 @@
 """The rig profile: how each joint's encoder is mounted on this (simulated) rig, the device side's own.
 
-Per joint slot (firmware_sim.params.SLOTS): counts per motor revolution, gear ratio (motor revolutions
+Per joint slot (armbridge.firmware_sim.params.SLOTS): counts per motor revolution, gear ratio (motor revolutions
 per joint revolution), direction sign (+1/-1) and the count at the joint's zero angle. The encoders report
 
     counts = zero_offset + round(sign * angle_rad * counts_per_rev * gear_ratio / 2 pi)
 
 and the motor controller's own calibration (its ENC_* parameters, read-only over the PARAM protocol)
 says the same unless it was flashed differently (SimConfig.flash, `armbridge sim --flash`): that is how a
-mis-flashed controller is simulated. Nothing here is shared with the host (bridge/, drivers.motor_controller):
+mis-flashed controller is simulated. Nothing here is shared with the host (bridge/, armbridge.drivers.motor_controller):
 the host must read these values back and agree, or refuse to arm.
 
 Profile file (TOML, docs/simulator.md):
@@ -30,7 +30,7 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
-from firmware_sim.params import SLOTS
+from armbridge.firmware_sim.params import SLOTS
 
 RIGS_DIR = Path(__file__).with_name("rigs")
 INT32_MAX = 2**31 - 1

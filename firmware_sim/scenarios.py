@@ -28,7 +28,7 @@ import math
 from dataclasses import dataclass
 from pathlib import Path
 
-from drivers.names import MovementType
+from armbridge.drivers.names import MovementType
 
 STOP, TANGENTIAL, TRANSLATORY, FIXED_HAND = (MovementType.STOP, MovementType.TANGENTIAL, MovementType.TRANSLATORY,
                                            MovementType.FIXED_HAND)

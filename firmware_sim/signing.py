@@ -1,6 +1,6 @@
 """MAVLink 2 signing in the simulated firmware: the key file, the incoming check, the stream timestamps.
 
-Written on the dialect alone (hashlib + `drivers.armlink`), not on the host's `drivers.signing`, so a
+Written on the dialect alone (hashlib + `armbridge.drivers.armlink`), not on the host's `armbridge.drivers.signing`, so a
 bug on one side cannot hide the same bug on the other.
 
 The check runs on every decoded frame (the codec itself decodes without a key, so a signed frame's
@@ -29,7 +29,7 @@ import struct
 import time
 from pathlib import Path
 
-from drivers import armlink as al
+from armbridge.drivers import armlink as al
 
 KEY_LEN = 32
 #: MAVLink signing timestamps count 10 us units since 2015-01-01 00:00:00 UTC.

@@ -37,18 +37,18 @@ import time
 from collections import Counter, deque
 from dataclasses import dataclass, field
 
-from drivers import armlink as al
-from drivers.names import MOTOR_CONTROLLER, TRANSDUCER_BOARD
-from firmware_sim import controller as ctl
-from firmware_sim import signing as sig
-from firmware_sim import wire
-from firmware_sim.controller import MotorController
-from firmware_sim.faults import FaultInjector
-from firmware_sim.params import ParamTable
-from firmware_sim.rig import RigProfile, get_rig_profile
-from firmware_sim.scenarios import Scenario, get_scenario
-from firmware_sim.transducer import TransducerBoard
-from firmware_sim.transport import TokenBucket, Transport, make_transport
+from armbridge.drivers import armlink as al
+from armbridge.drivers.names import MOTOR_CONTROLLER, TRANSDUCER_BOARD
+from armbridge.firmware_sim import controller as ctl
+from armbridge.firmware_sim import signing as sig
+from armbridge.firmware_sim import wire
+from armbridge.firmware_sim.controller import MotorController
+from armbridge.firmware_sim.faults import FaultInjector
+from armbridge.firmware_sim.params import ParamTable
+from armbridge.firmware_sim.rig import RigProfile, get_rig_profile
+from armbridge.firmware_sim.scenarios import Scenario, get_scenario
+from armbridge.firmware_sim.transducer import TransducerBoard
+from armbridge.firmware_sim.transport import TokenBucket, Transport, make_transport
 
 log = logging.getLogger(__name__)
 
@@ -77,7 +77,7 @@ class SimConfig:
     scenario: str | Scenario = "demo"      # built-in name, CSV/JSON path, or a Scenario
     initial_pose: tuple[float, ...] = DEFAULT_POSE
     s4_actuated: bool = False
-    # the rig's encoders (firmware_sim.rig): a built-in name (plain, bench-rig), a TOML file or a RigProfile
+    # the rig's encoders (armbridge.firmware_sim.rig): a built-in name (plain, bench-rig), a TOML file or a RigProfile
     rig_profile: str | RigProfile = "plain"
     # the controller's own calibration where it differs from the rig (a mis-flashed controller):
     # ENC_<CPR|GEAR|SIGN|ZERO>_<slot> -> value (--flash NAME=VALUE)
@@ -132,7 +132,7 @@ def _adapter(cfg: SimConfig):
     """The USB-serial adapter the config names (None: bytes reach the host as the UART pacing writes them)."""
     if cfg.adapter is None:
         return None
-    from firmware_sim.usb_serial import Adapter
+    from armbridge.firmware_sim.usb_serial import Adapter
     if cfg.lockstep:
         raise ValueError("a USB-serial adapter (--adapter) needs real-time mode, not --lockstep")
     if cfg.adapter not in ("ftdi", "cdc"):
@@ -225,7 +225,7 @@ class Simulator:
 
     def timing_status(self) -> dict:
         """The loop as this controller saw it: per period whether the answer to the previous state was in
-        force (`answers`: firmware_sim.controller.AnswerTiming), and the simulator's own lateness: stalls
+        force (`answers`: armbridge.firmware_sim.controller.AnswerTiming), and the simulator's own lateness: stalls
         (wakes more than a period late; the periods slept through ran silently) and how late each state
         went out after its due time (real time only)."""
         lat = self._late_hist

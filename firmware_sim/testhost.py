@@ -1,8 +1,8 @@
 """A minimal scripted host for tests and benchmarks, written directly on pymavlink's generated code
-(drivers.armlink, through firmware_sim.wire), never on the host's own codec.
+(armbridge.drivers.armlink, through armbridge.firmware_sim.wire), never on the host's own codec.
 
 It opens the simulator's device itself (a PTY path, `udp://HOST:PORT` or `tcp://HOST:PORT`) without
-drivers.link, so the simulator's tests exercise the simulator and nothing of the host's link layer.
+armbridge.drivers.link, so the simulator's tests exercise the simulator and nothing of the host's link layer.
 """
 
 from __future__ import annotations
@@ -14,9 +14,9 @@ import socket
 import time
 import tty
 
-from drivers import armlink as al
-from drivers.names import HOST, MOTOR_CONTROLLER
-from firmware_sim import wire
+from armbridge.drivers import armlink as al
+from armbridge.drivers.names import HOST, MOTOR_CONTROLLER
+from armbridge.firmware_sim import wire
 
 
 class HostGone(OSError):
@@ -200,7 +200,7 @@ class connected:
     device that has already sent its HEARTBEAT (so the simulator streams)."""
 
     def __init__(self, config=None):
-        from firmware_sim.simulator import SimConfig, Simulator  # late: keep this module light
+        from armbridge.firmware_sim.simulator import SimConfig, Simulator  # late: keep this module light
         self.sim = Simulator(config or SimConfig(lockstep=True))
         self.host = None
 

@@ -11,8 +11,8 @@ import math
 
 import numpy as np
 
-from drivers import armlink as al
-from firmware_sim.scenarios import Scenario
+from armbridge.drivers import armlink as al
+from armbridge.firmware_sim.scenarios import Scenario
 
 RAW_ZERO = 32768
 RAW_SCALE = 16384

@@ -1,6 +1,6 @@
 """The simulator's own byte transports (PTY, UDP, TCP) and the paced-UART token bucket.
 
-Deliberately independent of drivers.link: the host and the simulator must not share transport code.
+Deliberately independent of armbridge.drivers.link: the host and the simulator must not share transport code.
 
 Grammar (what `make_transport` takes):
   pty                      a fresh PTY pair; the slave path is the device (`device: /dev/pts/N`)
@@ -258,7 +258,7 @@ class TcpTransport(Transport):
 
 
 def make_transport(kind: str, link_path: str | None = None, port: int = 0, adapter=None) -> Transport:
-    """`adapter`: a firmware_sim.usb_serial.Adapter (or None) whose delivery shapes what the host reads."""
+    """`adapter`: a armbridge.firmware_sim.usb_serial.Adapter (or None) whose delivery shapes what the host reads."""
     if kind == "pty":
         t: Transport = PtyTransport(link_path)
     elif kind == "udp":

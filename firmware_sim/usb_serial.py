@@ -11,7 +11,7 @@ A UART delivers bytes as they cross the line; a USB-serial adapter delivers them
 
 Only the device -> host direction is shaped (what the host reads); the host's writes reach the device as
 before. Real time only: the clock is the monotonic clock. `ShapedTransport` wraps one of the
-simulator's transports (firmware_sim.transport); the simulator calls `pump()` from its loop and sleeps
+simulator's transports (armbridge.firmware_sim.transport); the simulator calls `pump()` from its loop and sleeps
 at most until the next release.
 """
 
@@ -22,7 +22,7 @@ import time
 from collections import deque
 from dataclasses import dataclass
 
-from firmware_sim.transport import Transport
+from armbridge.firmware_sim.transport import Transport
 
 FTDI_PACKET_BYTES = 62          # 64-byte full-speed packet minus 2 modem-status bytes
 FTDI_LATENCY_TIMER_S = 0.016    # the chip's default
@@ -156,7 +156,7 @@ class Adapter:
         raise ValueError(f"unknown USB-serial adapter {self.kind!r} (ftdi, cdc)")
 
     def wrap(self, transport: Transport) -> "ShapedTransport":
-        """The hook firmware_sim.transport.make_transport calls."""
+        """The hook armbridge.firmware_sim.transport.make_transport calls."""
         return ShapedTransport(transport, self)
 
     def describe(self) -> str:

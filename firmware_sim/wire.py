@@ -15,7 +15,7 @@ firmware_sim/signing.py).
 
 from __future__ import annotations
 
-from drivers import armlink as al
+from armbridge.drivers import armlink as al
 
 
 def parser(sysid: int = 1, compid: int = 0) -> al.MAVLink:

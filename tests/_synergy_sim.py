@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from bridge.synergy import SynergyInputs, SynergyState, step
+from armbridge.synergy import SynergyInputs, SynergyState, step
 
 
 def raw_from_u(u1, u2, u3, u4=0.0):

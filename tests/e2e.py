@@ -17,9 +17,9 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 
-from bridge.demo import SimulatorProcess
+from armbridge.demo import SimulatorProcess
 
-ARMBRIDGE = [sys.executable, "-m", "bridge.cli"]
+ARMBRIDGE = [sys.executable, "-m", "armbridge.cli"]
 
 #: Thresholds relaxed for a loaded CI machine: staleness is tested on purpose, not by accident.
 RELAXED_CONFIG = """
@@ -175,7 +175,7 @@ def run_session(tmp: Path, *, scenario: str = "demo", duration: float | None = N
                 sim_extra: list | None = None, daemon_extra: list | None = None, seed: int = 1,
                 rate: float = 250.0, config_base: str = RELAXED_CONFIG) -> tuple[Rec, DaemonProcess, int]:
     """Simulator + daemon as processes for `duration` s (default: the scenario's); returns the recording."""
-    from firmware_sim.scenarios import get_scenario
+    from armbridge.firmware_sim.scenarios import get_scenario
 
     if duration is None:
         duration = get_scenario(scenario).duration_s + 0.5

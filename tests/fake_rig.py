@@ -23,7 +23,7 @@ import threading
 import time
 import tty
 
-from drivers import armlink as al
+from armbridge.drivers import armlink as al
 
 COUNTS_PER_RAD = 4096 * 100 / (2 * math.pi)   # the host's default calibration
 Q0 = (0.0, -0.3, 0.2, 1.5, 0.3, -0.75)

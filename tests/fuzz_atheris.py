@@ -8,7 +8,7 @@ Targets (the same properties as tests/test_fuzz.py, see docs/fuzzing.md):
     link      the link's receive path (Link._feed: the verified codec + counters) on arbitrary bytes fed in
               two pieces; asserts nothing raises and every byte is accounted for
     signed    the same with signing on: no ARM_SETPOINT is ever accepted without a valid signature
-    config    bridge.config.load_config on arbitrary file contents: a Config or a ConfigError naming the file
+    config    armbridge.config.load_config on arbitrary file contents: a Config or a ConfigError naming the file
     sim       the firmware simulator's controller: bytes decoded by the simulator's parser, every decoded
               message handed to MotorController.handle(); params stay finite and in range
     mcap      recover / read_messages_tolerant / load_session on arbitrary bytes behind the MCAP magic
@@ -38,17 +38,17 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 with atheris.instrument_imports():
-    from drivers import armlink as al
-    from drivers import signing as _signing  # noqa: F401 - instrumented for coverage
-    from drivers.link import open_link
-    from drivers.signing import SigningConfig
-    from bridge import config as _config
-    from bridge.recorder import recover as _recover
-    from bridge.recorder.scan import MAGIC as _MAGIC
-    from firmware_sim import controller as _controller, params as _params
-    from firmware_sim.faults import FaultInjector
+    from armbridge.drivers import armlink as al
+    from armbridge.drivers import signing as _signing  # noqa: F401 - instrumented for coverage
+    from armbridge.drivers.link import open_link
+    from armbridge.drivers.signing import SigningConfig
+    from armbridge import config as _config
+    from armbridge.recorder import recover as _recover
+    from armbridge.recorder.scan import MAGIC as _MAGIC
+    from armbridge.firmware_sim import controller as _controller, params as _params
+    from armbridge.firmware_sim.faults import FaultInjector
     try:
-        from bridge.offline import recording as _recording
+        from armbridge.offline import recording as _recording
     except ImportError:  # pragma: no cover - not yet in the tree
         _recording = None
 
@@ -180,7 +180,7 @@ TARGETS = {"link": fuzz_link, "signed": fuzz_signed, "config": fuzz_config, "sim
 
 def write_corpus(root: Path) -> None:
     """A few valid inputs per target, so the fuzzer starts from the interesting structure."""
-    from bridge.recorder import RecorderConfig, ThreadRecorder
+    from armbridge.recorder import RecorderConfig, ThreadRecorder
     mav = al.MAVLink(None, 1, 1)
     frames = [al.MAVLink_heartbeat_message(0, 8, 0, 0, 3, 3),
               al.MAVLink_arm_setpoint_message(1, 2, [0.1] * 6, 3, 4, 1, 1),

@@ -10,9 +10,9 @@ import threading
 import time
 import tty
 
-from drivers import armlink
-from drivers.link import Link, open_link
-from drivers.signing import signing_timestamp_now
+from armbridge.drivers import armlink
+from armbridge.drivers.link import Link, open_link
+from armbridge.drivers.signing import signing_timestamp_now
 
 
 def open_fds() -> set[int]:
@@ -151,7 +151,7 @@ def make_transport(kind: str, **link_kwargs) -> tuple[Link, RawPeer]:
             srv.close()
         return link, SockPeer(conn)
     if kind == "loop":
-        from drivers.transports import loop
+        from armbridge.drivers.transports import loop
         name = f"conformance-{time.monotonic_ns()}"
         link = open_link(f"loop://{name}", **link_kwargs).open()
         with loop._registry_lock:

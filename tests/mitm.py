@@ -5,8 +5,8 @@ attacked on its way.
     the simulator's PTY  <-> parse (pymavlink, generated) <->  a fresh PTY pair (the daemon opens the
     (or any fd)              log, attacks, forward raw         slave path) or a UDP socket
 
-The attacker's view of the bytes is pymavlink's own generated parser (`drivers.armlink.MAVLink` with
-robust parsing), never the host's fast codec (`drivers.codec`): a defect in the host's framing must
+The attacker's view of the bytes is pymavlink's own generated parser (`armbridge.drivers.armlink.MAVLink` with
+robust parsing), never the host's fast codec (`armbridge.drivers.codec`): a defect in the host's framing must
 not hide the same defect in the attacker. Every byte read is forwarded exactly once unless an attack
 says otherwise: valid frames one by one (`get_msgbuf()`), junk as the bad-data chunks pymavlink cuts.
 
@@ -37,8 +37,8 @@ import tty
 from dataclasses import dataclass, field
 from typing import Callable
 
-from drivers import armlink
-from drivers.names import HOST, MOTOR_CONTROLLER as CONTROLLER, TRANSDUCER_BOARD as BOARD
+from armbridge.drivers import armlink
+from armbridge.drivers.names import HOST, MOTOR_CONTROLLER as CONTROLLER, TRANSDUCER_BOARD as BOARD
 
 TO_DAEMON = "to_daemon"
 TO_SIM = "to_sim"

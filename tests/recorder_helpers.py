@@ -10,7 +10,7 @@ from pathlib import Path
 
 from mcap.reader import NonSeekingReader, SeekingReader
 
-from bridge import topics
+from armbridge import topics
 
 READERS = [SeekingReader, NonSeekingReader]
 METADATA = {

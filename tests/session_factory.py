@@ -19,7 +19,7 @@ next state's measured velocity plus a known per-slot bias (tracking error), a fe
 two constraints limit for known tick ranges, and both links publish 1 Hz counters with CRC errors,
 sequence gaps and a reconnect.
 
-Written with mcap's Writer directly (JSON + jsonschema, raw MAVLink 2 frames made by drivers.armlink).
+Written with mcap's Writer directly (JSON + jsonschema, raw MAVLink 2 frames made by armbridge.drivers.armlink).
 Used by tests and by bench/bench_analysis.py.
 """
 
@@ -33,9 +33,9 @@ from pathlib import Path
 import numpy as np
 from mcap.writer import CompressionType, Writer
 
-from bridge.topics import seconds_nanos
-from drivers import armlink
-from drivers.names import MovementType
+from armbridge.topics import seconds_nanos
+from armbridge.drivers import armlink
+from armbridge.drivers.names import MovementType
 
 A_M = 0.04  # shoulder phalanx length a, m
 L_M = 0.28  # upper arm / forearm length l, m

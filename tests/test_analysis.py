@@ -14,9 +14,9 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 
-from bridge.topics import JOINT_STATE, message_time_ns
-from bridge.offline.analysis import analyze
-from bridge.offline.recording import load_session
+from armbridge.topics import JOINT_STATE, message_time_ns
+from armbridge.offline.analysis import analyze
+from armbridge.offline.recording import load_session
 from session_factory import A_M, L_M, SessionSpec, write_session
 
 ARMBRIDGE = str(Path(sys.executable).with_name("armbridge"))

@@ -25,9 +25,9 @@ from pathlib import Path
 import pytest
 from mcap.reader import make_reader
 
-from bridge.demo import SimulatorProcess
-from drivers import armlink as al
-from drivers.signing import SigningConfig, write_key
+from armbridge.demo import SimulatorProcess
+from armbridge.drivers import armlink as al
+from armbridge.drivers.signing import SigningConfig, write_key
 from tests.e2e import (ARMBRIDGE, RELAXED_CONFIG, DaemonProcess, read_recording, recordings, wait_for,
                        write_config)
 from tests.link_helpers import Packer, free_udp_port, make_transport, recv_n
@@ -126,10 +126,10 @@ def udp_sim(tmp: Path, scenario: Path, key: Path | None = None):
 @contextmanager
 def in_process_daemon(tmp: Path, link_url: str, extra_toml: str = "", operator_port: int | None = None,
                       duration_s: float = 30.0):
-    """bridge.daemon.Daemon over a real UDP link, run on a thread; yields it once its links are open.
+    """armbridge.daemon.Daemon over a real UDP link, run on a thread; yields it once its links are open.
     On exit it stops, and `daemon.recording` is the recording read back."""
-    from bridge.config import from_mapping
-    from bridge.daemon import Daemon
+    from armbridge.config import from_mapping
+    from armbridge.daemon import Daemon
 
     text = RELAXED_CONFIG + "\n" + extra_toml
     config = from_mapping(tomllib.loads(text), source="test.toml", text=text)
@@ -284,7 +284,7 @@ def test_unsigned_heartbeat_claiming_disabled_does_not_fault_a_signed_active_rig
     assert delivered > len(sent) // 2, f"only {delivered}/{len(sent)} forged heartbeats reached the daemon"
     assert not [s for s in d.recording.states() if s["state"] == "FAULT"]
     # replay applies the daemon's rule (unsigned frames drive nothing) and stays bit-exact
-    r = subprocess.run([sys.executable, "-m", "bridge.cli", "replay", str(d.recording.path)],
+    r = subprocess.run([sys.executable, "-m", "armbridge.cli", "replay", str(d.recording.path)],
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 0 and "bit-identical" in r.stdout, r.stdout + r.stderr
 
@@ -361,7 +361,7 @@ def test_armbridge_arm_with_the_key_arms_a_signed_rig_and_disarm_disarms(signed_
 # --- the link tells whether a frame was signed ---------------------------------------------------
 
 def test_received_says_whether_the_signature_was_verified():
-    """drivers.link.Received.signed: True only for a frame whose signature verified against the link's key;
+    """armbridge.drivers.link.Received.signed: True only for a frame whose signature verified against the link's key;
     an unsigned HEARTBEAT the policy lets through is False; a signed frame on a link without a key is
     False (nothing verified it). On 8161f93 Received has no such field: the daemon could not tell."""
     hb = al.MAVLink_heartbeat_message(al.MAV_TYPE_GENERIC, al.MAV_AUTOPILOT_INVALID, 0, 1, 4, 3)
@@ -392,7 +392,7 @@ DECISION_MESSAGES = ["COMMAND_LONG", "ARM_TRANSDUCER", "ARM_JOINT_STATE", "ARM_C
 def test_allow_unsigned_refuses_every_message_that_drives_a_decision(tmp_path, name):
     """`[signing] allow_unsigned` naming a message the daemon acts on is a ConfigError naming the key and
     the message. On 8161f93 only ARM_SETPOINT was refused; the others loaded."""
-    from bridge.config import ConfigError, load_config
+    from armbridge.config import ConfigError, load_config
     p = tmp_path / "au.toml"
     p.write_text(f'[signing]\nallow_unsigned = ["HEARTBEAT", "{name.lower()}"]\n')
     with pytest.raises(ConfigError, match=rf"\[signing\] allow_unsigned\[1\]: {name} is never accepted "
@@ -419,7 +419,7 @@ def test_check_config_refuses_command_long_in_allow_unsigned(tmp_path):
     ("cli_senders = [[255, 190]]", "sender [255, 190] is in both cli_senders and command_senders"),
 ])
 def test_commands_section_is_validated(tmp_path, toml, words):
-    from bridge.config import ConfigError, load_config
+    from armbridge.config import ConfigError, load_config
     p = tmp_path / "c.toml"
     p.write_text(f"[commands]\n{toml}\n")
     with pytest.raises(ConfigError) as info:
@@ -428,9 +428,9 @@ def test_commands_section_is_validated(tmp_path, toml, words):
 
 
 def test_command_source_comes_from_link_and_sender_only():
-    """bridge.daemon.authority.command_source: the arm source of a (link, sender), or None and why."""
-    from bridge.daemon.authority import command_source, trusted
-    from bridge.config import CommandsConfig
+    """armbridge.daemon.authority.command_source: the arm source of a (link, sender), or None and why."""
+    from armbridge.daemon.authority import command_source, trusted
+    from armbridge.config import CommandsConfig
     c = CommandsConfig()
     assert command_source(c, "operator", CLI_IDS) == ("cli", "")
     assert command_source(c, "operator", GROUND_STATION) == ("command", "")
@@ -446,7 +446,7 @@ def test_command_source_comes_from_link_and_sender_only():
 def test_the_cli_finds_the_daemon_and_the_key_from_its_config(tmp_path):
     """`armbridge arm --config F`: the key from [signing] key_file, the address from [links] operator
     without `listen`."""
-    from bridge.daemon.operator import _client_url, _target
+    from armbridge.daemon.operator import _client_url, _target
     key = _key_file(tmp_path)
     p = tmp_path / "c.toml"
     p.write_text(f'[links]\noperator = "udp://127.0.0.1:14999?listen=1"\n[signing]\nkey_file = "{key}"\n')
@@ -509,7 +509,7 @@ def test_check_config_and_run_refuse_the_same_bad_key_file_with_the_same_line(tm
     ("serial:///dev/ttyUSB0?baud=0", "[links] arm", "baud must be positive"),
 ])
 def test_check_config_and_run_refuse_the_same_bad_link_url(tmp_path, url, key, words):
-    """The URL goes through the link handler's own parsing (drivers.link.check_url) in both. On 8161f93
+    """The URL goes through the link handler's own parsing (armbridge.drivers.link.check_url) in both. On 8161f93
     `--check-config` said OK."""
     cfg = tmp_path / "rig.toml"
     cfg.write_text(f'[links]\narm = "{url}"\n')
@@ -549,7 +549,7 @@ def test_check_config_accepts_a_good_signed_config_and_prints_warnings(tmp_path)
 
 def test_a_huge_key_file_is_refused_without_reading_it(tmp_path):
     """Size is checked before reading: a 1 GiB sparse file is refused at once."""
-    from drivers.signing import SigningError, load_key
+    from armbridge.drivers.signing import SigningError, load_key
     p = tmp_path / "huge.key"
     with open(p, "wb") as f:
         f.truncate(1 << 30)

@@ -15,14 +15,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from bridge.calibrate import CalibrationError, calibrate_checked, updated_config_text
-from bridge.config import load_config
-from bridge.demo import SimulatorProcess
-from bridge.synergy import ChannelCalibration
-from drivers import armlink
-from firmware_sim.scenarios import calibration_scenario, get_scenario
+from armbridge.calibrate import CalibrationError, calibrate_checked, updated_config_text
+from armbridge.config import load_config
+from armbridge.demo import SimulatorProcess
+from armbridge.synergy import ChannelCalibration
+from armbridge.drivers import armlink
+from armbridge.firmware_sim.scenarios import calibration_scenario, get_scenario
 
-ARMBRIDGE = [sys.executable, "-m", "bridge.cli", "calibrate"]
+ARMBRIDGE = [sys.executable, "-m", "armbridge.cli", "calibrate"]
 REPO = Path(__file__).resolve().parents[1]
 # short phases for the scripted board (the scenario leads calibrate's phases by 0.15 s of margin)
 QUIET_S, EXC_S = 0.6, 1.0
@@ -87,9 +87,9 @@ def run_calibrate(link: str, *args: str, timeout: float = 60) -> subprocess.Comp
 
 
 def calibrate_in_process(capsys, link: str, *args: str) -> subprocess.CompletedProcess:
-    """The same command through bridge.calibrate.cli in this process (saves the interpreter start-up;
+    """The same command through armbridge.calibrate.cli in this process (saves the interpreter start-up;
     pytest's stdin is not a TTY, so the phases run on a timer)."""
-    from bridge.calibrate import cli
+    from armbridge.calibrate import cli
     rc = cli(["--link", link, "--quiet-s", str(QUIET_S), "--excursion-s", str(EXC_S), *args])
     out = capsys.readouterr()
     return subprocess.CompletedProcess([], rc, out.out, out.err)

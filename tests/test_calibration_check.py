@@ -3,7 +3,7 @@ PARAM_VALUE frames through the real codec (packed, then parsed back), no link, n
 the supervisor's arming rules; the [daemon] check_calibration key; and the shipped pair bench-rig
 (simulator) / rig.toml (host) agreeing, with the simulator's own firmware answering the requests.
 
-All of these fail on 8161f93: drivers.calibration_check, firmware_sim.rig, Observation.calibration and
+All of these fail on 8161f93: armbridge.drivers.calibration_check, armbridge.firmware_sim.rig, Observation.calibration and
 [daemon] check_calibration do not exist there."""
 
 from __future__ import annotations
@@ -15,13 +15,13 @@ from pathlib import Path
 
 import pytest
 
-from bridge.config import ConfigError, from_mapping
-from bridge.daemon.safety import Observation, State, Supervisor
-from drivers import armlink
-from drivers.calibration_check import REL_TOL, WAITING, CalibrationCheck
-from drivers.codec import FastMAVLink
-from drivers.dialect import JOINT_SLOTS
-from drivers.motor_controller import EncoderCalibration
+from armbridge.config import ConfigError, from_mapping
+from armbridge.daemon.safety import Observation, State, Supervisor
+from armbridge.drivers import armlink
+from armbridge.drivers.calibration_check import REL_TOL, WAITING, CalibrationCheck
+from armbridge.drivers.codec import FastMAVLink
+from armbridge.drivers.dialect import JOINT_SLOTS
+from armbridge.drivers.motor_controller import EncoderCalibration
 
 ROOT = Path(__file__).resolve().parents[1]
 PLAIN = (EncoderCalibration(),) * 6
@@ -170,7 +170,7 @@ def _obs(**kw):
 def test_the_supervisor_refuses_to_arm_until_calibration_is_confirmed():
     """After the peers/freshness checks and before the controller and input checks: an unconfirmed
     calibration refuses arming with its reason; once "" the same request arms."""
-    from bridge.config import DaemonConfig
+    from armbridge.config import DaemonConfig
     sup = Supervisor(DaemonConfig(arm_neutral_hold_s=0.0))
     sup.update(_obs())
     assert sup.state is State.DISARMED
@@ -216,7 +216,7 @@ def test_the_shipped_sim_profiles_match_the_shipped_configs(profile, config, ver
     """The simulator's firmware (its own MotorController, PARAM protocol) answers the check's requests:
     bench-rig agrees with bridge/configs/rig.toml's and bench-rig-sim.toml's [encoders], plain with
     sim.toml's (the built-in defaults); across the pairs S2's sign is named first."""
-    from firmware_sim import SimConfig, Simulator
+    from armbridge.firmware_sim import SimConfig, Simulator
     sim = Simulator(SimConfig(rig_profile=profile))
     check = CalibrationCheck(_config_calibration(config))
     for req in check.requests((1, 1)):

@@ -1,4 +1,4 @@
-"""The codec fast path (drivers.codec) against the generated pymavlink code: byte-identical frames."""
+"""The codec fast path (armbridge.drivers.codec) against the generated pymavlink code: byte-identical frames."""
 
 from __future__ import annotations
 
@@ -6,8 +6,8 @@ import random
 
 import pytest
 
-from drivers import armlink as al
-from drivers import codec
+from armbridge.drivers import armlink as al
+from armbridge.drivers import codec
 
 
 def _frame(msg_id: int, payload: bytes, seq: int = 0) -> bytes:

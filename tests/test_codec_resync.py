@@ -1,7 +1,7 @@
 """The host codec's resync on damaged streams, frame for frame against pymavlink's generated parser.
 
 The simulator and the scripted test host parse with the generated code (firmware_sim/wire.py), the host
-with its own fast codec (drivers/codec.py, under every link as drivers.signing.ArmlinkMAVLink). This is
+with its own fast codec (drivers/codec.py, under every link as armbridge.drivers.signing.ArmlinkMAVLink). This is
 the test that ties the two: on streams with garbage between frames, truncated frames, flipped bytes,
 false start markers, MAVLink 1 and 2, signed frames, read in arbitrary pieces, the host codec yields
 exactly what the generated parser (robust_parsing) decides, position by position, with one intended
@@ -24,9 +24,9 @@ from __future__ import annotations
 from hypothesis import HealthCheck, Phase, given, settings
 from hypothesis import strategies as st
 
-from drivers import armlink as al
-from drivers import codec
-from drivers.signing import ArmlinkMAVLink
+from armbridge.drivers import armlink as al
+from armbridge.drivers import codec
+from armbridge.drivers.signing import ArmlinkMAVLink
 from tests.test_fuzz import FLUSH, any_message, assert_same_message, split
 
 KEY = bytes(range(32))

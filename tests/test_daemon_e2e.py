@@ -16,7 +16,7 @@ import tomllib
 import numpy as np
 import pytest
 
-from bridge import synergy as syn, topics
+from armbridge import synergy as syn, topics
 from tests.e2e import (ARMBRIDGE, DaemonProcess, SimulatorProcess, angle_deg, encoder_tables, read_recording,
                        recordings, run_demo, run_session, tmpfs, wait_for, write_config)
 
@@ -100,12 +100,12 @@ def test_every_documented_topic_is_present_with_a_schema(demo):
 @pytest.mark.parametrize("which", ["demo", "bench_demo"])
 def test_the_recording_carries_the_effective_config(which, request):
     """Without --config (the built-in defaults) and with one: the metadata `config_toml` and the
-    `config.toml` attachment hold the same text, and it loads back (bridge.config.from_mapping) to the
+    `config.toml` attachment hold the same text, and it loads back (armbridge.config.from_mapping) to the
     very configuration the daemon ran with (logs/README.md, "Metadata and attachments")."""
     import dataclasses
     import tomllib
 
-    from bridge.config import from_mapping, load_config
+    from armbridge.config import from_mapping, load_config
 
     _, rec = request.getfixturevalue(which)
     meta = rec.metadata["armbridge"]
@@ -272,7 +272,7 @@ def test_replay_of_the_demo_is_bit_exact(demo):
 
 def test_a_whatif_replay_with_the_recorded_config_records_what_the_daemon_recorded(demo, tmp_path):
     """`replay --config` with the very config the demo ran with: the what-if recording's per-tick topics
-    equal the daemon's field by field, and its metadata and attachment are the daemon's (bridge.publish
+    equal the daemon's field by field, and its metadata and attachment are the daemon's (armbridge.publish
     builds both); only the start time, the config's source and `replay_of` differ."""
     _, rec = demo
     cfg = tmp_path / "recorded.toml"
@@ -639,7 +639,7 @@ def test_replay_what_if_writes_a_new_recording(demo, tmp_path):
 def test_replay_feeds_the_patient_stream_to_a_live_link(demo):
     """`replay --to udp://...` acts as the transducer board: the recorded samples arrive in order, with
     their channels, buttons and selector, at the recorded pace times 1/rate."""
-    from drivers.link import open_link
+    from armbridge.drivers.link import open_link
 
     _, rec = demo
     with open_link("udp://127.0.0.1:0?listen=1", heartbeat=False, name="rx") as link:

@@ -16,9 +16,9 @@ from pathlib import Path
 import pytest
 from mcap.reader import make_reader
 
-from bridge.config import from_mapping
-from bridge.daemon import Daemon
-from drivers import armlink as al
+from armbridge.config import from_mapping
+from armbridge.daemon import Daemon
+from armbridge.drivers import armlink as al
 from tests.fake_rig import FakeRig
 
 pytestmark = pytest.mark.timeout(120)

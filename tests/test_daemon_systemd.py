@@ -1,4 +1,4 @@
-"""bridge.daemon.systemd (sd_notify over a real AF_UNIX datagram socket)."""
+"""armbridge.daemon.systemd (sd_notify over a real AF_UNIX datagram socket)."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import socket
 
 import pytest
 
-from bridge.daemon.systemd import SdNotify
+from armbridge.daemon.systemd import SdNotify
 
 
 @pytest.fixture

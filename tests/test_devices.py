@@ -1,5 +1,5 @@
 """Device drivers: the pure decode/encode functions, and MotorController / TransducerBoard against a
-scripted firmware peer (a thread using drivers.armlink directly) on the far end of a real PTY."""
+scripted firmware peer (a thread using armbridge.drivers.armlink directly) on the far end of a real PTY."""
 
 from __future__ import annotations
 
@@ -10,11 +10,11 @@ import threading
 
 import pytest
 
-from drivers import armlink
-from drivers.link import LinkTimeoutError, open_link
-from drivers.motor_controller import (EncoderCalibration, JointState, MotorController, calibrations,
+from armbridge.drivers import armlink
+from armbridge.drivers.link import LinkTimeoutError, open_link
+from armbridge.drivers.motor_controller import (EncoderCalibration, JointState, MotorController, calibrations,
                                       decode_joint_state, encode_setpoint)
-from drivers.transducer_board import TransducerBoard, TransducerSample, decode_transducer
+from armbridge.drivers.transducer_board import TransducerBoard, TransducerSample, decode_transducer
 from tests.link_helpers import live_threads, open_fds, open_pty, recv_n
 
 CAL = EncoderCalibration(counts_per_rev=2048, gear_ratio=50, sign=-1, zero_offset=100)

@@ -6,14 +6,14 @@ import re
 
 import pytest
 
-from drivers import armlink, dialect
+from armbridge.drivers import armlink, dialect
 
 
 def test_generated_code_matches_xml():
     """drivers/armlink.py is exactly what mavgen (wire 2.0) makes of drivers/armlink.xml today."""
     committed = dialect.GENERATED_PATH.read_text(encoding="utf-8")
     assert dialect.regenerated_text() == committed, (
-        "drivers/armlink.py differs from mavgen's output: run 'python -m drivers.dialect regenerate'"
+        "drivers/armlink.py differs from mavgen's output: run 'python -m armbridge.drivers.dialect regenerate'"
     )
 
 

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from bridge.cli import SUBCOMMANDS
+from armbridge.cli import SUBCOMMANDS
 
 ROOT = Path(__file__).resolve().parents[1]
 TEXT = ("*.py", "*.md", "*.xml", "*.toml", "*.service", "run")
@@ -47,7 +47,7 @@ def test_readme_names_every_subcommand():
 def test_subcommand_help_states_its_exit_status(name):
     """--help of each command that has more than one way to fail says which exit status means what (README
     "Exit status"); arm and disarm describe themselves, not each other."""
-    out = subprocess.run([sys.executable, "-m", "bridge.cli", name, "--help"], capture_output=True, text=True,
+    out = subprocess.run([sys.executable, "-m", "armbridge.cli", name, "--help"], capture_output=True, text=True,
                          timeout=60, cwd=ROOT)
     assert out.returncode == 0, out.stderr
     text = " ".join(out.stdout.split())
@@ -57,7 +57,7 @@ def test_subcommand_help_states_its_exit_status(name):
 
 
 def test_sim_help_explains_every_fault_switch():
-    out = subprocess.run([sys.executable, "-m", "bridge.cli", "sim", "--help"], capture_output=True, text=True,
+    out = subprocess.run([sys.executable, "-m", "armbridge.cli", "sim", "--help"], capture_output=True, text=True,
                          timeout=60, cwd=ROOT)
     text = " ".join(out.stdout.split())
     for opt in ("--enc-stuck SLOT", "--enc-jump SLOT", "--stall SLOT"):

@@ -13,7 +13,7 @@ import pyarrow.parquet as pq
 import pytest
 from mcap.reader import make_reader
 
-from bridge.topics import TIME_FIELDS, time_ns
+from armbridge.topics import TIME_FIELDS, time_ns
 from session_factory import SessionSpec, write_session
 
 ARMBRIDGE = str(Path(sys.executable).with_name("armbridge"))

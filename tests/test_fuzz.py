@@ -26,9 +26,9 @@ import pytest
 from hypothesis import HealthCheck, given, note, seed, settings
 from hypothesis import strategies as st
 
-from drivers import armlink as al
-from drivers.link import open_link
-from drivers.signing import SigningConfig
+from armbridge.drivers import armlink as al
+from armbridge.drivers.link import open_link
+from armbridge.drivers.signing import SigningConfig
 
 # --- budget -----------------------------------------------------------------------------------------
 
@@ -463,13 +463,13 @@ def toml_dump(doc: dict) -> str:
 def _known_keys() -> dict[str, list[str]]:
     import dataclasses
 
-    from bridge import config as C
+    from armbridge import config as C
     out = {name: [f.name for f in dataclasses.fields(cls)] for name, cls in (
         ("links", C.LinksConfig), ("daemon", C.DaemonConfig), ("recording", C.RecordingConfig),
         ("signing", C.SigningConfig))}
     out["encoders.S1"] = [f.name for f in dataclasses.fields(C.EncoderConfig)]
     try:
-        from bridge.synergy import SynergyConfig
+        from armbridge.synergy import SynergyConfig
         syn = SynergyConfig.default()
         for f in dataclasses.fields(syn):
             sub = getattr(syn, f.name)
@@ -535,7 +535,7 @@ def _dump_nested(doc: dict) -> str:
 
 
 def _load_expecting_clean_outcome(path: Path):
-    from bridge.config import Config, ConfigError, load_config
+    from armbridge.config import Config, ConfigError, load_config
     with watchdog(20):
         try:
             cfg = load_config(path)
@@ -598,7 +598,7 @@ def _typed_fields():
     import dataclasses
     import typing
 
-    from bridge import config as C
+    from armbridge import config as C
     out = []
     for section, cls in (("daemon", C.DaemonConfig), ("recording", C.RecordingConfig),
                          ("links", C.LinksConfig), ("signing", C.SigningConfig), ("encoders.W", C.EncoderConfig)):
@@ -615,7 +615,7 @@ def _typed_fields():
 @given(field=st.sampled_from(_typed_fields()), data=st.data())
 def test_config_known_key_with_wrong_type_names_the_key(field, data, tmp_path_factory):
     """A known key given a value of the wrong type is a ConfigError naming the file and the key."""
-    from bridge.config import ConfigError, load_config
+    from armbridge.config import ConfigError, load_config
     section, key, hint = field
     value = data.draw(_WRONG[hint])
     head, _, sub = section.partition(".")
@@ -631,15 +631,15 @@ def test_config_known_key_with_wrong_type_names_the_key(field, data, tmp_path_fa
 # --- firmware simulator command handling ------------------------------------------------------------
 
 def _controller():
-    from firmware_sim.controller import MotorController
-    from firmware_sim.faults import FaultInjector
-    from firmware_sim.params import ParamTable
+    from armbridge.firmware_sim.controller import MotorController
+    from armbridge.firmware_sim.faults import FaultInjector
+    from armbridge.firmware_sim.params import ParamTable
     params = ParamTable()
     return MotorController(params, FaultInjector(params, 0), [0.0, 0.0, 0.0, 0.5, 0.0])
 
 
 def _param_names():
-    from firmware_sim.params import ParamTable
+    from armbridge.firmware_sim.params import ParamTable
     return ParamTable().names()
 
 
@@ -695,7 +695,7 @@ def test_firmware_controller_survives_any_command_sequence(msgs, wire, steps):
     names), straight or through the wire codec, interleaved with control periods: handle() never raises;
     a non-finite or over-VMAX set-point is rejected, counted and leaves the set-point unchanged; every
     parameter stays finite and inside its limits; the plant state stays finite."""
-    from firmware_sim.controller import ENABLED
+    from armbridge.firmware_sim.controller import ENABLED
     ctl = _controller()
     t_us = 0
     for msg, n_adv in zip(msgs, steps):
@@ -735,7 +735,7 @@ def test_firmware_controller_survives_any_command_sequence(msgs, wire, steps):
 @st.composite
 def in_range_param_sets(draw):
     """PARAM_SETs of values inside each parameter's declared limits (extremes included)."""
-    from firmware_sim.params import ParamTable
+    from armbridge.firmware_sim.params import ParamTable
     table = ParamTable()
     names = draw(st.lists(st.sampled_from([n for n in _PNAMES if n not in ("FLT_DISC_T", "FLT_GARBAGE")]),
                           max_size=12))
@@ -756,7 +756,7 @@ def test_firmware_any_in_range_parameters_keep_the_plant_finite(sets, setpoints,
     """Whatever a ground station sets within the declared limits (gains at their maxima, inverted hard
     stops, tiny torque limits, watchdog extremes, fault switches): enabling and driving the arm with
     valid set-points never raises, and joint positions, velocities and reported frames stay finite."""
-    from firmware_sim.controller import ENABLED
+    from armbridge.firmware_sim.controller import ENABLED
     ctl = _controller()
     for m in sets:
         ctl.handle(m, 0)
@@ -783,8 +783,8 @@ def test_firmware_any_in_range_parameters_keep_the_plant_finite(sets, setpoints,
 def small_recording(tmp_path_factory) -> bytes:
     """A small finished recording from the project recorder: raw frames, a JSON topic, metadata, an
     attachment, several chunks."""
-    from bridge import topics
-    from bridge.recorder import RecorderConfig, ThreadRecorder
+    from armbridge import topics
+    from armbridge.recorder import RecorderConfig, ThreadRecorder
     d = tmp_path_factory.mktemp("rec")
     rec = ThreadRecorder(RecorderConfig(out_dir=d, prefix="fz", chunk_bytes=600, min_free_bytes=0),
                          {"armbridge": {"version": "0", "config_toml": "x = 1\n"}, "geometry": {"a": "0.04", "l": "0.28"}},
@@ -825,7 +825,7 @@ def damaged_mcap(draw, original: bytes):
 def _check_mcap_readers(data: bytes, d: Path) -> None:
     from mcap.reader import SeekingReader
 
-    from bridge.recorder.recover import RecoverError, read_messages_tolerant, recover
+    from armbridge.recorder.recover import RecoverError, read_messages_tolerant, recover
     src = d / "in.mcap"
     out = d / "out.mcap"
     src.write_bytes(data)
@@ -850,7 +850,7 @@ def _check_mcap_readers(data: bytes, d: Path) -> None:
                 assert summary.statistics.message_count == report.messages_recovered
             assert src.read_bytes() == data, "recover modified its source"
         try:
-            from bridge.offline.recording import RecordingError, load_session
+            from armbridge.offline.recording import RecordingError, load_session
         except ImportError:
             return
         try:
@@ -878,7 +878,7 @@ def test_mcap_readers_survive_damaged_recordings(small_recording, data, tmp_path
 def test_mcap_readers_survive_arbitrary_bytes(blob, keep_magic, tmp_path_factory):
     """Arbitrary bytes (optionally behind a valid MCAP magic) as a recording: the documented errors or a
     result, nothing else."""
-    from bridge.recorder.scan import MAGIC as MCAP_MAGIC
+    from armbridge.recorder.scan import MAGIC as MCAP_MAGIC
     _check_mcap_readers((MCAP_MAGIC if keep_magic else b"") + blob, tmp_path_factory.mktemp("mcap"))
 
 
@@ -910,7 +910,7 @@ def _envelope(inner: bytes, how: str, crc_ok: bool) -> bytes:
 
     import zstandard
     from mcap.records import Chunk, DataEnd, Footer, Header
-    from bridge.recorder.scan import MAGIC as MCAP_MAGIC
+    from armbridge.recorder.scan import MAGIC as MCAP_MAGIC
     head = _serialize(Header(profile="", library="fuzz"))
     if how == "top":
         body = inner
@@ -938,7 +938,7 @@ def test_mcap_readers_survive_damaged_records_inside_valid_chunks(inner_records,
 
 def test_regression_config_huge_integer_for_a_float_key(tmp_path):
     """`[daemon] stale_state_s = 1e400 written as an integer` is a ConfigError naming the file and key."""
-    from bridge.config import ConfigError, load_config
+    from armbridge.config import ConfigError, load_config
     path = tmp_path / "huge.toml"
     path.write_text("[daemon]\nstale_state_s = 1" + "0" * 400 + "\n", encoding="utf-8")
     with pytest.raises(ConfigError) as info:
@@ -955,7 +955,7 @@ def test_regression_config_huge_integer_for_a_float_key(tmp_path):
 def test_regression_config_allow_unsigned_must_be_message_names(tmp_path, value):
     """`[signing] allow_unsigned` must be an array of known message names other than ARM_SETPOINT; any
     other element is a ConfigError naming the key, at load time, not a crash when the daemon starts."""
-    from bridge.config import ConfigError, load_config
+    from armbridge.config import ConfigError, load_config
     path = tmp_path / "sig.toml"
     path.write_text(f'[signing]\nkey_file = "k"\nallow_unsigned = {value}\n', encoding="utf-8")
     with pytest.raises(ConfigError) as info:

@@ -32,13 +32,13 @@ from pathlib import Path
 import pytest
 from mcap.reader import make_reader
 
-from bridge import topics
+from armbridge import topics
 from tests.e2e import DaemonProcess, read_recording, recordings, write_config
 from tests.link_helpers import free_udp_port
 
 ROOT = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
-ARMBRIDGE = [sys.executable, "-m", "bridge.cli"]
+ARMBRIDGE = [sys.executable, "-m", "armbridge.cli"]
 #: the npm package whose jsonschema export the vendored file must equal (bridge/schemas/README.md)
 FOXGLOVE_SCHEMAS_NPM = "@foxglove/schemas@2.1.0"
 
@@ -252,7 +252,7 @@ class _Console:
 
 def _param_values(rec_path: Path, name: str) -> list[float]:
     """PARAM_VALUE `name` frames from the controller (1, 1) among the daemon's recorded rx frames."""
-    from drivers import armlink
+    from armbridge.drivers import armlink
 
     mav, out = armlink.MAVLink(None, 0, 0), []
     with open(rec_path, "rb") as f:
@@ -272,7 +272,7 @@ def test_mavproxy_routes_the_daemon_and_sets_a_simulator_parameter(tmp_path):
     (DISARMED: both peers heard, joint state ticking)."""
     pytest.importorskip("MAVProxy", reason="MAVProxy is in the test extra")
     mavproxy = _tool("mavproxy.py")
-    from bridge.demo import SimulatorProcess
+    from armbridge.demo import SimulatorProcess
 
     daemon_port = free_udp_port()
     cfg = write_config(tmp_path)

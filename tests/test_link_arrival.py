@@ -1,5 +1,5 @@
 """Bursty delivery: the simulator's USB-serial adapters (firmware_sim/usb_serial.py) release bytes as an
-FTDI chip or a CDC-ACM device would, and the host's detector (drivers/arrival.py, fed by drivers.link on
+FTDI chip or a CDC-ACM device would, and the host's detector (drivers/arrival.py, fed by armbridge.drivers.link on
 every read) tells bursts from a merely late host, exposes it in the link's stats and logs it once."""
 
 from __future__ import annotations
@@ -9,10 +9,10 @@ import time
 
 import pytest
 
-from drivers.arrival import ArrivalMonitor, classify, summarize
-from drivers.link import open_link
-from firmware_sim.simulator import SimConfig, Simulator
-from firmware_sim.usb_serial import Adapter, CdcDelivery, FtdiDelivery, ShapedTransport
+from armbridge.drivers.arrival import ArrivalMonitor, classify, summarize
+from armbridge.drivers.link import open_link
+from armbridge.firmware_sim.simulator import SimConfig, Simulator
+from armbridge.firmware_sim.usb_serial import Adapter, CdcDelivery, FtdiDelivery, ShapedTransport
 
 
 # ---- the adapters, pure ------------------------------------------------------------------------
@@ -148,7 +148,7 @@ def _link_stats(cfg: SimConfig, seconds: float):
 
 def test_an_ftdi_adapter_at_its_16_ms_default_is_detected_and_logged_once(caplog):
     # a high-speed chip's 510-byte packets at 250 Hz (125 bytes a period): the latency timer decides
-    caplog.set_level(logging.WARNING, logger="drivers.link")
+    caplog.set_level(logging.WARNING, logger="armbridge.drivers.link")
     a = _link_stats(SimConfig(rate_hz=250, adapter="ftdi", ftdi_packet_bytes=510, latency_timer_ms=16), 3.5)
     assert a["bursty"], a
     assert 12 <= a["burst_ms"] <= 20 and a["frames_per_read_p50"] >= 6

@@ -12,9 +12,9 @@ import time
 
 import pytest
 
-from drivers import armlink
-from drivers.link import (LinkInitializationError, LinkOperationError, Received, open_link)
-from drivers.signing import SigningConfig
+from armbridge.drivers import armlink
+from armbridge.drivers.link import (LinkInitializationError, LinkOperationError, Received, open_link)
+from armbridge.drivers.signing import SigningConfig
 from tests.link_helpers import (TRANSPORTS, Packer, drain_until_bytes, live_threads, make_transport,
                                 open_fds, recv_n)
 
@@ -403,7 +403,7 @@ def test_fast_decoder_matches_the_generated_decoder_for_every_message():
     """The link's codec decodes every message of the dialect (random payloads, truncated trailing zeros)
     to exactly what the generated pymavlink decoder produces, alone and in a concatenated stream."""
     import random
-    from drivers.signing import ArmlinkMAVLink
+    from armbridge.drivers.signing import ArmlinkMAVLink
     rng = random.Random(44)
     frames = []
     for msg_id in sorted(armlink.mavlink_map):

@@ -9,8 +9,8 @@ from __future__ import annotations
 import os
 import time
 
-from drivers import armlink
-from drivers.link import open_link
+from armbridge.drivers import armlink
+from armbridge.drivers.link import open_link
 from tests.link_helpers import FdPeer, Packer, live_threads, open_fds, open_pty
 
 
@@ -110,7 +110,7 @@ def test_reopen_prefers_the_by_id_path(tmp_path):
 
 def test_missing_device_at_open_is_an_initialization_error(tmp_path):
     """Opening a path that does not exist fails at open() with LinkInitializationError naming it."""
-    from drivers.link import LinkInitializationError
+    from armbridge.drivers.link import LinkInitializationError
     import pytest
     with pytest.raises(LinkInitializationError, match="ttyNONE"):
         open_link(str(tmp_path / "ttyNONE")).open()

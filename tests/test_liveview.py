@@ -11,8 +11,8 @@ import time
 import numpy as np
 import pytest
 
-from bridge.liveview import LiveView, LiveViewError, parse_addr
-from bridge.synergy import ArmGeometry, SynergyConfig, SynergyInputs, SynergyState, frames, step
+from armbridge.liveview import LiveView, LiveViewError, parse_addr
+from armbridge.synergy import ArmGeometry, SynergyConfig, SynergyInputs, SynergyState, frames, step
 
 rr = pytest.importorskip("rerun")
 GEOM = ArmGeometry()
@@ -80,7 +80,7 @@ def test_offer_is_cheap_and_every_tick_is_accounted_for(saved):
 
 def test_rrd_loads_with_entities_and_fk_points(saved):
     """The .rrd loads with the SDK's reader, holds the documented entity paths, its segment strips are
-    FK (bridge.synergy.frames) of the q offered at that tick, and logged ticks are >= 1/30 s apart."""
+    FK (armbridge.synergy.frames) of the q offered at that tick, and logged ticks are >= 1/30 s apart."""
     rrd, view, _ = saved
     paths = set(rr.chunk.RrdReader(rrd).stream().collect().schema().entity_paths())
     expected = {"/arm/segments", "/arm/wrist", "/arm/wrist_trail", "/arm/hand", "/signals/u1", "/signals/v_w",

@@ -9,10 +9,10 @@ import json
 import numpy as np
 import pytest
 
-from bridge import topics
-from bridge.offline.analysis import analyze, load_for_analysis
-from bridge.offline.export import session_tables
-from bridge.offline.recording import load_session
+from armbridge import topics
+from armbridge.offline.analysis import analyze, load_for_analysis
+from armbridge.offline.export import session_tables
+from armbridge.offline.recording import load_session
 from session_factory import SessionSpec, write_session
 
 SPEC = SessionSpec(idle=100, seg=(300, 200, 200, 200, 200), fault_ticks=200, late_ticks=(150,),

@@ -1,4 +1,4 @@
-"""bridge.offline.loop_timing: the loop from the controller's side (lag, round trip, misses, watchdog) against
+"""armbridge.offline.loop_timing: the loop from the controller's side (lag, round trip, misses, watchdog) against
 sequences with known answers and an independent event model, the floor against hand-computed numbers,
 the frame decoder against pymavlink, and `armbridge analyze` on a real short recording (simulator and
 daemon as processes) against a plain loop over the frames read with the reference mcap reader."""
@@ -15,8 +15,8 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 
-from bridge.offline.loop_timing import decode_frames, frame_sizes, loop_floor, wire_lag, wire_lag_from_frames
-from drivers import armlink as al
+from armbridge.offline.loop_timing import decode_frames, frame_sizes, loop_floor, wire_lag, wire_lag_from_frames
+from armbridge.drivers import armlink as al
 
 T_US = 2000  # 500 Hz
 
@@ -236,13 +236,13 @@ def _independent(path: Path) -> dict:
 
 
 def test_analyze_a_real_recording_against_the_frames(tmp_path, capsys):
-    from bridge.offline.analysis import cli as analyze_cli
-    from bridge.demo import SimulatorProcess
+    from armbridge.offline.analysis import cli as analyze_cli
+    from armbridge.demo import SimulatorProcess
     cfg = tmp_path / "c.toml"
     cfg.write_text("[daemon]\nstale_state_s = 0.5\nstale_transducer_s = 0.5\n[synergy.mapping]\nmax_age_s = 0.5\n")
     out = tmp_path / "rec"
     with SimulatorProcess(scenario="tremor", rate_hz=500, baud=921600, seed=2) as sim:
-        subprocess.run([sys.executable, "-m", "bridge.cli", "run", "--link", sim.device, "--config", str(cfg),
+        subprocess.run([sys.executable, "-m", "armbridge.cli", "run", "--link", sim.device, "--config", str(cfg),
                         "--out", str(out), "--duration", "2.5", "--log-level", "warning"],
                        check=True, capture_output=True, timeout=120)
     (path,) = sorted(out.glob("*.mcap"))
@@ -273,8 +273,8 @@ def test_analyze_a_real_recording_against_the_frames(tmp_path, capsys):
 
 
 def test_analyze_arrival_from_read_ids():
-    from bridge.offline.analysis import _arrival
-    from bridge.offline.recording import RawChannel
+    from armbridge.offline.analysis import _arrival
+    from armbridge.offline.recording import RawChannel
     frame = bytes(90)
     # 300 reads 16 ms apart of 8 frames each (an FTDI adapter at its default), then the verdict flips
     # for reads 2 ms apart of 2 frames each
@@ -290,8 +290,8 @@ def test_analyze_arrival_from_read_ids():
 
 
 def test_analyze_prefers_the_links_recorded_verdict():
-    from bridge.offline.analysis import _recorded_arrival
-    from bridge.offline.recording import Session
+    from armbridge.offline.analysis import _recorded_arrival
+    from armbridge.offline.recording import Session
     n = 3
     st = {"log_time_ns": np.arange(n) * 10**9, "link": np.array(["arm", "transducer", "arm"]),
           "arrival.reads": np.array([0, 512, 512]), "arrival.cause": np.array(["", "adapter", "host"]),

@@ -1,4 +1,4 @@
-"""bridge.daemon.monitor, pure: freshness by content, joint-state plausibility, the drive guard, the arming sample."""
+"""armbridge.daemon.monitor, pure: freshness by content, joint-state plausibility, the drive guard, the arming sample."""
 
 from __future__ import annotations
 
@@ -8,11 +8,11 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from bridge.daemon.monitor import (FRESH, REPEAT, RESTART, SEQ_BACK, TIME_BACK, TIME_FROZEN, TIME_JUMP, DriveGuard,
+from armbridge.daemon.monitor import (FRESH, REPEAT, RESTART, SEQ_BACK, TIME_BACK, TIME_FROZEN, TIME_JUMP, DriveGuard,
                             JointPlausibility, PlausibilityLimits, SetpointEcho, StreamFreshness,
                             instant_neutral)
-from bridge.synergy import ChannelCalibration
-from drivers import armlink
+from armbridge.synergy import ChannelCalibration
+from armbridge.drivers import armlink
 
 MS = 1_000_000
 P = 2 * MS  # a 500 Hz stream
@@ -265,7 +265,7 @@ def test_instant_neutral_judges_the_sample_itself():
 @settings(max_examples=200)
 @given(st.lists(st.integers(0, 65535), min_size=4, max_size=4))
 def test_instant_neutral_agrees_with_the_synergy_normalisation(raw):
-    from bridge.synergy.signals import normalise
+    from armbridge.synergy.signals import normalise
     cals = [ChannelCalibration()] * 4
     u = [abs(float(normalise(raw[c], cals[c]))) for c in (0, 1, 2)]
     in_range = all(cals[c].valid_min <= raw[c] <= cals[c].valid_max for c in (0, 1, 2))

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import pytest
 
-from drivers import armlink, names
+from armbridge.drivers import armlink, names
 
 ROOT = Path(__file__).resolve().parents[1]
 PRODUCTION = ("bridge", "drivers", "firmware_sim")
@@ -102,7 +102,7 @@ def _id_redefinitions() -> list[str]:
 
 
 def test_component_ids_are_defined_once():
-    """Every (sysid, compid) comes from drivers.names: no id pair, `*SYSID = 1`, `source_system=1` or
+    """Every (sysid, compid) comes from armbridge.drivers.names: no id pair, `*SYSID = 1`, `source_system=1` or
     MAV_COMP_ID_* anywhere else in bridge/, drivers/ or firmware_sim/."""
     assert _id_redefinitions() == []
 
@@ -115,14 +115,14 @@ def test_the_id_check_sees_a_redefinition(monkeypatch):
                                    "bridge/x.py:2 the id pair (1, 191)", "bridge/x.py:3 source_component=1"]
 
 
-# ---- movement types: drivers.names.MovementType (bridge.synergy exports it) ---------------------------
+# ---- movement types: armbridge.drivers.names.MovementType (armbridge.synergy exports it) ---------------------------
 MODE_HOME = "drivers/names.py"
 MODE_NAMES = {m.name for m in names.MovementType}
 
 
 def test_movement_types_are_the_selectors():
-    """MovementType is ARM_SELECTOR, value for value and name for name, and bridge.synergy's own."""
-    from bridge import synergy
+    """MovementType is ARM_SELECTOR, value for value and name for name, and armbridge.synergy's own."""
+    from armbridge import synergy
 
     selector = {k[len("ARM_SELECTOR_"):]: v for k, v in vars(armlink).items()
                 if k.startswith("ARM_SELECTOR_") and not k.endswith("ENUM_END")}
@@ -165,7 +165,7 @@ TOPIC_HOME = "bridge/topics.py"
 
 
 def _topic_roots() -> set[str]:
-    from bridge import topics
+    from armbridge import topics
 
     return {"/" + t.split("/")[1] for t in [*topics.SCHEMAS, topics.MAVLINK_RX_PREFIX, topics.MAVLINK_TX_PREFIX]}
 
@@ -183,7 +183,7 @@ def _topic_literals() -> list[str]:
 
 def test_topic_names_are_defined_once():
     """No production module spells a topic (or a topic prefix or pattern: "/mavlink/rx/", "/mavlink/*")
-    out: each comes from bridge.topics. Prose (docstrings, comments) may name them."""
+    out: each comes from armbridge.topics. Prose (docstrings, comments) may name them."""
     assert _topic_literals() == []
 
 
@@ -194,7 +194,7 @@ def test_the_topic_check_sees_a_literal(monkeypatch):
     assert _topic_literals() == ["bridge/x.py:2 '/bridge/state'", "bridge/x.py:3 '/mavlink/tx/'"]
 
 
-# ---- frame headers: drivers.codec.parse_header / parse_signature ------------------------------------
+# ---- frame headers: armbridge.drivers.codec.parse_header / parse_signature ------------------------------------
 HEADER_HOME = "drivers/codec.py"
 #: firmware_sim frames with its own code on purpose (docs/interfaces.md, "Host/simulator boundary").
 HEADER_EXEMPT = ("firmware_sim/",)

@@ -11,11 +11,11 @@ from pathlib import Path
 
 import pytest
 
-import bridge
-from bridge.recorder import ProcessRecorder, RecorderConfig, RecorderError, ThreadRecorder, writer
+import armbridge
+from armbridge.recorder import ProcessRecorder, RecorderConfig, RecorderError, ThreadRecorder, writer
 from tests.e2e import tmpfs
 
-REPO = Path(bridge.__file__).resolve().parents[1]  # the tree under test, even from a copy of this file
+REPO = Path(armbridge.__file__).resolve().parents[1]  # the tree under test, even from a copy of this file
 
 
 @pytest.fixture
@@ -49,7 +49,7 @@ def _cases(tmp_path: Path) -> dict[str, tuple[Path, str]]:
 
 def _run(cmd: list[str], cwd: Path) -> subprocess.CompletedProcess:
     env = dict(os.environ, PYTHONPATH=str(REPO))
-    return subprocess.run([sys.executable, "-m", "bridge.cli", *cmd], capture_output=True, text=True,
+    return subprocess.run([sys.executable, "-m", "armbridge.cli", *cmd], capture_output=True, text=True,
                           timeout=120, env=env, cwd=cwd)
 
 
@@ -72,7 +72,7 @@ def test_run_refuses_a_bad_recording_folder_in_one_line(tmp_path, case):
     path, reason = cases[case]
     res = _run(["run", "--link", "udp://127.0.0.1:9", "--duration", "1", "--out", str(path)], tmp_path)
     _assert_refused(res, "run", path, reason)
-    # --check-config makes the very same check (one validation: bridge.config.validate_for_run)
+    # --check-config makes the very same check (one validation: armbridge.config.validate_for_run)
     res = _run(["run", "--link", "udp://127.0.0.1:9", "--check-config", "--out", str(path)], tmp_path)
     _assert_refused(res, "run", path, reason)
 
@@ -112,7 +112,7 @@ def test_demo_refuses_a_read_only_filesystem(tmp_path, read_only_mount):
 def test_check_out_dir_creates_missing_folders_and_names_each_reason(tmp_path, monkeypatch):
     """check_out_dir creates nested missing folders and returns the path; each refusal is an OutDirError
     (a RecorderError) with its reason; no probe file is left behind."""
-    from bridge.recorder import OutDirError, check_out_dir
+    from armbridge.recorder import OutDirError, check_out_dir
     made = check_out_dir(tmp_path / "a" / "b" / "logs")
     assert made == tmp_path / "a" / "b" / "logs" and made.is_dir() and list(made.iterdir()) == []
     (tmp_path / "f").write_text("x")
@@ -139,7 +139,7 @@ def test_check_out_dir_creates_missing_folders_and_names_each_reason(tmp_path, m
 def test_recorder_start_still_refuses_a_folder_that_went_bad(tmp_path, kind):
     """The CLI checked the folder, then it was replaced by a file: the recorder's own start raises
     OutDirError (a RecorderError, which the daemon turns into a FAULT), and records nothing."""
-    from bridge.recorder import OutDirError, check_out_dir
+    from armbridge.recorder import OutDirError, check_out_dir
     out = tmp_path / "logs"
     check_out_dir(out)
     out.rmdir()

@@ -1,4 +1,4 @@
-"""bridge.publish, pure: the messages a tick records, the same from the per-tick and the batch path, each
+"""armbridge.publish, pure: the messages a tick records, the same from the per-tick and the batch path, each
 valid against its topic's schema; the recording's metadata."""
 
 from __future__ import annotations
@@ -9,10 +9,10 @@ import math
 import numpy as np
 import pytest
 
-from bridge import publish, synergy as syn, topics
-from bridge.config import from_mapping
-from drivers.motor_controller import JointState
-from drivers.transducer_board import TransducerSample
+from armbridge import publish, synergy as syn, topics
+from armbridge.config import from_mapping
+from armbridge.drivers.motor_controller import JointState
+from armbridge.drivers.transducer_board import TransducerSample
 
 jsonschema = pytest.importorskip("jsonschema", reason="jsonschema is in the test extra")
 
@@ -92,7 +92,7 @@ def test_every_message_of_a_tick_is_valid_against_its_schema():
     assert [m[0] for m in publish.tick_messages(js, None, out, seq=9, velocity=(0.0,) * 6, active=False,
                                                 t_rx_ns=t_rx, t_tx_ns=t_rx, late=True)] == [
         topics.JOINT_STATE, topics.SETPOINT, topics.SYNERGY_STATUS, topics.BRIDGE_TIMING]
-    from drivers.link import LinkStats  # the real counters: a field the link adds reaches the schema check
+    from armbridge.drivers.link import LinkStats  # the real counters: a field the link adds reaches the schema check
     stats = LinkStats(bytes_in=1, bytes_out=2, frames_in=3, frames_out=4, crc_errors=0, seq_gaps=0,
                       signature_rejects=0, reconnects=1,
                       arrival={"reads": 10, "gap_p50_us": 2000.0, "gap_p90_us": 2100.0, "frames_per_read_p50": 2.0,

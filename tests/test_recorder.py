@@ -14,9 +14,9 @@ from mcap.data_stream import RecordBuilder
 from mcap.reader import make_reader
 from mcap.records import Message
 
-from bridge import topics
-from bridge.recorder import DiskFullError, McapFile, RecorderConfig, RecordingWriter, ThreadRecorder, writer
-from bridge.recorder.recover import TolerantReader, recover
+from armbridge import topics
+from armbridge.recorder import DiskFullError, McapFile, RecorderConfig, RecordingWriter, ThreadRecorder, writer
+from armbridge.recorder.recover import TolerantReader, recover
 from recorder_helpers import ATTACHMENTS, METADATA, NAN, log_times, read_messages, summary, timing, wait_for
 
 

@@ -1,4 +1,4 @@
-"""The recording contract (bridge.recorder.Sink), held by both sinks: the thread sink and the process sink
+"""The recording contract (armbridge.recorder.Sink), held by both sinks: the thread sink and the process sink
 (a real child process behind real pipes). Every file is read back with the reference `mcap` readers.
 What only one sink does stays in tests/test_recorder.py and tests/test_recorder_process.py."""
 
@@ -14,8 +14,8 @@ import time
 
 import pytest
 
-from bridge import topics
-from bridge.recorder import (
+from armbridge import topics
+from armbridge.recorder import (
     DiskFullError,
     ProcessRecorder,
     RecorderConfig,
@@ -25,7 +25,7 @@ from bridge.recorder import (
     ThreadRecorder,
     part_path,
 )
-from bridge.recorder.recover import TolerantReader, recover
+from armbridge.recorder.recover import TolerantReader, recover
 from recorder_helpers import (
     ATTACHMENTS,
     METADATA,
@@ -161,7 +161,7 @@ def test_caller_errors_raise_and_bad_values_are_counted_rejections(sink, caplog)
         rec.write_raw("arm", "rx", 5, 1)  # an int would become 5 zero bytes
     with pytest.raises(TypeError):
         rec.write_raw("arm", "rx", "text", 1)
-    with caplog.at_level(logging.ERROR, logger="bridge.recorder"):
+    with caplog.at_level(logging.ERROR, logger="armbridge.recorder"):
         rec.write(topics.BRIDGE_STATE, 1, {"state": object()})
         rec.write(topics.BRIDGE_STATE, -5, sample_messages()[topics.BRIDGE_STATE])
         rec.write(topics.BRIDGE_STATE, None, sample_messages()[topics.BRIDGE_STATE])
@@ -200,7 +200,7 @@ def test_a_backlog_drops_are_counted_but_the_critical_lane_never_drops(sink, mon
         assert critical == [True] * 10
         assert rec.stats.dropped == results.count(False)
         assert rec.stats.queue_high_water >= 0.9 * q
-    with caplog.at_level(logging.WARNING, logger="bridge.recorder"):
+    with caplog.at_level(logging.WARNING, logger="armbridge.recorder"):
         rec.close()
     assert "recorder dropped" in caplog.text
     if sink.kind == "process":

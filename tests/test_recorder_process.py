@@ -16,9 +16,9 @@ from pathlib import Path
 import pytest
 from mcap.reader import SeekingReader
 
-from bridge import topics
-from bridge.recorder import ProcessRecorder, RecorderConfig, RecorderError
-from bridge.recorder.recover import TolerantReader, recover
+from armbridge import topics
+from armbridge.recorder import ProcessRecorder, RecorderConfig, RecorderError
+from armbridge.recorder.recover import TolerantReader, recover
 from recorder_helpers import ATTACHMENTS, METADATA, alive, log_times, timing, wait_for
 from tests.e2e import tmpfs
 
@@ -54,7 +54,7 @@ def test_signals_to_the_child_do_not_cut_the_recording(tmp_path):
 PARENT = textwrap.dedent("""
     import sys, time
     from pathlib import Path
-    from bridge.recorder import ProcessRecorder, RecorderConfig
+    from armbridge.recorder import ProcessRecorder, RecorderConfig
     rec = ProcessRecorder(RecorderConfig(out_dir=Path(sys.argv[1]), prefix="killed", min_free_bytes=0),
                           {"m": {"k": "v"}}).start()
     for i in range(5000):
@@ -117,9 +117,9 @@ def tiny_tmpfs(tmp_path):
 def test_daemon_faults_when_the_disk_fills(tmp_path, tiny_tmpfs):
     """The daemon recording through the process recorder onto a full disk brings the arm to a safe stop:
     a FAULT whose reason names the recording failure, and a readable recording."""
-    from bridge.config import from_mapping
-    from bridge.daemon import Daemon
-    from bridge.demo import SimulatorProcess
+    from armbridge.config import from_mapping
+    from armbridge.daemon import Daemon
+    from armbridge.demo import SimulatorProcess
 
     cfg = from_mapping({"daemon": {"stale_state_s": 1.0, "stale_transducer_s": 1.0},
                         "synergy": {"mapping": {"max_age_s": 1.0}}, "recording": {"min_free_bytes": 0}})

@@ -1,4 +1,4 @@
-"""bridge.offline.recording: MCAP session -> numpy columns, checked against mcap's reference reader."""
+"""armbridge.offline.recording: MCAP session -> numpy columns, checked against mcap's reference reader."""
 
 from __future__ import annotations
 
@@ -11,9 +11,9 @@ from mcap.stream_reader import breakup_chunk
 from mcap.records import Message
 from mcap.writer import CompressionType
 
-from bridge import topics
-from bridge.offline.recording import RecordingError, load_session
-from drivers import armlink
+from armbridge import topics
+from armbridge.offline.recording import RecordingError, load_session
+from armbridge.drivers import armlink
 from session_factory import SessionSpec, write_session
 
 SMALL = SessionSpec(idle=100, seg=(400, 300, 200, 300, 300), fault_ticks=200, late_ticks=(150, 900),
@@ -254,9 +254,9 @@ def test_field_subset(small):
 
 
 def test_file_written_by_the_recorder_loads(tmp_path):
-    """A session written by bridge.recorder (the daemon's writer core) loads: typed topics, raw frames and
+    """A session written by armbridge.recorder (the daemon's writer core) loads: typed topics, raw frames and
     metadata, values as written."""
-    recorder = pytest.importorskip("bridge.recorder")
+    recorder = pytest.importorskip("armbridge.recorder")
     rec = recorder.ThreadRecorder(recorder.RecorderConfig(out_dir=tmp_path, prefix="real"),
                                   metadata={"geometry": {"a": "0.04", "l": "0.28", "limits": "{}"},
                                             "armbridge": {"version": "9.9"}})
@@ -300,7 +300,7 @@ def test_nulls_and_mixed_numbers(tmp_path):
 
 def test_memory_mapped_read_is_identical(small, tmp_path, monkeypatch):
     """Large files are memory-mapped instead of read; the result is the same, truncated files included."""
-    import bridge.offline.recording as recording
+    import armbridge.offline.recording as recording
     plain = load_session(small)
     cut = tmp_path / "cut.mcap"
     cut.write_bytes(small.read_bytes()[:-5000])

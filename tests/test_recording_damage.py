@@ -34,13 +34,13 @@ from mcap.reader import make_reader
 from mcap.records import Chunk, Message
 from mcap.stream_reader import StreamReader, breakup_chunk
 
-import bridge
-from bridge import topics
-from bridge.recorder import ProcessRecorder, RecorderConfig
-from bridge.offline.recording import load_session
+import armbridge
+from armbridge import topics
+from armbridge.recorder import ProcessRecorder, RecorderConfig
+from armbridge.offline.recording import load_session
 from session_factory import SessionSpec, write_session
 
-REPO = Path(bridge.__file__).resolve().parents[1]  # the tree under test, even from a copy of this file
+REPO = Path(armbridge.__file__).resolve().parents[1]  # the tree under test, even from a copy of this file
 MiB = 1 << 20
 
 
@@ -142,7 +142,7 @@ def original(request, tmp_path_factory) -> Original:
 # -- running recover as a user does ------------------------------------------------------------------
 
 def _cli(*args: str, cwd: Path) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "bridge.cli", *args], capture_output=True, text=True,
+    return subprocess.run([sys.executable, "-m", "armbridge.cli", *args], capture_output=True, text=True,
                           timeout=300, cwd=cwd, env=dict(os.environ, PYTHONPATH=str(REPO)))
 
 
@@ -320,7 +320,7 @@ def _peak_rss_mib(args: list[str], cwd: Path) -> tuple[subprocess.CompletedProce
             "sys.stdout.write(r.stdout); sys.stderr.write(r.stderr)\n"
             "print(resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss, file=sys.stderr)\n"
             "sys.exit(r.returncode)")
-    res = subprocess.run([sys.executable, "-c", code, sys.executable, "-m", "bridge.cli", *args],
+    res = subprocess.run([sys.executable, "-c", code, sys.executable, "-m", "armbridge.cli", *args],
                          capture_output=True, text=True, timeout=300, cwd=cwd,
                          env=dict(os.environ, PYTHONPATH=str(REPO)))
     *err, rss_kib = res.stderr.strip().splitlines()
@@ -420,7 +420,7 @@ def test_random_damage_anywhere_costs_only_the_chunks_it_touches(original, tmp_p
     message, keeps every message of every chunk the damage did not touch, and reports a loss (3)
     whenever a message is missing; a report of 0 means nothing was lost. Only damage that touches a
     metadata record, an attachment or the data-end record may report 3 with every message kept."""
-    from bridge.recorder.recover import recover
+    from armbridge.recorder.recover import recover
     rng = random.Random(f"{how}-{original.path.name}")
     whole = Counter(original.messages)
     src, out = tmp_path / "damaged.mcap", tmp_path / "out.mcap"

@@ -1,4 +1,4 @@
-"""Every frame a link counts is recorded, from one place (the link's tap, drivers.link.Link.add_tap).
+"""Every frame a link counts is recorded, from one place (the link's tap, armbridge.drivers.link.Link.add_tap).
 
 A real daemon (`armbridge run`, a process) against the simulator on a PTY, with an operator link that
 `armbridge disarm` talks to; the recording is read back with the reference `mcap` reader. For each link,
@@ -16,9 +16,9 @@ import time
 
 from mcap.reader import make_reader
 
-from drivers import armlink
-from drivers.codec import parse_header
-from drivers.names import HOST
+from armbridge.drivers import armlink
+from armbridge.drivers.codec import parse_header
+from armbridge.drivers.names import HOST
 from tests.e2e import ARMBRIDGE, DaemonProcess, SimulatorProcess, recordings, wait_for, write_config
 from tests.link_helpers import free_udp_port
 
@@ -94,8 +94,8 @@ import itertools  # noqa: E402
 import pytest  # noqa: E402
 from mcap.reader import SeekingReader  # noqa: E402
 
-from bridge.recorder import ProcessRecorder, RecorderConfig, ThreadRecorder  # noqa: E402
-from drivers.link import open_link  # noqa: E402
+from armbridge.recorder import ProcessRecorder, RecorderConfig, ThreadRecorder  # noqa: E402
+from armbridge.drivers.link import open_link  # noqa: E402
 
 _names = itertools.count()
 META = {"armbridge": {"version": "0", "dialect_hash": "x", "started_utc": "2026-12-15T00:00:00+00:00",
@@ -170,7 +170,7 @@ def test_a_tap_that_raises_is_counted_and_the_frame_still_arrives():
 
 @pytest.mark.parametrize("kind", [ThreadRecorder, ProcessRecorder])
 def test_each_raw_frame_is_recorded_with_its_read_id_as_mcap_sequence(tmp_path, kind):
-    from bridge.topics import RAW_READ_ID_METADATA
+    from armbridge.topics import RAW_READ_ID_METADATA
     rec = kind(RecorderConfig(out_dir=tmp_path, prefix="tap"), metadata=META)
     rec.start()
     host, dev = _pair(heartbeat=False)
@@ -209,9 +209,9 @@ def test_replay_skips_a_state_only_when_a_newer_one_came_in_the_same_read(tmp_pa
     """Two reads whose frames got the same receive time (a coarse clock): by read id they are two reads
     and both states were acted on; a recording without read ids (made before the tap) keeps the old rule,
     one read per receive time, where the first state of the pair was skipped."""
-    from bridge import synergy as syn
-    from bridge.offline.recording import load_session
-    from bridge.offline.replay import _config_for, reconstruct_ticks
+    from armbridge import synergy as syn
+    from armbridge.offline.recording import load_session
+    from armbridge.offline.replay import _config_for, reconstruct_ticks
 
     rec = ThreadRecorder(RecorderConfig(out_dir=tmp_path, prefix="r"), metadata=META)
     rec.start()

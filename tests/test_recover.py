@@ -15,9 +15,9 @@ from pathlib import Path
 import pytest
 from mcap.reader import NonSeekingReader, SeekingReader
 
-from bridge import topics
-from bridge.recorder import RecorderConfig, ThreadRecorder
-from bridge.recorder.recover import RecoverError, TolerantReader, cli, read_messages_tolerant, recover
+from armbridge import topics
+from armbridge.recorder import RecorderConfig, ThreadRecorder
+from armbridge.recorder.recover import RecoverError, TolerantReader, cli, read_messages_tolerant, recover
 
 READERS = [SeekingReader, NonSeekingReader]
 REPO = Path(__file__).resolve().parents[1]
@@ -220,7 +220,7 @@ def test_armbridge_recover_as_a_user_runs_it(tmp_path, recording):
 CHILD = textwrap.dedent("""
     import sys, time
     from pathlib import Path
-    from bridge.recorder import RecorderConfig, ThreadRecorder
+    from armbridge.recorder import RecorderConfig, ThreadRecorder
     out_dir, side = Path(sys.argv[1]), open(sys.argv[2], "w")
     rec = ThreadRecorder(RecorderConfig(out_dir=out_dir, prefix="crash", min_free_bytes=0),
                          {"armbridge": {"version": "test"}}).start()

@@ -2,8 +2,8 @@
 
 import pytest
 
-from bridge.config import DaemonConfig
-from bridge.daemon.safety import Observation, State, Supervisor
+from armbridge.config import DaemonConfig
+from armbridge.daemon.safety import Observation, State, Supervisor
 
 MS = 1_000_000
 

@@ -1,4 +1,4 @@
-"""The control thread's scheduling (bridge.daemon.scheduling): what it asks for, the one line when the OS refuses,
+"""The control thread's scheduling (armbridge.daemon.scheduling): what it asks for, the one line when the OS refuses,
 and that it puts the thread back as it found it."""
 
 from __future__ import annotations
@@ -11,8 +11,8 @@ from pathlib import Path
 
 import pytest
 
-from bridge.daemon import scheduling
-from bridge.config import ConfigError, from_mapping, load_config
+from armbridge.daemon import scheduling
+from armbridge.config import ConfigError, from_mapping, load_config
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -53,7 +53,7 @@ def test_a_cpu_that_does_not_exist_is_refused_with_the_cpus_there_are(caplog):
 _PERMITTED = """
 import os, sys
 sys.path.insert(0, sys.argv[1])
-from bridge.daemon import scheduling
+from armbridge.daemon import scheduling
 def locked_kb():
     return int([l for l in open("/proc/self/status") if l.startswith("VmLck:")][0].split()[1])
 cpus0 = os.sched_getaffinity(0)
@@ -89,7 +89,7 @@ def test_config_keys_and_their_checks(tmp_path):
 def test_the_daemon_asks_for_it_and_gives_the_thread_back(caplog, monkeypatch):
     """Daemon.run applies [daemon] realtime_priority / lock_memory / cpus to its thread once the links are
     open (one "control loop:" line) and restores the thread's scheduling when the loop ends."""
-    from bridge.daemon import Daemon
+    from armbridge.daemon import Daemon
     cfg = from_mapping({"daemon": {"realtime_priority": 3, "lock_memory": False}})
     d = Daemon(cfg, ["loop://sched-test"], record=False)
     before = (os.sched_getscheduler(0), os.sched_getparam(0).sched_priority)
@@ -115,8 +115,8 @@ def test_recorder_priority_auto_follows_the_loop(tmp_path, monkeypatch, priority
     """[recording] process_priority = "auto" (the default): the recorder process runs normal scheduling
     when the control loop got SCHED_FIFO (it cannot hold a tick off, and under a CPU load it must keep
     up: SCHED_IDLE gets no CPU on a busy machine), SCHED_IDLE when the loop runs normal scheduling."""
-    from bridge.daemon import Daemon
-    from bridge.recorder import ProcessRecorder
+    from armbridge.daemon import Daemon
+    from armbridge.recorder import ProcessRecorder
     cfg = from_mapping({"daemon": {"realtime_priority": priority, "lock_memory": False},
                         "recording": {"min_free_bytes": 0}})
     assert cfg.recording.process_priority == "auto"

@@ -11,9 +11,9 @@ from pathlib import Path
 
 import pytest
 
-from drivers import armlink
-from drivers.link import LinkInitializationError, open_link
-from drivers.signing import (KIND_SIGNATURE, KIND_UNSIGNED, ArmlinkMAVLink, SigningConfig, SigningError,
+from armbridge.drivers import armlink
+from armbridge.drivers.link import LinkInitializationError, open_link
+from armbridge.drivers.signing import (KIND_SIGNATURE, KIND_UNSIGNED, ArmlinkMAVLink, SigningConfig, SigningError,
                              load_key, signing_timestamp_now)
 from tests.link_helpers import Packer, drain_until_bytes, make_transport
 

@@ -1,8 +1,8 @@
 """Signed links, attacked: the simulated firmware with MAVLink 2 signing against forged, replayed and
 lock-out frames, and signed traffic end to end (`armbridge keygen`, `armbridge run`, `armbridge sim`).
 
-The real host is a `drivers.link` link with the rig's key; the attacker's frames are packed by separate
-`drivers.armlink.MAVLink` instances (no key, a wrong key, a far-future timestamp) and written onto the
+The real host is a `armbridge.drivers.link` link with the rig's key; the attacker's frames are packed by separate
+`armbridge.drivers.armlink.MAVLink` instances (no key, a wrong key, a far-future timestamp) and written onto the
 same PTY with `link.send_raw`, so they reach the firmware exactly as an attacker's bytes on the wire would.
 """
 
@@ -16,13 +16,13 @@ from contextlib import contextmanager
 import pytest
 from mcap.reader import make_reader
 
-from drivers import armlink as al
-from drivers.link import open_link
-from drivers.motor_controller import MotorController
-from drivers.names import HOST
-from drivers.signing import SigningConfig, signing_timestamp_now
-from firmware_sim import SimConfig, Simulator
-from firmware_sim import signing as simsig
+from armbridge.drivers import armlink as al
+from armbridge.drivers.link import open_link
+from armbridge.drivers.motor_controller import MotorController
+from armbridge.drivers.names import HOST
+from armbridge.drivers.signing import SigningConfig, signing_timestamp_now
+from armbridge.firmware_sim import SimConfig, Simulator
+from armbridge.firmware_sim import signing as simsig
 from tests.e2e import (ARMBRIDGE, DaemonProcess, SimulatorProcess, read_recording, recordings, wait_for,
                        write_config)
 
@@ -245,10 +245,11 @@ def test_signature_is_checked_before_the_timestamp_unlike_the_generated_codec():
 
 
 def test_the_simulators_signing_is_its_own_code():
-    """firmware_sim (with its signing) loads neither drivers.signing nor drivers.link nor bridge/."""
+    """firmware_sim (with its signing) loads neither armbridge.drivers.signing nor armbridge.drivers.link nor bridge/."""
     import sys
-    code = ("import sys, firmware_sim, firmware_sim.signing, firmware_sim.cli; "
-            "bad = [m for m in sys.modules if m.startswith('bridge') or m in ('drivers.link', 'drivers.signing')]; "
+    code = ("import sys, armbridge.firmware_sim, armbridge.firmware_sim.signing, armbridge.firmware_sim.cli; "
+            "bad = [m for m in sys.modules if m in ('armbridge.drivers.link', 'armbridge.drivers.signing') or "
+            "m.startswith('armbridge.') and m.split('.')[1] not in ('firmware_sim', 'drivers')]; "
             "assert not bad, bad")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert r.returncode == 0, r.stderr

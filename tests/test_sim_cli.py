@@ -10,10 +10,10 @@ from pathlib import Path
 
 import pytest
 
-from drivers import armlink as al
-from firmware_sim.testhost import ScriptedHost
+from armbridge.drivers import armlink as al
+from armbridge.firmware_sim.testhost import ScriptedHost
 
-ARMBRIDGE = [sys.executable, "-m", "bridge.cli"]
+ARMBRIDGE = [sys.executable, "-m", "armbridge.cli"]
 ROOT = Path(__file__).resolve().parents[1]
 
 

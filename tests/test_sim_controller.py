@@ -7,9 +7,9 @@ import math
 
 import pytest
 
-from drivers import armlink as al
-from firmware_sim import SimConfig
-from firmware_sim.testhost import connected
+from armbridge.drivers import armlink as al
+from armbridge.firmware_sim import SimConfig
+from armbridge.firmware_sim.testhost import connected
 
 K = 4096 * 100 / (2 * math.pi)  # counts per rad (default calibration)
 E, W, S1 = 3, 4, 0

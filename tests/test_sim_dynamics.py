@@ -1,5 +1,5 @@
-"""The period kernel (firmware_sim.dynamics) against the same laws stepped from Python, one joint and
-step at a time (firmware_sim.regulator.PIRegulator + firmware_sim.plant.Plant): bit-identical."""
+"""The period kernel (armbridge.firmware_sim.dynamics) against the same laws stepped from Python, one joint and
+step at a time (armbridge.firmware_sim.regulator.PIRegulator + armbridge.firmware_sim.plant.Plant): bit-identical."""
 
 from __future__ import annotations
 
@@ -9,10 +9,10 @@ import random
 import numpy as np
 import pytest
 
-from drivers import armlink as al
-from firmware_sim import dynamics as dyn
-from firmware_sim.plant import N_JOINTS, Plant, PlantParams, gravity_torques
-from firmware_sim.regulator import PIRegulator
+from armbridge.drivers import armlink as al
+from armbridge.firmware_sim import dynamics as dyn
+from armbridge.firmware_sim.plant import N_JOINTS, Plant, PlantParams, gravity_torques
+from armbridge.firmware_sim.regulator import PIRegulator
 
 PMIN = [-1.0, -0.6, -1.2, 0.2, -0.9, -1.5]
 PMAX = [1.0, 1.2, 1.2, 2.4, 0.9, 1.5]

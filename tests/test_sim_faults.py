@@ -7,10 +7,10 @@ import os
 import statistics
 import time
 
-from drivers import armlink as al
-from firmware_sim import SimConfig
-from firmware_sim.faults import JUMP_COUNTS
-from firmware_sim.testhost import HostGone, ScriptedHost, connected
+from armbridge.drivers import armlink as al
+from armbridge.firmware_sim import SimConfig
+from armbridge.firmware_sim.faults import JUMP_COUNTS
+from armbridge.firmware_sim.testhost import HostGone, ScriptedHost, connected
 
 K = 4096 * 100 / (2 * math.pi)
 E, W = 3, 4

@@ -5,10 +5,10 @@ from __future__ import annotations
 
 import time
 
-from drivers import armlink as al
-from firmware_sim import SimConfig, Simulator
-from firmware_sim.testhost import ScriptedHost, connected
-from firmware_sim.transport import TokenBucket
+from armbridge.drivers import armlink as al
+from armbridge.firmware_sim import SimConfig, Simulator
+from armbridge.firmware_sim.testhost import ScriptedHost, connected
+from armbridge.firmware_sim.transport import TokenBucket
 
 
 def _bytes_rate(host, seconds):
@@ -143,30 +143,34 @@ def test_input_is_paced_to_the_line():
 
 
 def test_simulator_shares_only_the_dialect():
-    """firmware_sim imports the dialect (drivers.armlink, and drivers.names: the dialect's component ids and
-    movement types, plain constants) and nothing else of the host: not bridge/, not the host's codec
-    (drivers.codec), drivers.link or drivers.signing: checked on the source (every import statement) and
-    on sys.modules of a fresh interpreter."""
+    """firmware_sim imports the dialect (armbridge.drivers.armlink, and armbridge.drivers.names: the
+    dialect's component ids and movement types, plain constants) and nothing else of the host: not bridge/,
+    not the host's codec (armbridge.drivers.codec), armbridge.drivers.link or armbridge.drivers.signing:
+    checked on the source (every import statement) and on sys.modules of a fresh interpreter."""
     import ast
     import subprocess
     import sys
     from pathlib import Path
 
+    allowed = ("armbridge.drivers.armlink", "armbridge.drivers.names")
     pkg = Path(__file__).resolve().parents[1] / "firmware_sim"
     for path in pkg.glob("*.py"):
         for node in ast.walk(ast.parse(path.read_text(), str(path))):
             if isinstance(node, ast.Import):
                 names = [a.name for a in node.names]
             elif isinstance(node, ast.ImportFrom):
-                names = [f"{node.module}.{a.name}" if node.module == "drivers" else node.module or ""
-                         for a in node.names]
+                names = [f"{node.module}.{a.name}" if node.module in ("armbridge", "armbridge.drivers")
+                         else node.module or "" for a in node.names]
             else:
                 names = []
             for n in names:
-                assert not n.startswith("bridge"), f"{path.name} imports {n}"
-                assert not n.startswith("drivers.") or n in ("drivers.armlink", "drivers.names"), f"{path.name} imports {n}"
-    code = ("import sys, firmware_sim, firmware_sim.cli, firmware_sim.testhost; "
-            "bad = [m for m in sys.modules if m.startswith('bridge') or m.startswith('drivers.') and m not in ('drivers.armlink', 'drivers.names')]; "
+                # armbridge.firmware_sim.*: its own; armbridge.drivers.armlink / .names: the dialect
+                assert not n.startswith("armbridge.") or n.startswith("armbridge.firmware_sim") or n in allowed, \
+                    f"{path.name} imports {n}"
+    # the parent package armbridge (bridge/__init__.py: the version string) is loaded, nothing else of the host
+    code = ("import sys, armbridge.firmware_sim, armbridge.firmware_sim.cli, armbridge.firmware_sim.testhost; "
+            "bad = [m for m in sys.modules if m.startswith('armbridge.') and not m.startswith('armbridge.firmware_sim')"
+            f" and m not in {allowed!r} and m != 'armbridge.drivers']; "
             "assert not bad, bad")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert r.returncode == 0, r.stderr

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import hashlib
 
-from firmware_sim import SimConfig
-from firmware_sim.testhost import connected
+from armbridge.firmware_sim import SimConfig
+from armbridge.firmware_sim.testhost import connected
 
 
 def _host_script():
@@ -73,12 +73,12 @@ def test_lockstep_output_does_not_depend_on_how_the_simulator_waits():
 
     import pytest
 
-    from firmware_sim import Simulator
-    from firmware_sim.testhost import ScriptedHost
+    from armbridge.firmware_sim import Simulator
+    from armbridge.firmware_sim.testhost import ScriptedHost
 
     want_states, want_trans = _run(7, n=600)
     root = Path(__file__).resolve().parents[1]
-    p = subprocess.Popen([sys.executable, "-m", "bridge.cli", "sim", "--lockstep", "--lockstep-spin", "300",
+    p = subprocess.Popen([sys.executable, "-m", "armbridge.cli", "sim", "--lockstep", "--lockstep-spin", "300",
                           "--lockstep-timeout", "5", "--seed", "7", "--scenario", "reach"],
                          stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True, cwd=root)
     try:

@@ -7,9 +7,9 @@ import time
 import pytest
 from pymavlink import mavutil
 
-from firmware_sim import SimConfig, Simulator
-from firmware_sim.params import ParamTable, ParamError
-from firmware_sim.rig import PLAIN
+from armbridge.firmware_sim import SimConfig, Simulator
+from armbridge.firmware_sim.params import ParamTable, ParamError
+from armbridge.firmware_sim.rig import PLAIN
 
 
 @pytest.fixture
@@ -124,7 +124,7 @@ def test_the_documented_parameter_defaults_are_the_firmware_defaults():
     once read ±1.5 where the firmware has ±1.65)."""
     from pathlib import Path
 
-    from firmware_sim.params import SLOTS, default_params
+    from armbridge.firmware_sim.params import SLOTS, default_params
 
     doc = (Path(__file__).resolve().parents[1] / "docs" / "simulator.md").read_text()
     params = {p.name: p for p in default_params()}

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import math
 
-from firmware_sim.plant import Encoders, Plant, PlantParams, gravity_torques
-from firmware_sim.regulator import PIRegulator
+from armbridge.firmware_sim.plant import Encoders, Plant, PlantParams, gravity_torques
+from armbridge.firmware_sim.regulator import PIRegulator
 
 DT = 1e-3
 PMIN = [-1.5, -1.2, -1.6, 0.05, -1.2, -1.5]

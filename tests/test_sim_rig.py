@@ -13,12 +13,12 @@ import sys
 
 import pytest
 
-from drivers import armlink as al
-from firmware_sim import SimConfig
-from firmware_sim.params import ParamTable
-from firmware_sim.plant import Encoders
-from firmware_sim.rig import PLAIN, JointEncoder, RigProfileError, get_rig_profile, profile_names
-from firmware_sim.testhost import connected
+from armbridge.drivers import armlink as al
+from armbridge.firmware_sim import SimConfig
+from armbridge.firmware_sim.params import ParamTable
+from armbridge.firmware_sim.plant import Encoders
+from armbridge.firmware_sim.rig import PLAIN, JointEncoder, RigProfileError, get_rig_profile, profile_names
+from armbridge.firmware_sim.testhost import connected
 
 SLOTS = ("S1", "S2", "S3", "E", "W", "S4")
 S1, S2, S3, E, W = range(5)
@@ -74,8 +74,8 @@ def test_bad_profile_files_are_named(tmp_path, text, words):
 
 
 def test_a_profile_built_in_code_is_checked_too():
-    from firmware_sim import Simulator
-    from firmware_sim.rig import RigProfile
+    from armbridge.firmware_sim import Simulator
+    from armbridge.firmware_sim.rig import RigProfile
     with pytest.raises(RigProfileError, match=r"\[joints.S2\].sign: must be \+1 or -1"):
         Simulator(SimConfig(rig_profile=RigProfile("x", (JointEncoder(), JointEncoder(sign=0)) + (JointEncoder(),) * 4)))
     with pytest.raises(RigProfileError, match="expected 6 JointEncoder"):
@@ -111,7 +111,7 @@ def test_enc_params_report_the_profile_read_only_over_the_wire():
 def test_enc_params_are_refused_as_overrides_and_can_be_absent():
     with pytest.raises(ValueError, match="ENC_SIGN_S2 is read-only"):
         ParamTable({"ENC_SIGN_S2": 1.0}, calibration=PLAIN.joints)
-    from firmware_sim import Simulator
+    from armbridge.firmware_sim import Simulator
     assert "ENC_CPR_S1" not in Simulator(SimConfig(enc_params=False)).params.names()
 
 
@@ -169,7 +169,7 @@ def test_cli_rig_profile_flags(tmp_path):
                          (["--rig-profile", str(bad)], "[joints.S2].sign"),
                          (["--flash", "KP_S1=3"], "not an encoder parameter"),
                          (["--param", "ENC_SIGN_S2=1"], "read-only")):
-        r = subprocess.run([sys.executable, "-m", "bridge.cli", "sim", "--pty"] + extra, capture_output=True,
+        r = subprocess.run([sys.executable, "-m", "armbridge.cli", "sim", "--pty"] + extra, capture_output=True,
                            text=True, timeout=60)
         assert r.returncode == 2 and words in r.stderr, (extra, r.stderr[-500:])
         assert "Traceback" not in r.stderr

@@ -7,10 +7,10 @@ import json
 import numpy as np
 import pytest
 
-from firmware_sim import scenario_names
-from firmware_sim.scenarios import (ARM, STOP, STOPBTN, TANGENTIAL, TRANSLATORY, ScenarioError, get_scenario,
+from armbridge.firmware_sim import scenario_names
+from armbridge.firmware_sim.scenarios import (ARM, STOP, STOPBTN, TANGENTIAL, TRANSLATORY, ScenarioError, get_scenario,
                                     load_scenario_file)
-from firmware_sim.transducer import TransducerBoard
+from armbridge.firmware_sim.transducer import TransducerBoard
 
 
 def test_builtin_names():

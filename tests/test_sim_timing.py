@@ -1,5 +1,5 @@
 """The simulator's own view of the loop: per period whether the answer to the previous state was in force
-(firmware_sim.controller.AnswerTiming), its own stalls, and that a stall is not caught up in a burst of
+(armbridge.firmware_sim.controller.AnswerTiming), its own stalls, and that a stall is not caught up in a burst of
 stale states (which the host would have to skip, and which would be counted against the host)."""
 
 from __future__ import annotations
@@ -13,9 +13,9 @@ import time
 
 import pytest
 
-from firmware_sim.controller import AnswerTiming
-from firmware_sim.simulator import SimConfig, Simulator
-from firmware_sim.testhost import ScriptedHost, connected
+from armbridge.firmware_sim.controller import AnswerTiming
+from armbridge.firmware_sim.simulator import SimConfig, Simulator
+from armbridge.firmware_sim.testhost import ScriptedHost, connected
 
 
 def test_answer_timing_counts_lags_unanswered_and_holds_the_tail():
@@ -87,10 +87,10 @@ def test_a_stall_is_not_caught_up_in_a_burst():
 
 def test_cli_stats_json_and_realtime_priority(tmp_path):
     out = tmp_path / "sim.json"
-    bad = subprocess.run([sys.executable, "-m", "bridge.cli", "sim", "--realtime-priority", "100"],
+    bad = subprocess.run([sys.executable, "-m", "armbridge.cli", "sim", "--realtime-priority", "100"],
                          capture_output=True, text=True, timeout=60)
     assert bad.returncode == 2 and "--realtime-priority must be within 0..99" in bad.stderr
-    p = subprocess.Popen([sys.executable, "-m", "bridge.cli", "sim", "--pty", "--rate", "250", "--stats-json",
+    p = subprocess.Popen([sys.executable, "-m", "armbridge.cli", "sim", "--pty", "--rate", "250", "--stats-json",
                           str(out), "--realtime-priority", "10", "-v"],
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:

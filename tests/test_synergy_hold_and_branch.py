@@ -17,8 +17,8 @@ from _synergy_sim import raw_from_u, simulate
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from bridge.synergy import SynergyConfig, SynergyInputs, SynergyState, c1, c1_branch, step
-from bridge.synergy.converters import shoulder_direction_scalar
+from armbridge.synergy import SynergyConfig, SynergyInputs, SynergyState, c1, c1_branch, step
+from armbridge.synergy.converters import shoulder_direction_scalar
 
 CFG = SynergyConfig.default()
 CFG_S4 = dataclasses.replace(CFG, geometry=dataclasses.replace(CFG.geometry, s4_actuated=True))
@@ -141,7 +141,7 @@ def test_leaving_the_hold_is_bumpless_and_the_offset_shrinks_with_travel():
 def test_c1_rates_match_finite_differences():
     """c1_rates_from_x: the alpha_s, gamma_w rates a wrist motion causes at a fixed direction, vs C1 at
     q and q + qdot·h (both branches)."""
-    from bridge.synergy.converters import c1_rates_from_x
+    from armbridge.synergy.converters import c1_rates_from_x
     rng = np.random.default_rng(2)
     h = 1e-7
     for _ in range(200):
@@ -233,7 +233,7 @@ def test_references_never_jump(seq, q0, signed):
 
 def test_v_w_rest_is_validated_against_v_max():
     """v_w_rest at or above v_max would keep the wrist from ever moving: refused, naming the key."""
-    from bridge.config import ConfigError, build
+    from armbridge.config import ConfigError, build
     with pytest.raises(ConfigError, match="v_w_rest"):
         build(SynergyConfig, {"mapping": {"v_w_rest": 0.2}}, "rig.toml", "synergy", default=CFG)
     with pytest.raises(ConfigError, match="v_w_rest"):

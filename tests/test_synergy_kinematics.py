@@ -1,4 +1,4 @@
-"""Forward kinematics, C0 and C1 of bridge.synergy against the chain of rotations (paper-notes.md)."""
+"""Forward kinematics, C0 and C1 of armbridge.synergy against the chain of rotations (paper-notes.md)."""
 
 from __future__ import annotations
 
@@ -9,12 +9,12 @@ import pytest
 from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
-from bridge.synergy import (
+from armbridge.synergy import (
     ArmGeometry, c0, c1, c1_branch, direction_angles, direction_vector, forward_kinematics, frames,
     hand_direction, relative_frames, rotation_to_quaternion, wrist_point, wrist_position, wrist_velocity,
 )
-from bridge.synergy.converters import shoulder_direction_scalar
-from bridge.synergy.geometry import rot_x, rot_y, rot_z
+from armbridge.synergy.converters import shoulder_direction_scalar
+from armbridge.synergy.geometry import rot_x, rot_y, rot_z
 
 GEO = ArmGeometry()
 
@@ -172,7 +172,7 @@ def test_c1_points_the_hand_along_the_commanded_direction(q, d):
 
 
 def _wide_geometry():
-    from bridge.synergy import JointLimit, JointLimits
+    from armbridge.synergy import JointLimit, JointLimits
     big = JointLimit(-2 * math.pi, 2 * math.pi, 1.0, 4.0)
     return ArmGeometry(limits=JointLimits(s1=big, s2=big, s3=big, e=JointLimit(0.1, 3.0, 1.0, 4.0),
                                           w=big, s4=big))

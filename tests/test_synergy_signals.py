@@ -1,4 +1,4 @@
-"""Signal mapping of bridge.synergy: calibration, deadband/gain/saturation, low-pass, bad samples."""
+"""Signal mapping of armbridge.synergy: calibration, deadband/gain/saturation, low-pass, bad samples."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from _synergy_sim import raw_from_u
 
-from bridge.synergy import (
+from armbridge.synergy import (
     ChannelCalibration, SignalMapping, SynergyConfig, SynergyInputs, SynergyState, calibrate_channel,
     normalise, step,
 )

@@ -12,7 +12,7 @@ from _synergy_sim import raw_from_u, simulate
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from bridge.synergy import (
+from armbridge.synergy import (
     LIMIT_NAMES, ArmGeometry, MovementType, SynergyConfig, SynergyInputs, SynergyState, c1, hand_direction,
     step, step_batch, wrist_position,
 )
@@ -352,8 +352,8 @@ def test_every_numeric_config_field_has_unit_range_and_doc_and_a_default_inside(
 
 
 def test_the_daemon_config_loader_builds_and_validates_synergy_config():
-    """bridge.config.build turns a TOML-like table into SynergyConfig and rejects an out-of-range value."""
-    from bridge.config import ConfigError, build
+    """armbridge.config.build turns a TOML-like table into SynergyConfig and rejects an out-of-range value."""
+    from armbridge.config import ConfigError, build
     cfg = build(SynergyConfig, {"geometry": {"a": 0.06, "s4_actuated": True, "limits": {"e": {"vel_max": 0.8}}},
                                 "mapping": {"v_max": 0.1, "ch1": {"cutoff_hz": 3.0}}},
                 "rig.toml", "synergy", default=SynergyConfig.default())
@@ -421,7 +421,7 @@ def test_direction_outside_the_wrist_range_is_clamped_and_reported():
 def test_input_containers_do_not_change_the_result():
     """Tuples (the fast path), lists and numpy arrays of the same inputs give bit-identical outputs;
     state and packed config are read-only."""
-    from bridge.synergy import pack_inputs
+    from armbridge.synergy import pack_inputs
     base = dict(dt_s=DT, s4_measured=-0.8, sample_age_s=0.001, active=True)
     a = SynergyInputs(q_measured=(0.1, -0.2, 0.3, 1.6, 0.2), qdot_measured=(0.0,) * 5,
                       raw_channels=(41000.0, 36000, 30000, 32768), selector=MovementType.TRANSLATORY, **base)

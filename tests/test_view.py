@@ -108,7 +108,7 @@ def test_view_without_a_viewer_says_what_to_do_in_one_line(saved, tmp_path, case
             pytest.skip("rerun-sdk installed without its `rerun` executable")
         env["PATH"] = bindir + os.pathsep + env.get("PATH", "")
     t0 = time.monotonic()
-    out = subprocess.run([sys.executable, "-m", "bridge.cli", "view", str(mcap_path)], capture_output=True,
+    out = subprocess.run([sys.executable, "-m", "armbridge.cli", "view", str(mcap_path)], capture_output=True,
                          text=True, timeout=60, env=env, cwd=tmp_path)
     lines = out.stderr.strip().splitlines()
     assert out.returncode == 1, out.stderr

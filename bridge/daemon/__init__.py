@@ -1,6 +1,6 @@
 """The running daemon (`armbridge run`): one tick per joint-state frame, with the safety state.
 
-    from bridge.daemon import Daemon
+    from armbridge.daemon import Daemon
 
     loop.py        class Daemon: opens the links, wires devices, synergy level, supervisor and recorder;
                    the loop (read -> supervise -> step -> set-point -> record) and its handlers
@@ -25,9 +25,9 @@ def __getattr__(name: str):
     # lazy: importing one of the small modules above (replay uses inputs and monitor) does not load the
     # whole daemon with its drivers
     if name == "Daemon":
-        from bridge.daemon.loop import Daemon
+        from armbridge.daemon.loop import Daemon
         return Daemon
     if name == "DaemonSummary":
-        from bridge.daemon.summary import DaemonSummary
+        from armbridge.daemon.summary import DaemonSummary
         return DaemonSummary
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

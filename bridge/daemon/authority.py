@@ -10,7 +10,7 @@ rig's key can. docs/daemon.md ("Who may arm") has the rules, including why a sto
 
 from __future__ import annotations
 
-from bridge.config import CommandsConfig
+from armbridge.config import CommandsConfig
 
 
 def trusted(signing_on: bool, signed: bool) -> bool:

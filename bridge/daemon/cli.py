@@ -5,10 +5,10 @@
 Each ARM_JOINT_STATE frame triggers one synergy step and one ARM_SETPOINT that carries the sequence
 number and device time of the state it answers. The set-point is zero unless the safety supervisor is
 ACTIVE. Every frame in and out goes to the recorder (raw bytes, host times in ns, the link's read id)
-from one place: the recorder is each link's tap (drivers.link.Link.add_tap), registered once per link,
+from one place: the recorder is each link's tap (armbridge.drivers.link.Link.add_tap), registered once per link,
 so the link's own HEARTBEATs are recorded like every other frame; plus the typed topics of
 logs/README.md. The control loop never waits on disk: the recorder runs in its own process
-(bridge.recorder.process); the loop only appends encoded records to a buffer that it hands to a
+(armbridge.recorder.process); the loop only appends encoded records to a buffer that it hands to a
 non-blocking pipe once per loop turn.
 """
 
@@ -19,8 +19,8 @@ import logging
 import signal
 import sys
 
-from bridge.config import Config, ConfigError, load_config, validate_for_run
-from bridge.daemon.loop import Daemon
+from armbridge.config import Config, ConfigError, load_config, validate_for_run
+from armbridge.daemon.loop import Daemon
 
 log = logging.getLogger("armbridge.daemon")
 
@@ -76,7 +76,7 @@ def cli(argv: list[str], prog: str = "armbridge run") -> int:
     urls = args.link or [u for u in (config.links.arm, config.links.transducer) if u]
     operator_url = args.operator or config.links.operator
     if args.check_config:
-        # the very checks Daemon() makes before it opens anything (bridge.config.validate_for_run)
+        # the very checks Daemon() makes before it opens anything (armbridge.config.validate_for_run)
         try:
             plan = validate_for_run(config, urls, operator_url, out_dir=_out_dir(config, args))
         except ConfigError as err:
@@ -93,7 +93,7 @@ def cli(argv: list[str], prog: str = "armbridge run") -> int:
         print(f"{prog}: {err}", file=sys.stderr)
         return 2
     install_signal_handlers(daemon)
-    from bridge.recorder import RecorderError
+    from armbridge.recorder import RecorderError
     try:
         summary = daemon.run(duration_s=args.duration)
     except RecorderError as err:  # the folder went bad between the check and the start: links are closed

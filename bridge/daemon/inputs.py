@@ -23,7 +23,7 @@ class InputAssembler:
         self.sample, self.sample_rx_ns = sample, t_rx_ns
 
     def on_state(self, syn, js, t_rx_ns: int, active: bool):
-        """SynergyInputs for the joint state `js` (drivers.motor_controller.JointState) received at t_rx_ns."""
+        """SynergyInputs for the joint state `js` (armbridge.drivers.motor_controller.JointState) received at t_rx_ns."""
         dev_ns = js.time_ns
         if self.last_state_dev_ns is None:
             dt = 0.0

@@ -4,7 +4,7 @@ Daemon opens the links, wires the devices (motor controller, transducer board), 
 safety supervisor and the recorder, and runs the loop: read -> supervise -> step -> set-point ->
 record, one tick per ARM_JOINT_STATE (docs/daemon.md "One tick"). Every rule it applies lives in its
 own module beside it (safety, monitor, authority, inputs); the messages it records are built by
-bridge.publish; `armbridge run` is bridge.daemon.cli.
+armbridge.publish; `armbridge run` is armbridge.daemon.cli.
 """
 
 from __future__ import annotations
@@ -17,24 +17,24 @@ from pathlib import Path
 
 import numpy as np
 
-from bridge import __version__, publish, topics
-from bridge.config import Config, validate_for_run
-from bridge.daemon import scheduling
-from bridge.daemon.authority import command_source, trusted
-from bridge.daemon.clock import Clock
-from bridge.daemon.inputs import InputAssembler
-from bridge.recorder import Sink
-from bridge.daemon.monitor import (FRESH, RESTART, DriveGuard, JointPlausibility, PlausibilityLimits,
+from armbridge import __version__, publish, topics
+from armbridge.config import Config, validate_for_run
+from armbridge.daemon import scheduling
+from armbridge.daemon.authority import command_source, trusted
+from armbridge.daemon.clock import Clock
+from armbridge.daemon.inputs import InputAssembler
+from armbridge.recorder import Sink
+from armbridge.daemon.monitor import (FRESH, RESTART, DriveGuard, JointPlausibility, PlausibilityLimits,
                                    SetpointEcho, StreamFreshness, describe, instant_neutral)
-from bridge.daemon.safety import Observation, State, Supervisor, Transition
-from bridge.daemon.summary import DaemonSummary
-from bridge.daemon.systemd import SdNotify
-from drivers import armlink
-from drivers.dialect import JOINT_SLOTS
-from drivers.link import RateLimitedLog
-from drivers.calibration_check import WAITING, CalibrationCheck
-from drivers.motor_controller import command_long
-from drivers.names import HOST, MOTOR_CONTROLLER as CONTROLLER, TRANSDUCER_BOARD as TRANSDUCER
+from armbridge.daemon.safety import Observation, State, Supervisor, Transition
+from armbridge.daemon.summary import DaemonSummary
+from armbridge.daemon.systemd import SdNotify
+from armbridge.drivers import armlink
+from armbridge.drivers.dialect import JOINT_SLOTS
+from armbridge.drivers.link import RateLimitedLog
+from armbridge.drivers.calibration_check import WAITING, CalibrationCheck
+from armbridge.drivers.motor_controller import command_long
+from armbridge.drivers.names import HOST, MOTOR_CONTROLLER as CONTROLLER, TRANSDUCER_BOARD as TRANSDUCER
 
 log = logging.getLogger("armbridge.daemon")
 
@@ -65,10 +65,10 @@ class Daemon:
     def __init__(self, config: Config, link_urls: list[str], *, operator_url: str = "",
                  record: bool | None = None, out_dir: str | Path | None = None, prefix: str | None = None,
                  rerun: str | None = None, clock: Clock | None = None):
-        from bridge import synergy
-        from drivers.link import open_link
-        from drivers.motor_controller import EncoderCalibration, MotorController
-        from drivers.transducer_board import TransducerBoard
+        from armbridge import synergy
+        from armbridge.drivers.link import open_link
+        from armbridge.drivers.motor_controller import EncoderCalibration, MotorController
+        from armbridge.drivers.transducer_board import TransducerBoard
 
         self.config = config
         # every deadline and age on the monotonic clock; the wall clock is read once, as a label
@@ -95,7 +95,7 @@ class Daemon:
                                          signing=plan.signing, name=name, clock_ns=self.clock.host_ns)
         self.operator = None
         if plan.operator_url:
-            # signed like every other link: commands authenticate by their signature (bridge.daemon.authority)
+            # signed like every other link: commands authenticate by their signature (armbridge.daemon.authority)
             self.operator = open_link(plan.operator_url, source_system=HOST[0], source_component=HOST[1],
                                       signing=plan.signing, heartbeat=True, name="operator",
                                       clock_ns=self.clock.host_ns)
@@ -132,7 +132,7 @@ class Daemon:
 
         self.recorder: Sink | None = None
         if self.record:
-            from bridge.recorder import FLUSH_PERIOD_NS, ProcessRecorder, RecorderConfig
+            from armbridge.recorder import FLUSH_PERIOD_NS, ProcessRecorder, RecorderConfig
             self._flush_period_ns = FLUSH_PERIOD_NS
             self.recorder = ProcessRecorder(
                 RecorderConfig(out_dir=Path(out_dir or rec_cfg.dir), prefix=prefix,
@@ -150,7 +150,7 @@ class Daemon:
         self._recorder_failed = ""
         self.live_view = None
         if rerun:
-            from bridge.liveview import LiveView
+            from armbridge.liveview import LiveView
             self.live_view = LiveView(rerun, self.syn_config.geometry)
 
         # per-tick memory
@@ -188,7 +188,7 @@ class Daemon:
     def request_arm(self, source: str) -> None:
         """An arm request from `source` (button, command, cli), judged at the next supervision if
         `[daemon] sources` allows it. Callers establish the source; commands get theirs from
-        bridge.daemon.authority, never from the command itself."""
+        armbridge.daemon.authority, never from the command itself."""
         if source in self.config.daemon.sources:
             self.supervisor.request_arm(source)
         else:
@@ -360,7 +360,7 @@ class Daemon:
 
     def _handle_command(self, rx, link) -> None:
         """A COMMAND_LONG to the daemon, from a trusted frame (signed when signing is on). Its authority is
-        the link it came on and its sender's ids (bridge.daemon.authority), never a field it carries. A disarm is
+        the link it came on and its sender's ids (armbridge.daemon.authority), never a field it carries. A disarm is
         obeyed from any sender (stop wins; docs/daemon.md says why) and is never rate-limited; an arm
         request only from an operator whose source [daemon] sources allows, within the link's command
         rate. Refusals are counted and logged; the reply goes only on links configured for commands (on a
@@ -562,7 +562,7 @@ class Daemon:
         self._sync_enable(now_ns)
 
     def _sync_enable(self, now_ns: int) -> None:
-        """Enable/disable commands from bridge.daemon.monitor.DriveGuard: disable at start-up and on every disarm
+        """Enable/disable commands from armbridge.daemon.monitor.DriveGuard: disable at start-up and on every disarm
         or fault, repeated until the controller confirms it; disable then enable on arming (a latched
         controller fault is cleared by disable)."""
         for cmd in self.drive.update(self.supervisor.want_enabled, now_ns):
@@ -677,10 +677,10 @@ def stop_queued(queued, signing_on: bool) -> bool:
 
 
 def newer_state_queued(queued, fresh: StreamFreshness) -> bool:
-    """True if a controller ARM_JOINT_STATE that would be fresh (bridge.daemon.monitor.StreamFreshness.peek,
+    """True if a controller ARM_JOINT_STATE that would be fresh (armbridge.daemon.monitor.StreamFreshness.peek,
     against the state in hand) is among `queued` (frames of the same read, not yet handled): the daemon
     then skips the state in hand. A repeated, older or implausibly "newer" frame queued behind it does
-    not count. bridge.offline.replay applies the same rule to a recording."""
+    not count. armbridge.offline.replay applies the same rule to a recording."""
     for q in queued:
         m = q.msg
         if m.get_msgId() == armlink.MAVLINK_MSG_ID_ARM_JOINT_STATE and \

@@ -1,6 +1,6 @@
 """The daemon's input and encoder checks, pure: observations in, verdicts out (no clock, no I/O).
 
-Beside `bridge.daemon.safety` (the state machine) this module judges what comes in, so every rule can be
+Beside `armbridge.daemon.safety` (the state machine) this module judges what comes in, so every rule can be
 unit-tested without processes; the daemon feeds it decoded frames with its own monotonic host times.
 
 - `StreamFreshness`: is a sample new? Judged by its content (seq and device time), never by its arrival:
@@ -21,7 +21,7 @@ import math
 from dataclasses import dataclass, field
 from typing import Sequence
 
-from drivers import armlink  # the dialect's constants only
+from armbridge.drivers import armlink  # the dialect's constants only
 
 SLOT_NAMES = ("S1", "S2", "S3", "E", "W", "S4")
 _U32 = 1 << 32

@@ -20,8 +20,8 @@ import sys
 import time
 import urllib.parse
 
-from drivers import armlink
-from drivers.names import CLI, HOST
+from armbridge.drivers import armlink
+from armbridge.drivers.names import CLI, HOST
 
 DEFAULT_URL = "udp://127.0.0.1:14560"
 RESULTS = {v: k for k, v in vars(armlink).items() if k.startswith("MAV_RESULT_") and isinstance(v, int)}
@@ -29,9 +29,9 @@ RESULTS = {v: k for k, v in vars(armlink).items() if k.startswith("MAV_RESULT_")
 
 def send_arm_command(url: str, arm: bool, timeout_s: float = 2.0, *, signing=None,
                      sender: tuple[int, int] = CLI) -> tuple[int | None, list[str]]:
-    """Send an arm (or disarm) request as `sender`, signed with `signing` (a drivers.signing.SigningConfig)
+    """Send an arm (or disarm) request as `sender`, signed with `signing` (a armbridge.drivers.signing.SigningConfig)
     if given; return the daemon's ACK result (None on timeout) and its status texts."""
-    from drivers.link import open_link
+    from armbridge.drivers.link import open_link
 
     texts: list[str] = []
     with open_link(url, source_system=sender[0], source_component=sender[1], signing=signing,
@@ -105,11 +105,11 @@ def cli(argv: list[str], prog: str = "armbridge arm") -> int:
 
 
 def _target(args) -> tuple[str, object]:
-    from drivers.signing import SigningConfig
+    from armbridge.drivers.signing import SigningConfig
 
     key_file, operator_url, allow = args.key_file, "", None
     if args.config:
-        from bridge.config import load_config
+        from armbridge.config import load_config
         config = load_config(args.config)
         key_file = key_file or config.signing.key_file
         operator_url = config.links.operator

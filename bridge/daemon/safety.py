@@ -19,7 +19,7 @@ from __future__ import annotations
 import enum
 from dataclasses import dataclass, field
 
-from bridge.config import DaemonConfig
+from armbridge.config import DaemonConfig
 
 
 class State(str, enum.Enum):

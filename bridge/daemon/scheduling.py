@@ -9,7 +9,7 @@ collector from holding a tick off.
 `realtime` asks for each where it is permitted and says in one log line what it got (INFO) and, when
 anything was refused, in one WARNING line what was refused, why, and what would permit it. Nothing here
 raises: a daemon without the privileges runs with normal scheduling. docs/daemon.md "Scheduling" has the
-figures. The recorder process picks its own policy (`[recording] process_priority`, bridge.recorder.process).
+figures. The recorder process picks its own policy (`[recording] process_priority`, armbridge.recorder.process).
 """
 
 from __future__ import annotations

@@ -19,7 +19,7 @@ class DaemonSummary:
     latency: "LatencyHistogram" = field(default_factory=lambda: LatencyHistogram())
     late_ticks: int = 0
     coalesced_states: int = 0  # joint states skipped because a newer one was already queued
-    stale_rejects: dict = field(default_factory=dict)  # stream -> {verdict: count} (bridge.daemon.monitor)
+    stale_rejects: dict = field(default_factory=dict)  # stream -> {verdict: count} (armbridge.daemon.monitor)
     rate_limited: int = 0      # operator commands dropped by the per-link rate limit
     wrist_path_m: float = 0.0
     mode_changes: int = 0

@@ -1,7 +1,7 @@
 """Per-session figures of a recording (`armbridge analyze`), plots and a Markdown report.
 
-    from bridge.offline.recording import load_session
-    from bridge.offline.analysis import analyze
+    from armbridge.offline.recording import load_session
+    from armbridge.offline.analysis import analyze
     figures = analyze(load_session("logs/x.mcap", topics=ANALYSIS_TOPICS))
 
 `analyze` is pure and vectorised over the loaded columns; every figure, its definition and unit is in
@@ -27,16 +27,16 @@ from pathlib import Path
 
 import numpy as np
 
-from bridge.offline import loop_timing
-from bridge.offline.recording import MAGIC, RecordingError, Session, load_session
-from bridge import topics
-from bridge.topics import normalize_times
-from drivers.names import MovementType
+from armbridge.offline import loop_timing
+from armbridge.offline.recording import MAGIC, RecordingError, Session, load_session
+from armbridge import topics
+from armbridge.topics import normalize_times
+from armbridge.drivers.names import MovementType
 
 log = logging.getLogger(__name__)
 
 #: The topics analysis needs: typed ones, and the arm link's raw frames (the loop as the controller saw
-#: it, bridge.offline.loop_timing); the other links' raw frames are skipped.
+#: it, armbridge.offline.loop_timing); the other links' raw frames are skipped.
 ANALYSIS_TOPICS = (topics.JOINT_STATE, topics.SETPOINT, topics.PATIENT_SIGNALS, topics.SYNERGY_STATUS,
                    topics.BRIDGE_STATE, topics.BRIDGE_TIMING, topics.LINK_STATS,
                    topics.raw_topic("arm", "rx"), topics.raw_topic("arm", "tx"))
@@ -60,10 +60,10 @@ DEFAULT_SPEED_THRESHOLD = 0.01  # m/s: below it the wrist velocity direction is 
 
 
 def forward_kinematics(q: np.ndarray, a: float, l: float) -> tuple[np.ndarray, np.ndarray]:
-    """Wrist position (m) and unit hand direction for q (n, 5), from bridge.synergy's closed forms (one
+    """Wrist position (m) and unit hand direction for q (n, 5), from armbridge.synergy's closed forms (one
     source of truth for the arm). A recorded geometry the synergy level rejects (a < 0, l <= 0) is still
     analysed with the same formulas, which do not depend on those checks."""
-    from bridge.synergy.geometry import ArmGeometry, hand_direction, wrist_position
+    from armbridge.synergy.geometry import ArmGeometry, hand_direction, wrist_position
 
     try:
         geom = ArmGeometry(a=a, l=l)
@@ -332,8 +332,8 @@ def _recorded_baud(session: Session) -> int | None:
 
 def _arrival(rx) -> dict:
     """Inter-arrival statistics of the arm link's reads, from its raw frames (those of one read share a
-    read id, or in older recordings a receive time) and the bursty-delivery verdict (drivers.arrival)."""
-    from drivers.arrival import classify
+    read id, or in older recordings a receive time) and the bursty-delivery verdict (armbridge.drivers.arrival)."""
+    from armbridge.drivers.arrival import classify
     ids = rx.sequence if rx.read_ids and rx.sequence is not None else rx.log_time_ns
     if len(ids) < 2:
         return {"reads": int(len(ids)), "bursty": False, "message": ""}
@@ -353,7 +353,7 @@ def _recorded_arrival(session: Session) -> dict | None:
     """The arm link's own last verdict (/link/stats.arrival, recorded by the daemon), which also knows how
     long the reading thread waited for a CPU: it tells a late host from a bursty adapter, the raw frames
     alone cannot."""
-    st = session.topics.get("/link/stats")
+    st = session.topics.get(topics.LINK_STATS)
     if st is None or "arrival.cause" not in st or not len(st["log_time_ns"]):
         return None
     links = _labels(st.get("link"), len(st["log_time_ns"]))
@@ -368,12 +368,12 @@ def _recorded_arrival(session: Session) -> dict | None:
             out[k[len("arrival."):]] = v.item() if hasattr(v, "item") else v
     if not out.get("reads"):
         return None
-    out["source"] = "/link/stats (the link's last verdict)"
+    out["source"] = f"{topics.LINK_STATS} (the link's last verdict)"
     return out
 
 
 def _wire(session: Session, host_s: float | None, baud: int | None) -> dict:
-    """The loop from the controller's side (bridge.offline.loop_timing) and the floor beside it."""
+    """The loop from the controller's side (armbridge.offline.loop_timing) and the floor beside it."""
     rx_topic, tx_topic = topics.raw_topic("arm", "rx"), topics.raw_topic("arm", "tx")
     rx, tx = session.raw.get(rx_topic), session.raw.get(tx_topic)
     if rx is None or tx is None:

@@ -14,7 +14,7 @@ Columns: `log_time_ns`, `publish_time_ns` int64 ns; JSON numbers int64 / float64
 floats), bools, strings; fixed-length arrays (position[5], velocity[6], u[3], ...) as
 fixed_size_list<float64 | int64>; nested objects flattened with "_" (memory_phi, references_alpha_s),
 but a {sec, nsec} time object is one int64 ns column named as older recordings' integer field
-(t_device -> t_device_ns, t_rx -> rx_ns, t_tx -> tx_ns: bridge.topics.TIME_FIELDS);
+(t_device -> t_device_ns, t_rx -> rx_ns, t_tx -> tx_ns: armbridge.topics.TIME_FIELDS);
 anything else (the /tf transforms list) as a JSON text column `<name>_json`. Raw /mavlink channels:
 `log_time_ns`, `publish_time_ns`, `link`, `direction`, `data` (binary: the exact frame bytes). Every
 table has a `session` string column (the file stem).
@@ -31,8 +31,8 @@ from pathlib import Path
 
 import numpy as np
 
-from bridge.offline.recording import RecordingError, Session, load_session
-from bridge.topics import ns_columns
+from armbridge.offline.recording import RecordingError, Session, load_session
+from armbridge.topics import ns_columns
 
 log = logging.getLogger(__name__)
 
@@ -102,7 +102,7 @@ def cli(argv: list[str], prog: str = "armbridge export") -> int:
     ap.add_argument("files", nargs="+", metavar="FILE", help="MCAP recording(s)")
     ap.add_argument("--parquet", required=True, metavar="DIR", help="output directory (created if missing)")
     args = ap.parse_args(argv)
-    from bridge.offline.analysis import _check_file
+    from armbridge.offline.analysis import _check_file
     bad = [m for m in (_check_file(f) for f in args.files) if m]
     if bad:
         for m in bad:

@@ -23,8 +23,8 @@ from typing import Sequence
 
 import numpy as np
 
-from drivers import armlink, codec, dialect
-from drivers.names import MOTOR_CONTROLLER
+from armbridge.drivers import armlink, codec, dialect
+from armbridge.drivers.names import MOTOR_CONTROLLER
 
 LAG_HISTOGRAM_MAX = 10       # lag counts are kept one by one up to this many periods, the rest in ">10"
 _NP_CODES = {"Q": "u8", "q": "i8", "I": "u4", "i": "i4", "H": "u2", "h": "i2", "B": "u1", "b": "i1",

@@ -8,7 +8,7 @@
     session.errors                           # what could not be read (truncated / corrupt parts)
     for t_ns, link, direction, raw in session.iter_raw(): ...   # raw MAVLink frames in log order
 
-Files are walked by `bridge.recorder.scan`, the scanner `armbridge recover` uses too: it reads forward,
+Files are walked by `armbridge.recorder.scan`, the scanner `armbridge recover` uses too: it reads forward,
 skips a damaged chunk or byte range and resumes at the next whole record, takes schemas and channels
 from the summary (when its CRC matches) as well as from the chunks, and bounds what a chunk may inflate
 to (`max_chunk_bytes`). So a damaged file yields everything readable plus a `ReadError` per damaged place
@@ -37,9 +37,9 @@ from typing import Any, Iterable, Iterator, Sequence
 import numpy as np
 from mcap.records import Attachment, Channel, Header, Metadata, Schema
 
-from bridge.topics import MAVLINK_ENCODING, MAVLINK_PREFIX, RAW_READ_ID_METADATA
+from armbridge.topics import MAVLINK_ENCODING, MAVLINK_PREFIX, RAW_READ_ID_METADATA
 
-from bridge.recorder.scan import (
+from armbridge.recorder.scan import (
     CHUNK,
     MAGIC,  # noqa: F401 - re-exported: analyze and the bench check a file's magic with it
     MAX_CHUNK_BYTES,
@@ -189,7 +189,7 @@ class Session:
 
 
 # ----------------------------------------------------------------------------------------------------
-# What the reader keeps of a scan (bridge.recorder.scan walks the file)
+# What the reader keeps of a scan (armbridge.recorder.scan walks the file)
 
 
 class _Acc:

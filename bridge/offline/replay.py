@@ -26,11 +26,11 @@ from pathlib import Path
 
 import numpy as np
 
-from bridge import topics
-from drivers import armlink
-from drivers.codec import parse_header
-from drivers.dialect import JOINT_SLOTS
-from drivers.names import MOTOR_CONTROLLER as CONTROLLER, TRANSDUCER_BOARD as TRANSDUCER
+from armbridge import topics
+from armbridge.drivers import armlink
+from armbridge.drivers.codec import parse_header
+from armbridge.drivers.dialect import JOINT_SLOTS
+from armbridge.drivers.names import MOTOR_CONTROLLER as CONTROLLER, TRANSDUCER_BOARD as TRANSDUCER
 
 
 log = logging.getLogger("armbridge.replay")
@@ -62,7 +62,7 @@ class ReplayResult:
 
 
 def _config_for(session, override: str | None):
-    from bridge.config import from_mapping, load_config
+    from armbridge.config import from_mapping, load_config
 
     if override:
         return load_config(override)
@@ -74,11 +74,11 @@ def _config_for(session, override: str | None):
 
 def reconstruct_ticks(session, config, syn) -> Ticks:
     """Decode the recorded rx frames in receive order and assemble each tick's synergy inputs."""
-    from bridge.daemon.inputs import InputAssembler
-    from drivers.motor_controller import EncoderCalibration, decode_joint_state
-    from drivers.transducer_board import decode_transducer as decode_sample
+    from armbridge.daemon.inputs import InputAssembler
+    from armbridge.drivers.motor_controller import EncoderCalibration, decode_joint_state
+    from armbridge.drivers.transducer_board import decode_transducer as decode_sample
 
-    from bridge.daemon.monitor import FRESH, RESTART, StreamFreshness
+    from armbridge.daemon.monitor import FRESH, RESTART, StreamFreshness
 
     cal = [EncoderCalibration(**asdict(config.encoders[n])) for n in JOINT_SLOTS]
     parsers: dict[str, armlink.MAVLink] = {}
@@ -107,7 +107,7 @@ def reconstruct_ticks(session, config, syn) -> Ticks:
             bad += 1
             log.debug("undecodable recorded frame at %d: %s", t_ns, err)
             continue
-        # with signing on the daemon acts on signed frames only (bridge.daemon.authority.trusted; frames with a
+        # with signing on the daemon acts on signed frames only (armbridge.daemon.authority.trusted; frames with a
         # bad signature never reach the recording): the unsigned ones it let through for liveness are
         # skipped here too. One recorded record holds one frame; its incompat flags say "signed".
         unsigned = signing_on and not ((h := parse_header(data)) is not None and h.signed)
@@ -156,7 +156,7 @@ def reconstruct_ticks(session, config, syn) -> Ticks:
 
 
 def _newer_state_in_read(frames, i: int, fresh) -> bool:
-    """The daemon's rule (bridge.daemon.loop.newer_state_queued) on a recording: the state at `i` was skipped
+    """The daemon's rule (armbridge.daemon.loop.newer_state_queued) on a recording: the state at `i` was skipped
     if a later one of its read on the arm link would have been fresh. Frames of one read share the
     link's read id (recorded as their MCAP sequence); a recording made before the link's tap has none,
     and there the frames of one read are those with the same receive time."""
@@ -182,8 +182,8 @@ def _newer_state_in_read(frames, i: int, fresh) -> bool:
 
 def replay(path_or_paths, config_path: str | None = None) -> tuple[ReplayResult, object, object, Ticks]:
     """Re-run a recording; returns (result, session, config, ticks)."""
-    from bridge import synergy as syn
-    from bridge.offline.recording import load_session
+    from armbridge import synergy as syn
+    from armbridge.offline.recording import load_session
 
     session = load_session(path_or_paths, topics=[topics.RAW_TOPICS, topics.SETPOINT])
     config = _config_for(session, config_path)
@@ -264,10 +264,10 @@ def _compare_wire(session, replayed, state_seq, sp) -> bool | None:
 # -- what-if -----------------------------------------------------------------------------------------
 def write_whatif(session, config, ticks: Ticks, outs: dict, active: np.ndarray, out_dir: Path) -> list[str]:
     """A new recording: the original raw rx frames plus the set-points and status of the new config, with
-    the daemon's metadata for that config (bridge.publish) and `replay_of`."""
-    from bridge import publish, topics
-    from bridge.daemon.clock import Clock
-    from bridge.recorder import RecorderConfig, ThreadRecorder
+    the daemon's metadata for that config (armbridge.publish) and `replay_of`."""
+    from armbridge import publish, topics
+    from armbridge.daemon.clock import Clock
+    from armbridge.recorder import RecorderConfig, ThreadRecorder
 
     meta = publish.metadata(config, Clock().utc_label(), replay_of=",".join(session.paths))
     stem = Path(session.paths[0]).stem + "-whatif"
@@ -295,7 +295,7 @@ def write_whatif(session, config, ticks: Ticks, outs: dict, active: np.ndarray, 
 def feed(session, url: str, rate: float = 1.0, stop=None) -> int:
     """Send the recorded ARM_TRANSDUCER frames (and a transducer HEARTBEAT at 1 Hz) to `url` with the
     recorded timing scaled by 1/rate, acting as the transducer board. Returns frames sent."""
-    from drivers.link import open_link
+    from armbridge.drivers.link import open_link
 
     frames = [(t, data) for t, link, d, data in session.iter_raw() if d == "rx" and link != "operator"]
     mav = armlink.MAVLink(None, 0, 0)
@@ -345,8 +345,8 @@ def cli(argv: list[str], prog: str = "armbridge replay") -> int:
     ap.add_argument("--to", metavar="URL", help="feed the recorded patient stream to a live daemon at URL")
     ap.add_argument("--rate", type=float, default=1.0, metavar="X", help="--to: playback speed (default 1.0)")
     args = ap.parse_args(argv)
-    from bridge.config import ConfigError
-    from bridge.offline.recording import RecordingError, load_session
+    from armbridge.config import ConfigError
+    from armbridge.offline.recording import RecordingError, load_session
 
     if not (args.rate > 0 and math.isfinite(args.rate)):
         print(f"{prog}: --rate must be a positive number", file=sys.stderr)
@@ -356,7 +356,7 @@ def cli(argv: list[str], prog: str = "armbridge replay") -> int:
             print(f"{prog}: {f}: no such file", file=sys.stderr)
             return 2
     if args.config:  # a what-if run records: check its folder before the replay's work
-        from bridge.recorder import OutDirError, check_out_dir
+        from armbridge.recorder import OutDirError, check_out_dir
         try:
             check_out_dir(args.out or "logs")
         except OutDirError as err:

@@ -26,8 +26,8 @@ from pathlib import Path
 
 import numpy as np
 
-from bridge import topics
-from bridge.offline.recording import RecordingError, Session, load_session
+from armbridge import topics
+from armbridge.offline.recording import RecordingError, Session, load_session
 
 log = logging.getLogger(__name__)
 
@@ -39,8 +39,8 @@ HAND_LENGTH_M = 0.1
 
 
 def chain_points(q: np.ndarray, a: float, l: float) -> np.ndarray:
-    """(n, 7, 3) points S1, S2, S3, S4, elbow, wrist, hand tip, from bridge.synergy's forward kinematics."""
-    from bridge.synergy.geometry import frames
+    """(n, 7, 3) points S1, S2, S3, S4, elbow, wrist, hand tip, from armbridge.synergy's forward kinematics."""
+    from armbridge.synergy.geometry import frames
 
     pos, rot = frames(q, SimpleNamespace(a=float(a), l=float(l)))
     tip = pos[:, 5] + HAND_LENGTH_M * rot[:, 6, :, 0]

@@ -8,10 +8,10 @@
     scan.py     the damage-tolerant MCAP scanner shared by the session reader and recover
     recover.py  `armbridge recover`: a valid, indexed MCAP of everything readable in a damaged file
 
-The topic contract is bridge.topics / logs/README.md.
+The topic contract is armbridge.topics / logs/README.md.
 """
 
-from bridge.recorder.sink import (
+from armbridge.recorder.sink import (
     OUT_DIR_REASONS,
     BaseSink,
     DiskFullError,
@@ -24,9 +24,9 @@ from bridge.recorder.sink import (
     check_metadata,
     default_prefix,
 )
-from bridge.recorder.writer import LIBRARY, PROFILE, McapFile, RecordingWriter, check_out_dir, part_path
-from bridge.recorder.thread import ThreadRecorder
-from bridge.recorder.process import FLUSH_PERIOD_NS, ProcessRecorder
+from armbridge.recorder.writer import LIBRARY, PROFILE, McapFile, RecordingWriter, check_out_dir, part_path
+from armbridge.recorder.thread import ThreadRecorder
+from armbridge.recorder.process import FLUSH_PERIOD_NS, ProcessRecorder
 
 __all__ = [
     "FLUSH_PERIOD_NS", "LIBRARY", "OUT_DIR_REASONS", "PROFILE", "BaseSink", "DiskFullError", "McapFile", "MiB",

@@ -1,14 +1,14 @@
 """The process sink: the MCAP writer core in a child process; the control process only appends bytes
 to a pipe.
 
-`ProcessRecorder` implements `bridge.recorder.Sink`; the daemon uses this one. `write_raw()` and
+`ProcessRecorder` implements `armbridge.recorder.Sink`; the daemon uses this one. `write_raw()` and
 `write()` run in the caller: a typed topic is JSON-encoded there (orjson, ~1 µs) and each message
 becomes one small framed record in a local buffer. `flush(period_ns)` (the daemon calls it every loop
 turn with 2 ms) hands the buffer to a pipe opened O_NONBLOCK (1 MiB where the kernel allows); a write
 also flushes once the buffer passes FLUSH_BYTES. The caller never blocks: what the pipe cannot take
 waits in a backlog of blocks, and once the estimated backlog (pipe plus local, in messages) reaches
 `queue_size`, new messages are dropped and counted. The child hands every record to the writer core,
-`bridge.recorder.writer.RecordingWriter` (chunks, zstd, writes, fsync, rotation, the free-space check
+`armbridge.recorder.writer.RecordingWriter` (chunks, zstd, writes, fsync, rotation, the free-space check
 and the ENOSPC transactions), all off the control process's GIL and heap. Why: in the daemon, a
 recorder thread held the GIL for up to a switch interval at a time and its queued messages fed the
 garbage collector; both made ~0.3 % of 1 kHz ticks late.
@@ -29,7 +29,7 @@ finishes and exits when it finds itself re-parented. It runs under SCHED_IDLE by
 `final`: `error` is set and `on_error` fires (on the status thread); what the child wrote stays in the
 file, and `armbridge recover` indexes it.
 
-    python -c "...; bridge.recorder.process.main(argv)" PACKAGE_ROOT DATA_FD STATUS_FD
+    python -c "...; armbridge.recorder.process.main(argv)" PACKAGE_ROOT DATA_FD STATUS_FD
     (started by ProcessRecorder only, with this package's root first on sys.path)
 """
 
@@ -51,10 +51,10 @@ import time
 from pathlib import Path
 from typing import Callable
 
-from bridge import topics
-from bridge.recorder.sink import BaseSink, DropLog, RecorderConfig, RecorderError, RecorderStats, check_metadata, \
+from armbridge import topics
+from armbridge.recorder.sink import BaseSink, DropLog, RecorderConfig, RecorderError, RecorderStats, check_metadata, \
     default_prefix
-from bridge.recorder.writer import RecordingWriter, check_out_dir
+from armbridge.recorder.writer import RecordingWriter, check_out_dir
 
 log = logging.getLogger(__name__)
 
@@ -82,7 +82,7 @@ _CHILD_MAIN = (f"import sys; sys.path.insert(0, sys.argv[1]); from {__name__} im
 class ProcessRecorder(BaseSink):
     """Records raw MAVLink frames and typed topics to MCAP in a child process.
 
-    The contract of `bridge.recorder.Sink`, as `ThreadRecorder` keeps it, with these differences: a typed
+    The contract of `armbridge.recorder.Sink`, as `ThreadRecorder` keeps it, with these differences: a typed
     message is encoded when `write()` is called (so the caller may reuse the dict; an unencodable one is
     rejected there: counted in `stats.rejected` and `stats.dropped`, logged); `flush()` should be called
     regularly (at least every few ms; `close()` flushes everything); `queue_high_water` is the largest
@@ -192,14 +192,14 @@ class ProcessRecorder(BaseSink):
 
     def write(self, topic: str, log_time_ns: int, message: dict, publish_time_ns: int | None = None,
               critical: bool = False) -> bool:
-        """Encode one typed-topic message (a JSON-able dict, see bridge.topics) and buffer it; `topic`
+        """Encode one typed-topic message (a JSON-able dict, see armbridge.topics) and buffer it; `topic`
         must be in `topics.SCHEMAS` (ValueError otherwise: a programming error, raised here).
         critical: the reserved lane (safety transitions): buffered even past the backlog limit, so a
         flood or a slow disk can delay it but never drop it while the recorder runs."""
         tid = self._topic_ids.get(topic)
         if tid is None:
             if topic not in topics.SCHEMAS:
-                raise ValueError(f"unknown topic {topic!r}: register its schema in bridge.topics.SCHEMAS")
+                raise ValueError(f"unknown topic {topic!r}: register its schema in armbridge.topics.SCHEMAS")
             with self._lock:
                 tid = self._topic_ids.get(topic)
                 if tid is None:

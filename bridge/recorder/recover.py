@@ -2,12 +2,12 @@
 
     armbridge recover FILE [-o OUT | --in-place] [--force] [--max-chunk-mib N]
 
-The file is walked by `bridge.recorder.scan`, the scanner the session reader uses too: a damaged chunk or
+The file is walked by `armbridge.recorder.scan`, the scanner the session reader uses too: a damaged chunk or
 byte range is skipped and reading resumes at the next whole record; schemas and channels come from the
 summary (when its CRC matches) as well as from every chunk, so losing the chunk that defined a channel
 loses only that chunk's messages; a chunk declaring more than `--max-chunk-mib` uncompressed is
 skipped, never inflated. Every record read (schemas, channels, messages, metadata, attachments) is
-written in file order by the recorder's own writer core (`bridge.recorder.writer.McapFile`), which adds
+written in file order by the recorder's own writer core (`armbridge.recorder.writer.McapFile`), which adds
 chunk and message indexes, statistics and the summary. The output is checked before it is put in place:
 its statistics (read by mcap's reader) must count every record read, and with --in-place every message
 is read back.
@@ -38,7 +38,7 @@ from typing import Iterator
 from mcap.reader import make_reader
 from mcap.records import Attachment, Channel, Header, Message, Metadata, Schema, Statistics
 
-from bridge.recorder.scan import (
+from armbridge.recorder.scan import (
     MAX_CHUNK_BYTES,
     MESSAGE_HEADER,
     MESSAGES,
@@ -50,7 +50,7 @@ from bridge.recorder.scan import (
     not_mcap,
     read_summary,
 )
-from bridge.recorder.writer import LIBRARY, McapFile
+from armbridge.recorder.writer import LIBRARY, McapFile
 
 log = logging.getLogger(__name__)
 

@@ -1,7 +1,7 @@
 """The one MCAP record scanner: what is readable in a recording, whole or damaged.
 
-Both readers of recordings walk files with it: the session reader (`bridge.offline.recording.load_session`,
-behind `analyze`, `replay`, `export`, `view`) and `armbridge recover` (`bridge.recorder.recover`). It yields
+Both readers of recordings walk files with it: the session reader (`armbridge.offline.recording.load_session`,
+behind `analyze`, `replay`, `export`, `view`) and `armbridge recover` (`armbridge.recorder.recover`). It yields
 what it finds in file order; what to keep is the caller's business:
 
     scan = Scan(data, path)                 # data: bytes or an mmap, starting with the MCAP magic
@@ -70,7 +70,7 @@ from mcap.records import (
 )
 from mcap.writer import MCAP0_MAGIC as MAGIC
 
-from bridge.recorder.writer import MESSAGE_HEAD
+from armbridge.recorder.writer import MESSAGE_HEAD
 
 log = logging.getLogger(__name__)
 

@@ -1,9 +1,9 @@
 """What every recording sink shares: the `Sink` protocol the daemon records through, its configuration,
 its counters and its errors.
 
-Two sinks implement it: `ThreadRecorder` (bridge.recorder.thread: the writer on a thread of the caller's
-process) and `ProcessRecorder` (bridge.recorder.process: the writer in a child process, what the daemon
-uses). Both hand their messages to the one MCAP writer core, `bridge.recorder.writer.RecordingWriter`.
+Two sinks implement it: `ThreadRecorder` (armbridge.recorder.thread: the writer on a thread of the caller's
+process) and `ProcessRecorder` (armbridge.recorder.process: the writer in a child process, what the daemon
+uses). Both hand their messages to the one MCAP writer core, `armbridge.recorder.writer.RecordingWriter`.
 tests/test_recorder_contract.py holds both to this contract.
 """
 
@@ -160,7 +160,7 @@ class Sink(Protocol):
 
     def write(self, topic: str, log_time_ns: int, message: dict, publish_time_ns: int | None = None,
               critical: bool = False) -> bool:
-        """One typed-topic message (a JSON-able dict; `topic` in bridge.topics.SCHEMAS). critical: the
+        """One typed-topic message (a JSON-able dict; `topic` in armbridge.topics.SCHEMAS). critical: the
         reserved lane (safety transitions), taken even when the backlog is full."""
 
     def flush(self, period_ns: int = 0) -> None:
@@ -189,7 +189,7 @@ class Sink(Protocol):
         """The error that stopped the recording, or None."""
 
     def tap(self, link: str) -> Callable[[str, bytes, int, int], bool]:
-        """A link tap (drivers.link.Link.add_tap) recording every frame of `link` in and out."""
+        """A link tap (armbridge.drivers.link.Link.add_tap) recording every frame of `link` in and out."""
         return functools.partial(self.write_raw, link)
 
     def __enter__(self):

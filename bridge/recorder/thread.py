@@ -2,9 +2,9 @@
 
 The caller's `write_raw()` / `write()` only append a small tuple to a bounded queue (never touching
 disk, never encoding JSON); the recorder thread encodes and hands each message to the writer core
-(`bridge.recorder.writer.RecordingWriter`: chunks, zstd, fsync, rotation, free-space checks, ENOSPC
+(`armbridge.recorder.writer.RecordingWriter`: chunks, zstd, fsync, rotation, free-space checks, ENOSPC
 transactions). Used where a child process is not worth it: replay's what-if recordings, tests, benches.
-The daemon uses the process sink (bridge.recorder.process), whose writing shares none of the control
+The daemon uses the process sink (armbridge.recorder.process), whose writing shares none of the control
 loop's GIL.
 """
 
@@ -17,9 +17,9 @@ import time
 from pathlib import Path
 from typing import Callable
 
-from bridge import topics
-from bridge.recorder.sink import BaseSink, RecorderConfig, RecorderError, RecorderStats
-from bridge.recorder.writer import RecordingWriter
+from armbridge import topics
+from armbridge.recorder.sink import BaseSink, RecorderConfig, RecorderError, RecorderStats
+from armbridge.recorder.writer import RecordingWriter
 
 log = logging.getLogger(__name__)
 
@@ -65,7 +65,7 @@ class ThreadRecorder(BaseSink):
 
     def write_raw(self, link: str, direction: str, raw: bytes, t_ns: int, read_id: int | None = None) -> bool:
         """Queue one MAVLink frame as received ("rx") or sent ("tx") on `link` at host time `t_ns`.
-        read_id: the link's read id (drivers.link taps pass it), recorded as the message's `sequence`;
+        read_id: the link's read id (armbridge.drivers.link taps pass it), recorded as the message's `sequence`;
         None: the per-topic counter. The signature is a link tap's (`tap(link)`)."""
         topic = topics.raw_topic(link, direction)  # ValueError for a direction other than rx/tx
         if type(raw) is not bytes:
@@ -76,12 +76,12 @@ class ThreadRecorder(BaseSink):
 
     def write(self, topic: str, log_time_ns: int, message: dict, publish_time_ns: int | None = None,
               critical: bool = False) -> bool:
-        """Queue one typed-topic message (a JSON-able dict, see bridge.topics); `topic` must be in
+        """Queue one typed-topic message (a JSON-able dict, see armbridge.topics); `topic` must be in
         `topics.SCHEMAS` (ValueError otherwise: a programming error, raised here in the caller).
         critical: the reserved lane (safety transitions): queued even when the queue is full."""
         schema = topics.SCHEMAS.get(topic)
         if schema is None:
-            raise ValueError(f"unknown topic {topic!r}: register its schema in bridge.topics.SCHEMAS")
+            raise ValueError(f"unknown topic {topic!r}: register its schema in armbridge.topics.SCHEMAS")
         return self._put((topic, schema, message, log_time_ns,
                           log_time_ns if publish_time_ns is None else publish_time_ns, None), critical)
 

@@ -42,8 +42,8 @@ from mcap.records import (Attachment, AttachmentIndex, Channel, Chunk, ChunkInde
                           MessageIndex, Metadata, MetadataIndex, Schema, Statistics, SummaryOffset)
 from mcap.writer import MCAP0_MAGIC as MAGIC
 
-from bridge import __version__, topics
-from bridge.recorder.sink import DiskFullError, OutDirError, RecorderConfig, RecorderError, check_metadata, \
+from armbridge import __version__, topics
+from armbridge.recorder.sink import DiskFullError, OutDirError, RecorderConfig, RecorderError, check_metadata, \
     default_prefix
 
 try:
@@ -414,7 +414,7 @@ class RecordingWriter:
 
     def write(self, topic: str, data: bytes, log_time: int, publish_time: int, schema=None,
               sequence: int | None = None) -> None:
-        """Add one message on `topic`: `schema` a bridge.topics schema (a typed topic, JSON `data`), or
+        """Add one message on `topic`: `schema` a armbridge.topics schema (a typed topic, JSON `data`), or
         None for raw MAVLink; sequence: the MCAP sequence (a raw frame's read id, taken mod 2**32), None
         for the per-topic counter. A bad time or sequence raises ValueError / TypeError and changes
         nothing; a failed write raises RecorderError."""

@@ -10,11 +10,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from bridge.synergy import _layout as L
-from bridge.synergy.geometry import ArmGeometry
-from bridge.synergy.limits import LimitMargins
-from bridge.synergy.signals import SignalMapping
-from bridge.synergy.switching import Gains
+from armbridge.synergy import _layout as L
+from armbridge.synergy.geometry import ArmGeometry
+from armbridge.synergy.limits import LimitMargins
+from armbridge.synergy.signals import SignalMapping
+from armbridge.synergy.switching import Gains
 
 
 @dataclass(frozen=True)

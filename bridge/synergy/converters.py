@@ -15,7 +15,7 @@ import math
 import numpy as np
 from numba import njit
 
-from bridge.synergy.geometry import ArmGeometry
+from armbridge.synergy.geometry import ArmGeometry
 
 TWO_PI = 2.0 * math.pi
 

@@ -206,7 +206,7 @@ def direction_vector(phi, theta):
 def relative_frames(q, geometry: ArmGeometry = ArmGeometry()):
     """The pose of each frame of `frames` relative to its parent (s1's parent: the body frame) for one
     pose q (5 angles, rad): translations (7, 3) m and rotations as unit quaternions (7, 4) (x, y, z, w),
-    in FRAME_NAMES order; the /tf chain (bridge.publish). One vectorised pass: all 7 relative poses, one
+    in FRAME_NAMES order; the /tf chain (armbridge.publish). One vectorised pass: all 7 relative poses, one
     quaternion conversion."""
     pos, rot = frames(q, geometry)
     parent_r = np.concatenate([np.eye(3)[None], rot[:-1]])

@@ -25,7 +25,7 @@ import math
 import numpy as np
 from numba import njit
 
-from bridge.synergy._layout import (
+from armbridge.synergy._layout import (
     C_A, C_BLEND_M, C_CH, C_DT_MAX, C_EDGE_MARGIN, C_EDGE_MIN, C_KP_OR, C_KP_S4, C_L, C_LIM, C_MAP_U,
     C_MAX_AGE, C_PHI_C, C_PHI_R, C_POS_MARGIN, C_RHO_MIN, C_S4_ACT, C_SIGNED, C_TH_C, C_TH_R, C_V_MAX,
     C_V_REST, C_X1_EPS, CH_CUTOFF, CH_DEADBAND, CH_FULL, CH_GAIN, CH_NEUTRAL, CH_SAT, CH_VMAX, CH_VMIN,
@@ -37,17 +37,17 @@ from bridge.synergy._layout import (
     S_MEM_PHI, S_MEM_THETA, S_MODE, S_OFF_A, S_OFF_G, S_PREV, S_PRIMED, S_REF_A, S_REF_G, S_REF_VALID,
     S_TGT_A, S_TGT_G, S_WAS_ACTIVE, S_WSPEED,
 )
-from bridge.synergy.converters import (
+from armbridge.synergy.converters import (
     c0_from_trig, c1_continuous_from_x, c1_rates_from_x, c1_select_from_x, shoulder_direction_from_trig,
 )
-from bridge.synergy.limits import (
+from armbridge.synergy.limits import (
     ALPHA_UNDEFINED, INACTIVE, JOINT_ACCELERATION, JOINT_POSITION, JOINT_VELOCITY, NONE, ORIENTATION_LIMIT,
     SIGNAL_INVALID, STATE_INVALID, STOP, WORKSPACE_EDGE, WRIST_RANGE, clamp_position_step, edge_factor, position_factor,
     slew, velocity_factor,
 )
-from bridge.synergy.signals import lowpass_alpha, normalise_scalar, rest_deadband
-from bridge.synergy.switching import blend_toward_zero, hand_angles_scalar, selector_to_mode
-from drivers.names import MovementType
+from armbridge.synergy.signals import lowpass_alpha, normalise_scalar, rest_deadband
+from armbridge.synergy.switching import blend_toward_zero, hand_angles_scalar, selector_to_mode
+from armbridge.drivers.names import MovementType
 
 # plain ints: numba compiles module-level ints into the kernel as constants
 M_STOP, M_TANGENTIAL, M_TRANSLATORY, M_FIXED = (int(MovementType.STOP), int(MovementType.TANGENTIAL),

@@ -16,11 +16,11 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from bridge.synergy import _layout as L
-from bridge.synergy.config import SynergyConfig
-from bridge.synergy.kernel import run_batch, tick
-from bridge.synergy.limits import LIMIT_NAMES
-from drivers.names import MovementType
+from armbridge.synergy import _layout as L
+from armbridge.synergy.config import SynergyConfig
+from armbridge.synergy.kernel import run_batch, tick
+from armbridge.synergy.limits import LIMIT_NAMES
+from armbridge.drivers.names import MovementType
 
 log = logging.getLogger(__name__)
 
@@ -326,7 +326,7 @@ def warmup() -> None:
     for _ in range(3):
         _, st = step(cfg, st, inp)
     step_batch_raw(cfg, st, np.tile(pack_inputs(inp), (4, 1)))
-    from bridge.synergy import converters
+    from armbridge.synergy import converters
     q = np.array([[0.0, -0.3, 0.2, 1.5, 0.3]])
     converters.c0(q, 0.1, 0.2, 0.3)
     converters.c1(q, 0.2, 0.3)

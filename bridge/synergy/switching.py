@@ -21,7 +21,7 @@ from dataclasses import dataclass, field
 
 from numba import njit
 
-from drivers.names import MovementType  # noqa: F401  (defined with the protocol; bridge.synergy exports it)
+from armbridge.drivers.names import MovementType  # noqa: F401  (defined with the protocol; armbridge.synergy exports it)
 
 
 def _m(default, unit, lo, hi, doc):

@@ -15,7 +15,7 @@ import logging
 import os
 import select
 
-from drivers.link import Link, LinkInitializationError, _TransportLost
+from armbridge.drivers.link import Link, LinkInitializationError, _TransportLost
 
 WRITE_TIMEOUT_S = 0.1   # how long send() may block on a full output buffer before dropping the frame
 

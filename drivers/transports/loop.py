@@ -17,7 +17,7 @@ import logging
 import socket
 import threading
 
-from drivers.link import Link, LinkInitializationError, _TransportLost
+from armbridge.drivers.link import Link, LinkInitializationError, _TransportLost
 
 _registry: dict[str, socket.socket] = {}
 _registry_lock = threading.Lock()

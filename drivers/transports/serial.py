@@ -27,8 +27,8 @@ import os
 
 import serial as pyserial
 
-from drivers.link import Link, LinkInitializationError, _TransportLost
-from drivers.transports.fd import write_all
+from armbridge.drivers.link import Link, LinkInitializationError, _TransportLost
+from armbridge.drivers.transports.fd import write_all
 
 logger = logging.getLogger(__name__)
 

@@ -19,7 +19,7 @@ from __future__ import annotations
 import logging
 import socket
 
-from drivers.link import Link, LinkInitializationError, host_port
+from armbridge.drivers.link import Link, LinkInitializationError, host_port
 
 logger = logging.getLogger(__name__)
 

@@ -28,9 +28,9 @@ from typing import Callable
 
 from mcap.reader import make_reader
 
-from bridge.demo import SimulatorProcess
-from drivers import armlink
-from drivers.names import GROUND_STATION as OPERATOR, HOST as DAEMON, MovementType
+from armbridge.demo import SimulatorProcess
+from armbridge.drivers import armlink
+from armbridge.drivers.names import GROUND_STATION as OPERATOR, HOST as DAEMON, MovementType
 from tests.e2e import DaemonProcess, RELAXED_CONFIG, recordings, write_config
 from tests.link_helpers import free_udp_port
 from tests.mitm import Relay, pack_as
@@ -107,7 +107,7 @@ class Operator:
         mav = armlink.MAVLink(None, *src)
         mav.seq = self._seq
         if key is not None:
-            from drivers.signing import signing_timestamp_now
+            from armbridge.drivers.signing import signing_timestamp_now
             mav.signing.secret_key, mav.signing.sign_outgoing = key, True
             mav.signing.link_id, mav.signing.timestamp = 0, signing_timestamp_now()
         self._seq = (self._seq + 1) & 0xFF
@@ -160,7 +160,7 @@ class SteppedClock:
         self.steps.append((time.time_ns(), self.wall_offset_ns, self.mono_offset_ns))
 
     def real_wall(self, label_ns: int) -> int:
-        """The real wall time of a recorded label. bridge.daemon.clock.Clock labels host times with the monotonic
+        """The real wall time of a recorded label. armbridge.daemon.clock.Clock labels host times with the monotonic
         clock offset by one wall reading at start-up, so a wall step never moves a label and a monotonic
         step moves every later one: undo the monotonic offset in effect."""
         ends = [s[0] for s in self.steps[1:]] + [1 << 62]
@@ -171,8 +171,8 @@ class SteppedClock:
 
     def for_daemon(self):
         try:
-            from bridge.daemon.clock import Clock
-        except ImportError:  # base: no bridge.daemon.clock; Daemon(clock=...) then fails with a TypeError
+            from armbridge.daemon.clock import Clock
+        except ImportError:  # base: no armbridge.daemon.clock; Daemon(clock=...) then fails with a TypeError
             return types.SimpleNamespace(mono_ns=self.mono_ns, wall_ns=self.wall_ns)
         return Clock(mono_ns=self.mono_ns, wall_ns=self.wall_ns)
 
@@ -290,8 +290,8 @@ def run_attack(tmp: Path, *, samples: list | None = None, duration_s: float = DE
                 ctx.proc = d
                 alive = lambda: d.proc.poll() is None
             else:
-                from bridge.config import load_config
-                from bridge.daemon import Daemon
+                from armbridge.config import load_config
+                from armbridge.daemon import Daemon
                 cap = _Capture()
                 logging.getLogger("armbridge").addHandler(cap)
                 logging.getLogger("armbridge").setLevel(logging.INFO)
@@ -356,7 +356,7 @@ NO_ARM = [d for d in DEFAULT if not d["buttons"]]   # the default movement witho
 
 
 def cli_arm(ctx, port: int | None = None) -> subprocess.Popen:
-    """`python -m bridge.cli arm` (the real operator tool, its own process) toward the daemon's operator
+    """`python -m armbridge.cli arm` (the real operator tool, its own process) toward the daemon's operator
     link; its start time counts as an arm request on the operator wire."""
     from tests.e2e import ARMBRIDGE
     port = port or ctx.operator.addr[1]

@@ -1,5 +1,5 @@
 """Clock steps (issue 11 item 5): the daemon runs in-process with an injected clock
-(`Daemon(..., clock=bridge.daemon.clock.Clock(mono_ns=..., wall_ns=...))`) whose wall or monotonic reading the
+(`Daemon(..., clock=armbridge.daemon.clock.Clock(mono_ns=..., wall_ns=...))`) whose wall or monotonic reading the
 test steps mid-session. Every deadline and age must use the monotonic clock; wall time only labels
 the recording. (Base has no clock argument: these fail there with a TypeError.)"""
 

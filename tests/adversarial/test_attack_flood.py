@@ -10,7 +10,7 @@ import signal
 import threading
 import time
 
-from drivers import armlink
+from armbridge.drivers import armlink
 from tests.adversarial.session import DAEMON, OPERATOR, run_attack, udp_flood
 from tests.adversarial.verdicts import assert_safe
 from tests.mitm import BOARD, CONTROLLER, HOST, TO_DAEMON, TO_SIM, pack_as, raw_frame

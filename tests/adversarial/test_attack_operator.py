@@ -4,7 +4,7 @@ signed rig, arm and stop together, and an arm press in the sample where the inpu
 
 from __future__ import annotations
 
-from drivers import armlink
+from armbridge.drivers import armlink
 from tests.adversarial.session import (ARM, DEFAULT, FIXED_HAND, NO_ARM, OPERATOR, STOPBTN, cli_arm, run_attack,
                                        sample, signed_rig)
 from tests.adversarial.verdicts import assert_safe, state_at

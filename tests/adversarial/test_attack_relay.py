@@ -13,7 +13,7 @@ import math
 
 import pytest
 
-from drivers import armlink
+from armbridge.drivers import armlink
 from tests.adversarial.session import STALE_S, run_attack
 from tests.adversarial.verdicts import FaultDue, assert_safe, wire_setpoints
 from tests.mitm import (BOARD, CONTROLLER, HOST, TO_SIM, Also, Corrupt, Delay, Drop, Reorder, Repeat, Replay,
