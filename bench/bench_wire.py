@@ -1,7 +1,7 @@
 """The control loop measured from the controller's side, quiet and under a competing load (issue 12).
 
     .venv/bin/python bench/bench_wire.py [--seconds 60] [--rates 250,500,1000] [--loads quiet,busy]
-                                         [--sim-priority 50] [--daemon-priority 0] [--json OUT.jsonl]
+                                         [--sim-priority 50] [--daemon-priority 50] [--json OUT.jsonl]
 
 For each load and rate: the simulator (`armbridge sim`, 921600 baud at 250 and 500 Hz, 2 Mbaud at 1 kHz,
 SCHED_FIFO at --sim-priority where permitted, so that it, like a real controller, is not the one held
@@ -161,7 +161,8 @@ def main() -> int:
     ap.add_argument("--loads", default="quiet,busy", help="quiet, busy (one busy process per core), or both")
     ap.add_argument("--sim-priority", type=int, default=50,
                     help="the simulator's SCHED_FIFO priority (0: normal scheduling; default 50)")
-    ap.add_argument("--daemon-priority", type=int, default=0, help="[daemon] realtime_priority (default 0)")
+    ap.add_argument("--daemon-priority", type=int, default=50,
+                    help="[daemon] realtime_priority (default 50, the daemon's own default; 0: normal scheduling)")
     ap.add_argument("--json", metavar="OUT.jsonl", help="also write each row's figures as JSON Lines")
     args = ap.parse_args()
     rates = [float(r) for r in args.rates.split(",")]
