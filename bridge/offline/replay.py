@@ -265,7 +265,7 @@ def _compare_wire(session, replayed, state_seq, sp) -> bool | None:
 def write_whatif(session, config, ticks: Ticks, outs: dict, active: np.ndarray, out_dir: Path) -> list[str]:
     """A new recording: the original raw rx frames plus the set-points and status of the new config, with
     the daemon's metadata for that config (armbridge.publish) and `replay_of`."""
-    from armbridge import publish, topics
+    from armbridge import publish
     from armbridge.daemon.clock import Clock
     from armbridge.recorder import RecorderConfig, ThreadRecorder
 
