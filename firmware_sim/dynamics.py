@@ -11,6 +11,9 @@ Pure computation, no I/O. State and parameters are float64 arrays indexed [row, 
 armbridge.drivers.dialect.JOINT_SLOTS); the row names are below. SI units: rad, rad/s, N*m, kg*m^2, s.
 """
 
+# numba caches this module's kernels (cache=True) keyed by this file's mtime and size, and its cache
+# names the module (armbridge.*): a change of import name must change the file, or old caches load.
+
 from __future__ import annotations
 
 import numpy as np

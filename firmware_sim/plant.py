@@ -11,6 +11,9 @@ wrist along the hand axis). The joint inertias are constant (a simplification: t
 dependence of the inertia matrix and the coupling between joints are ignored; gravity is not).
 """
 
+# numba caches this module's kernels (cache=True) keyed by this file's mtime and size, and its cache
+# names the module (armbridge.*): a change of import name must change the file, or old caches load.
+
 from __future__ import annotations
 
 import math

@@ -9,6 +9,9 @@ and the response does not overshoot once the output leaves saturation.
 the very same code; `PIRegulator` holds one joint's state for callers that step a joint by hand.
 """
 
+# numba caches this module's kernels (cache=True) keyed by this file's mtime and size, and its cache
+# names the module (armbridge.*): a change of import name must change the file, or old caches load.
+
 from __future__ import annotations
 
 from numba import njit

@@ -6,6 +6,9 @@ leaving it. Each constraint below gives an upper bound on the factor; the smalle
 reported. The names (LIMIT_NAMES) are the "limit" field of /synergy/status (logs/README.md).
 """
 
+# numba caches this module's kernels (cache=True) keyed by this file's mtime and size, and its cache
+# names the module (armbridge.*): a change of import name must change the file, or old caches load.
+
 from __future__ import annotations
 
 import math

@@ -6,6 +6,9 @@ Then a first-order low-pass per u (state carried in the synergy state). Which ra
 u3 is configuration. Defaults agree with docs/interfaces.md: raw = 32768 + u·16384.
 """
 
+# numba caches this module's kernels (cache=True) keyed by this file's mtime and size, and its cache
+# names the module (armbridge.*): a change of import name must change the file, or old caches load.
+
 from __future__ import annotations
 
 import math
