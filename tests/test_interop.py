@@ -33,7 +33,7 @@ import pytest
 from mcap.reader import make_reader
 
 from armbridge import topics
-from tests.e2e import DaemonProcess, read_recording, recordings, write_config
+from tests.e2e import DaemonProcess, read_recording, recordings, wait_for, write_config
 from tests.link_helpers import free_udp_port
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -286,14 +286,19 @@ def test_mavproxy_routes_the_daemon_and_sets_a_simulator_parameter(tmp_path):
         try:
             assert gcs.wait_for(r"online system 1\b", 20), gcs.text()
             daemon = DaemonProcess(f"udp://127.0.0.1:{daemon_port}?listen=1", tmp_path / "logs", cfg,
-                                   ["--duration", "6"]).start()
+                                   ["--duration", "60"]).start()
             assert gcs.wait_for(r"Received \d+ parameters", 20), gcs.text()
+            # the set below must reach a running daemon through the router (start-up is slow on a loaded box)
+            assert wait_for(lambda: "DISCONNECTED -> DISARMED" in daemon.log, 60), daemon.log[-3000:]
             mark = gcs.send("param show KP_S1")
             assert gcs.wait_for(r"^(.*> )?KP_S1\s+120(\.0)?\b", 5, mark), gcs.text()[-2000:]
             mark = gcs.send("param set KP_S1 130")
             time.sleep(0.5)
             mark = gcs.send("param show KP_S1")
             assert gcs.wait_for(r"KP_S1\s+130(\.0)?\b", 5, mark), gcs.text()[-2000:]
+            # the daemon runs until the set is answered (a fixed duration ended before it on a loaded box)
+            time.sleep(1.0)
+            daemon.signal(2)
             assert daemon.wait(timeout=60) == 0, daemon.log[-3000:]
         finally:
             gcs.stop()
@@ -306,5 +311,5 @@ def test_mavproxy_routes_the_daemon_and_sets_a_simulator_parameter(tmp_path):
     assert "DISARMED" in states, (states, daemon.log[-3000:])
     assert len(rec.topics.get(topics.JOINT_STATE, [])) > 250  # > 1 s of joint state through the router
     values = _param_values(files[0], "KP_S1")
-    assert values and values[-1] == pytest.approx(130.0), values  # the controller's answer to the set
+    assert values and values[-1] == pytest.approx(130.0), (values, daemon.log[-3000:])  # the controller's answer
     assert (tmp_path / "mav.tlog").stat().st_size > 10_000  # MAVProxy's own log of the session
