@@ -305,8 +305,9 @@ def signed_operator_session(tmp_path_factory):
     try:
         with SimulatorProcess(scenario=str(_quiet_scenario(tmp)), rate_hz=250, baud=921600, seed=1,
                               extra=SIM_RELAXED + ["--key-file", str(key)]) as sim:
+            # ended by the signal below, not by a duration (two CLI start-ups take seconds on a loaded box)
             d = DaemonProcess(sim.device, out, cfg, ["--operator", f"udp://127.0.0.1:{port}?listen=1",
-                                                      "--duration", "14"]).start()
+                                                      "--duration", "120"]).start()
             try:
                 assert wait_for(lambda: "DISCONNECTED -> DISARMED" in d.log, 30), d.log[-2000:]
                 time.sleep(0.6)
