@@ -105,7 +105,9 @@ def summarize(gaps_us, frames, nbytes, device: str | None = None,
 class ArrivalMonitor:
     """Online (the link's): fed once per read with bytes; `summary` is recomputed every SUMMARY_EVERY_READS
     reads (or every second of the link's clock, once MIN_READS are in) over the last WINDOW_READS. `on_read` returns the summary the first time lumps of a cause are seen (for
-    the link to log each once), else None."""
+    the link to log each once), else None. The link calls its halves: `record` per read, `update` when
+    due and its reader is idle (a recompute between a read and its frames delayed that tick's set-point
+    by ~0.45 ms at 1 kHz, every 128th read)."""
 
     def __init__(self, device=None, run_wait_ns=None) -> None:
         self.device = device  # the device path, or a callable giving it (it may change on reopen)
@@ -121,17 +123,27 @@ class ArrivalMonitor:
         self.reported: set[str] = set()
 
     def on_read(self, t_ns: int, n_bytes: int, n_frames: int) -> ArrivalSummary | None:
-        # on every read of the control loop: a tuple append and two comparisons (~1 µs)
+        """`record` and, when due, `update`."""
+        return self.update() if self.record(t_ns, n_bytes, n_frames) else None
+
+    def record(self, t_ns: int, n_bytes: int, n_frames: int) -> bool:
+        """One read (on every read of the control loop: a tuple append and two comparisons, ~1 µs); True
+        when the summary is due: `update` then, at a moment the reader can spare (the link: when idle)."""
         last, self._last_ns = self._last_ns, t_ns
         if last is None:
             self._next_ns = t_ns + 1_000_000_000
-            return None
+            return False
         self._win.append((t_ns - last, n_frames, n_bytes))
         self._n += 1
-        if self._n < self._next_n and (t_ns < self._next_ns or len(self._win) < MIN_READS):
-            return None
+        return not (self._n < self._next_n and (t_ns < self._next_ns or len(self._win) < MIN_READS))
+
+    def update(self) -> ArrivalSummary | None:
+        """Recompute the summary over the window (sorts, the run-queue wait: ~0.1 ms, up to 1 ms on a
+        loaded machine); the summary the first time lumps of a cause are seen, else None."""
         self._next_n = self._n + SUMMARY_EVERY_READS
-        self._next_ns = t_ns + 1_000_000_000
+        self._next_ns = (self._last_ns or 0) + 1_000_000_000
+        if not self._win:
+            return None
         gaps, frames, nbytes = zip(*self._win)
         wait_us = None
         w = self.run_wait_ns() if self.run_wait_ns is not None else None

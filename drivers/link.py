@@ -60,6 +60,8 @@ RECONNECT_MIN_S = 0.05
 RECONNECT_MAX_S = 2.0
 HEALTH_PERIOD_S = 0.5
 READ_CHUNK = 4096
+#: reads a due arrival summary may wait for an idle recv() before it is recomputed on the read path
+ARRIVAL_MAX_DEFER_READS = 1024
 
 
 # --- exceptions -------------------------------------------------------------------------------------
@@ -375,6 +377,7 @@ class Link(abc.ABC):
         self._read_id = 0  # completed reads with data, counted from open; frames of one read share it
         # bursty delivery (USB-serial adapters); the device path is known only once opened
         self._arrival = ArrivalMonitor(lambda: getattr(self, "device_path", None), _thread_run_wait_ns)
+        self._arrival_due = 0  # reads since its summary fell due (recomputed in recv() when idle)
 
     # --- transport hooks (one set per back-end) ---
 
@@ -626,6 +629,11 @@ class Link(abc.ABC):
                     time.sleep(wait)
                 else:
                     try:
+                        if self._arrival_due and not select.select([fd], [], [], 0)[0]:
+                            # nothing to read: the reader is idle, so the arrival summary is recomputed
+                            # now (0.1-1 ms), never between a read and the frames it delivered
+                            self._update_arrival()
+                            continue
                         readable, _, _ = select.select([fd], [], [], wait)
                     except (OSError, ValueError) as err:
                         self._lost(f"select failed: {_describe(err)}")
@@ -672,7 +680,14 @@ class Link(abc.ABC):
                     accepted += 1
                 else:
                     self._reject(m, kind)
-        burst = self._arrival.on_read(t_ns, len(data), accepted)
+        if self._arrival.record(t_ns, len(data), accepted):
+            self._arrival_due += 1
+            if self._arrival_due > ARRIVAL_MAX_DEFER_READS:  # a reader that is never idle: here, then
+                self._update_arrival()
+
+    def _update_arrival(self) -> None:
+        self._arrival_due = 0
+        burst = self._arrival.update()
         if burst is not None:  # logged once per link
             logger.warning("%s: %s", self.name, burst.message)
 

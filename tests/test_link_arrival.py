@@ -130,6 +130,38 @@ def test_monitor_reports_once():
     assert len(hits) == 1 and hits[0].bursty and m.summary.bursty and m.summary.reads == 512
 
 
+def test_the_link_recomputes_its_summary_while_idle_not_between_a_read_and_its_frames(monkeypatch):
+    """The summary (sorts over the window, the schedstat read: 0.1-1 ms) used to run inside the read, before
+    recv() handed over that read's frames: every 128th tick's set-point waited for it (at 1 kHz, receive ->
+    send a median 0.7 ms on those ticks against 0.25 ms). Now it runs when recv() finds nothing to read: each time,
+    every frame read so far has been handed over, and the summary still follows the reads."""
+    from armbridge.drivers import armlink
+    name = f"arrival-idle-{time.monotonic_ns()}"
+    writer = open_link(f"loop://{name}", heartbeat=False, name="w", source_component=1).open()
+    reader = open_link(f"loop://{name}", heartbeat=False, name="r").open()
+    from armbridge.drivers import arrival
+    seen, delivered = [], [0]
+    real = arrival.summarize
+
+    def spy(*a, **k):
+        seen.append((reader.pending, delivered[0], reader._c["frames_in"]))
+        return real(*a, **k)
+    monkeypatch.setattr(arrival, "summarize", spy)
+    try:
+        msg = armlink.MAVLink_heartbeat_message(18, 8, 0, 0, 4, 3)
+        for _ in range(300):
+            writer.send(msg)
+            assert reader.recv(timeout=2.0) is not None
+            delivered[0] += 1
+            assert reader.recv(timeout=0) is None  # idle: nothing to read
+    finally:
+        writer.close()
+        reader.close()
+    assert len(seen) >= 2  # due after 128 and 256 reads (and each second)
+    assert all(pending == 0 and got == frames_in for pending, got, frames_in in seen), seen
+    assert reader.stats.arrival["reads"] >= 128
+
+
 # ---- end to end: the simulator's adapter, the host's link --------------------------------------
 
 def _link_stats(cfg: SimConfig, seconds: float):
