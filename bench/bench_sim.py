@@ -11,18 +11,28 @@
    scheduler wake-ups per period at the price of a busy core while waiting.
    Also the same with the simulator in-process (a thread: shares the GIL with the host), and the
    compute-only bound (regulators + plant + encoders + frame packing, no I/O).
-2. Paced throughput: real-time simulator overloading the line (state + transducer at more than the baud
+2. Real-time 1 kHz period: `armbridge sim --rate 1000` (state + transducer at 1 kHz, 2 Mbaud: what
+   1 kHz needs), the host answering every state: states received per wall second / 1000 (target 1.0),
+   the simulator's own account of its period (`--stats-json`: stalls, how late its states went out, p99)
+   and its CPU per period (of a 1000 us budget).
+3. Paced throughput: real-time simulator overloading the line (state + transducer at more than the baud
    allows), host reading; bytes received per second as a fraction of baud/10 (target >= 95 %).
+4. The codec's share: CPU per 500 Hz lockstep period of the frame work on each side, with pymavlink's
+   generated code (what the simulator and the test host use, firmware_sim/wire.py) and with the host's
+   fast codec (drivers.codec) for comparison: simulator = parse one ARM_SETPOINT + pack one ARM_JOINT_STATE
+   and one ARM_TRANSDUCER; test host = parse both + pack one ARM_SETPOINT.
 Medians of `runs` runs are printed.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import statistics
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -106,6 +116,55 @@ def compute_only_rtf(frames: int) -> float:
     return frames * 0.002 / (time.perf_counter() - t0)
 
 
+def realtime_period(rate: int = 1000, seconds: float = 3.0) -> tuple[float, int, float, float]:
+    """(states per wall second / rate, the simulator's stalls, its p99 lateness of a state in us, its CPU
+    per period in us) of a real-time simulator at `rate` with a host answering every state."""
+    with tempfile.TemporaryDirectory() as tmp:
+        stats_path = Path(tmp) / "stats.json"
+        p, dev = _start_process("--rate", str(rate), "--baud", "2000000", "--stats-json", str(stats_path))
+        try:
+            with ScriptedHost(dev) as host:
+                host.heartbeat()
+                host.enable(True)
+                host.run(200, answer=lambda s: ANSWER)  # warm up
+                c0, t0 = _cpu_s(p.pid), time.monotonic()
+                s = host.run(int(rate * seconds), answer=lambda s: ANSWER, timeout=3 * seconds)
+                wall, cpu = time.monotonic() - t0, _cpu_s(p.pid) - c0
+        finally:
+            p.terminate()
+            p.wait(timeout=10)
+        timing = json.loads(stats_path.read_text())["timing"]
+    return len(s) / wall / rate, timing["stalls"], timing["tick_late_us"]["p99"], cpu / (wall * rate) * 1e6
+
+
+def codec_cost_per_period(n: int = 2000) -> dict[str, float]:
+    """CPU us per lockstep period of each side's frame work, generated code vs drivers.codec."""
+    from armbridge.drivers import armlink as al
+    from armbridge.drivers import codec
+    from armbridge.firmware_sim import wire
+    sim = Simulator(SimConfig(lockstep=True, seed=1))
+    mav_ctl, mav_trd, mav_host = sim._mav_ctl, sim._mav_trd, al.MAVLink(None, 1, 191)
+    state, sample = sim.controller.joint_state(2000, 0.002), sim.board.sample(0.002, 2000)
+    setpoint = al.MAVLink_arm_setpoint_message(2000, 2000, ANSWER, 1, 1, 1, 1)
+    sp_raw, down_raw = setpoint.pack(mav_host), state.pack(mav_ctl) + sample.pack(mav_trd)
+    out = {}
+    for name, parser, pack in (("generated", wire.parser, lambda m, mav: m.pack(mav)),
+                               ("drivers.codec", codec.FastMAVLink, codec.pack)):
+        p_sim, p_host = parser(), parser()
+        t0 = time.process_time()
+        for _ in range(n):
+            p_sim.parse_buffer(sp_raw)
+            pack(state, mav_ctl)
+            pack(sample, mav_trd)
+        t1 = time.process_time()
+        for _ in range(n):
+            p_host.parse_buffer(down_raw)
+            pack(setpoint, mav_host)
+        t2 = time.process_time()
+        out[f"sim {name}"], out[f"host {name}"] = (t1 - t0) / n * 1e6, (t2 - t1) / n * 1e6
+    return out
+
+
 def throughput(baud: int, rate: int, seconds: float = 2.0) -> float:
     p, dev = _start_process("--baud", str(baud), "--rate", str(rate))
     try:
@@ -137,6 +196,9 @@ def main() -> int:
         vals = [fn(*args) for _ in range(a.runs)]
         return statistics.median(vals), vals
 
+    costs = [codec_cost_per_period() for _ in range(max(5, a.runs))]
+    print("CPU per 500 Hz lockstep period of the frame work (parse + pack), medians: " + ", ".join(
+        f"{k} {statistics.median(c[k] for c in costs):.1f} us" for k in costs[0]))
     m, v = med(compute_only_rtf, a.frames)
     print(f"compute-only bound (regulators+plant+encoders+packing), 500 Hz: RTF median {m:.1f}x  runs {[round(x, 1) for x in v]}")
     print(f"load average before: {' '.join(f'{x:.2f}' for x in os.getloadavg())} ({os.cpu_count()} CPUs)")
@@ -152,6 +214,12 @@ def main() -> int:
             print(f"  CPU per 500 Hz frame: simulator {sim_cpu:.0f} us, host {host_cpu:.0f} us")
     m, v = med(lockstep_rtf_thread, a.frames)
     print(f"lockstep RTF, simulator thread in the host's process (shared GIL): median {m:.1f}x  runs {[round(x, 1) for x in v]}")
+    rt = [realtime_period() for _ in range(a.runs)]
+    print(f"real-time 1 kHz, host answering every state: states/s / 1000 median "
+          f"{statistics.median(r[0] for r in rt):.3f} (target 1.0); simulator stalls median "
+          f"{statistics.median(r[1] for r in rt):.0f}, states late by p99 median {statistics.median(r[2] for r in rt):.0f} us, "
+          f"CPU per period median {statistics.median(r[3] for r in rt):.0f} us of 1000  "
+          f"runs {[(round(r[0], 3), r[1], r[2], round(r[3])) for r in rt]}")
     for baud, rate in ((921600, 2000), (115200, 500)):
         m, v = med(throughput, baud, rate)
         print(f"paced throughput, overloaded {baud} baud (state+transducer at {rate} Hz): median {100 * m:.1f} % "

@@ -166,7 +166,7 @@ class Simulator:
         self.transport: Transport = make_transport(cfg.transport, cfg.link_path, cfg.port, _adapter(cfg))
         self._mav_ctl = al.MAVLink(None, *MOTOR_CONTROLLER)
         self._mav_trd = al.MAVLink(None, *TRANSDUCER_BOARD)
-        self._parser = wire.parser()
+        self._parser = wire.parser()  # decodes without a key: self.verifier checks signatures
         self.verifier: sig.SignatureVerifier | None = None
         if cfg.signing_key is not None:
             self.verifier = sig.SignatureVerifier(cfg.signing_key, cfg.signing_allow_unsigned)
