@@ -57,6 +57,15 @@ def new_params(p: PlantParams) -> np.ndarray:
     return prm
 
 
+def warmup() -> None:
+    """Compile (or load from numba's on-disk cache) the period kernel now, on scratch arrays: its first
+    call otherwise costs 0.2 s (cache load) to seconds (a clean checkout compiles), and made inside a
+    running simulator it is a stall during which the host's first states never go out."""
+    x, prm, bits = new_state(), new_params(PlantParams()), new_bits()
+    advance_period(x, prm, 1, 1e-3, True, False, -1, False, bits)
+    gravity_into(x[Q], 1.0, 1.0, 1.0, np.zeros(N_JOINTS))
+
+
 @njit(cache=True)
 def advance_period(x, prm, n_sub, dt, running, ramp, stalled, s4_actuated, bits):
     """Run n_sub steps of dt seconds in place on state x with parameters prm; True if a joint stalled.

@@ -40,6 +40,7 @@ from dataclasses import dataclass, field
 from armbridge.drivers import armlink as al
 from armbridge.drivers.names import MOTOR_CONTROLLER, TRANSDUCER_BOARD
 from armbridge.firmware_sim import controller as ctl
+from armbridge.firmware_sim import dynamics as dyn
 from armbridge.firmware_sim import signing as sig
 from armbridge.firmware_sim import wire
 from armbridge.firmware_sim.controller import MotorController
@@ -106,8 +107,9 @@ class SimConfig:
     garbage_bytes: int = 0
     garbage_at_s: float = -1.0             # one-shot burst of garbage_bytes at this device time (s)
     params: dict[str, float] = field(default_factory=dict)  # any parameter by name, applied last
-    # (t_s, NAME, value): set parameter NAME at scenario time t_s (s since the host connected), as a
-    # ground station's PARAM_SET would; turns any fault switch on or off mid-run (--at T:NAME=VALUE)
+    # (t_s, NAME, value): set parameter NAME at scenario time t_s (s since the first state streamed to
+    # the host), as a ground station's PARAM_SET would; turns any fault switch on or off mid-run
+    # (--at T:NAME=VALUE)
     schedule: tuple = ()
     # MAVLink 2 signing (firmware_sim/signing.py): with a 32-byte key every frame sent is signed (both
     # components, link_id 0) and every frame received must be correctly signed, except the types named in
@@ -249,6 +251,7 @@ class Simulator:
 
     def open(self) -> str:
         """Open the transport; returns the device (PTY path, symlink, or udp://, tcp:// address)."""
+        dyn.warmup()  # before the device exists for a host to open: no compile inside the first period
         self.transport.open()
         self._up = True
         self._wall0 = time.monotonic()
@@ -459,7 +462,7 @@ class Simulator:
             self.stats["rx_frames"] += 1
             good.append(m)
         if good and not self._gate:
-            self._open_gate()
+            self._open_gate(good[0])
         return good
 
     def _signature_reject(self, m, verdict: str) -> None:
@@ -482,12 +485,11 @@ class Simulator:
                 log.info("new peer: waiting for the host before streaming again")
             self._gate = False
 
-    def _open_gate(self) -> None:
+    def _open_gate(self, first) -> None:
         self._gate = True
-        if self._scenario_t0_us is None:
-            self._scenario_t0_us = self._t_us
         self._next_hb = self._t_us / 1e6 if self.config.lockstep else self._now()
-        log.info("host heard at t=%.3f s: streaming", self._t_us / 1e6)
+        log.info("host heard at t=%.3f s: streaming (first frame %s from %d/%d)", self._t_us / 1e6,
+                 first.get_type(), first.get_srcSystem(), first.get_srcComponent())
 
     def _dispatch(self, msgs: list, lockstep: bool, now_us: int | None = None) -> int:
         """Hand messages to the controller (received at device time now_us, default the current period's);
@@ -570,6 +572,10 @@ class Simulator:
         self._send(self._mav_ctl, state)
         if self.on_state is not None:
             self.on_state(state)
+        if self._scenario_t0_us is None:
+            # scenario time 0 is the first state streamed to the host, not the moment it was heard: a
+            # stall between the two (this process held up) must not run the patient's script ahead
+            self._scenario_t0_us = t_us
         if self._schedule:
             t_sched = (t_us - (self._scenario_t0_us or 0)) / 1e6
             while self._schedule and self._schedule[0][0] <= t_sched:
@@ -725,6 +731,8 @@ class Simulator:
     def _first_frame(self) -> None:
         c = self.controller
         _, period_s, _ = self._period()
+        if self._scenario_t0_us is None:
+            self._scenario_t0_us = self._t_us
         state = c.joint_state(self._t_us, period_s)
         self._send(self._mav_ctl, state)
         if self.on_state is not None:

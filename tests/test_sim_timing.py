@@ -13,7 +13,9 @@ import time
 
 import pytest
 
+from armbridge.drivers import armlink as al
 from armbridge.firmware_sim.controller import AnswerTiming
+from armbridge.firmware_sim.scenarios import Sample, Scenario
 from armbridge.firmware_sim.simulator import SimConfig, Simulator
 from armbridge.firmware_sim.testhost import ScriptedHost, connected
 
@@ -83,6 +85,58 @@ def test_a_stall_is_not_caught_up_in_a_burst():
     assert burst <= 3, f"{burst} states within one period after the stall"
     assert st["stalls"] >= 1 and st["stall_max_periods"] >= 13
     assert st["tick_late_us"]["ticks"] > 200
+
+
+def test_the_patient_script_starts_with_the_first_state_streamed_not_before_a_stall():
+    """The simulator is held up 0.3 s (a compile, the OS) just as the host's first frame arrives: the
+    scenario's clock starts with the first state the host receives, so the patient's ARM press scripted
+    for [0, 0.15) s reaches the host, whole. Fails on the simulator that started the script when the host
+    was heard (the press ran out during the stall and the host never saw it: a session whose arm press
+    came too soon after the rig was ready, as in every adversarial test on a loaded CI machine)."""
+    arm = al.ARM_BUTTONS_ARM
+    press = Scenario("press", [Sample(0.0, 0, 0, 0, arm, 0), Sample(0.15, 0, 0, 0, arm, 0),
+                               Sample(0.151, 0, 0, 0, 0, 0), Sample(30.0, 0, 0, 0, 0, 0)])
+    sim = Simulator(SimConfig(rate_hz=250, seed=1, scenario=press, noise_std=0.0))
+    real_advance = sim.controller.advance
+    held = threading.Event()
+
+    def advance(*a, **k):
+        if not held.is_set() and not sim._gate:  # a period before streaming: the host speaks meanwhile
+            held.set()
+            time.sleep(0.3)
+        return real_advance(*a, **k)
+
+    sim.controller.advance = advance
+    device = sim.start()
+    samples: list = []
+    try:
+        with ScriptedHost(device) as host:
+            assert held.wait(10)
+            host.heartbeat()
+            states = host.run(150, timeout=30, on_msg=lambda m: m.get_type() == "ARM_TRANSDUCER" and
+                              samples.append(m))
+    finally:
+        sim.stop()
+    assert held.is_set() and sim.stats["silent_periods"] >= 50, "the stall did not happen"
+    assert states and samples
+    first_state_us = states[0].time_usec
+    pressed = [m.time_usec - first_state_us for m in samples if m.buttons & arm]
+    assert samples[0].buttons & arm, "the first sample the host saw was past the scripted press"
+    assert max(pressed) >= 140_000, f"the press lasted {max(pressed) / 1e3:.0f} ms of the 150 ms scripted"
+
+
+def test_the_period_kernel_is_compiled_before_the_device_is_offered():
+    """Simulator.open() compiles (or loads) the numba period kernel before the device exists, so no
+    host's first period waits for it (0.2 s from the cache, seconds on a clean checkout). A fresh
+    process: nothing else has compiled it."""
+    code = ("from armbridge.firmware_sim import dynamics as dyn\n"
+            "from armbridge.firmware_sim.simulator import SimConfig, Simulator\n"
+            "assert not dyn.advance_period.signatures\n"
+            "sim = Simulator(SimConfig(rate_hz=250, seed=1)); sim.open()\n"
+            "print(len(dyn.advance_period.signatures)); sim.stop()\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert int(out.stdout.split()[-1]) >= 1
 
 
 def test_cli_stats_json_and_realtime_priority(tmp_path):
