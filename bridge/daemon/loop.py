@@ -12,6 +12,7 @@ from __future__ import annotations
 import logging
 import math
 import threading
+import time
 from dataclasses import asdict
 from pathlib import Path
 
@@ -43,6 +44,10 @@ SUPERVISE_PERIOD_NS = 5_000_000  # between ticks: a silent link is noticed withi
 #: Frames taken from a non-control link per loop turn: a flood on one link cannot hold the tick off
 #: (what it does not take waits in the OS buffer, where the kernel drops it when full).
 OTHER_LINK_FRAMES_PER_TURN = 8
+#: after the shutdown disable: read the controller's answer (its ACK, the states still on the way) for at
+#: most this long, so the recording ends with the arm seen disabled and holds every frame that reached
+#: the host before it went (read only: nothing in it is acted on)
+SHUTDOWN_DRAIN_S = 0.1
 _FAULT_BITS = {
     armlink.ARM_FAULT_WATCHDOG: "set-point watchdog",
     armlink.ARM_FAULT_ESTOP: "e-stop",
@@ -568,6 +573,23 @@ class Daemon:
         for cmd in self.drive.update(self.supervisor.want_enabled, now_ns):
             self._send_command(1.0 if cmd == "enable" else 0.0)
 
+    def _drain_at_shutdown(self) -> None:
+        """Read the arm link (its taps record every frame) until the controller acknowledges the disable
+        or SHUTDOWN_DRAIN_S pass."""
+        end = time.monotonic() + SHUTDOWN_DRAIN_S
+        try:
+            while (left := end - time.monotonic()) > 0:
+                rx = self.arm_link.recv(timeout=min(left, 0.02))
+                if rx is None:
+                    continue
+                m = rx.msg
+                if (m.get_msgId() == armlink.MAVLINK_MSG_ID_COMMAND_ACK
+                        and m.command == armlink.MAV_CMD_COMPONENT_ARM_DISARM
+                        and (m.get_srcSystem(), m.get_srcComponent()) == CONTROLLER):
+                    return
+        except Exception as err:  # a link gone at shutdown: what was read is recorded, nothing to add
+            log.info("reading the controller's answer at shutdown: %s", err)
+
     def _send_command(self, enable: float) -> None:
         """MAV_CMD_COMPONENT_ARM_DISARM to the motor controller (param1 1 enable, 0 disable)."""
         try:
@@ -640,6 +662,7 @@ class Daemon:
                     except Exception as err:
                         log.warning("zero set-point at shutdown failed: %s", err)
                 self._send_command(0.0)
+                self._drain_at_shutdown()
             for t in self.supervisor.disarm("daemon stopping", self.clock.host_ns()):
                 self._on_transition(t)
         finally:
