@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import signal
+import socket
 import subprocess
 import time
 import tomllib
@@ -644,6 +645,13 @@ def test_replay_feeds_the_patient_stream_to_a_live_link(demo):
     _, rec = demo
     with open_link("udp://127.0.0.1:0?listen=1", heartbeat=False, name="rx") as link:
         port = link.address[1]
+        # this test's reader, not the replay, is what a loaded machine holds up: a receive buffer of a
+        # few seconds of the stream (not the default ~0.5 s), so a stall here is not counted as loss
+        sock = link._sock
+        try:
+            sock.setsockopt(socket.SOL_SOCKET, getattr(socket, "SO_RCVBUFFORCE", 33), 4 << 20)
+        except OSError:
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4 << 20)
         p = subprocess.Popen(ARMBRIDGE + ["replay", str(rec.path), "--to", f"udp://127.0.0.1:{port}",
                                           "--rate", "4"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                              text=True)
