@@ -42,6 +42,11 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
     ap.add_argument("--no-record", action="store_true", help="do not record")
     ap.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
     ap.add_argument("--rerun", metavar="ADDR", help="stream a decimated live view to a Rerun viewer")
+    ap.add_argument("--foxglove", nargs="?", const="127.0.0.1:8765", metavar="HOST:PORT",
+                    help="serve the session live to Foxglove over its WebSocket protocol, view only "
+                         "(default address 127.0.0.1:8765)")
+    ap.add_argument("--foxglove-rate", type=float, default=30.0, metavar="HZ",
+                    help="per-tick topics served to Foxglove at most this often (default 30)")
     ap.add_argument("--check-config", action="store_true", help="validate the config and exit")
     ap.add_argument("--log-level", default="info", choices=["debug", "info", "warning", "error"])
     return ap
@@ -88,7 +93,8 @@ def cli(argv: list[str], prog: str = "armbridge run") -> int:
         return 0
     try:
         daemon = Daemon(config, urls, operator_url=operator_url,
-                        record=False if args.no_record else None, out_dir=args.out, rerun=args.rerun)
+                        record=False if args.no_record else None, out_dir=args.out, rerun=args.rerun,
+                        foxglove=args.foxglove, foxglove_rate_hz=args.foxglove_rate)
     except Exception as err:  # bad URL, unreadable key file, ...: a clear error, no traceback
         print(f"{prog}: {err}", file=sys.stderr)
         return 2

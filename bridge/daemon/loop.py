@@ -64,7 +64,8 @@ class Daemon:
 
     def __init__(self, config: Config, link_urls: list[str], *, operator_url: str = "",
                  record: bool | None = None, out_dir: str | Path | None = None, prefix: str | None = None,
-                 rerun: str | None = None, clock: Clock | None = None):
+                 rerun: str | None = None, clock: Clock | None = None, foxglove: str | None = None,
+                 foxglove_rate_hz: float = 30.0):
         from armbridge import synergy
         from armbridge.drivers.link import open_link
         from armbridge.drivers.motor_controller import EncoderCalibration, MotorController
@@ -152,6 +153,13 @@ class Daemon:
         if rerun:
             from armbridge.liveview import LiveView
             self.live_view = LiveView(rerun, self.syn_config.geometry)
+        if foxglove:
+            # one hook: every typed topic the loop records also reaches the live server's bounded feed
+            # (armbridge.live: one deque append per message, served from its own thread)
+            from armbridge.live.feed import Tee
+            from armbridge.live.foxglove_server import FoxgloveLive
+            self.recorder = Tee(self.recorder, FoxgloveLive(foxglove, rate_hz=foxglove_rate_hz))
+            self._flush_period_ns = getattr(self, "_flush_period_ns", 0)
 
         # per-tick memory
         self._seq = 0
