@@ -20,6 +20,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "sim": ("armbridge.firmware_sim.cli", "the loopback firmware simulator (motor controller + transducer board)"),
     "arm": ("armbridge.daemon.operator", "ask a running daemon to arm (COMMAND_LONG on its operator link)"),
     "disarm": ("armbridge.daemon.operator", "ask a running daemon to disarm"),
+    "console": ("armbridge.console.server", "the operator's console: a local web page for a running daemon"),
     "calibrate": ("armbridge.calibrate", "guide a neutral hold and excursions, write the calibration"),
     "replay": ("armbridge.offline.replay", "re-run the synergy level over a recording and compare"),
     "analyze": ("armbridge.offline.analysis", "per-session figures, plots and a report"),

@@ -27,6 +27,33 @@ DEFAULT_URL = "udp://127.0.0.1:14560"
 RESULTS = {v: k for k, v in vars(armlink).items() if k.startswith("MAV_RESULT_") and isinstance(v, int)}
 
 
+def arm_command(arm: bool) -> armlink.MAVLink_command_long_message:
+    """COMMAND_LONG MAV_CMD_COMPONENT_ARM_DISARM to the daemon: param1 1 asks to arm, 0 disarms."""
+    # param3 carries nothing: the daemon knows the sender by its link, ids and signature
+    return armlink.MAVLink_command_long_message(HOST.sysid, HOST.compid, armlink.MAV_CMD_COMPONENT_ARM_DISARM,
+                                                0, 1.0 if arm else 0.0, 0, 0, 0, 0, 0, 0)
+
+
+def daemon_reply(rx, signing, sender: tuple[int, int]) -> tuple[str, object] | None:
+    """What a received frame tells an operator tool that sent as `sender`: ("ack", result) for the
+    daemon's COMMAND_ACK of an arm/disarm to it, ("text", str) for its STATUSTEXT, ("heartbeat", msg),
+    or None (another sender, or unsigned while the tool signs: only the daemon's signed replies count)."""
+    if rx is None or (rx.msg.get_srcSystem(), rx.msg.get_srcComponent()) != HOST:
+        return None
+    if signing is not None and not rx.signed:
+        return None
+    m = rx.msg
+    kind = m.get_type()
+    if kind == "COMMAND_ACK" and m.command == armlink.MAV_CMD_COMPONENT_ARM_DISARM \
+            and (m.target_system, m.target_component) == tuple(sender):
+        return "ack", m.result
+    if kind == "STATUSTEXT":
+        return "text", m.text
+    if kind == "HEARTBEAT":
+        return "heartbeat", m
+    return None
+
+
 def send_arm_command(url: str, arm: bool, timeout_s: float = 2.0, *, signing=None,
                      sender: tuple[int, int] = CLI) -> tuple[int | None, list[str]]:
     """Send an arm (or disarm) request as `sender`, signed with `signing` (a armbridge.drivers.signing.SigningConfig)
@@ -36,26 +63,19 @@ def send_arm_command(url: str, arm: bool, timeout_s: float = 2.0, *, signing=Non
     texts: list[str] = []
     with open_link(url, source_system=sender[0], source_component=sender[1], signing=signing,
                    heartbeat=False, name="operator") as link:
-        # param3 carries nothing: the daemon knows the sender by its link, ids and signature
-        cmd = armlink.MAVLink_command_long_message(HOST.sysid, HOST.compid, armlink.MAV_CMD_COMPONENT_ARM_DISARM,
-                                                   0, 1.0 if arm else 0.0, 0, 0, 0, 0, 0, 0)
-        link.send(cmd)
+        link.send(arm_command(arm))
         result = None
         deadline = time.monotonic() + timeout_s
         settle = None
         while time.monotonic() < (settle or deadline):
-            rx = link.recv(timeout=0.05)
-            if rx is None or (rx.msg.get_srcSystem(), rx.msg.get_srcComponent()) != HOST:
+            reply = daemon_reply(link.recv(timeout=0.05), signing, sender)
+            if reply is None:
                 continue
-            if signing is not None and not rx.signed:
-                continue  # with a key, only the daemon's signed replies count
-            m = rx.msg
-            if m.get_type() == "COMMAND_ACK" and m.command == armlink.MAV_CMD_COMPONENT_ARM_DISARM \
-                    and result is None and (m.target_system, m.target_component) == tuple(sender):
-                result = m.result
+            if reply[0] == "ack" and result is None:
+                result = reply[1]
                 settle = time.monotonic() + 0.5  # collect the daemon's verdict texts
-            elif m.get_type() == "STATUSTEXT":
-                texts.append(m.text)
+            elif reply[0] == "text":
+                texts.append(reply[1])
         return result, texts
 
 
@@ -105,16 +125,22 @@ def cli(argv: list[str], prog: str = "armbridge arm") -> int:
 
 
 def _target(args) -> tuple[str, object]:
+    return resolve_target(args.to, args.config, args.key_file)
+
+
+def resolve_target(to: str | None, config_path: str | None, key_file: str | None) -> tuple[str, object]:
+    """The daemon's operator URL (`to`, else `[links] operator` of the config as a client reaches it, else
+    DEFAULT_URL) and the signing to use (`key_file`, else `[signing] key_file` of the config; None)."""
     from armbridge.drivers.signing import SigningConfig
 
-    key_file, operator_url, allow = args.key_file, "", None
-    if args.config:
+    operator_url, allow = "", None
+    if config_path:
         from armbridge.config import load_config
-        config = load_config(args.config)
+        config = load_config(config_path)
         key_file = key_file or config.signing.key_file
         operator_url = config.links.operator
         allow = set(config.signing.allow_unsigned)
-    url = args.to or (_client_url(operator_url) if operator_url else DEFAULT_URL)
+    url = to or (_client_url(operator_url) if operator_url else DEFAULT_URL)
     signing = None
     if key_file:
         signing = SigningConfig.from_key_file(key_file, **({} if allow is None else {"allow_unsigned": allow}))

@@ -71,6 +71,7 @@ class FoxgloveLive(LiveFeed):
                 topic, schema=foxglove.Schema(name=s.name, encoding=s.encoding, data=s.data),
                 message_encoding=s.message_encoding, context=self._ctx)
         self._resend = threading.Event()
+        self._latched: list = []   # [(t_ns, /bridge/state)]: the last transition and a later alarm
         # binds now: a port in use is a start-up error (exit 2), before any link opens
         self._server = foxglove.start_server(
             name=name, host=host, port=port, capabilities=[], server_listener=_Listener(self._resend),
@@ -96,13 +97,19 @@ class FoxgloveLive(LiveFeed):
                 return
 
     def _serve(self) -> None:
+        state_ch = self._channels[topics.BRIDGE_STATE]
         if self._resend.is_set():
-            # a late subscriber gets the current safety state now, not at the next transition
+            # a late subscriber gets the current safety state now, not at the next transition: the last
+            # transition, then the last alarm if one came after it
             self._resend.clear()
-            latest = self.latest.get(topics.BRIDGE_STATE)
-            if latest is not None:
-                self._channels[topics.BRIDGE_STATE].log(topics.encode(latest[1]), log_time=latest[0])
+            for t_ns, message in self._latched:
+                state_ch.log(topics.encode(message), log_time=t_ns)
         for topic, t_ns, message in self.take():
+            if topic == topics.BRIDGE_STATE:
+                if message.get("event") == "alarm":
+                    self._latched = [m for m in self._latched if m[1].get("event") != "alarm"] + [(t_ns, message)]
+                else:
+                    self._latched = [(t_ns, message)]
             self._channels[topic].log(topics.encode(message), log_time=t_ns)
 
     def close(self, timeout_s: float = 3.0) -> None:

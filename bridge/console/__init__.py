@@ -1,0 +1,2 @@
+"""`armbridge console`: the operator's console in the browser (armbridge.console.server, the page in
+static/; docs/console.md)."""

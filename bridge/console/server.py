@@ -1,0 +1,488 @@
+"""`armbridge console`: the operator's console, a local web page served by its own process.
+
+    armbridge console [--operator URL] [--live ws://HOST:PORT] [--listen 127.0.0.1:PORT] [--config rig.toml]
+
+Two connections to the daemon, each with exactly the authority the daemon gives it:
+- the operator link (MAVLink, like any ground station: sysid 255, compid 190, signed with the rig's key
+  when `--config` or `--key-file` has one): ARM, DISARM and STOP are COMMAND_LONG there, the verdict is the
+  daemon's COMMAND_ACK and STATUSTEXT; its HEARTBEAT is the link's health;
+- the daemon's view-only Foxglove feed (`armbridge run --foxglove`, armbridge.live.client): the safety state
+  and its reason (/bridge/state), signals, movement type, joints, set-points, link counters.
+Either one can go away (the daemon restarts); both are retried every 0.5 s and the page says
+"disconnected" meanwhile.
+
+The page may command only through its own API, guarded against other pages: a POST must carry the
+per-process token written into the page (another origin cannot read it), a Host header naming this
+console (DNS rebinding), and no foreign Origin. docs/console.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import secrets
+import sys
+import threading
+import time
+from http import HTTPStatus
+from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+from importlib import resources
+from pathlib import Path
+from urllib.parse import unquote, urlsplit
+
+from armbridge import topics
+from armbridge.drivers.names import GROUND_STATION
+
+log = logging.getLogger("armbridge.console")
+
+DEFAULT_LISTEN = "127.0.0.1:8766"
+DEFAULT_LIVE = "ws://127.0.0.1:8765"
+RETRY_S = 0.5
+OPERATOR_TIMEOUT_S = 3.0   # no daemon HEARTBEAT for this long: the operator link is down
+ACK_TIMEOUT_S = 2.0
+EVENT_PERIOD_S = 0.1       # the page's updates, 10 Hz
+STATIC_TYPES = {".html": "text/html; charset=utf-8", ".js": "text/javascript; charset=utf-8",
+                ".css": "text/css; charset=utf-8", ".png": "image/png", ".svg": "image/svg+xml"}
+JOINT_NAMES = ("gamma_s", "beta_s", "alpha_s", "gamma_e", "gamma_w")
+
+
+# ---- the operator link ------------------------------------------------------------------------------
+class OperatorClient:
+    """The console's MAVLink link to the daemon, owned by one thread: heartbeats (so a `?listen=1` daemon
+    knows where to answer), the daemon's HEARTBEAT and STATUSTEXT, and the commands the page asks for."""
+
+    def __init__(self, url: str, signing=None, sender: tuple[int, int] = GROUND_STATION) -> None:
+        self.url, self.signing, self.sender = url, signing, tuple(sender)
+        self.last_heartbeat = 0.0          # time.monotonic() of the daemon's last HEARTBEAT
+        self.texts: list[tuple[float, str]] = []   # (time.time(), text), the last 20
+        self.error = ""
+        self._commands: list = []          # (arm: bool, reply dict, Event), taken by the thread
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="console-operator", daemon=True)
+
+    def start(self) -> "OperatorClient":
+        self._thread.start()
+        return self
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(3)
+
+    @property
+    def up(self) -> bool:
+        return time.monotonic() - self.last_heartbeat < OPERATOR_TIMEOUT_S
+
+    def command(self, arm: bool, timeout_s: float = ACK_TIMEOUT_S + 1.0) -> dict:
+        """Send an arm (True) or disarm request; the daemon's verdict: {"result": name | None, "texts": [...]}."""
+        reply: dict = {"result": None, "texts": []}
+        done = threading.Event()
+        with self._lock:
+            self._commands.append((arm, reply, done))
+        done.wait(timeout_s)
+        return reply
+
+    def _run(self) -> None:
+        from armbridge.drivers.link import open_link
+
+        while not self._stop.is_set():
+            try:
+                with open_link(self.url, source_system=self.sender[0], source_component=self.sender[1],
+                               signing=self.signing, heartbeat=True, name="console") as link:
+                    self.error = ""
+                    self._serve(link)
+            except Exception as err:  # a bad URL, a socket error: said on the page, tried again
+                self.error = f"{type(err).__name__}: {err}"
+                self._fail_pending(self.error)
+                self._stop.wait(RETRY_S)
+
+    def _serve(self, link) -> None:
+        from armbridge.daemon.operator import RESULTS, arm_command, daemon_reply
+        from armbridge.drivers import armlink
+
+        pending = None   # [reply, done, arm, ack deadline, settle deadline | None]
+        while not self._stop.is_set():
+            with self._lock:
+                # stop wins: a disarm goes out at once, even while an arm request awaits its verdict
+                i = next((k for k, c in enumerate(self._commands) if pending is None or not c[0]), None)
+                cmd = self._commands.pop(i) if i is not None else None
+            if cmd is not None:
+                arm, reply, done = cmd
+                link.send(arm_command(arm))
+                if pending is not None:  # an arm superseded by this disarm: its verdict no longer matters
+                    pending[0]["error"] = "superseded by a disarm"
+                    pending[1].set()
+                pending = [reply, done, arm, time.monotonic() + ACK_TIMEOUT_S, None]
+            reply_msg = daemon_reply(link.recv(timeout=0.02), self.signing, self.sender)
+            now = time.monotonic()
+            if reply_msg is not None:
+                kind, value = reply_msg
+                if kind == "heartbeat":
+                    self.last_heartbeat = now
+                elif kind == "text":
+                    self.texts = (self.texts + [(time.time(), value)])[-20:]
+                    if pending is not None:
+                        pending[0]["texts"].append(value)
+                elif kind == "ack" and pending is not None and pending[4] is None and \
+                        (pending[2] or value == armlink.MAV_RESULT_ACCEPTED):
+                    # (a disarm is always ACCEPTED: another verdict is a superseded arm's, late)
+                    pending[0]["result"] = RESULTS.get(value, str(value)).removeprefix("MAV_RESULT_")
+                    pending[4] = now + 0.3  # the verdict's STATUSTEXT follows the ACK
+            if pending is not None and now >= (pending[4] or pending[3]):
+                if pending[0]["result"] is None:
+                    pending[0]["error"] = f"no COMMAND_ACK from the daemon at {self.url} within {ACK_TIMEOUT_S:g} s"
+                pending[1].set()
+                pending = None
+
+    def _fail_pending(self, why: str) -> None:
+        with self._lock:
+            cmds, self._commands = self._commands, []
+        for _arm, reply, done in cmds:
+            reply["error"] = why
+            done.set()
+
+
+# ---- the live feed ------------------------------------------------------------------------------------
+class LiveClient:
+    """The latest message of every topic of the daemon's Foxglove feed, reconnecting when it goes away."""
+
+    def __init__(self, url: str) -> None:
+        self.url = url
+        self.latest: dict[str, dict] = {}
+        self.links: dict[str, dict] = {}   # /link/stats per link
+        self.alarm: dict | None = None     # the last /bridge/state alarm since the last transition
+        self.up = False
+        self.error = "not connected yet"
+        self.session = ""
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="console-live", daemon=True)
+
+    def start(self) -> "LiveClient":
+        self._thread.start()
+        return self
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(3)
+
+    def _run(self) -> None:
+        from armbridge.live.client import FoxgloveClient
+
+        while not self._stop.is_set():
+            try:
+                with FoxgloveClient(self.url) as c:
+                    self.up, self.error = True, ""
+                    while not self._stop.is_set():
+                        m = c.recv(0.2)
+                        self.session = c.server_info.get("sessionId", "")
+                        if m is None:
+                            continue
+                        topic, _t, msg = m
+                        if topic == topics.LINK_STATS:
+                            self.links[msg.get("link", "?")] = msg
+                        elif topic == topics.BRIDGE_STATE and msg.get("event") == "alarm":
+                            self.alarm = msg   # beside the state, never in place of its reason
+                        elif topic == topics.BRIDGE_STATE:
+                            self.latest[topic], self.alarm = msg, None
+                        else:
+                            self.latest[topic] = msg
+            except Exception as err:  # refused, closed, reset: the daemon is (re)starting or gone
+                self.error = f"{type(err).__name__}: {err}" if str(err) else type(err).__name__
+            self.up = False
+            self.latest, self.links, self.alarm = {}, {}, None   # nothing stale is shown as current
+            self._stop.wait(RETRY_S)
+
+
+# ---- what the page shows -----------------------------------------------------------------------------
+def _finite(x):
+    return x if isinstance(x, (int, float)) and math.isfinite(x) else None
+
+
+class Console:
+    """The console's state and actions, independent of HTTP (tests drive it directly too)."""
+
+    def __init__(self, config, operator: OperatorClient, live: LiveClient, logs_dir: Path) -> None:
+        self.config, self.operator, self.live, self.logs_dir = config, operator, live, Path(logs_dir)
+        lims = config.synergy.geometry.limits.by_slot()
+        self.limits = [[lim.pos_min, lim.pos_max] for lim in lims[:5]]
+        self.neutral_tolerance = config.daemon.neutral_tolerance
+        self.geometry = config.synergy.geometry
+        self.last_command: dict = {}
+        self.refused = 0   # POSTs not from the console's own page
+        self._reports: dict = {}
+        self._report_lock = threading.Lock()
+
+    def snapshot(self) -> dict:
+        live, op = self.live, self.operator
+        latest = dict(live.latest)
+        state = latest.get(topics.BRIDGE_STATE)
+        connected = live.up and state is not None
+        out = {
+            "connected": connected, "time": time.time(),
+            "state": state["state"] if connected else "DISCONNECTED",
+            "reason": state.get("reason", "") if connected else
+            (f"no live feed from {live.url} ({live.error})" if not live.up else "waiting for the daemon's state"),
+            "event": state.get("event", "") if connected else "",
+            "alarm": (live.alarm or {}).get("reason", "") if connected else "",
+            "live": {"up": live.up, "url": live.url, "error": live.error},
+            "operator": {"up": op.up, "url": op.url, "error": op.error, "signed": op.signing is not None,
+                         "sender": list(op.sender)},
+            "texts": [[t, s] for t, s in op.texts[-8:]],
+            "links": [{"link": k, **{f: v.get(f) for f in ("up", "frames_in", "frames_out", "crc_errors",
+                                                             "seq_gaps", "signature_rejects", "reconnects")}}
+                      for k, v in sorted(live.links.items())],
+            "neutral_tolerance": self.neutral_tolerance, "limits": self.limits, "joint_names": JOINT_NAMES,
+            "last_command": self.last_command,
+        }
+        sig = latest.get(topics.PATIENT_SIGNALS)
+        if sig:
+            out["signals"] = {"u": [_finite(x) for x in sig.get("u", [])], "v_w": _finite(sig.get("v_w")),
+                              "phi": _finite(sig.get("phi")), "theta": _finite(sig.get("theta")),
+                              "selector": sig.get("selector"), "valid": sig.get("valid"), "reason": sig.get("reason")}
+        st = latest.get(topics.SYNERGY_STATUS)
+        if st:
+            out["synergy"] = {"mode": st.get("mode"), "limit": st.get("limit"), "scale": _finite(st.get("scale")),
+                              "reason": st.get("reason")}
+        js = latest.get(topics.JOINT_STATE)
+        if js:
+            q = [_finite(x) for x in js.get("position", [])]
+            out["joints"] = q
+            if len(q) == 5 and all(x is not None for x in q):
+                out["arm_points"] = self._points(q)
+        sp = latest.get(topics.SETPOINT)
+        if sp:
+            out["setpoint"] = {"velocity": [_finite(x) for x in sp.get("velocity", [])], "zero": sp.get("zero")}
+        return out
+
+    def _points(self, q) -> list:
+        from armbridge.synergy.geometry import frames
+
+        pos, _rot = frames(q, self.geometry)
+        return [[0.0, 0.0, 0.0]] + [[round(float(v), 4) for v in p] for p in pos[:6]]
+
+    def command(self, what: str) -> dict:
+        """"arm", "disarm" or "stop" over the operator link; the daemon's verdict. STOP is a disarm sent at
+        once whatever the page believes (the daemon obeys a disarm from any sender, in any state)."""
+        if what not in ("arm", "disarm", "stop"):
+            raise ValueError(what)
+        reply = self.operator.command(what == "arm")
+        self.last_command = {"what": what, "time": time.time(), **reply}
+        log.info("%s: %s", what, reply)
+        return self.last_command
+
+    # -- recordings --------------------------------------------------------------------------------
+    def recordings(self) -> list[dict]:
+        if not self.logs_dir.is_dir():
+            return []
+        out = []
+        for p in sorted(self.logs_dir.glob("*.mcap"), key=lambda p: p.stat().st_mtime, reverse=True):
+            st = p.stat()
+            out.append({"name": p.name, "bytes": st.st_size, "mtime": st.st_mtime})
+        return out
+
+    def _recording(self, name: str) -> Path:
+        # only a name the listing shows: no path reaches outside the logs folder
+        if name not in {r["name"] for r in self.recordings()}:
+            raise FileNotFoundError(name)
+        return self.logs_dir / name
+
+    def report(self, name: str, cache_dir: Path) -> dict:
+        """`armbridge analyze`'s figures (text and JSON) and plots of one recording, cached by mtime."""
+        from armbridge.offline import analysis
+
+        path = self._recording(name)
+        key = (name, path.stat().st_mtime, path.stat().st_size)
+        with self._report_lock:
+            if key in self._reports:
+                return self._reports[key]
+            session = analysis.load_for_analysis(path, plots=True)
+            result = analysis.analyze(session)
+            out_dir = cache_dir / Path(name).stem
+            out_dir.mkdir(parents=True, exist_ok=True)
+            plots = analysis.make_plots(session, result, out_dir, Path(name).stem)
+            rep = {"name": name, "text": analysis.format_text(result), "figures": result,
+                   "plots": {k: f"/api/recordings/{name}/plots/{Path(v).name}" for k, v in plots.items()}}
+            self._reports[key] = rep
+            return rep
+
+
+# ---- HTTP ------------------------------------------------------------------------------------------------
+def _static(name: str) -> bytes:
+    return resources.files("armbridge.console").joinpath("static", name).read_bytes()
+
+
+class ConsoleServer(ThreadingHTTPServer):
+    daemon_threads = True
+
+    def __init__(self, addr: tuple[str, int], console: Console, cache_dir: Path) -> None:
+        super().__init__(addr, Handler)
+        self.console, self.cache_dir = console, cache_dir
+        self.token = secrets.token_urlsafe(32)
+        host, port = self.server_address[:2]
+        self.hosts = {f"{h}:{port}" for h in (host, "127.0.0.1", "localhost", "[::1]")}
+        self.origins = {f"http://{h}" for h in self.hosts}
+
+
+class Handler(BaseHTTPRequestHandler):
+    server: ConsoleServer
+    protocol_version = "HTTP/1.1"
+
+    def log_message(self, fmt, *args) -> None:
+        log.debug("%s %s", self.address_string(), fmt % args)
+
+    def _send(self, status: int, body: bytes, ctype: str = "application/json", extra: dict | None = None) -> None:
+        self.send_response(status)
+        self.send_header("Content-Type", ctype)
+        self.send_header("Content-Length", str(len(body)))
+        self.send_header("Cache-Control", "no-store")
+        self.send_header("X-Frame-Options", "DENY")   # no other page frames the console and clicks STOP/ARM
+        self.send_header("Content-Security-Policy", "default-src 'self'; img-src 'self' data:; frame-ancestors 'none'")
+        for k, v in (extra or {}).items():
+            self.send_header(k, v)
+        self.end_headers()
+        self.wfile.write(body)
+
+    def _json(self, obj, status: int = 200) -> None:
+        self._send(status, json.dumps(obj, allow_nan=False, default=str).encode())
+
+    def _host_ok(self) -> bool:
+        # DNS rebinding: a foreign name that resolves to this address is another site, refused
+        return self.headers.get("Host", "") in self.server.hosts
+
+    def do_GET(self) -> None:  # noqa: N802 (http.server's name)
+        if not self._host_ok():
+            return self._json({"error": "unknown Host"}, HTTPStatus.FORBIDDEN)
+        path = urlsplit(self.path).path
+        c = self.server.console
+        try:
+            if path in ("/", "/index.html"):
+                page = _static("index.html").replace(b"{{TOKEN}}", self.server.token.encode())
+                return self._send(200, page, STATIC_TYPES[".html"])
+            if path.startswith("/static/"):
+                name = path[len("/static/"):]
+                if "/" in name or name.startswith(".") or Path(name).suffix not in STATIC_TYPES:
+                    return self._json({"error": "not found"}, HTTPStatus.NOT_FOUND)
+                return self._send(200, _static(name), STATIC_TYPES[Path(name).suffix])
+            if path == "/api/state":
+                return self._json(c.snapshot())
+            if path == "/api/events":
+                return self._events()
+            if path == "/api/recordings":
+                return self._json(c.recordings())
+            parts = [unquote(p) for p in path.split("/")[1:]]
+            if len(parts) == 4 and parts[:2] == ["api", "recordings"] and parts[3] == "report":
+                return self._json(c.report(parts[2], self.server.cache_dir))
+            if len(parts) == 5 and parts[:2] == ["api", "recordings"] and parts[3] == "plots":
+                c._recording(parts[2])
+                f = self.server.cache_dir / Path(parts[2]).stem / parts[4]
+                if "/" in parts[4] or f.suffix != ".png" or not f.is_file():
+                    raise FileNotFoundError(parts[4])
+                return self._send(200, f.read_bytes(), "image/png")
+        except (FileNotFoundError, OSError) as err:
+            return self._json({"error": f"not found: {err}"}, HTTPStatus.NOT_FOUND)
+        except Exception as err:  # a damaged recording: said on the page
+            log.warning("%s: %s", path, err)
+            return self._json({"error": f"{type(err).__name__}: {err}"}, HTTPStatus.INTERNAL_SERVER_ERROR)
+        return self._json({"error": "not found"}, HTTPStatus.NOT_FOUND)
+
+    def do_POST(self) -> None:  # noqa: N802
+        origin = self.headers.get("Origin")
+        if not self._host_ok() or (origin is not None and origin not in self.server.origins) or \
+                not secrets.compare_digest(self.headers.get("X-Console-Token", ""), self.server.token):
+            # another page (or a script without the page's token) may not command the rig
+            self.server.console.refused += 1
+            log.warning("command refused: not from the console's own page (Host %r, Origin %r)",
+                        self.headers.get("Host"), origin)
+            return self._json({"error": "forbidden: not the console's own page"}, HTTPStatus.FORBIDDEN)
+        path = urlsplit(self.path).path
+        what = path[len("/api/"):] if path.startswith("/api/") else ""
+        if what not in ("arm", "disarm", "stop"):
+            return self._json({"error": "not found"}, HTTPStatus.NOT_FOUND)
+        return self._json(self.server.console.command(what))
+
+    def _events(self) -> None:
+        self.send_response(200)
+        self.send_header("Content-Type", "text/event-stream")
+        self.send_header("Cache-Control", "no-store")
+        self.send_header("Connection", "close")
+        self.end_headers()
+        self.close_connection = True
+        try:
+            while True:
+                data = json.dumps(self.server.console.snapshot(), allow_nan=False, default=str)
+                self.wfile.write(f"data: {data}\n\n".encode())
+                self.wfile.flush()
+                time.sleep(EVENT_PERIOD_S)
+        except (BrokenPipeError, ConnectionResetError, OSError):
+            return  # the page went away
+
+
+# ---- the command ---------------------------------------------------------------------------------------
+def parse_listen(text: str) -> tuple[str, int]:
+    host, sep, port = (text or "").rpartition(":")
+    try:
+        if not sep:
+            raise ValueError
+        p = int(port)
+        if not 0 <= p <= 65535:
+            raise ValueError
+    except ValueError:
+        raise ValueError(f"--listen {text!r}: expected HOST:PORT, e.g. {DEFAULT_LISTEN}") from None
+    return host.strip("[]") or "127.0.0.1", p
+
+
+def cli(argv: list[str], prog: str = "armbridge console") -> int:
+    from armbridge.config import ConfigError, load_config
+    from armbridge.daemon.cli import setup_logging
+    from armbridge.daemon.operator import resolve_target
+
+    ap = argparse.ArgumentParser(prog=prog, description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--operator", metavar="URL", help="the daemon's operator link (default: [links] operator of "
+                    "--config as a client reaches it, else udp://127.0.0.1:14560)")
+    ap.add_argument("--live", metavar="URL", default=DEFAULT_LIVE,
+                    help=f"the daemon's view-only Foxglove feed, `armbridge run --foxglove` (default {DEFAULT_LIVE})")
+    ap.add_argument("--listen", metavar="HOST:PORT", default=DEFAULT_LISTEN, help=f"serve the page here (default {DEFAULT_LISTEN})")
+    ap.add_argument("--config", metavar="FILE", help="the daemon's TOML config: signing key, operator link, "
+                    "limits, neutral band, logs folder (default: built-in simulator defaults)")
+    ap.add_argument("--key-file", metavar="PATH", help="sign with this key (default: [signing] key_file of --config)")
+    ap.add_argument("--logs", metavar="DIR", help="recordings folder (default: [recording] dir of --config, logs/)")
+    ap.add_argument("--log-level", default="info", choices=["debug", "info", "warning", "error"])
+    args = ap.parse_args(argv)
+    setup_logging(args.log_level)
+    try:
+        config = load_config(args.config)
+        url, signing = resolve_target(args.operator, args.config, args.key_file)
+        host, port = parse_listen(args.listen)
+    except (ConfigError, ValueError, OSError) as err:
+        print(f"{prog}: {err}", file=sys.stderr)
+        return 2
+    if host not in ("127.0.0.1", "localhost", "::1"):
+        log.warning("--listen %s: the console is reachable from other machines; anyone who can load its page "
+                    "can arm the rig with this link's authority", args.listen)
+    import tempfile
+
+    cache = Path(tempfile.mkdtemp(prefix="armbridge-console-"))
+    operator = OperatorClient(url, signing).start()
+    live = LiveClient(args.live).start()
+    console = Console(config, operator, live, Path(args.logs or config.recording.dir))
+    try:
+        server = ConsoleServer((host, port), console, cache)
+    except OSError as err:
+        print(f"{prog}: cannot listen on {args.listen}: {err}", file=sys.stderr)
+        return 2
+    h, p = server.server_address[:2]
+    print(f"console: http://{h}:{p}/", flush=True)
+    log.info("operator link %s (%s), live feed %s", url, "signed" if signing else "unsigned", args.live)
+    import signal
+    signal.signal(signal.SIGTERM, lambda *_: threading.Thread(target=server.shutdown, daemon=True).start())
+    try:
+        server.serve_forever(poll_interval=0.2)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        server.server_close()
+        operator.stop()
+        live.stop()
+    return 0
