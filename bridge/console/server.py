@@ -184,6 +184,8 @@ class LiveClient:
                             self.links[msg.get("link", "?")] = msg
                         elif topic == topics.BRIDGE_STATE and msg.get("event") == "alarm":
                             self.alarm = msg   # beside the state, never in place of its reason
+                        elif topic == topics.BRIDGE_STATE and msg.get("event") == "arm_refused":
+                            pass  # the refusal reaches the page as the ARM's verdict; the state's reason stands
                         elif topic == topics.BRIDGE_STATE:
                             self.latest[topic], self.alarm = msg, None
                         else:

@@ -106,9 +106,10 @@ class FoxgloveLive(LiveFeed):
                 state_ch.log(topics.encode(message), log_time=t_ns)
         for topic, t_ns, message in self.take():
             if topic == topics.BRIDGE_STATE:
-                if message.get("event") == "alarm":
+                event = message.get("event")
+                if event == "alarm":
                     self._latched = [m for m in self._latched if m[1].get("event") != "alarm"] + [(t_ns, message)]
-                else:
+                elif event != "arm_refused":  # a refusal answers one request; the state and its reason stand
                     self._latched = [(t_ns, message)]
             self._channels[topic].log(topics.encode(message), log_time=t_ns)
 

@@ -1,0 +1,166 @@
+"""`armbridge console` without a browser (docs/console.md): the real console process against a stand-in
+daemon on a UDP socket. Only its own page may command (token, Host, Origin); a command goes out as a
+ground station's COMMAND_LONG and the daemon's ACK and STATUSTEXT come back as the verdict; a STOP goes
+out at once even while an ARM awaits its verdict; no path reaches outside the logs folder."""
+
+from __future__ import annotations
+
+import http.client
+import json
+import re
+import socket
+import subprocess
+import threading
+import time
+from urllib.parse import urlsplit
+
+import pytest
+
+from console_helpers import free_port, read_console_url
+from e2e import ARMBRIDGE
+
+from armbridge.drivers import armlink
+from armbridge.drivers.names import GROUND_STATION, HOST
+
+
+class FakeDaemon:
+    """The daemon's side of the operator link: records every COMMAND_LONG, answers as told."""
+
+    def __init__(self) -> None:
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(("127.0.0.1", 0))
+        self.sock.settimeout(0.05)
+        self.port = self.sock.getsockname()[1]
+        self.mav = armlink.MAVLink(None, srcSystem=HOST[0], srcComponent=HOST[1])
+        self.mav.robust_parsing = True
+        self.commands: list[tuple[float, tuple[int, int], float]] = []   # (time, sender, param1)
+        self.answer_arm = True
+        self._stop = threading.Event()
+        self._peer = None
+        self._t = threading.Thread(target=self._run, daemon=True)
+        self._t.start()
+
+    def _send(self, msg) -> None:
+        if self._peer:
+            self.sock.sendto(msg.pack(self.mav), self._peer)
+
+    def _run(self) -> None:
+        next_hb = 0.0
+        while not self._stop.is_set():
+            if time.monotonic() >= next_hb and self._peer:
+                next_hb = time.monotonic() + 1.0
+                self._send(armlink.MAVLink_heartbeat_message(armlink.MAV_TYPE_ONBOARD_CONTROLLER,
+                                                             armlink.MAV_AUTOPILOT_INVALID, 0, 0, 0, 3))
+            try:
+                data, self._peer = self.sock.recvfrom(4096)
+            except socket.timeout:
+                continue
+            for m in self.mav.parse_buffer(data) or []:
+                if m.get_type() != "COMMAND_LONG":
+                    continue
+                sender = (m.get_srcSystem(), m.get_srcComponent())
+                self.commands.append((time.monotonic(), sender, m.param1))
+                if m.param1 == 1.0 and not self.answer_arm:
+                    continue
+                self._send(armlink.MAVLink_command_ack_message(m.command, armlink.MAV_RESULT_ACCEPTED if m.param1 != 1.0
+                                                               else armlink.MAV_RESULT_TEMPORARILY_REJECTED, 0, 0, *sender))
+                if m.param1 == 1.0:
+                    self._send(armlink.MAVLink_statustext_message(armlink.MAV_SEVERITY_WARNING,
+                                                                  b"DISARMED: arm request refused: not neutral"))
+
+    def close(self) -> None:
+        self._stop.set()
+        self._t.join(2)
+        self.sock.close()
+
+
+@pytest.fixture
+def console(tmp_path):
+    daemon = FakeDaemon()
+    logs = tmp_path / "logs"
+    logs.mkdir()
+    (logs / "a.mcap").write_bytes(b"\x89MCAP0\r\n")
+    (tmp_path / "secret.mcap").write_bytes(b"not yours")
+    proc = subprocess.Popen(ARMBRIDGE + ["console", "--operator", f"udp://127.0.0.1:{daemon.port}",
+                                         "--live", f"ws://127.0.0.1:{free_port()}", "--listen", "127.0.0.1:0",
+                                         "--logs", str(logs)],
+                            stdout=subprocess.PIPE, stderr=open(tmp_path / "console.log", "w"), text=True)
+    try:
+        url = read_console_url(proc)
+        yield url, daemon, tmp_path / "console.log"
+    finally:
+        proc.terminate()
+        proc.wait(10)
+        daemon.close()
+
+
+def _request(url: str, method: str, path: str, headers: dict | None = None):
+    u = urlsplit(url)
+    c = http.client.HTTPConnection(u.hostname, u.port, timeout=10)
+    c.request(method, path, headers=headers or {})
+    r = c.getresponse()
+    body = r.read()
+    c.close()
+    return r.status, dict(r.getheaders()), body
+
+
+def _token(url: str) -> str:
+    status, headers, page = _request(url, "GET", "/")
+    assert status == 200 and "frame-ancestors 'none'" in headers["Content-Security-Policy"]
+    return re.search(rb'name="console-token" content="([^"]+)"', page).group(1).decode()
+
+
+def test_only_the_consoles_own_page_can_command(console):
+    url, daemon, log = console
+    token = _token(url)
+    host = urlsplit(url).netloc
+    for headers in ({}, {"X-Console-Token": "guess"}, {"X-Console-Token": token, "Host": "evil.example:80"},
+                    {"X-Console-Token": token, "Origin": "http://evil.example"}):
+        status, _, body = _request(url, "POST", "/api/arm", headers)
+        assert status == 403, (headers, body)
+    time.sleep(0.3)
+    assert daemon.commands == []  # nothing reached the daemon
+    assert log.read_text().count("command refused: not from the console's own page") == 4
+    # the page's own request: a ground station's COMMAND_LONG, the daemon's verdict and reason back
+    status, _, body = _request(url, "POST", "/api/arm", {"X-Console-Token": token, "Origin": f"http://{host}"})
+    reply = json.loads(body)
+    assert status == 200 and reply["result"] == "TEMPORARILY_REJECTED", reply
+    assert reply["texts"] == ["DISARMED: arm request refused: not neutral"]
+    assert [(s, p) for _, s, p in daemon.commands] == [(tuple(GROUND_STATION), 1.0)]
+
+
+def test_stop_goes_out_at_once_while_an_arm_awaits_its_verdict(console):
+    url, daemon, _ = console
+    token = _token(url)
+    daemon.answer_arm = False   # the arm's ACK never comes
+    arm = threading.Thread(target=_request, args=(url, "POST", "/api/arm", {"X-Console-Token": token}))
+    arm.start()
+    assert _wait(lambda: len(daemon.commands) == 1)
+    t0 = time.monotonic()
+    status, _, body = _request(url, "POST", "/api/stop", {"X-Console-Token": token})
+    assert status == 200 and json.loads(body)["result"] == "ACCEPTED"
+    sent = daemon.commands[1]
+    assert sent[2] == 0.0 and sent[0] - t0 < 0.5   # not held behind the arm's 2 s wait
+    arm.join(10)
+
+
+def test_state_without_a_daemon_and_paths_outside_the_logs_folder(console):
+    url, _, _ = console
+    status, _, body = _request(url, "GET", "/api/state")
+    s = json.loads(body)
+    assert s["state"] == "DISCONNECTED" and "no live feed" in s["reason"] and not s["connected"]
+    status, _, body = _request(url, "GET", "/api/recordings")
+    assert [r["name"] for r in json.loads(body)] == ["a.mcap"]
+    for path in ("/api/recordings/..%2Fsecret.mcap/report", "/api/recordings/secret.mcap/report",
+                 "/static/..%2Fserver.py", "/static/server.py", "/api/recordings/a.mcap/plots/..%2F..%2Fx.png"):
+        assert _request(url, "GET", path)[0] == 404, path
+    assert _request(url, "GET", "/static/console.js")[0] == 200
+
+
+def _wait(pred, timeout: float = 5.0) -> bool:
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if pred():
+            return True
+        time.sleep(0.02)
+    return pred()

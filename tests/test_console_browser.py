@@ -1,0 +1,159 @@
+"""The console in a real browser: Debian's Chromium driven by Playwright, against a real simulator and
+daemon (docs/console.md). Slow: run with `pytest -m slow tests/test_console_browser.py`.
+
+Set CONSOLE_SCREENSHOTS=DIR to save the screenshots docs/console.md shows.
+"""
+
+from __future__ import annotations
+
+import http.server
+import os
+import shutil
+import threading
+from pathlib import Path
+
+import pytest
+
+from console_helpers import Rig, free_port
+
+pytestmark = pytest.mark.slow
+CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
+SHOTS = os.environ.get("CONSOLE_SCREENSHOTS")
+
+
+@pytest.fixture(scope="module")
+def browser():
+    sync_api = pytest.importorskip("playwright.sync_api", reason="playwright is in the browser extra")
+    if not Path(CHROMIUM).exists():
+        pytest.skip("Debian's chromium is not installed (.ci/run installs it)")
+    with sync_api.sync_playwright() as p:
+        b = p.chromium.launch(executable_path=CHROMIUM, args=["--no-sandbox"])
+        yield b
+        b.close()
+
+
+@pytest.fixture
+def rig(tmp_path):
+    r = Rig(tmp_path)
+    try:
+        yield r
+    finally:
+        r.close()
+
+
+def _shot(page, name: str) -> None:
+    if SHOTS:
+        Path(SHOTS).mkdir(parents=True, exist_ok=True)
+        page.screenshot(path=str(Path(SHOTS) / f"{name}.png"), full_page=True)
+
+
+def _state(page, state: str, timeout_s: float = 20.0) -> None:
+    page.wait_for_selector(f'#banner[data-state="{state}"]', timeout=timeout_s * 1000)
+
+
+def test_the_page_follows_the_daemon_arms_stops_refuses_survives_a_restart_and_opens_a_report(browser, rig):
+    rig.start_daemon()
+    url = rig.start_console()
+    page = browser.new_page(viewport={"width": 1280, "height": 1000})
+    page.goto(url + "/")
+    _state(page, "DISARMED")
+    page.wait_for_function("document.querySelector('#links').textContent.includes('daemon: arm link')")
+    _shot(page, "console-disarmed")
+
+    # ARM: the daemon's verdict, ACCEPTED, and the banner turns ACTIVE
+    page.click("#arm")
+    _state(page, "ACTIVE")
+    page.wait_for_selector("#command-result.accepted")
+    assert "ARM accepted" in page.text_content("#command-result")
+    page.wait_for_timeout(500)
+    _shot(page, "console-active")
+
+    # STOP: always there, obeyed
+    page.click("#stop")
+    _state(page, "DISARMED")
+    page.wait_for_function("document.querySelector('#command-result').textContent.includes('STOP accepted')")
+    assert "disarmed" in page.text_content("#reason")
+
+    # armed again, then the controller goes silent: FAULT, with the daemon's reason
+    page.click("#arm")
+    _state(page, "ACTIVE")
+    rig.stop_sim()
+    _state(page, "FAULT")
+    fault_reason = page.text_content("#reason")
+    assert "stale" in fault_reason or "heartbeat" in fault_reason, fault_reason
+    # ARM in FAULT with the controller gone: refused, the daemon's reason on the page
+    page.click("#arm")
+    page.wait_for_selector("#command-result.refused", timeout=10000)
+    result = page.text_content("#command-result")
+    assert "ARM refused: TEMPORARILY_REJECTED" in result and "refused" in result.split("—", 1)[1], result
+    _state(page, "FAULT")
+    assert page.text_content("#reason") == fault_reason  # the refusal does not hide why the rig faulted
+    _shot(page, "console-fault")
+
+    # the daemon stops: the page says disconnected; a new daemon: the page follows it again
+    rig.stop_daemon()
+    _state(page, "DISCONNECTED")
+    assert "no live feed" in page.text_content("#reason")
+    assert page.is_enabled("#stop") and not page.is_enabled("#arm")
+    _shot(page, "console-disconnected")
+    rig.start_daemon()
+    _state(page, "DISARMED", timeout_s=30)
+
+    # the first session's recording and its analyze report
+    page.evaluate("loadRecordings()")
+    page.wait_for_selector("#recordings button.link")
+    page.click("#recordings tbody tr:last-child button.link")  # the oldest: the first, finished session
+    page.wait_for_selector("#report-text", timeout=60000)
+    text = page.text_content("#report-text")
+    assert "ticks" in text and "FAULT" in text, text[:2000]
+    page.wait_for_selector("#report img")
+    assert page.evaluate("[...document.querySelectorAll('#report img')].every(i => i.complete && i.naturalWidth > 0)")
+    if SHOTS:
+        page.locator("#recordings-panel").screenshot(path=str(Path(SHOTS) / "console-report.png"))
+    page.close()
+
+
+class _Evil(http.server.BaseHTTPRequestHandler):
+    """Another site open in the same browser, whose script tries to arm through the console."""
+    target = ""
+
+    def log_message(self, *a):
+        pass
+
+    def do_GET(self):
+        body = f"""<!doctype html><script>
+        window.results = [];
+        for (const path of ['/api/arm', '/api/stop']) {{
+          fetch('{self.target}' + path, {{method: 'POST', mode: 'no-cors'}}).then(r => results.push('sent')).catch(e => results.push('error'));
+          fetch('{self.target}' + path, {{method: 'POST', headers: {{'X-Console-Token': 'guess'}}}})
+            .then(r => results.push(r.status)).catch(e => results.push('blocked'));
+        }}
+        </script>""".encode()
+        self.send_response(200)
+        self.send_header("Content-Type", "text/html")
+        self.send_header("Content-Length", str(len(body)))
+        self.end_headers()
+        self.wfile.write(body)
+
+
+def test_another_page_in_the_browser_cannot_arm_through_the_console(browser, rig):
+    rig.start_daemon()
+    url = rig.start_console()
+    _Evil.target = url
+    evil = http.server.ThreadingHTTPServer(("127.0.0.1", free_port()), _Evil)
+    threading.Thread(target=evil.serve_forever, daemon=True).start()
+    try:
+        own = browser.new_page()
+        own.goto(url + "/")
+        _state(own, "DISARMED")
+        page = browser.new_page()
+        page.goto(f"http://127.0.0.1:{evil.server_address[1]}/")
+        page.wait_for_function("window.results.length === 4", timeout=10000)
+        page.wait_for_timeout(1500)
+        # the daemon heard no command from the console, and the console refused every request
+        assert own.get_attribute("#banner", "data-state") == "DISARMED"
+        assert "-> ACTIVE" not in rig.daemon.log and "armed by" not in rig.daemon.log
+        log = (rig.tmp / "console.log").read_text()
+        assert log.count("command refused: not from the console's own page") >= 2, log[-2000:]
+    finally:
+        evil.shutdown()
