@@ -14,6 +14,9 @@ Either one can go away (the daemon restarts); both are retried every 0.5 s and t
 The page may command only through its own API, guarded against other pages: a POST must carry the
 per-process token written into the page (another origin cannot read it), a Host header naming this
 console (DNS rebinding), and no foreign Origin. docs/console.md.
+
+Exit 0 stopped (Ctrl-C, SIGTERM), 2 it could not start (bad arguments, an invalid config or key file, the
+listen address in use).
 """
 
 from __future__ import annotations
