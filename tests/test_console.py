@@ -17,7 +17,7 @@ from urllib.parse import urlsplit
 import pytest
 
 from console_helpers import free_port, read_console_url
-from e2e import ARMBRIDGE
+from e2e import ARMBRIDGE, wait_for
 
 from armbridge.drivers import armlink
 from armbridge.drivers.names import GROUND_STATION, HOST
@@ -135,7 +135,7 @@ def test_stop_goes_out_at_once_while_an_arm_awaits_its_verdict(console):
     daemon.answer_arm = False   # the arm's ACK never comes
     arm = threading.Thread(target=_request, args=(url, "POST", "/api/arm", {"X-Console-Token": token}))
     arm.start()
-    assert _wait(lambda: len(daemon.commands) == 1)
+    assert wait_for(lambda: len(daemon.commands) == 1, 5)
     t0 = time.monotonic()
     status, _, body = _request(url, "POST", "/api/stop", {"X-Console-Token": token})
     assert status == 200 and json.loads(body)["result"] == "ACCEPTED"
@@ -156,11 +156,3 @@ def test_state_without_a_daemon_and_paths_outside_the_logs_folder(console):
         assert _request(url, "GET", path)[0] == 404, path
     assert _request(url, "GET", "/static/console.js")[0] == 200
 
-
-def _wait(pred, timeout: float = 5.0) -> bool:
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if pred():
-            return True
-        time.sleep(0.02)
-    return pred()

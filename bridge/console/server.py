@@ -51,8 +51,27 @@ STATIC_TYPES = {".html": "text/html; charset=utf-8", ".js": "text/javascript; ch
 JOINT_NAMES = ("gamma_s", "beta_s", "alpha_s", "gamma_e", "gamma_w")
 
 
+class _Worker:
+    """One connection kept by its own thread (`_run`), retried until `stop()`."""
+
+    def __init__(self, name: str) -> None:
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name=name, daemon=True)
+
+    def start(self):
+        self._thread.start()
+        return self
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(3)
+
+    def _run(self) -> None:
+        raise NotImplementedError
+
+
 # ---- the operator link ------------------------------------------------------------------------------
-class OperatorClient:
+class OperatorClient(_Worker):
     """The console's MAVLink link to the daemon, owned by one thread: heartbeats (so a `?listen=1` daemon
     knows where to answer), the daemon's HEARTBEAT and STATUSTEXT, and the commands the page asks for."""
 
@@ -63,16 +82,7 @@ class OperatorClient:
         self.error = ""
         self._commands: list = []          # (arm: bool, reply dict, Event), taken by the thread
         self._lock = threading.Lock()
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, name="console-operator", daemon=True)
-
-    def start(self) -> "OperatorClient":
-        self._thread.start()
-        return self
-
-    def stop(self) -> None:
-        self._stop.set()
-        self._thread.join(3)
+        super().__init__("console-operator")
 
     @property
     def up(self) -> bool:
@@ -148,7 +158,7 @@ class OperatorClient:
 
 
 # ---- the live feed ------------------------------------------------------------------------------------
-class LiveClient:
+class LiveClient(_Worker):
     """The latest message of every topic of the daemon's Foxglove feed, reconnecting when it goes away."""
 
     def __init__(self, url: str) -> None:
@@ -159,16 +169,7 @@ class LiveClient:
         self.up = False
         self.error = "not connected yet"
         self.session = ""
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, name="console-live", daemon=True)
-
-    def start(self) -> "LiveClient":
-        self._thread.start()
-        return self
-
-    def stop(self) -> None:
-        self._stop.set()
-        self._thread.join(3)
+        super().__init__("console-live")
 
     def _run(self) -> None:
         from armbridge.live.client import FoxgloveClient
