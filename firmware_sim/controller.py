@@ -31,7 +31,7 @@ from armbridge.drivers.names import MOTOR_CONTROLLER
 from armbridge.firmware_sim import dynamics as dyn
 from armbridge.firmware_sim.faults import JUMP_COUNTS, JUMP_PERIOD_FRAMES, FaultInjector
 from armbridge.firmware_sim.params import SLOTS, ParamError, ParamTable
-from armbridge.firmware_sim.plant import N_JOINTS, S4, Encoders, Plant, PlantParams, gravity_torques
+from armbridge.firmware_sim.plant import N_JOINTS, S4, Encoders, Plant, PlantParams
 from armbridge.firmware_sim.rig import PLAIN, JointEncoder
 
 log = logging.getLogger(__name__)
@@ -84,6 +84,24 @@ class AnswerTiming:
                 "lag_counts": {str(k): v for k, v in sorted(self.lag.items())}}
 
 
+PLANTS = ("builtin", "mujoco")
+
+
+def make_plant(name: str, params: PlantParams, x, pmin, pmax):
+    """The plant called `name` (PLANTS) on the kernel state x (its rows Q, QD, AT_LOW, AT_HIGH hold the
+    start); ValueError for an unknown name, or for "mujoco" without the mujoco package."""
+    if name == "builtin":
+        return dyn.BuiltinPlant(params)
+    if name == "mujoco":
+        try:  # mujoco is an optional extra, imported only when asked for
+            from armbridge.firmware_sim import mujoco_plant
+        except ImportError as err:
+            raise ValueError("the MuJoCo plant needs the mujoco package: pip install 'armbridge[mujoco]' "
+                             f"(or 'mujoco>=4.0,<4.1') ({err})") from err
+        return mujoco_plant.MujocoPlant(params, x[dyn.Q].tolist(), pmin, pmax)
+    raise ValueError(f"unknown plant {name!r} (one of {', '.join(PLANTS)})")
+
+
 def _for_me(target_system: int, target_component: int) -> bool:
     return target_system in (0, MOTOR_CONTROLLER.sysid) and target_component in (0, MOTOR_CONTROLLER.compid)
 
@@ -91,9 +109,12 @@ def _for_me(target_system: int, target_component: int) -> bool:
 class MotorController:
     def __init__(self, params: ParamTable, faults: FaultInjector, q0: list[float], *,
                  s4_actuated: bool = False, encoders: Sequence[JointEncoder] = PLAIN.joints,
-                 calibration: Sequence[JointEncoder] | None = None, plant_params: PlantParams | None = None):
+                 calibration: Sequence[JointEncoder] | None = None, plant_params: PlantParams | None = None,
+                 plant: str = "builtin"):
         """`encoders`: the rig's encoders as mounted (armbridge.firmware_sim.rig); `calibration`: the firmware's
-        own idea of them, as flashed (None: right for the rig), which its ENC_* parameters report."""
+        own idea of them, as flashed (None: right for the rig), which its ENC_* parameters report.
+        `plant`: "builtin" (armbridge.firmware_sim.plant, compiled, the fast default) or "mujoco"
+        (armbridge.firmware_sim.mujoco_plant: the arm as one multibody, needs the mujoco package)."""
         self.params = params
         self.faults = faults
         self.s4_actuated = s4_actuated
@@ -111,6 +132,8 @@ class MotorController:
         # The plant's state is the first rows of the kernel's (its q, qd, at_low, at_high read it).
         self.plant = Plant(pp, q0, self._slot_params("PMIN"), self._slot_params("PMAX"), state=self._x[:4])
         self._prm = dyn.new_params(pp)
+        # the plant behind the regulators: advance_period / holding_torques / set_limits (dyn.BuiltinPlant)
+        self.dynamics = make_plant(plant, pp, self._x, self._slot_params("PMIN"), self._slot_params("PMAX"))
         self._prm_version = -1
         self._sync_params()
         self._bits = dyn.new_bits()  # per joint: limit, saturation and stall flag bits
@@ -163,6 +186,7 @@ class MotorController:
                             (dyn.PMAX, "PMAX"), (dyn.AMAX, "AMAX")):
             prm[row] = self._slot_params(prefix)
         self.plant.pmin, self.plant.pmax = self._slot_params("PMIN"), self._slot_params("PMAX")
+        self.dynamics.set_limits(self.plant.pmin, self.plant.pmax)
 
     def gains(self) -> dict[str, list[float]]:
         """The gains and torque limits the regulators run with now, per slot: KP, KI, TMAX."""
@@ -171,7 +195,7 @@ class MotorController:
 
     def _preload(self) -> None:
         """Zero the regulators with the integral term at the gravity-holding torque (PIRegulator.reset)."""
-        grav = gravity_torques(self.plant.q, self.plant.p)
+        grav = self.dynamics.holding_torques(self.plant.q)
         ki = self._prm[dyn.KI]
         self._x[dyn.INTEG] = [g / k if k > 0 else 0.0 for g, k in zip(grav, ki.tolist())]
         self._x[dyn.SAT] = 0.0
@@ -339,7 +363,7 @@ class MotorController:
         x = self._x
         scale = self._ref_scale
         x[dyn.VREF] = [v * k for v, k in zip(self.v_ref, scale)]
-        stalled = dyn.advance_period(x, self._prm, n_sub, dt, running, self.watchdog, stall, self.s4_actuated,
+        stalled = self.dynamics.advance_period(x, self._prm, n_sub, dt, running, self.watchdog, stall, self.s4_actuated,
                                      self._bits)
         if self.watchdog:
             self.v_ref = [v / k for v, k in zip(x[dyn.VREF].tolist(), scale)]

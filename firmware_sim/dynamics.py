@@ -21,7 +21,7 @@ from numba import njit
 
 from armbridge.drivers import armlink as al
 from armbridge.firmware_sim import plant as _plant
-from armbridge.firmware_sim.plant import N_JOINTS, PlantParams, gravity_into, plant_step
+from armbridge.firmware_sim.plant import N_JOINTS, PlantParams, gravity_into, gravity_torques, plant_step
 from armbridge.firmware_sim.regulator import pi_update
 
 #: A joint counts as stalled when commanded faster than STALL_REF but moving slower than STALL_V for
@@ -63,46 +63,38 @@ def warmup() -> None:
     running simulator it is a stall during which the host's first states never go out."""
     x, prm, bits = new_state(), new_params(PlantParams()), new_bits()
     advance_period(x, prm, 1, 1e-3, True, False, -1, False, bits)
+    regulate_step(x, prm, 1e-3, False, N_JOINTS)  # the MuJoCo plant calls these two from Python
+    finish_period(x, 1e-3, True, N_JOINTS, bits)
     gravity_into(x[Q], 1.0, 1.0, 1.0, np.zeros(N_JOINTS))
 
 
 @njit(cache=True)
-def advance_period(x, prm, n_sub, dt, running, ramp, stalled, s4_actuated, bits):
-    """Run n_sub steps of dt seconds in place on state x with parameters prm; True if a joint stalled.
-
-    running: regulators on (enabled, brakes released); otherwise the brakes hold every joint.
-    ramp: the watchdog ramps VREF to zero at AMAX. stalled: a joint index blocked mid-range, or -1
-    (fault injection). SAT is OR-ed over the steps. Afterwards: stall detection over the period (STALL
-    row) and each joint's limit/saturation/stall flag bits into `bits` (int64).
-    """
-    n = N_JOINTS if s4_actuated else N_JOINTS - 1
-    q, qd, integ, vref = x[Q], x[QD], x[INTEG], x[VREF]
+def regulate_step(x, prm, dt, ramp, n):
+    """One internal step of the regulators on the first n joints, in place on x: the watchdog ramp of VREF
+    (ramp), then each PI regulator's torque into TAU from QD (SAT OR-ed). The plant-independent half of a
+    step: advance_period runs it before the built-in plant, armbridge.firmware_sim.mujoco_plant before MuJoCo."""
+    qd, integ, vref = x[QD], x[INTEG], x[VREF]
     low, high, sat, tau = x[AT_LOW], x[AT_HIGH], x[SAT], x[TAU]
-    grav = np.zeros(N_JOINTS)
-    tau[:] = 0.0
-    sat[:] = 0.0
-    me, mw, mh = prm[MASS, 0], prm[MASS, 1], prm[MASS, 2]
-    for _ in range(n_sub):
-        if running:
-            if ramp:
-                for i in range(n):
-                    r, step = vref[i], prm[AMAX, i] * dt
-                    vref[i] = 0.0 if abs(r) <= step else r - np.copysign(step, r)
-            for i in range(n):
-                blocked = -1 if low[i] != 0.0 else (1 if high[i] != 0.0 else 0)
-                u, integ[i], saturated = pi_update(prm[KP, i], prm[KI, i], prm[TMAX, i], integ[i], vref[i],
-                                                   qd[i], dt, blocked)
-                tau[i] = u
-                if saturated:
-                    sat[i] = 1.0
-        brake = not running
-        if not brake:
-            gravity_into(q, me, mw, mh, grav)
-        plant_step(q, qd, low, high, tau, grav, prm[INERTIA], prm[VISCOUS], prm[COULOMB], prm[PMIN],
-                   prm[PMAX], dt, brake, stalled, n, s4_actuated)
+    if ramp:
+        for i in range(n):
+            r, step = vref[i], prm[AMAX, i] * dt
+            vref[i] = 0.0 if abs(r) <= step else r - np.copysign(step, r)
+    for i in range(n):
+        blocked = -1 if low[i] != 0.0 else (1 if high[i] != 0.0 else 0)
+        u, integ[i], saturated = pi_update(prm[KP, i], prm[KI, i], prm[TMAX, i], integ[i], vref[i],
+                                           qd[i], dt, blocked)
+        tau[i] = u
+        if saturated:
+            sat[i] = 1.0
+
+
+@njit(cache=True)
+def finish_period(x, period, running, n, bits):
+    """After a period's steps: stall detection over the period (STALL row) and each joint's
+    limit/saturation/stall flag bits into `bits`; True if a joint stalled."""
+    qd, vref, low, high, sat = x[QD], x[VREF], x[AT_LOW], x[AT_HIGH], x[SAT]
     # Stall detection: commanded to move, output not moving, not on a hard stop.
     any_stalled = False
-    period = dt * n_sub
     for i in range(n):
         if (running and abs(vref[i]) > STALL_REF and abs(qd[i]) < STALL_V
                 and low[i] == 0.0 and high[i] == 0.0):
@@ -115,3 +107,50 @@ def advance_period(x, prm, n_sub, dt, running, ramp, stalled, s4_actuated, bits)
         bits[i] = ((_F_LOW if low[i] != 0.0 else 0) | (_F_HIGH if high[i] != 0.0 else 0)
                    | (_F_SAT if sat[i] != 0.0 else 0) | (_F_STALLED if x[STALL, i] >= STALL_S else 0))
     return any_stalled
+
+
+@njit(cache=True)
+def advance_period(x, prm, n_sub, dt, running, ramp, stalled, s4_actuated, bits):
+    """Run n_sub steps of dt seconds in place on state x with parameters prm; True if a joint stalled.
+
+    running: regulators on (enabled, brakes released); otherwise the brakes hold every joint.
+    ramp: the watchdog ramps VREF to zero at AMAX. stalled: a joint index blocked mid-range, or -1
+    (fault injection). SAT is OR-ed over the steps. Afterwards: stall detection over the period (STALL
+    row) and each joint's limit/saturation/stall flag bits into `bits` (int64).
+    """
+    n = N_JOINTS if s4_actuated else N_JOINTS - 1
+    q, qd = x[Q], x[QD]
+    low, high, tau = x[AT_LOW], x[AT_HIGH], x[TAU]
+    grav = np.zeros(N_JOINTS)
+    tau[:] = 0.0
+    x[SAT] = 0.0
+    me, mw, mh = prm[MASS, 0], prm[MASS, 1], prm[MASS, 2]
+    for _ in range(n_sub):
+        if running:
+            regulate_step(x, prm, dt, ramp, n)
+        brake = not running
+        if not brake:
+            gravity_into(q, me, mw, mh, grav)
+        plant_step(q, qd, low, high, tau, grav, prm[INERTIA], prm[VISCOUS], prm[COULOMB], prm[PMIN],
+                   prm[PMAX], dt, brake, stalled, n, s4_actuated)
+    return finish_period(x, dt * n_sub, running, n, bits)
+
+
+class BuiltinPlant:
+    """The hand-written plant (armbridge.firmware_sim.plant) behind the controller's plant interface:
+    `advance_period` (the signature of this module's kernel), `holding_torques(q)` (the torque per slot
+    that holds configuration q against gravity: the regulators' preload at brake release) and
+    `set_limits(pmin, pmax)` (the hard stops changed; this plant reads them from prm). The other
+    implementation is armbridge.firmware_sim.mujoco_plant.MujocoPlant."""
+
+    name = "builtin"
+    advance_period = staticmethod(advance_period)  # the compiled kernel itself: no call in between
+
+    def __init__(self, params: PlantParams):
+        self.p = params
+
+    def holding_torques(self, q) -> list[float]:
+        return gravity_torques(q, self.p)
+
+    def set_limits(self, pmin, pmax) -> None:
+        pass

@@ -78,6 +78,9 @@ class SimConfig:
     scenario: str | Scenario = "demo"      # built-in name, CSV/JSON path, or a Scenario
     initial_pose: tuple[float, ...] = DEFAULT_POSE
     s4_actuated: bool = False
+    # the plant behind the regulators: "builtin" (firmware_sim/plant.py, the fast default) or "mujoco"
+    # (firmware_sim/mujoco_plant.py, the arm as one multibody; needs the armbridge[mujoco] extra)
+    plant: str = "builtin"
     # the rig's encoders (armbridge.firmware_sim.rig): a built-in name (plain, bench-rig), a TOML file or a RigProfile
     rig_profile: str | RigProfile = "plain"
     # the controller's own calibration where it differs from the rig (a mis-flashed controller):
@@ -163,7 +166,7 @@ class Simulator:
         self.scenario = cfg.scenario if isinstance(cfg.scenario, Scenario) else get_scenario(cfg.scenario)
         self.controller = MotorController(self.params, self.faults, list(cfg.initial_pose),
                                           s4_actuated=cfg.s4_actuated, encoders=self.rig.joints,
-                                          calibration=flashed.joints)
+                                          calibration=flashed.joints, plant=cfg.plant)
         self.board = TransducerBoard(self.scenario, cfg.seed, cfg.noise_std, cfg.tremor_amp, cfg.tremor_hz)
         self.transport: Transport = make_transport(cfg.transport, cfg.link_path, cfg.port, _adapter(cfg))
         self._mav_ctl = al.MAVLink(None, *MOTOR_CONTROLLER)
@@ -252,6 +255,9 @@ class Simulator:
     def open(self) -> str:
         """Open the transport; returns the device (PTY path, symlink, or udp://, tcp:// address)."""
         dyn.warmup()  # before the device exists for a host to open: no compile inside the first period
+        if self.config.plant == "mujoco":
+            from armbridge.firmware_sim import mujoco_plant
+            mujoco_plant.warmup()
         self.transport.open()
         self._up = True
         self._wall0 = time.monotonic()
