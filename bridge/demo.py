@@ -89,6 +89,9 @@ def cli(argv: list[str], prog: str = "armbridge demo") -> int:
     ap.add_argument("--rig-profile", default="plain", metavar="NAME|FILE",
                     help="the simulated rig's encoders (armbridge sim --rig-profile); the daemon's [encoders] "
                          "must match, e.g. bench-rig with --config bridge/configs/bench-rig-sim.toml")
+    ap.add_argument("--plant", default="builtin", choices=("builtin", "mujoco"),
+                    help="the simulated arm's mechanics (armbridge sim --plant): builtin (the default) or mujoco "
+                         "(the arm as one MuJoCo multibody; needs the armbridge[mujoco] extra)")
     ap.add_argument("--log-level", default="warning", choices=["debug", "info", "warning", "error"])
     args = ap.parse_args(argv)
 
@@ -114,11 +117,12 @@ def cli(argv: list[str], prog: str = "armbridge demo") -> int:
     except OutDirError as err:
         print(f"{prog}: {err}", file=sys.stderr)
         return 2
-    print(f"starting the simulator (scenario {args.scenario!r}, {args.rate:g} Hz, {args.baud} baud) ...",
+    print(f"starting the simulator (scenario {args.scenario!r}, {args.plant} plant, {args.rate:g} Hz, "
+          f"{args.baud} baud) ...",
           flush=True)
     try:
         sim = SimulatorProcess(scenario=args.scenario, rate_hz=args.rate, baud=args.baud, seed=args.seed,
-                               extra=["--rig-profile", args.rig_profile])
+                               extra=["--rig-profile", args.rig_profile, "--plant", args.plant])
     except RuntimeError as err:
         print(f"{prog}: {err}", file=sys.stderr)
         return 1

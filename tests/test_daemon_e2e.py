@@ -46,10 +46,20 @@ def bench_demo(tmp_path_factory):
     return _run_demo(tmp_path_factory, ["--rig-profile", "bench-rig", "--config", str(cfg)])
 
 
-@pytest.fixture(params=["plain", "bench-rig"])
+@pytest.fixture(scope="module")
+def mujoco_demo(tmp_path_factory):
+    """The demo with the simulator on the MuJoCo plant (armbridge demo --plant mujoco; issue 15): the same
+    daemon and config, an arm whose joints couple."""
+    pytest.importorskip("mujoco", reason="the mujoco extra is not installed (pip install 'armbridge[mujoco]')")
+    return _run_demo(tmp_path_factory, ["--plant", "mujoco"])
+
+
+# run by .ci/run's second step (pytest -m slow) on the MuJoCo plant
+@pytest.fixture(params=["plain", "bench-rig", pytest.param("mujoco", marks=pytest.mark.slow)])
 def profile_demo(request):
-    """The closed-loop checks below run on both rig profiles (issue 11 item 7)."""
-    return request.getfixturevalue("demo" if request.param == "plain" else "bench_demo")
+    """The closed-loop checks below run on both rig profiles (issue 11 item 7) and on the MuJoCo plant."""
+    return request.getfixturevalue({"plain": "demo", "bench-rig": "bench_demo", "mujoco": "mujoco_demo"}[
+        request.param])
 
 
 def _active_window(rec):
@@ -240,6 +250,23 @@ def test_the_bench_rig_moves_the_wrist_the_commanded_way(demo, bench_demo):
     assert len(bench) > 0.8 * len(plain) > 100, (len(bench), len(plain), bench_demo[1].states())
     pl, be = np.percentile(plain, [50, 90]), np.percentile(bench, [50, 90])  # degrees: median, p90
     assert be[0] < 8.0 and be[0] <= pl[0] + 1.0 and be[1] <= pl[1] + 2.0, (pl, be)
+
+
+@pytest.mark.slow  # run by .ci/run's second step (pytest -m slow), not the default run
+def test_the_mujoco_plant_moves_the_wrist_as_the_builtin_one(demo, mujoco_demo):
+    """Issue 15: on the MuJoCo plant (coupled inertia, gravity on the bodies) the demo's wrist moves the
+    commanded way and the hand stays colinear about as on the built-in plant: medians within 1 degree
+    (direction) and 3 degrees (colinearity) of the built-in plant's, below 8 and 10 degrees."""
+    plain, mj = direction_error_deg(demo[1]), direction_error_deg(mujoco_demo[1])
+    assert len(mj) > 0.8 * len(plain) > 100, (len(mj), len(plain), mujoco_demo[1].states())
+    col = []
+    for rec in (demo[1], mujoco_demo[1]):
+        idx, v, h, _ = _phase(rec, "TANGENTIAL")
+        col.append(np.median(angle_deg(h[idx], v[idx])))
+    print(f"\nwrist direction error median: builtin {np.median(plain):.2f}, mujoco {np.median(mj):.2f} deg; "
+          f"hand colinearity median: builtin {col[0]:.2f}, mujoco {col[1]:.2f} deg")
+    assert np.median(mj) < 8.0 and np.median(mj) <= np.median(plain) + 1.0
+    assert col[1] < 10.0 and col[1] <= col[0] + 3.0
 
 
 def test_tangential_keeps_the_hand_colinear_with_the_wrist_velocity(profile_demo):
