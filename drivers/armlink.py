@@ -375,8 +375,10 @@ ARM_JOINT_FLAGS_ENCODER_FAULT = 32
 enums["ARM_JOINT_FLAGS"][32] = EnumEntry("ARM_JOINT_FLAGS_ENCODER_FAULT", """Encoder reading implausible (stuck or jumping).""")
 ARM_JOINT_FLAGS_WATCHDOG = 64
 enums["ARM_JOINT_FLAGS"][64] = EnumEntry("ARM_JOINT_FLAGS_WATCHDOG", """Set-point watchdog expired: ramping to zero.""")
-ARM_JOINT_FLAGS_ENUM_END = 65
-enums["ARM_JOINT_FLAGS"][65] = EnumEntry("ARM_JOINT_FLAGS_ENUM_END", """""")
+ARM_JOINT_FLAGS_CONTACT = 128
+enums["ARM_JOINT_FLAGS"][128] = EnumEntry("ARM_JOINT_FLAGS_CONTACT", """The link this joint moves (or what it holds) touches the environment during the period (e.g. the hand on the table).""")
+ARM_JOINT_FLAGS_ENUM_END = 129
+enums["ARM_JOINT_FLAGS"][129] = EnumEntry("ARM_JOINT_FLAGS_ENUM_END", """""")
 
 # ARM_FAULT
 enums["ARM_FAULT"] = Enum()
@@ -393,8 +395,10 @@ ARM_FAULT_STALL = 16
 enums["ARM_FAULT"][16] = EnumEntry("ARM_FAULT_STALL", """A joint is stalled.""")
 ARM_FAULT_SETPOINT_REJECTED = 32
 enums["ARM_FAULT"][32] = EnumEntry("ARM_FAULT_SETPOINT_REJECTED", """A set-point was rejected (non-finite or out of range).""")
-ARM_FAULT_ENUM_END = 33
-enums["ARM_FAULT"][33] = EnumEntry("ARM_FAULT_ENUM_END", """""")
+ARM_FAULT_CONTACT = 64
+enums["ARM_FAULT"][64] = EnumEntry("ARM_FAULT_CONTACT", """The arm touched the environment (a joint reported ARM_JOINT_FLAGS_CONTACT).""")
+ARM_FAULT_ENUM_END = 65
+enums["ARM_FAULT"][65] = EnumEntry("ARM_FAULT_ENUM_END", """""")
 
 # ARM_CONTROLLER_STATE
 enums["ARM_CONTROLLER_STATE"] = Enum()

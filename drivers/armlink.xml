@@ -30,6 +30,7 @@
       <entry value="16" name="ARM_JOINT_FLAGS_STALLED"><description>Commanded to move but not moving.</description></entry>
       <entry value="32" name="ARM_JOINT_FLAGS_ENCODER_FAULT"><description>Encoder reading implausible (stuck or jumping).</description></entry>
       <entry value="64" name="ARM_JOINT_FLAGS_WATCHDOG"><description>Set-point watchdog expired: ramping to zero.</description></entry>
+      <entry value="128" name="ARM_JOINT_FLAGS_CONTACT"><description>The link this joint moves (or what it holds) touches the environment during the period (e.g. the hand on the table).</description></entry>
     </enum>
     <enum name="ARM_FAULT" bitmask="true">
       <description>Controller fault bits reported in ARM_CONTROLLER_STATUS.fault_flags.</description>
@@ -39,6 +40,7 @@
       <entry value="8" name="ARM_FAULT_ENCODER"><description>An encoder is faulty.</description></entry>
       <entry value="16" name="ARM_FAULT_STALL"><description>A joint is stalled.</description></entry>
       <entry value="32" name="ARM_FAULT_SETPOINT_REJECTED"><description>A set-point was rejected (non-finite or out of range).</description></entry>
+      <entry value="64" name="ARM_FAULT_CONTACT"><description>The arm touched the environment (a joint reported ARM_JOINT_FLAGS_CONTACT).</description></entry>
     </enum>
     <enum name="ARM_CONTROLLER_STATE">
       <description>Motor-controller state, ARM_CONTROLLER_STATUS.state.</description>

@@ -101,6 +101,9 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
                     help="the arm's mechanics: builtin (independent joints, compiled; the default) or mujoco "
                          "(one multibody in MuJoCo: coupled inertia, gravity on the bodies; needs the "
                          "armbridge[mujoco] extra; docs/simulator.md)")
+    ap.add_argument("--scene", action="store_true",
+                    help="with --plant mujoco: a table, a cup in the hand, the patient's mouth and target markers; "
+                         "the hand or cup touching the table is reported (ARM_JOINT_FLAGS_CONTACT, ARM_FAULT_CONTACT)")
     r = ap.add_argument_group("rig profile (the encoders as mounted; docs/simulator.md)")
     r.add_argument("--rig-profile", default="plain", metavar="NAME|FILE",
                    help=f"built-in ({', '.join(profile_names())}) or a TOML file (default plain)")
@@ -184,7 +187,8 @@ def config_from_args(args: argparse.Namespace) -> SimConfig:
         transport=kind, link_path=args.link_path, port=port, baud=args.baud, rate_hz=args.rate,
         transducer_rate_hz=args.transducer_rate, regulator_hz=args.regulator_rate, lockstep=args.lockstep,
         lockstep_timeout_s=args.lockstep_timeout, lockstep_spin_s=args.lockstep_spin * 1e-6, seed=args.seed, scenario=args.scenario,
-        initial_pose=args.pose, s4_actuated=args.s4_actuated, plant=args.plant, rig_profile=args.rig_profile,
+        initial_pose=args.pose, s4_actuated=args.s4_actuated, plant=args.plant, scene=args.scene,
+        rig_profile=args.rig_profile,
         flash=dict(args.flash), enc_params=not args.no_enc_params, noise_std=args.noise,
         tremor_amp=args.tremor_amp, tremor_hz=args.tremor_hz, drop_rate=args.drop, corrupt_rate=args.corrupt,
         latency_ms=args.latency_ms, disconnect_at_s=disc_t, disconnect_for_s=disc_d, enc_stuck=args.enc_stuck,

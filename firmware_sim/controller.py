@@ -87,9 +87,12 @@ class AnswerTiming:
 PLANTS = ("builtin", "mujoco")
 
 
-def make_plant(name: str, params: PlantParams, x, pmin, pmax):
+def make_plant(name: str, params: PlantParams, x, pmin, pmax, scene: bool = False):
     """The plant called `name` (PLANTS) on the kernel state x (its rows Q, QD, AT_LOW, AT_HIGH hold the
-    start); ValueError for an unknown name, or for "mujoco" without the mujoco package."""
+    start); `scene`: MuJoCo's table, cup, mouth and targets. ValueError for an unknown name, for "mujoco"
+    without the mujoco package, or for a scene on the built-in plant."""
+    if scene and name != "mujoco":
+        raise ValueError("a scene (table, cup, contacts) needs the MuJoCo plant (--plant mujoco)")
     if name == "builtin":
         return dyn.BuiltinPlant(params)
     if name == "mujoco":
@@ -98,7 +101,7 @@ def make_plant(name: str, params: PlantParams, x, pmin, pmax):
         except ImportError as err:
             raise ValueError("the MuJoCo plant needs the mujoco package: pip install 'armbridge[mujoco]' "
                              f"(or 'mujoco>=4.0,<4.1') ({err})") from err
-        return mujoco_plant.MujocoPlant(params, x[dyn.Q].tolist(), pmin, pmax)
+        return mujoco_plant.MujocoPlant(params, x[dyn.Q].tolist(), pmin, pmax, scene=scene)
     raise ValueError(f"unknown plant {name!r} (one of {', '.join(PLANTS)})")
 
 
@@ -110,11 +113,12 @@ class MotorController:
     def __init__(self, params: ParamTable, faults: FaultInjector, q0: list[float], *,
                  s4_actuated: bool = False, encoders: Sequence[JointEncoder] = PLAIN.joints,
                  calibration: Sequence[JointEncoder] | None = None, plant_params: PlantParams | None = None,
-                 plant: str = "builtin"):
+                 plant: str = "builtin", scene: bool = False):
         """`encoders`: the rig's encoders as mounted (armbridge.firmware_sim.rig); `calibration`: the firmware's
         own idea of them, as flashed (None: right for the rig), which its ENC_* parameters report.
         `plant`: "builtin" (armbridge.firmware_sim.plant, compiled, the fast default) or "mujoco"
-        (armbridge.firmware_sim.mujoco_plant: the arm as one multibody, needs the mujoco package)."""
+        (armbridge.firmware_sim.mujoco_plant: the arm as one multibody, needs the mujoco package); `scene`:
+        its table, cup, mouth and targets, a contact reported as ARM_JOINT_FLAGS_CONTACT / ARM_FAULT_CONTACT."""
         self.params = params
         self.faults = faults
         self.s4_actuated = s4_actuated
@@ -133,7 +137,8 @@ class MotorController:
         self.plant = Plant(pp, q0, self._slot_params("PMIN"), self._slot_params("PMAX"), state=self._x[:4])
         self._prm = dyn.new_params(pp)
         # the plant behind the regulators: advance_period / holding_torques / set_limits (dyn.BuiltinPlant)
-        self.dynamics = make_plant(plant, pp, self._x, self._slot_params("PMIN"), self._slot_params("PMAX"))
+        self.dynamics = make_plant(plant, pp, self._x, self._slot_params("PMIN"), self._slot_params("PMAX"),
+                                   scene)
         self._prm_version = -1
         self._sync_params()
         self._bits = dyn.new_bits()  # per joint: limit, saturation and stall flag bits
@@ -369,6 +374,8 @@ class MotorController:
             self.v_ref = [v / k for v, k in zip(x[dyn.VREF].tolist(), scale)]
         if stalled:
             self.fault_flags |= al.ARM_FAULT_STALL
+        if self.dynamics.contact:
+            self.fault_flags |= al.ARM_FAULT_CONTACT
 
     def silent_period(self, now_us: int, period_s: float, n_sub: int) -> None:
         """A period whose state is not sent (the simulator was held up and skips it instead of sending a

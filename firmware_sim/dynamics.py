@@ -140,10 +140,12 @@ class BuiltinPlant:
     """The hand-written plant (armbridge.firmware_sim.plant) behind the controller's plant interface:
     `advance_period` (the signature of this module's kernel), `holding_torques(q)` (the torque per slot
     that holds configuration q against gravity: the regulators' preload at brake release) and
-    `set_limits(pmin, pmax)` (the hard stops changed; this plant reads them from prm). The other
+    `set_limits(pmin, pmax)` (the hard stops changed; this plant reads them from prm), `contact` (the
+    arm touched the environment during the last period: ARM_FAULT_CONTACT). The other
     implementation is armbridge.firmware_sim.mujoco_plant.MujocoPlant."""
 
     name = "builtin"
+    contact = False  # no environment to touch (MujocoPlant's scene has one)
     advance_period = staticmethod(advance_period)  # the compiled kernel itself: no call in between
 
     def __init__(self, params: PlantParams):

@@ -81,6 +81,7 @@ class SimConfig:
     # the plant behind the regulators: "builtin" (firmware_sim/plant.py, the fast default) or "mujoco"
     # (firmware_sim/mujoco_plant.py, the arm as one multibody; needs the armbridge[mujoco] extra)
     plant: str = "builtin"
+    scene: bool = False                    # mujoco: table, cup in the hand, mouth, targets; contacts reported
     # the rig's encoders (armbridge.firmware_sim.rig): a built-in name (plain, bench-rig), a TOML file or a RigProfile
     rig_profile: str | RigProfile = "plain"
     # the controller's own calibration where it differs from the rig (a mis-flashed controller):
@@ -166,7 +167,8 @@ class Simulator:
         self.scenario = cfg.scenario if isinstance(cfg.scenario, Scenario) else get_scenario(cfg.scenario)
         self.controller = MotorController(self.params, self.faults, list(cfg.initial_pose),
                                           s4_actuated=cfg.s4_actuated, encoders=self.rig.joints,
-                                          calibration=flashed.joints, plant=cfg.plant)
+                                          calibration=flashed.joints, plant=cfg.plant,
+                                          scene=cfg.scene)
         self.board = TransducerBoard(self.scenario, cfg.seed, cfg.noise_std, cfg.tremor_amp, cfg.tremor_hz)
         self.transport: Transport = make_transport(cfg.transport, cfg.link_path, cfg.port, _adapter(cfg))
         self._mav_ctl = al.MAVLink(None, *MOTOR_CONTROLLER)

@@ -34,6 +34,7 @@ needs_mujoco = pytest.mark.skipif(importlib.util.find_spec("mujoco") is None,
 POSE = [0.0, 0.3, 0.0, 1.6, 0.0]
 DECOUPLED_Q_TOL = 5e-4    # rad
 DECOUPLED_QD_TOL = 0.03   # rad/s
+PLAIN_COUNTS_PER_RAD = 4096 * 100 / (2 * math.pi)  # the plain rig's encoders
 
 
 def _controller(plant: str, pp: PlantParams, gravity: bool = True, pose=POSE) -> MotorController:
@@ -232,3 +233,39 @@ def test_cli_has_the_plant_option():
     assert config_from_args(build_parser("x").parse_args([])).plant == "builtin"
     with pytest.raises(SystemExit):
         build_parser("x").parse_args(["--plant", "bullet"])
+
+
+@needs_mujoco
+def test_scene_contact_with_the_table_is_reported_through_the_protocol():
+    """--scene: lowering the arm (S2 at +0.3 rad/s) puts the cup in the hand on the table. Over a real PTY
+    in lockstep the host sees ARM_JOINT_FLAGS_CONTACT on W and ARM_FAULT_CONTACT in the status, the cup
+    does not sink into the table (S2 stops), and, commanded on into it, S2 is STALLED after 0.2 s
+    (ARM_FAULT_STALL, which the host's FAULT logic acts on). Without the scene: no contact."""
+    from armbridge.drivers import armlink as al
+    from armbridge.firmware_sim import SimConfig
+    from armbridge.firmware_sim.testhost import connected
+    v = [0.0, 0.3, 0.0, 0.0, 0.0, 0.0]
+    for scene in (True, False):
+        status = []
+        with connected(SimConfig(lockstep=True, plant="mujoco", scene=scene, lockstep_timeout_s=5.0)) as (sim, host):
+            host.enable(True)
+            got = host.run(450, answer=lambda s: v, timeout=60.0,
+                           on_msg=lambda m: status.append(m) if m.get_type() == "ARM_CONTROLLER_STATUS" else None)
+            faults = sim.controller.fault_flags
+        contact = [bool(m.flags[4] & al.ARM_JOINT_FLAGS_CONTACT) for m in got]
+        if not scene:
+            assert not any(contact) and not faults & al.ARM_FAULT_CONTACT
+            continue
+        first = contact.index(True)
+        assert 100 < first < 300  # ~0.2-0.6 s of lowering at 0.3 rad/s
+        assert all(contact[first + 5:])
+        assert any(s.fault_flags & al.ARM_FAULT_CONTACT for s in status)
+        s2 = [m.position[1] for m in got]
+        assert abs(s2[-1] - s2[first + 25]) < 0.01 * PLAIN_COUNTS_PER_RAD  # held by the table (< 10 mrad)
+        assert got[-1].flags[1] & al.ARM_JOINT_FLAGS_STALLED
+        assert faults & al.ARM_FAULT_STALL and faults & al.ARM_FAULT_CONTACT
+
+
+def test_scene_needs_the_mujoco_plant():
+    with pytest.raises(ValueError, match="needs the MuJoCo plant"):
+        make_plant("builtin", PlantParams(), dyn.new_state(), [-3] * 6, [3] * 6, scene=True)
