@@ -81,9 +81,10 @@ def _lockstep_host(dev: str, frames: int, sim_pid: int | None = None, cpu: list 
 _CPU: list = []
 
 
-def lockstep_rtf_process(frames: int, transport: str = "pty", spin_us: float = 0.0) -> float:
+def lockstep_rtf_process(frames: int, transport: str = "pty", spin_us: float = 0.0, plant: str = "builtin") -> float:
     where = ["--pty"] if transport == "pty" else [f"--{transport}", "0"]
-    p, dev = _start_process("--lockstep", "--seed", "1", "--rate", "500", "--lockstep-spin", str(spin_us), *where)
+    p, dev = _start_process("--lockstep", "--seed", "1", "--rate", "500", "--lockstep-spin", str(spin_us),
+                            "--plant", plant, *where)
     try:
         return _lockstep_host(dev, frames, p.pid, _CPU, spin_us * 1e-6)
     finally:
@@ -100,8 +101,8 @@ def lockstep_rtf_thread(frames: int) -> float:
         sim.stop()
 
 
-def compute_only_rtf(frames: int) -> float:
-    sim = Simulator(SimConfig(lockstep=True, seed=1))
+def compute_only_rtf(frames: int, plant: str = "builtin") -> float:
+    sim = Simulator(SimConfig(lockstep=True, seed=1, plant=plant))
     c = sim.controller
     c._enable(0)
     mav = sim._mav_ctl
@@ -183,6 +184,28 @@ def throughput(baud: int, rate: int, seconds: float = 2.0) -> float:
     return got / (baud / 10.0)
 
 
+def compare_plants(plants: list[str], frames: int, runs: int) -> None:
+    """Per plant, in the same run (alternating, so the machine's load is shared): the simulator's CPU per
+    500 Hz lockstep period (its process, PTY, both sides sleeping), the lockstep real-time factor, and
+    the compute-only bound (controller + packing, no link)."""
+    rtf: dict = {p: [] for p in plants}
+    cpu: dict = {p: [] for p in plants}
+    comp: dict = {p: [] for p in plants}
+    for _ in range(runs):
+        for plant in plants:
+            _CPU.clear()
+            rtf[plant].append(lockstep_rtf_process(frames, "pty", 0.0, plant))
+            cpu[plant].append(_CPU[0][0] * 1e6)
+            comp[plant].append(compute_only_rtf(frames, plant))
+    print(f"per plant, {runs} alternating runs of {frames} lockstep periods at 500 Hz over a PTY (load average "
+          f"{' '.join(f'{x:.2f}' for x in os.getloadavg())}):")
+    for plant in plants:
+        print(f"  {plant:8s} simulator CPU per period median {statistics.median(cpu[plant]):.0f} us, lockstep RTF "
+              f"median {statistics.median(rtf[plant]):.1f}x, compute-only RTF median "
+              f"{statistics.median(comp[plant]):.1f}x  runs cpu {[round(x) for x in cpu[plant]]} rtf "
+              f"{[round(x, 1) for x in rtf[plant]]}")
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--frames", type=int, default=5000)
@@ -190,11 +213,21 @@ def main() -> int:
     ap.add_argument("--transports", default="pty,udp,tcp", help="lockstep links to measure (default: %(default)s)")
     ap.add_argument("--spin-us", type=float, default=300.0,
                     help="also measure with both sides polling this long before sleeping (0: skip; default %(default)s)")
+    ap.add_argument("--plants", default="builtin",
+                    help="comma-separated plants (builtin, mujoco): with two or more, also the per-plant comparison "
+                         "(default: %(default)s)")
+    ap.add_argument("--plants-only", action="store_true", help="only the per-plant comparison")
     a = ap.parse_args()
 
     def med(fn, *args):
         vals = [fn(*args) for _ in range(a.runs)]
         return statistics.median(vals), vals
+
+    plants = [x.strip() for x in a.plants.split(",") if x.strip()]
+    if len(plants) > 1 or a.plants_only:
+        compare_plants(plants, a.frames, a.runs)
+        if a.plants_only:
+            return 0
 
     costs = [codec_cost_per_period() for _ in range(max(5, a.runs))]
     print("CPU per 500 Hz lockstep period of the frame work (parse + pack), medians: " + ", ".join(
