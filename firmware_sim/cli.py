@@ -101,6 +101,10 @@ def build_parser(prog: str) -> argparse.ArgumentParser:
                     help="the arm's mechanics: builtin (independent joints, compiled; the default) or mujoco "
                          "(one multibody in MuJoCo: coupled inertia, gravity on the bodies; needs the "
                          "armbridge[mujoco] extra; docs/simulator.md)")
+    ap.add_argument("--render", metavar="DIR",
+                    help="with --plant mujoco: write offscreen frames of the arm (PNG, --render-fps of device time) "
+                         "into DIR; needs EGL (libegl1) or OSMesa (libosmesa6, MUJOCO_GL=osmesa)")
+    ap.add_argument("--render-fps", type=float, default=10.0, metavar="FPS", help="frames per second (default 10)")
     ap.add_argument("--scene", action="store_true",
                     help="with --plant mujoco: a table, a cup in the hand, the patient's mouth and target markers; "
                          "the hand or cup touching the table is reported (ARM_JOINT_FLAGS_CONTACT, ARM_FAULT_CONTACT)")
@@ -188,6 +192,7 @@ def config_from_args(args: argparse.Namespace) -> SimConfig:
         transducer_rate_hz=args.transducer_rate, regulator_hz=args.regulator_rate, lockstep=args.lockstep,
         lockstep_timeout_s=args.lockstep_timeout, lockstep_spin_s=args.lockstep_spin * 1e-6, seed=args.seed, scenario=args.scenario,
         initial_pose=args.pose, s4_actuated=args.s4_actuated, plant=args.plant, scene=args.scene,
+        render_dir=args.render, render_fps=args.render_fps,
         rig_profile=args.rig_profile,
         flash=dict(args.flash), enc_params=not args.no_enc_params, noise_std=args.noise,
         tremor_amp=args.tremor_amp, tremor_hz=args.tremor_hz, drop_rate=args.drop, corrupt_rate=args.corrupt,

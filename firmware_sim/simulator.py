@@ -82,6 +82,8 @@ class SimConfig:
     # (firmware_sim/mujoco_plant.py, the arm as one multibody; needs the armbridge[mujoco] extra)
     plant: str = "builtin"
     scene: bool = False                    # mujoco: table, cup in the hand, mouth, targets; contacts reported
+    render_dir: str | None = None          # mujoco: offscreen PNG frames into this folder (mujoco_render.py)
+    render_fps: float = 10.0               # frames per second of device time
     # the rig's encoders (armbridge.firmware_sim.rig): a built-in name (plain, bench-rig), a TOML file or a RigProfile
     rig_profile: str | RigProfile = "plain"
     # the controller's own calibration where it differs from the rig (a mis-flashed controller):
@@ -165,10 +167,20 @@ class Simulator:
         self.params = ParamTable(cfg.param_overrides(), calibration=flashed.joints if cfg.enc_params else None)
         self.faults = FaultInjector(self.params, cfg.seed)
         self.scenario = cfg.scenario if isinstance(cfg.scenario, Scenario) else get_scenario(cfg.scenario)
+        if cfg.render_dir is not None:
+            if cfg.plant != "mujoco":
+                raise ValueError("--render needs the MuJoCo plant (--plant mujoco)")
+            if not 0.1 <= cfg.render_fps <= 100.0:  # NaN fails too
+                raise ValueError(f"render_fps must be within 0.1..100, got {cfg.render_fps!r}")
+            from armbridge.firmware_sim import mujoco_render
+            mujoco_render.prepare_gl()  # before mujoco is imported
         self.controller = MotorController(self.params, self.faults, list(cfg.initial_pose),
                                           s4_actuated=cfg.s4_actuated, encoders=self.rig.joints,
                                           calibration=flashed.joints, plant=cfg.plant,
                                           scene=cfg.scene)
+        self.frames = None  # mujoco_render.FrameWriter with render_dir
+        if cfg.render_dir is not None:
+            self.frames = mujoco_render.FrameWriter(self.controller.dynamics, cfg.render_dir, cfg.render_fps)
         self.board = TransducerBoard(self.scenario, cfg.seed, cfg.noise_std, cfg.tremor_amp, cfg.tremor_hz)
         self.transport: Transport = make_transport(cfg.transport, cfg.link_path, cfg.port, _adapter(cfg))
         self._mav_ctl = al.MAVLink(None, *MOTOR_CONTROLLER)
@@ -571,6 +583,8 @@ class Simulator:
         t_us = self._t_us
         c = self.controller
         c.advance(t_us, period_s, n_sub)
+        if self.frames is not None:
+            self.frames.maybe_write(t_us)
         self.stats["ticks"] += 1
         self._tick_index += 1
         if not self._gate:

@@ -269,3 +269,47 @@ def test_scene_contact_with_the_table_is_reported_through_the_protocol():
 def test_scene_needs_the_mujoco_plant():
     with pytest.raises(ValueError, match="needs the MuJoCo plant"):
         make_plant("builtin", PlantParams(), dyn.new_state(), [-3] * 6, [3] * 6, scene=True)
+
+
+def _egl_works() -> bool:
+    import subprocess
+    code = ("import os; os.environ['MUJOCO_GL']='egl'; os.environ['PYOPENGL_PLATFORM']='egl'; import mujoco; "
+            "m=mujoco.MjModel.from_xml_string('<mujoco/>'); mujoco.Renderer(m, 8, 8).close()")
+    return subprocess.run([sys.executable, "-c", code], capture_output=True, timeout=60).returncode == 0
+
+
+@needs_mujoco
+def test_render_writes_png_frames(tmp_path):
+    """--render DIR (in-process here: the frames are drawn by the simulator's thread) writes PNG frames
+    at render_fps of device time; skipped where this machine has no EGL."""
+    if not _egl_works():
+        pytest.skip("no EGL here")
+    from armbridge.firmware_sim import SimConfig
+    from armbridge.firmware_sim.testhost import connected
+    with connected(SimConfig(lockstep=True, plant="mujoco", scene=True, render_dir=str(tmp_path), render_fps=25,
+                             lockstep_timeout_s=5.0)) as (sim, host):
+        host.enable(True)
+        host.run(250, answer=lambda s: [0.3, 0.0, 0.0, 0.4, 0.0, 0.0], timeout=60.0)
+        assert sim.error is None
+    files = sorted(tmp_path.glob("frame_*.png"))
+    assert 10 <= len(files) <= 14  # 0.5 s at 25 fps
+    assert files[0].read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+@needs_mujoco
+def test_render_without_gl_is_a_clear_error(tmp_path):
+    """A GL backend that is not there (MUJOCO_GL=osmesa without libosmesa6, or a bogus one): armbridge sim
+    exits 2 saying what to install; --render on the built-in plant is refused too."""
+    import os
+    import subprocess
+    env = dict(os.environ, MUJOCO_GL="osmesa" if _egl_works() else "egl", PYOPENGL_PLATFORM="")
+    env.pop("PYOPENGL_PLATFORM")
+    r = subprocess.run([sys.executable, "-m", "armbridge.cli", "sim", "--plant", "mujoco", "--render",
+                        str(tmp_path / "f")], capture_output=True, text=True, timeout=120, env=env)
+    if r.returncode == 0 or "device:" in r.stdout:
+        pytest.skip("this machine has both EGL and OSMesa")
+    assert r.returncode == 2, r.stderr
+    assert "offscreen rendering needs EGL (apt-get install libegl1" in r.stderr
+    r = subprocess.run([sys.executable, "-m", "armbridge.cli", "sim", "--render", str(tmp_path / "g")],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "--render needs the MuJoCo plant" in r.stderr
