@@ -20,8 +20,14 @@ class RenderError(ValueError):
     """No offscreen GL, or the frame folder cannot be written."""
 
 
+_LATE = False  # mujoco was imported before prepare_gl: its GL backend is already chosen
+
+
 def prepare_gl() -> None:
     """Choose EGL unless the caller chose (MUJOCO_GL); before mujoco is imported."""
+    global _LATE
+    import sys
+    _LATE = _LATE or ("mujoco" in sys.modules and "MUJOCO_GL" not in os.environ)
     os.environ.setdefault("MUJOCO_GL", "egl")
     os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
 
@@ -54,7 +60,9 @@ class FrameWriter:
         try:
             return mujoco.Renderer(self.plant.model, *self._size)
         except Exception as err:  # the GL backends raise their own types (OpenGL.error, RuntimeError)
-            raise RenderError(f"{GL_HELP} (MUJOCO_GL={os.environ.get('MUJOCO_GL')}: "
+            late = (" mujoco was imported before the renderer chose its backend: set MUJOCO_GL=egl before "
+                    "importing it;") if _LATE else ""
+            raise RenderError(f"{GL_HELP} (MUJOCO_GL={os.environ.get('MUJOCO_GL')}:{late} "
                               f"{type(err).__name__} {err})") from err
 
     def maybe_write(self, t_us: int) -> None:

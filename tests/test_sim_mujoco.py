@@ -280,17 +280,28 @@ def _egl_works() -> bool:
 
 @needs_mujoco
 def test_render_writes_png_frames(tmp_path):
-    """--render DIR (in-process here: the frames are drawn by the simulator's thread) writes PNG frames
-    at render_fps of device time; skipped where this machine has no EGL."""
+    """`armbridge sim --plant mujoco --scene --lockstep --render DIR` as a real process (the GL backend is
+    chosen before mujoco is imported) with a host over its PTY writes PNG frames at --render-fps of
+    device time; skipped where this machine has no EGL."""
     if not _egl_works():
         pytest.skip("no EGL here")
-    from armbridge.firmware_sim import SimConfig
-    from armbridge.firmware_sim.testhost import connected
-    with connected(SimConfig(lockstep=True, plant="mujoco", scene=True, render_dir=str(tmp_path), render_fps=25,
-                             lockstep_timeout_s=5.0)) as (sim, host):
-        host.enable(True)
-        host.run(250, answer=lambda s: [0.3, 0.0, 0.0, 0.4, 0.0, 0.0], timeout=60.0)
-        assert sim.error is None
+    import subprocess
+    from armbridge.firmware_sim.testhost import ScriptedHost
+    p = subprocess.Popen([sys.executable, "-m", "armbridge.cli", "sim", "--plant", "mujoco", "--scene",
+                          "--lockstep", "--lockstep-timeout", "5", "--render", str(tmp_path), "--render-fps", "25"],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        line = p.stdout.readline()
+        assert line.startswith("device: "), (line, p.stderr.read() if p.poll() is not None else "")
+        with ScriptedHost(line.split(" ", 1)[1].strip()) as host:
+            host.heartbeat()
+            host.enable(True)
+            got = host.run(250, answer=lambda s: [0.3, 0.0, 0.0, 0.4, 0.0, 0.0], timeout=60.0)
+        assert len(got) == 250
+    finally:
+        p.terminate()
+        p.wait(timeout=20)
+    assert p.returncode == 0, p.stderr.read()
     files = sorted(tmp_path.glob("frame_*.png"))
     assert 10 <= len(files) <= 14  # 0.5 s at 25 fps
     assert files[0].read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
