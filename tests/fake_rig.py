@@ -50,6 +50,8 @@ class FakeRig:
         self.freeze_transducer = False
         self.freeze_state = False
         self.velocity_override: dict[int, float] = {}   # slot -> counts/s reported instead
+        self.fault_flags = 0                             # ARM_CONTROLLER_STATUS.fault_flags reported
+        self.joint_flags = [0] * 6                       # ARM_JOINT_STATE.flags reported (and in the status)
         self.send_transducer = True
         self.send_state = True
         self.setpoints: list[tuple[float, int, int, tuple]] = []
@@ -152,7 +154,7 @@ class FakeRig:
             if dev >= next_status:
                 next_status = dev + 0.1
                 self._write(self._pack(self._ctl, al.MAVLink_arm_controller_status_message(
-                    int(dev * 1e6), 0, 0, 0, self.state, [0] * 6)))
+                    int(dev * 1e6), self.fault_flags, 0, 0, self.state, list(self.joint_flags))))
 
     def _step(self, t: float, dev: float) -> None:
         enabled = self.state == al.ARM_CONTROLLER_STATE_ENABLED
@@ -170,7 +172,7 @@ class FakeRig:
                 for j, c in self.velocity_override.items():
                     vel[j] = c
                 raw = self._pack(self._ctl, al.MAVLink_arm_joint_state_message(
-                    t_us, 0, pos, vel, self._seq_state, self._last_setpoint_seq, [0] * 6))
+                    t_us, 0, pos, vel, self._seq_state, self._last_setpoint_seq, list(self.joint_flags)))
                 self._last_state = raw
                 self._write(raw)
         if self.send_transducer:

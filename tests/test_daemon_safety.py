@@ -211,6 +211,46 @@ def test_an_implausible_measured_velocity_faults_naming_the_joint(tmp_path):
             assert "S2" in sess.daemon.supervisor.reason and "velocity" in sess.daemon.supervisor.reason
 
 
+def _dialect_bits(prefix: str) -> dict:
+    return {getattr(al, n): n for n in dir(al) if n.startswith(prefix) and not n.endswith("_ENUM_END")
+            and isinstance(getattr(al, n), int)}
+
+
+def test_every_fault_bit_and_joint_flag_of_the_dialect_is_judged():
+    """A bit the dialect gains (ARM_FAULT_CONTACT, ARM_JOINT_FLAGS_CONTACT with the MuJoCo scene) is in
+    the daemon's fault maps or, for a joint flag, explicitly listed as a healthy joint's status: never
+    ignored by omission. (Before: ARM_FAULT_SETPOINT_REJECTED and both contact bits were ignored.)"""
+    from armbridge.daemon import loop
+
+    faults = _dialect_bits("ARM_FAULT_")
+    assert set(faults) == set(loop._FAULT_BITS), {faults[b] for b in set(faults) - set(loop._FAULT_BITS)}
+    flags = _dialect_bits("ARM_JOINT_FLAGS_")
+    judged = set(loop._JOINT_FAULT_BITS) | set(loop._JOINT_STATUS_BITS)
+    assert not set(loop._JOINT_FAULT_BITS) & set(loop._JOINT_STATUS_BITS)
+    assert set(flags) == judged, {flags[b] for b in set(flags) - judged}
+
+
+@pytest.mark.parametrize("where, bit, words", [
+    ("status", al.ARM_FAULT_CONTACT, "contact"),
+    ("status", al.ARM_FAULT_SETPOINT_REJECTED, "set-point rejected"),
+    ("joint", al.ARM_JOINT_FLAGS_CONTACT, "W contact"),
+])
+def test_a_controller_reporting_contact_or_a_rejected_setpoint_faults(tmp_path, where, bit, words):
+    """While ACTIVE and moving, the controller reports the hand touching the table (the MuJoCo scene's
+    contact bits) or that it rejected a set-point: FAULT at once, naming it; not 0.2 s later as a stall."""
+    with FakeRig() as rig:
+        rig.buttons = _press(ARM_AT, al.ARM_BUTTONS_ARM)
+        rig.signals = _move_after(MOVE_AT)
+        with Session(rig, tmp_path) as sess:
+            _armed_and_moving(rig, sess)
+            if where == "status":
+                rig.fault_flags = bit
+            else:
+                rig.joint_flags = [0, 0, 0, 0, bit, 0]
+            assert _wait(lambda: sess.daemon.supervisor.state.value == "FAULT", 1.0)
+            assert words in sess.daemon.supervisor.reason, sess.daemon.supervisor.reason
+
+
 def test_a_joint_moving_against_its_command_faults(tmp_path):
     """The device's S2 turns the other way from what the host's calibration assumes (sign mismatch):
     FAULT "S2 moves against its command"."""

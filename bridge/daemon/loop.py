@@ -54,10 +54,23 @@ _FAULT_BITS = {
     armlink.ARM_FAULT_FIRMWARE: "firmware fault",
     armlink.ARM_FAULT_ENCODER: "encoder fault",
     armlink.ARM_FAULT_STALL: "joint stalled",
+    armlink.ARM_FAULT_SETPOINT_REJECTED: "set-point rejected by the controller",
+    armlink.ARM_FAULT_CONTACT: "contact with the environment",
 }
 _JOINT_FAULT_BITS = {
     armlink.ARM_JOINT_FLAGS_ENCODER_FAULT: "encoder fault",
     armlink.ARM_JOINT_FLAGS_STALLED: "stalled",
+    armlink.ARM_JOINT_FLAGS_CONTACT: "contact",
+}
+#: joint flags that describe a healthy joint (or one the controller already stops by itself, which its
+#: status fault bit reports): not faults of their own. tests/test_daemon_safety.py checks that every flag
+#: of the dialect is in exactly one of the two maps, so a new bit cannot be ignored by omission.
+_JOINT_STATUS_BITS = {
+    armlink.ARM_JOINT_FLAGS_ENABLED: "enabled",
+    armlink.ARM_JOINT_FLAGS_LIMIT_LOW: "at its low limit",
+    armlink.ARM_JOINT_FLAGS_LIMIT_HIGH: "at its high limit",
+    armlink.ARM_JOINT_FLAGS_TORQUE_SATURATED: "torque saturated",
+    armlink.ARM_JOINT_FLAGS_WATCHDOG: "watchdog stop (ARM_FAULT_WATCHDOG faults)",
 }
 _CONTROLLER_STATE_NAMES = {getattr(armlink, n): n[len("ARM_CONTROLLER_STATE_"):]
                            for n in dir(armlink) if n.startswith("ARM_CONTROLLER_STATE_") and
