@@ -116,6 +116,10 @@ class SimConfig:
     # signing_allow_unsigned (never ARM_SETPOINT, COMMAND_LONG, PARAM_SET). None = no signing.
     signing_key: bytes | None = None
     signing_allow_unsigned: frozenset = sig.DEFAULT_ALLOW_UNSIGNED
+    # the simulated patient (armbridge.firmware_sim.patient) instead of the scenario's script: a TrialSpec
+    # (its initial_pose replaces initial_pose) and optionally its PatientParams
+    patient: object = None
+    patient_params: object = None
 
     def param_overrides(self) -> dict[str, float]:
         p = {
@@ -161,10 +165,15 @@ class Simulator:
         self.params = ParamTable(cfg.param_overrides(), calibration=flashed.joints if cfg.enc_params else None)
         self.faults = FaultInjector(self.params, cfg.seed)
         self.scenario = cfg.scenario if isinstance(cfg.scenario, Scenario) else get_scenario(cfg.scenario)
-        self.controller = MotorController(self.params, self.faults, list(cfg.initial_pose),
+        pose = cfg.initial_pose if cfg.patient is None else tuple(cfg.patient.initial_pose)
+        self.controller = MotorController(self.params, self.faults, list(pose),
                                           s4_actuated=cfg.s4_actuated, encoders=self.rig.joints,
                                           calibration=flashed.joints)
-        self.board = TransducerBoard(self.scenario, cfg.seed, cfg.noise_std, cfg.tremor_amp, cfg.tremor_hz)
+        if cfg.patient is None:
+            self.board = TransducerBoard(self.scenario, cfg.seed, cfg.noise_std, cfg.tremor_amp, cfg.tremor_hz)
+        else:
+            from armbridge.firmware_sim.patient import PatientBoard
+            self.board = PatientBoard(cfg.patient, cfg.seed, self.controller, cfg.patient_params)
         self.transport: Transport = make_transport(cfg.transport, cfg.link_path, cfg.port, _adapter(cfg))
         self._mav_ctl = al.MAVLink(None, *MOTOR_CONTROLLER)
         self._mav_trd = al.MAVLink(None, *TRANSDUCER_BOARD)

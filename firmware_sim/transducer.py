@@ -46,6 +46,11 @@ class TransducerBoard:
         else:
             tr = tr2 = 0.0
         us = (u1 + noise[0], u2 + tr + noise[1], u3 + tr2 + noise[2], noise[3])
+        return self.frame(us, buttons, selector, now_us)
+
+    def frame(self, us, buttons: int, selector: int, now_us: int):
+        """ARM_TRANSDUCER of the four normalised values `us` as the board's ADC reports them (the simulated
+        patient, armbridge.firmware_sim.patient, sends through this too)."""
         raw = [min(65535, max(0, round(RAW_ZERO + u * RAW_SCALE))) for u in us]
         msg = al.MAVLink_arm_transducer_message(now_us, raw, self.seq & 0xFFFFFFFF, buttons, selector)
         self.seq += 1
