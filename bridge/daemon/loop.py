@@ -64,7 +64,8 @@ class Daemon:
 
     def __init__(self, config: Config, link_urls: list[str], *, operator_url: str = "",
                  record: bool | None = None, out_dir: str | Path | None = None, prefix: str | None = None,
-                 rerun: str | None = None, clock: Clock | None = None):
+                 rerun: str | None = None, clock: Clock | None = None,
+                 metadata: dict[str, dict[str, str]] | None = None):
         from armbridge import synergy
         from armbridge.drivers.link import open_link
         from armbridge.drivers.motor_controller import EncoderCalibration, MotorController
@@ -76,6 +77,9 @@ class Daemon:
         self.syn = synergy
         self.syn_config = config.synergy
         self.syn_state = synergy.SynergyState.initial()
+        self.scheme_state = synergy.SchemeState.initial()
+        self._scheme_request: str | None = None
+        self.scheme_changes: list[tuple[str, bool, str]] = []  # (scheme, applied, why), in order
         self.supervisor = Supervisor(config.daemon)
         self.summary = DaemonSummary()
         self._stop = threading.Event()
@@ -140,7 +144,8 @@ class Daemon:
                                queue_size=rec_cfg.queue_size, min_free_bytes=rec_cfg.min_free_bytes,
                                process_priority="idle" if rec_cfg.process_priority == "auto"
                                else rec_cfg.process_priority),  # auto: decided in run()
-                metadata=publish.metadata(config, self.clock.utc_label()),
+                # `metadata`: further records the caller adds (armbridge evaluate: the trial it runs)
+                metadata={**publish.metadata(config, self.clock.utc_label()), **(metadata or {})},
                 attachments=publish.attachments(config),
                 on_error=self._on_recorder_error)
             # one place records every frame of every link: the link itself (its tap sees each accepted
@@ -193,6 +198,31 @@ class Daemon:
             self.supervisor.request_arm(source)
         else:
             log.warning("arm request from %s ignored: source not allowed by [daemon] sources", source)
+
+    def request_scheme(self, scheme: str) -> None:
+        """Switch the control scheme (`[synergy] scheme`: armbridge.synergy.schemes) at the next tick, if the
+        daemon is DISARMED then; otherwise the request is refused (logged, in `scheme_changes`): what
+        the signals mean never changes under a patient who is moving the arm, nor under a FAULT that a
+        re-arm would leave straight into ACTIVE. ValueError for an unknown scheme."""
+        if scheme not in self.syn.SCHEMES:
+            raise ValueError(f"unknown scheme {scheme!r} (choose from {', '.join(self.syn.SCHEMES)})")
+        self._scheme_request = scheme
+
+    def _apply_scheme_request(self) -> None:
+        # on the control thread, at a tick: the state it is judged in is the state the next step runs in
+        scheme, self._scheme_request = self._scheme_request, None
+        state = self.supervisor.state
+        if state is not State.DISARMED:
+            why = f"refused: {state.value} (the scheme changes only while DISARMED)"
+            log.warning("scheme change to %s %s", scheme, why)
+            self.scheme_changes.append((scheme, False, why))
+            return
+        from dataclasses import replace
+        self.syn_config = replace(self.syn_config, scheme=scheme)
+        self.syn_state = self.syn.SynergyState.initial()
+        self.scheme_state = self.syn.SchemeState.initial()
+        log.info("control scheme: %s", scheme)
+        self.scheme_changes.append((scheme, True, "applied while DISARMED"))
 
     def run(self, duration_s: float | None = None) -> DaemonSummary:
         """Run until stop(), a signal, or `duration_s` elapses. Always ends safe and recorded."""
@@ -439,7 +469,10 @@ class Daemon:
             self.plausibility.reset_window()
         sample = self.inputs.sample
         inputs = self.inputs.on_state(self.syn, js, t_rx, active)
-        out, self.syn_state = self.syn.step(self.syn_config, self.syn_state, inputs)
+        if self._scheme_request is not None:
+            self._apply_scheme_request()
+        out, self.syn_state, self.scheme_state = self.syn.step_scheme(self.syn_config, self.syn_state,
+                                                                      self.scheme_state, inputs)
         tol = self.config.daemon.neutral_tolerance
         self._neutral = out.signal_valid and all(abs(u) <= tol for u in out.u)
         vel = out.qdot_cmd if active else _ZERO6

@@ -17,6 +17,25 @@ from armbridge.synergy.signals import SignalMapping
 from armbridge.synergy.switching import Gains
 
 
+#: Control schemes over the same three signals (armbridge.synergy.schemes): the synergy level, the
+#: joint-by-joint baseline, C0 alone with the hand fixed to the arm.
+SCHEMES = ("synergy", "sequential", "c0")
+
+
+@dataclass(frozen=True)
+class SequentialConfig:
+    """The joint-by-joint baseline (`scheme = "sequential"`, armbridge.synergy.schemes)."""
+
+    joint_speed_fraction: float = field(default=0.3, metadata={
+        "unit": "", "min": 0.01, "max": 1.0,
+        "doc": "a joint's rate at |u| = 1 as a fraction of its vel_max (0.3: the shoulder moves the wrist at "
+               "about v_max at arm's length)"})
+    switch_dwell_s: float = field(default=0.5, metadata={
+        "unit": "s", "min": 0.0, "max": 5.0,
+        "doc": "after the selector changes joint group nothing moves for this long (a sequential arm's mode "
+               "switch)"})
+
+
 @dataclass(frozen=True)
 class SynergyConfig:
     """The synergy level's configuration (all SI: m, rad, s)."""
@@ -25,8 +44,16 @@ class SynergyConfig:
     mapping: SignalMapping = field(default_factory=SignalMapping)
     gains: Gains = field(default_factory=Gains)
     margins: LimitMargins = field(default_factory=LimitMargins)
+    scheme: str = field(default="synergy", metadata={
+        "choices": SCHEMES,
+        "doc": "control scheme: synergy (the artificial synergy level), sequential (one joint group at a "
+               "time, the selector steps the group), c0 (wrist velocity only, the hand fixed to the arm); "
+               "a running daemon changes it only while DISARMED"})
+    sequential: SequentialConfig = field(default_factory=SequentialConfig)
 
     def __post_init__(self):
+        if self.scheme not in SCHEMES:
+            raise ValueError(f"scheme must be one of {', '.join(SCHEMES)}, got {self.scheme!r}")
         m, g = self.margins, self.geometry
         if m.edge_gamma_e_min < 0.0 or m.edge_gamma_e_min >= g.limits.e.pos_max:
             raise ValueError(f"margins.edge_gamma_e_min ({m.edge_gamma_e_min}) must lie in "

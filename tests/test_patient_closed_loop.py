@@ -1,0 +1,55 @@
+"""The simulated patient closing the loop through each host scheme (armbridge.synergy.schemes) on a small
+deterministic case: pure, no processes (the patient's board, the host's step and an ideal arm that
+follows every set-point at 100 Hz)."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from armbridge.firmware_sim import patient as P
+from armbridge.synergy import SchemeState, SynergyConfig, SynergyInputs, SynergyState, step_scheme
+from armbridge.synergy import geometry as G
+from tests.test_patient import _Ctl, _spec, _target
+
+
+def _closed_loop(scheme, task="tac", seconds=20.0, **kw):
+    """The patient against the host's scheme and an ideal arm that follows every set-point (100 Hz)."""
+    cfg = SynergyConfig.default()
+    cfg = replace(cfg, scheme=scheme, mapping=replace(cfg.mapping, phi_range=math.pi))
+    spec = _spec(scheme=scheme, task=task, **kw)
+    ctl = _Ctl(spec.initial_pose)
+    board = P.PatientBoard(spec, 5, ctl)
+    syn, sch = SynergyState.initial(), SchemeState.initial()
+    q = np.array(spec.initial_pose)
+    dt = 0.01
+    for k in range(int(seconds / dt)):
+        t = k * dt
+        m = board.sample(t, int(t * 1e6))
+        active = board.patient.enabled_at is not None and not m.buttons & P.STOP_BUTTON
+        inp = SynergyInputs(dt_s=dt if k else 0.0, q_measured=tuple(q.tolist()), raw_channels=tuple(
+            float(c) for c in m.channels), sample_age_s=0.0, selector=int(m.selector), active=bool(active))
+        out, syn, sch = step_scheme(cfg, syn, sch, inp)
+        q = q + np.array(out.qdot_cmd[:5]) * dt
+        ctl.plant.q = list(q) + [-q[3] / 2]
+        if board.patient.monitor.done and board.patient._stopped:
+            break
+    return board.patient, q
+
+
+@pytest.mark.parametrize("scheme", ["synergy", "sequential"])
+def test_the_patient_acquires_a_reach_and_orient_target(scheme):
+    patient, _ = _closed_loop(scheme)
+    assert patient.monitor.results and patient.monitor.results[0][0], patient.monitor.results
+    if scheme == "sequential":
+        assert patient.switches >= 2          # it had to work through the joint groups
+
+
+def test_with_c0_the_wrist_arrives_but_the_hand_cannot_be_turned():
+    patient, q = _closed_loop("c0")
+    tgt = _target()
+    assert np.linalg.norm(G.wrist_position(q) - tgt.position_m) < tgt.position_tol_m
+    assert patient.monitor.results == [(False, pytest.approx(16.5))]   # timed out: direction never within 10 deg
