@@ -23,6 +23,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "calibrate": ("armbridge.calibrate", "guide a neutral hold and excursions, write the calibration"),
     "replay": ("armbridge.offline.replay", "re-run the synergy level over a recording and compare"),
     "analyze": ("armbridge.offline.analysis", "per-session figures, plots and a report"),
+    "evaluate": ("armbridge.evaluate.cli", "a simulated patient doing standard tasks under each control scheme"),
     "view": ("armbridge.offline.view", "a Rerun recording of a session (3D arm, trails, time series)"),
     "export": ("armbridge.offline.export", "one Parquet table per topic"),
     "recover": ("armbridge.recorder.recover", "restore a valid, indexed MCAP from a truncated recording"),
