@@ -19,9 +19,11 @@ so the patient knows when to go on; the host recomputes it from the recording
 (armbridge.offline.evaluation), which is what the figures come from.
 
 How it drives each scheme (the host's armbridge.synergy.schemes):
-- synergy: TAC in TANGENTIAL (the hand follows the wrist velocity): first to a point `approach_m` back
-  from the target along the target's hand direction, then along that direction into it, so the hand
-  arrives pointing the right way; feeding and Fitts in TRANSLATORY (the hand keeps its world direction).
+- synergy: TAC: first (TRANSLATORY: the hand keeps its world direction) to a point `approach_m` back from
+  the target along the target's hand direction, then (TANGENTIAL: the hand turns to the wrist velocity)
+  along that direction into it, slowly at the end, so the hand arrives pointing the right way; a hand
+  still off by more than 0.9 x the tolerance: back out a few centimetres (TRANSLATORY) and in again.
+  Feeding and Fitts in TRANSLATORY.
   The wrist velocity is asked for directly: (phi, theta) = the direction, u1 = the speed.
 - c0: the same wrist-velocity commands; the hand is fixed to the arm, so its direction is whatever the
   arm's pose makes it (the patient has no way to steer it).
@@ -148,6 +150,7 @@ class TrialSpec:
     groups: tuple = ((0, 1), (3,), (2, 4))
     joint_rate: tuple = (0.3, 0.3, 0.45, 0.45, 0.6, 0.3)
     switch_dwell_s: float = 0.5
+    blend_per_m: float = 20.0     # the synergy level's hand turns toward C1 by this per metre of wrist travel
 
     def __post_init__(self):
         if self.task not in TASKS:
@@ -255,7 +258,8 @@ class PatientParams:
     head: Source = field(default_factory=lambda: Source(0.004, 1.0 / 128))      # u2, u3
     speed_gain_per_s: float = 2.0
     u_max: float = 0.9
-    approach_m: float = 0.08         # TAC, synergy: straight run into the target along its direction
+    approach_m: float = 0.10         # TAC, synergy: straight run into the target along its direction
+    docking_speed_m_s: float = 0.05  # ... at most this fast
     arm_at_s: float = 0.5            # first ARM press (the rig streams from t = 0)
     press_s: float = 0.15
     arm_retry_s: float = 0.35        # not enabled this long after a press: press again
@@ -295,6 +299,7 @@ class Patient:
         self.switches = 0
         self._progress: deque = deque()  # (t, perceived wrist) at plans: is the wrist getting anywhere?
         self._unstick_until = -1.0
+        self._back_to = 0.0
 
     # -- perception ----------------------------------------------------------------------------------
     def _perceived_q(self, t_s: float, q) -> tuple:
@@ -385,13 +390,13 @@ class Patient:
         if s.scheme == "c0":
             goal = int(FIXED_HAND)   # any moving type: the host runs C0 with the hand fixed
         elif s.scheme == "synergy":
-            # reaching in TANGENTIAL (the hand follows the wrist velocity), backing out of a target and
-            # carrying in TRANSLATORY (the hand keeps its world direction); stuck (the hand at the end of
+            # the run into a TAC target in TANGENTIAL (the hand turns to the wrist velocity), getting to
+            # its start, backing out and carrying in TRANSLATORY (the hand keeps its world direction); stuck (the hand at the end of
             # its range stops the wrist: orientation_limit) while carrying, on in FIXED_HAND for a while
             if t_s < self._unstick_until:
                 goal = int(FIXED_HAND)
             else:
-                goal = int(TANGENTIAL if s.task == "tac" and self._phase != "back" else TRANSLATORY)
+                goal = int(TANGENTIAL if s.task == "tac" and self._phase == "final" else TRANSLATORY)
         else:
             if self.selector == int(STOP):
                 goal = 1
@@ -428,7 +433,7 @@ class Patient:
         m = p.inside_margin
         if s.scheme == "synergy" and self.u_cmd[0] > 0 and self._stuck(self._next_plan_s, pos):
             if self._phase in ("via", "final"):
-                self._phase = "back"     # out along the direction in TRANSLATORY; in again: a fresh branch
+                self._start_back(tgt, pos, h)   # out along the direction in TRANSLATORY; in again: a fresh branch
             else:
                 self._unstick_until = self._next_plan_s + 1.0
         if self._phase_target != self.monitor.index:
@@ -437,7 +442,7 @@ class Patient:
         if self._phase in ("via", "final", "back"):
             d = tgt.direction
             if self._phase == "via":
-                via = tuple(c - p.approach_m * di for c, di in zip(tgt.position_m, d))
+                via = tuple(c - self._run_in(h, d) * di for c, di in zip(tgt.position_m, d))
                 e = _sub(via, pos)
                 if _norm(e) < m * tgt.position_tol_m:
                     self._phase = "final"
@@ -450,10 +455,10 @@ class Patient:
             if self._phase == "back":
                 # a corrective sub-movement: back out along the direction, then in again (the hand
                 # re-aligns with the wrist velocity as it travels)
-                if along >= 0.5 * p.approach_m:
+                if along >= self._back_to:
                     self._phase = "final"
                 else:
-                    self.u_cmd = self._u_along(d, -self._speed(0.5 * p.approach_m - along + 0.01))
+                    self.u_cmd = self._u_along(d, -self._speed(self._back_to - along + 0.01))
                     return
             if lateral > tgt.position_tol_m:
                 self._phase = "via"     # off the line into the target: aim at the approach point again
@@ -461,16 +466,30 @@ class Patient:
                 return
             if along <= m * tgt.position_tol_m:
                 if off > 0.9 * tgt.direction_tol_rad and along > -tgt.position_tol_m:
-                    self._phase = "back"
+                    self._start_back(tgt, pos, h)
                 self.u_cmd = (0.0, 0.0, 0.0)
                 return
-            self.u_cmd = self._u_along(d, self._speed(along))
+            # the last few centimetres slowly: the hand's regulators catch up with its reference only
+            # while the wrist moves (the synergy level holds the hand at rest)
+            self.u_cmd = self._u_along(d, min(self._speed(along), p.docking_speed_m_s))
             return
         e = _sub(tgt.position_m, pos)
         if _norm(e) < m * tgt.position_tol_m:
             self.u_cmd = (0.0, 0.0, 0.0)
             return
         self.u_cmd = self._u_for_velocity(self._velocity(e, tgt.position_tol_m))
+
+    def _run_in(self, h, d) -> float:
+        """How far from the target the run in TANGENTIAL starts: the hand turns toward the wrist velocity by
+        blend_per_m per metre travelled (the patient has learned this), so a hand far off needs a longer
+        run; at least `approach_m`, at most 0.25 m."""
+        return min(0.25, max(self.p.approach_m, angle_between(h, d) / self.spec.blend_per_m + 0.04))
+
+    def _start_back(self, tgt: Target, pos, h=None) -> None:
+        along = sum((c - x) * di for c, x, di in zip(tgt.position_m, pos, tgt.direction))
+        self._phase = "back"
+        run = self._run_in(h, tgt.direction) if h is not None else self.p.approach_m
+        self._back_to = max(along + 0.03, run)
 
     def _speed(self, dist: float) -> float:
         return min(self.spec.v_max * self.p.u_max, self.p.speed_gain_per_s * dist)

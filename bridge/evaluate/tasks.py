@@ -74,6 +74,7 @@ def device_fields(config) -> dict:
     return {"v_max": m.v_max, "v_w_rest": m.v_w_rest, "phi_center": m.phi_center, "phi_range": m.phi_range,
             "theta_center": m.theta_center, "theta_range": m.theta_range, "groups": SEQUENTIAL_GROUPS,
             "joint_rate": joint_rates(config), "switch_dwell_s": config.sequential.switch_dwell_s,
+            "blend_per_m": config.gains.blend_per_m,
             "geometry": (config.geometry.a, config.geometry.l)}
 
 
