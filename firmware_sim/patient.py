@@ -133,7 +133,7 @@ class TrialSpec:
     scheme: str                    # synergy | sequential | c0 (what the host runs; the patient is trained on it)
     targets: tuple                 # Target, reached in order
     initial_pose: tuple            # q0, rad (the simulator starts the plant there)
-    go_s: float = 1.5              # the first target appears at this scenario (= lockstep device) time, s
+    go_s: float = 1.0              # the first target appears this long after the rig is armed (the controller enabled), s
     dwell_s: float = 0.5           # inside the tolerances this long acquires a target, s
     timeout_s: float = 15.0        # a target not acquired this long after it appeared is failed, s
     level: bool = False            # feeding: keep the cup (on the hand's axis) vertical
@@ -193,7 +193,7 @@ class TaskMonitor:
     def __init__(self, spec: TrialSpec):
         self.spec = spec
         self.index = 0                  # the target shown (len(targets): the trial is over)
-        self.onset_s = spec.go_s
+        self.onset_s = math.inf         # start(): go_s after the rig is armed
         self._enter_s: float | None = None
         self.results: list[tuple[bool, float]] = []   # (acquired, time it was resolved)
         self.inside_now = False         # what the display shows: the hand is inside the target
@@ -205,6 +205,11 @@ class TaskMonitor:
     @property
     def shown(self) -> bool:
         return not self.done
+
+    def start(self, armed_s: float) -> None:
+        """The rig was armed at `armed_s`: the first target appears go_s later."""
+        if self.onset_s == math.inf:
+            self.onset_s = armed_s + self.spec.go_s
 
     def update(self, t_s: float, q) -> None:
         if self.done or t_s < self.onset_s:
@@ -323,6 +328,7 @@ class Patient:
         q_seen = self._perceived_q(t_s, q)
         if enabled and self.enabled_at is None:
             self.enabled_at = t_s
+            self.monitor.start(t_s)
         self._buttons(t_s, enabled)
         if self.enabled_at is None or self._stopped:
             self.u_cmd = (0.0, 0.0, 0.0)

@@ -53,6 +53,7 @@ def test_the_experimenter_acquires_after_the_dwell_and_fails_at_the_timeout():
     tgt = _target(direction=False)
     spec = _spec(targets=(tgt, tgt), dwell_s=0.5, timeout_s=3.0, go_s=1.0)
     m = P.TaskMonitor(spec)
+    m.start(0.0)                 # armed at 0: the first target appears at go_s = 1.0 s
     far, near = Q0, Q_TARGET
     for k in range(700):
         t = k * 0.01

@@ -52,4 +52,4 @@ def test_with_c0_the_wrist_arrives_but_the_hand_cannot_be_turned():
     patient, q = _closed_loop("c0")
     tgt = _target()
     assert np.linalg.norm(G.wrist_position(q) - tgt.position_m) < tgt.position_tol_m
-    assert patient.monitor.results == [(False, pytest.approx(16.5))]   # timed out: direction never within 10 deg
+    assert patient.monitor.results == [(False, pytest.approx(16.0))]   # timed out: direction never within 10 deg

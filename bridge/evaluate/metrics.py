@@ -1,6 +1,7 @@
 """The evaluation's figures: pure functions of a trial's recorded pose (and of its specification).
 
-Per target k (onset: the trial's go time for the first, the previous target's resolution after):
+Per target k (onset: go_s after the rig was armed for the first, the previous target's resolution after;
+armed = the first joint state received after /bridge/state went ACTIVE):
 - acquired: the wrist within the position tolerance (and the hand within the direction tolerance, if the
   target has one) for `dwell_s` without leaving, before `timeout_s` after the onset; resolved at the end
   of that dwell, else at the timeout (the experimenter's rule of armbridge.firmware_sim.patient.TaskMonitor,
@@ -106,14 +107,16 @@ def _resolve(t, p, h, target: dict, onset: float, dwell: float, timeout: float):
     return False, None, len(t) - 1, i0
 
 
-def trial_metrics(spec: dict, t: np.ndarray, q: np.ndarray, modes: np.ndarray | None = None) -> dict:
+def trial_metrics(spec: dict, t: np.ndarray, q: np.ndarray, modes: np.ndarray | None = None,
+                  armed_s: float = 0.0) -> dict:
     """Every figure of one trial from its specification (armbridge.firmware_sim.patient.TrialSpec.to_dict) and
-    its recorded joint states: device times t (s, increasing), positions q (n, 5) rad, and the movement
-    type per state (`modes`, names; None: not recorded)."""
+    its recorded joint states: device times t (s, increasing), positions q (n, 5) rad, the movement
+    type per state (`modes`, names; None: not recorded), and the device time the rig was armed (the
+    first target appears go_s later)."""
     a, l = spec["geometry"]
     geo = ArmGeometry(a=a, l=l)
     p, h = wrist_position(q, geo), hand_direction(q)
-    onset = float(spec["go_s"])
+    onset = float(armed_s) + float(spec["go_s"])
     per = []
     for k, tgt in enumerate(spec["targets"]):
         ok, enter, end, i0 = _resolve(t, p, h, tgt, onset, spec["dwell_s"], spec["timeout_s"])
@@ -208,7 +211,15 @@ def session_metrics(session) -> dict | None:
         # each tick records its status with the joint state's receive time: the mode in force at each state
         k = np.searchsorted(st["log_time_ns"], js["log_time_ns"][order], side="right") - 1
         modes = np.where(k >= 0, np.asarray(st["mode"])[np.clip(k, 0, None)], "STOP")
-    out = trial_metrics(spec, t, q, modes)
+    # armed: the first state received after the daemon went ACTIVE (the controller is enabled by then;
+    # the patient starts its clock a period or two later, when it sees the controller enabled)
+    bs = session.topics.get(topics.BRIDGE_STATE)
+    active = [] if bs is None else [int(x) for x, s in zip(bs["log_time_ns"], bs["state"]) if s == "ACTIVE"]
+    if not active:
+        return {"task": spec["task"], "scheme": spec["scheme"], "completed": False, "error": "never armed"}
+    rx = np.asarray(js["log_time_ns"])[order]
+    k = int(np.searchsorted(rx, active[0]))
+    out = trial_metrics(spec, t, q, modes, armed_s=float(t[min(k, len(t) - 1)]))
     meta = session.metadata.get(EVALUATION_METADATA, {})
     out["trial_id"] = meta.get("id")
     out["seed"] = int(meta["seed"]) if "seed" in meta else None

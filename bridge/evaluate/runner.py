@@ -109,7 +109,7 @@ def run_trial(job: TrialJob, out_dir: Path, config_path: str | None = None, rate
 
     cfg = eval_config(job.scheme, config_path)
     spec = trial_spec(job.task, job.scheme, job.index, cfg.synergy)
-    device_end_ns = int((spec.go_s + spec.timeout_s * len(spec.targets) + 3.0) * 1e9)
+    trial_ns = int((spec.go_s + spec.timeout_s * len(spec.targets) + 3.0) * 1e9)
     t0 = time.monotonic()
     pid, device = _fork_simulator(SimConfig(transport="udp", lockstep=True, seed=job.seed, rate_hz=rate_hz,
                                             baud=0, patient=spec))
@@ -121,10 +121,14 @@ def run_trial(job: TrialJob, out_dir: Path, config_path: str | None = None, rate
 
         def watch():
             # the trial is over when the patient's STOP disarms the rig (or it faults, or runs too long)
+            armed_ns = None
             while not done.wait(0.005):
                 tr = daemon.summary.transitions
-                if any(prev == "ACTIVE" for _, prev, _, _ in tr) or \
-                        (daemon.inputs.last_state_dev_ns or 0) > device_end_ns:
+                dev = daemon.inputs.last_state_dev_ns or 0
+                if armed_ns is None and any(new == "ACTIVE" for new, _, _, _ in tr):
+                    armed_ns = dev
+                if any(prev == "ACTIVE" for _, prev, _, _ in tr) or dev > (armed_ns or 0) + trial_ns + \
+                        (0 if armed_ns is not None else int(30e9)):
                     daemon.stop()
                     return
         watcher = threading.Thread(target=watch, name="evaluate-watch", daemon=True)
@@ -137,7 +141,7 @@ def run_trial(job: TrialJob, out_dir: Path, config_path: str | None = None, rate
         os.waitpid(pid, 0)
     wall = time.monotonic() - t0
     rec = [str(p) for p in summary.recording]
-    session = load_session(rec, topics=(topics.JOINT_STATE, topics.SYNERGY_STATUS))
+    session = load_session(rec, topics=(topics.JOINT_STATE, topics.SYNERGY_STATUS, topics.BRIDGE_STATE))
     out = session_metrics(session) or {"task": job.task, "scheme": job.scheme, "completed": False}
     out.update({"trial_id": job.trial_id, "index": job.index, "seed": job.seed, "recording": rec, "wall_s": wall,
                 "device_s": (daemon.inputs.last_state_dev_ns or 0) / 1e9, "faults": list(summary.faults),

@@ -424,6 +424,10 @@ def analyze(session: Session, speed_threshold: float = DEFAULT_SPEED_THRESHOLD, 
     out["time_in_state_s"], out["faults"], out["arm_refused"] = _states(session, rng[1])
     out["wrist"] = _wrist(session, speed_threshold)
     out["tracking"] = _tracking(session)
+    from armbridge.evaluate.metrics import session_metrics
+    evaluation = session_metrics(session)   # an `armbridge evaluate` trial: the figures evaluate reported
+    if evaluation is not None:
+        out["evaluation"] = evaluation
     return _jsonable(out)
 
 
@@ -485,6 +489,12 @@ def format_text(r: dict) -> str:
                      f"{_f(c['p95'], '.3f')} deg ({c['samples']} samples above {c['speed_threshold_mps']} m/s)")
         lines.append(f"translatory hand-direction drift: max {_f(d['max'], '.3f')} deg; per segment "
                      + (", ".join(f"{s['max_deg']:.3f} deg @ {s['start_s']:.2f} s" for s in d["segments"]) or "none"))
+    ev = r.get("evaluation")
+    if ev:
+        lines.append(f"evaluation trial {ev.get('trial_id')}: {ev['task']} / {ev['scheme']}, "
+                     f"{'completed' if ev.get('completed') else 'not completed'}, completion time "
+                     f"{_f(ev.get('completion_time_s'), '.3f', ' s')}, path efficiency {_f(ev.get('path_efficiency'))}, "
+                     f"throughput {_f(ev.get('throughput_bps'), '.3f', ' bit/s')} (docs/evaluation.md)")
     t = r.get("tracking", {})
     if t.get("pairs"):
         lines.append(f"set-point tracking RMS ({t['pairs']} pairs): "
