@@ -9,9 +9,8 @@ logs/evaluate-<UTC>/); per-trial and aggregate figures computed from those recor
 (armbridge.evaluate.metrics; `armbridge analyze` on a trial's recording prints the same). docs/evaluation.md
 has the model, the schemes, the tasks and every formula.
 
-Exit status: 0 every trial ran (completed or not: a failed target is a result); 1 a trial could not
-run (the simulator or the daemon failed, or a recording could not be read); 2 bad arguments or an
-unusable output folder or config.
+Exit 0 every trial ran (a failed target is a result), 1 a trial could not run (the simulator or the
+daemon failed, or its recording could not be read), 2 bad arguments, an unusable output folder or config.
 """
 
 from __future__ import annotations

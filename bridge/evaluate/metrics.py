@@ -29,11 +29,13 @@ import math
 
 import numpy as np
 
+from armbridge.drivers.names import MovementType
 from armbridge.synergy.geometry import ArmGeometry, hand_direction, wrist_position
+from armbridge.synergy.schemes import GROUP_NAMES
 
 EVALUATION_METADATA = "evaluation"   # the recording's metadata record of a trial (key "trial": the spec JSON)
-#: /synergy/status mode -> the joint group it selects in the sequential scheme (armbridge.synergy.schemes)
-SEQUENTIAL_TYPE_NAMES = {"TANGENTIAL": "shoulder", "TRANSLATORY": "elbow", "FIXED_HAND": "hand"}
+#: /synergy/status mode -> the joint group it selects in the sequential scheme (selector 1, 2, 3)
+SEQUENTIAL_TYPE_NAMES = {MovementType(k + 1).name: name for k, name in enumerate(GROUP_NAMES)}
 UP = np.array([0.0, 0.0, 1.0])
 #: Feeding: a cup of 8 cm diameter filled to 1 cm below its rim spills when tilted past atan(1 / 4) =
 #: 14 deg (an assumption about the cup).
@@ -210,7 +212,7 @@ def session_metrics(session) -> dict | None:
     if st is not None and len(st["log_time_ns"]) and "mode" in st:
         # each tick records its status with the joint state's receive time: the mode in force at each state
         k = np.searchsorted(st["log_time_ns"], js["log_time_ns"][order], side="right") - 1
-        modes = np.where(k >= 0, np.asarray(st["mode"])[np.clip(k, 0, None)], "STOP")
+        modes = np.where(k >= 0, np.asarray(st["mode"])[np.clip(k, 0, None)], MovementType.STOP.name)
     # armed: the first state received after the daemon went ACTIVE (the controller is enabled by then;
     # the patient starts its clock a period or two later, when it sees the controller enabled)
     bs = session.topics.get(topics.BRIDGE_STATE)

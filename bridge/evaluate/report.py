@@ -8,6 +8,8 @@ from pathlib import Path
 
 import numpy as np
 
+from armbridge.offline.analysis import _save  # the same figure finish as analyze's report
+
 COLOURS = {"synergy": "tab:blue", "sequential": "tab:orange", "c0": "tab:green"}
 
 
@@ -77,13 +79,6 @@ def make_plots(results: list[dict], agg: dict, out_dir: Path, stem: str) -> dict
         ax.legend(fontsize=7), ax.set_title("Fitts regression")
         files["fitts"] = _save(fig, out_dir / f"{stem}-fitts.png", plt)
     return files
-
-
-def _save(fig, path: Path, plt) -> str:
-    fig.tight_layout()
-    fig.savefig(path, dpi=90)
-    plt.close(fig)
-    return str(path)
 
 
 def write_report(path: Path, results: list[dict], agg: dict, summary: dict, argv: list[str]) -> None:
