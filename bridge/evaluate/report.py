@@ -59,7 +59,8 @@ def make_plots(results: list[dict], agg: dict, out_dir: Path, stem: str) -> dict
         data = [[m["completion_time_s"] for r in results if r["task"] == task and r["scheme"] == s
                  for m in (r.get("targets") or [])[1 if task == "fitts" else 0:] if m["acquired"]] for s in schemes]
         if any(data):
-            ax.boxplot([d or [np.nan] for d in data], labels=schemes)
+            ax.boxplot([d or [np.nan] for d in data])
+            ax.set_xticks(range(1, len(schemes) + 1), schemes)
         ax.set_title(f"{task}: time per acquired target"), ax.set_ylabel("s"), ax.grid(True, axis="y")
     files["times"] = _save(fig, out_dir / f"{stem}-times.png", plt)
     if "fitts" in agg:
