@@ -87,10 +87,10 @@ class AnswerTiming:
 PLANTS = ("builtin", "mujoco")
 
 
-def make_plant(name: str, params: PlantParams, x, pmin, pmax, scene: bool = False):
+def make_plant(name: str, params: PlantParams, x, pmin, pmax, scene=False):
     """The plant called `name` (PLANTS) on the kernel state x (its rows Q, QD, AT_LOW, AT_HIGH hold the
-    start); `scene`: MuJoCo's table, cup, mouth and targets. ValueError for an unknown name, for "mujoco"
-    without the mujoco package, or for a scene on the built-in plant."""
+    start); `scene` (True or an armbridge.firmware_sim.scene.Scene): MuJoCo's table, cup, mouth and
+    targets. ValueError for an unknown name, for "mujoco" without the mujoco package, or for a scene on the built-in plant."""
     if scene and name != "mujoco":
         raise ValueError("a scene (table, cup, contacts) needs the MuJoCo plant (--plant mujoco)")
     if name == "builtin":
@@ -113,7 +113,7 @@ class MotorController:
     def __init__(self, params: ParamTable, faults: FaultInjector, q0: list[float], *,
                  s4_actuated: bool = False, encoders: Sequence[JointEncoder] = PLAIN.joints,
                  calibration: Sequence[JointEncoder] | None = None, plant_params: PlantParams | None = None,
-                 plant: str = "builtin", scene: bool = False):
+                 plant: str = "builtin", scene=False):
         """`encoders`: the rig's encoders as mounted (armbridge.firmware_sim.rig); `calibration`: the firmware's
         own idea of them, as flashed (None: right for the rig), which its ENC_* parameters report.
         `plant`: "builtin" (armbridge.firmware_sim.plant, compiled, the fast default) or "mujoco"

@@ -36,6 +36,7 @@ from numba import njit
 from armbridge.drivers import armlink as al
 from armbridge.firmware_sim import dynamics as dyn
 from armbridge.firmware_sim.plant import A_PHALANX, E, HAND_OFFSET, L_SEGMENT, N_JOINTS, S4, W, PlantParams
+from armbridge.firmware_sim.scene import Scene
 
 import mujoco  # the optional extra armbridge[mujoco]; controller.make_plant says so where it is missing
 
@@ -54,17 +55,9 @@ ELBOW_R, WRIST_R, HAND_R = 0.04, 0.035, 0.03   # m, radii of the point masses' s
 #: at the 2-step floor MuJoCo allows at the 1 kHz regulator rate (a softer one lets S4 lag -gamma_E/2
 #: and a joint sink into its stop)
 SOLREF_STIFF = (0.002, 1.0)
-#: The scene (`scene=True`, armbridge sim --scene), in the body frame (m): a table whose top is TABLE_TOP_Z
-#: below the shoulder, the patient's mouth (medial of the arm, above and in front of the shoulder: where
-#: the demo's feeding move heads), target markers, and a cup held in the hand (CUP_MASS, rigidly: grasped).
-#: Only the hand and the cup collide, and only with the table: the contact is reported as
-#: ARM_JOINT_FLAGS_CONTACT on W and ARM_FAULT_CONTACT.
-TABLE_TOP_Z = -0.30
-TABLE_CENTRE_XY, TABLE_HALF_XY = (0.60, 0.0), (0.40, 0.60)
-MOUTH = (0.25, 0.30, 0.15)
-TARGETS = ((0.60, 0.10, -0.15), (0.45, 0.30, 0.05))
-CUP_MASS, CUP_R, CUP_HALF_H = 0.20, 0.035, 0.045
-
+#: The scene (`scene=True` or an armbridge.firmware_sim.scene.Scene, armbridge sim --scene): its numbers
+#: live in firmware_sim/scene.py. Only the hand and the cup collide, and only with the table: the
+#: contact is reported as ARM_JOINT_FLAGS_CONTACT on W and ARM_FAULT_CONTACT.
 #: solver impedance (d0, d_width, width m|rad) of the coupling and the stops: close to 1, so a steady load
 #: (gravity on the upper arm through S4) leaves a small violation (MuJoCo's soft constraints yield in
 #: proportion to 1 - d)
@@ -77,25 +70,33 @@ def _body_inertial(pos: str, mass: float, radius: float) -> str:
     return f'<inertial pos="{pos}" mass="{mass!r}" diaginertia="{i!r} {i!r} {i!r}"/>'
 
 
-def _scene() -> str:
+def as_scene(scene) -> Scene | None:
+    """`scene` (False/None, True: the default Scene, or a Scene) as a Scene or None."""
+    if scene is None or scene is False:
+        return None
+    return Scene() if scene is True else scene
+
+
+def _scene(sc: Scene) -> str:
     """World bodies of the scene (visual sites and the table's collision geom)."""
-    (cx, cy), (hx, hy), th = TABLE_CENTRE_XY, TABLE_HALF_XY, 0.02
+    (cx, cy), (hx, hy), th = sc.table_centre_xy, sc.table_half_xy, sc.table_thickness / 2
     targets = "\n    ".join(f'<site name="target{i}" pos="{x!r} {y!r} {z!r}" size="0.015" rgba="0.1 0.8 0.2 0.8"/>'
-                            for i, (x, y, z) in enumerate(TARGETS))
-    mx, my, mz = MOUTH
-    return f"""<geom name="table" type="box" pos="{cx!r} {cy!r} {TABLE_TOP_Z - th!r}" size="{hx!r} {hy!r} {th!r}"
+                            for i, (x, y, z) in enumerate(sc.targets))
+    mx, my, mz = sc.mouth
+    return f"""<geom name="table" type="box" pos="{cx!r} {cy!r} {sc.table_top_z - th!r}" size="{hx!r} {hy!r} {th!r}"
           contype="0" conaffinity="1" rgba="0.55 0.4 0.3 1"/>
     <site name="mouth" pos="{mx!r} {my!r} {mz!r}" size="0.02" rgba="0.9 0.2 0.2 0.8"/>
     {targets}"""
 
 
 def mjcf(params: PlantParams, pmin, pmax, *, s4_actuated: bool = False, dt: float = 1e-3,
-         gravity: bool = True, armature=None, scene: bool = False) -> str:
+         gravity: bool = True, armature=None, scene: bool | Scene = False) -> str:
     """The MJCF (XML text) of the arm: bodies, joints (ranges = the hard stops pmin/pmax, rad, slots),
     damping, frictionloss, armature (per slot, kg m^2; None: zero, `MujocoPlant` computes it), motors on
     the regulated joints (slot order, so ctrl[i] is slot i's torque, N m), the S4 coupling unless
-    s4_actuated; with `scene` the table, the mouth, the targets and a cup in the hand (TABLE_TOP_Z...).
-    Named sites: "elbow", "wrist", "hand" (the hand's centre of mass)."""
+    s4_actuated; with `scene` (True or a Scene) the table, the mouth, the targets and a cup in the hand.
+    Named sites: "elbow", "wrist", "hand" (the hand's centre of mass); the cup's geom "cup"."""
+    sc = as_scene(scene)
     a, l, h = A_PHALANX, L_SEGMENT, HAND_OFFSET
     arm = [float(v) for v in armature] if armature is not None else [0.0] * N_JOINTS
     pmin, pmax = [float(v) for v in pmin], [float(v) for v in pmax]
@@ -117,15 +118,16 @@ def mjcf(params: PlantParams, pmin, pmax, *, s4_actuated: bool = False, dt: floa
         f'<equality><joint name="s4_coupling" joint1="S4" joint2="E" polycoef="0 -0.5 0 0 0" '
         f'solref="{sr}" solimp="{si}"/></equality>')
     g = "0 0 -9.81" if gravity else "0 0 0"
-    # the cup grasped: upright in the hand's frame (its axis along the hand's z), beside the palm
-    cup = (f'<geom name="cup" type="cylinder" pos="{h!r} {-(0.015 + CUP_R)!r} 0" size="{CUP_R!r} {CUP_HALF_H!r}" '
-           f'mass="{CUP_MASS!r}" contype="1" conaffinity="0" rgba="0.3 0.5 0.9 1"/>') if scene else ""
+    # the cup grasped on the hand's axis (its own axis = the hand's x: the hand points up through it)
+    cup = (f'<geom name="cup" type="cylinder" pos="{sc.cup_centre_x!r} 0 0" zaxis="1 0 0" '
+           f'size="{sc.cup_radius!r} {sc.cup_half_height!r}" mass="{sc.cup_mass!r}" contype="1" conaffinity="0" '
+           'rgba="0.3 0.5 0.9 1"/>') if sc else ""
     return f"""<mujoco model="armbridge-arm">
   <compiler angle="radian" autolimits="true"/>
   <option timestep="{dt!r}" gravity="{g}" integrator="Euler"/>
   <default><joint solreflimit="{sr}" solimplimit="{si}"/></default>
   <worldbody>
-    {_scene() if scene else ""}
+    {_scene(sc) if sc else ""}
     <body name="s1">
       {_body_inertial("0 0 0", PHALANX_MASS, 0.02)}
       {joint(0, "0 0 1")}
@@ -152,7 +154,7 @@ def mjcf(params: PlantParams, pmin, pmax, *, s4_actuated: bool = False, dt: floa
                 {_body_inertial(f"{h!r} 0 0", params.mass_hand, HAND_R)}
                 {joint(4, "0 0 1")}
                 <geom name="hand" type="box" pos="{h!r} 0 0" size="{h!r} 0.015 0.035" mass="0"
-                      contype="{int(scene)}" conaffinity="0" rgba="0.9 0.75 0.6 1"/>
+                      contype="{int(sc is not None)}" conaffinity="0" rgba="0.9 0.75 0.6 1"/>
                 {cup}
                 <site name="hand" pos="{h!r} 0 0" size="{HAND_R!r}"/>
               </body>
@@ -229,7 +231,7 @@ class MujocoPlant:
     name = "mujoco"
 
     def __init__(self, params: PlantParams, q0, pmin, pmax, *, dt: float = 1e-3, gravity: bool = True,
-                 match_inertia: bool = True, scene: bool = False):
+                 match_inertia: bool = True, scene: bool | Scene = False):
         self.p = params
         self.s4_actuated = bool(params.s4_actuated)
         self._n = N_JOINTS if self.s4_actuated else N_JOINTS - 1
@@ -257,6 +259,13 @@ class MujocoPlant:
         self._scratch = mujoco.MjData(m)
         self.data.qpos[:] = _qpos(q0, self.s4_actuated)
         mujoco.mj_forward(m, self.data)
+        self._cup = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "cup")  # -1 without the scene
+
+    def cup_tilt(self) -> float | None:
+        """The cup's axis from vertical (rad), from MuJoCo's own state (None without a cup)."""
+        if self._cup < 0:
+            return None
+        return float(np.arccos(np.clip(self.data.geom_xmat[self._cup][8], -1.0, 1.0)))  # R[2, 2]: axis . z
 
     def set_limits(self, pmin, pmax) -> None:
         """The hard stops changed (PMIN_/PMAX_ parameters): the joints' ranges follow."""

@@ -48,6 +48,7 @@ from armbridge.firmware_sim.faults import FaultInjector
 from armbridge.firmware_sim.params import ParamTable
 from armbridge.firmware_sim.rig import RigProfile, get_rig_profile
 from armbridge.firmware_sim.scenarios import Scenario, get_scenario
+from armbridge.firmware_sim.scene import Scene
 from armbridge.firmware_sim.transducer import TransducerBoard
 from armbridge.firmware_sim.transport import TokenBucket, Transport, make_transport
 
@@ -81,7 +82,7 @@ class SimConfig:
     # the plant behind the regulators: "builtin" (firmware_sim/plant.py, the fast default) or "mujoco"
     # (firmware_sim/mujoco_plant.py, the arm as one multibody; needs the armbridge[mujoco] extra)
     plant: str = "builtin"
-    scene: bool = False                    # mujoco: table, cup in the hand, mouth, targets; contacts reported
+    scene: bool | Scene = False            # mujoco: table, cup in the hand, mouth, targets (True: scene.Scene()); contacts reported
     render_dir: str | None = None          # mujoco: offscreen PNG frames into this folder (mujoco_render.py)
     render_fps: float = 10.0               # frames per second of device time
     # the rig's encoders (armbridge.firmware_sim.rig): a built-in name (plain, bench-rig), a TOML file or a RigProfile
