@@ -126,6 +126,55 @@ def frame_transforms(q, geometry, t_ns: int) -> dict:
         for i, (p, qq) in enumerate(zip(rel_p, quats))]}
 
 
+def _pose(xyz, quat=(0.0, 0.0, 0.0, 1.0)) -> dict:
+    return {"position": dict(zip("xyz", map(float, xyz))), "orientation": dict(zip("xyzw", map(float, quat)))}
+
+
+def _entity(eid: str, frame: str, stamp: dict, **prims) -> dict:
+    e = {"timestamp": stamp, "frame_id": frame, "id": eid, "lifetime": {"sec": 0, "nsec": 0},
+         "frame_locked": frame != "world", "metadata": []}
+    for k in ("arrows", "cubes", "spheres", "cylinders", "lines", "triangles", "texts", "models"):
+        e[k] = prims.get(k, [])
+    return e
+
+
+#: the cylinder's axis (z) onto the hand frame's x (the hand's direction): +90 deg about y
+_Z_TO_X = (0.0, math.sqrt(0.5), 0.0, math.sqrt(0.5))
+
+
+def scene_update(scene: dict, t_ns: int) -> dict:
+    """/scene: the scene (the numbers of armbridge.firmware_sim.scene.Scene.to_dict, body frame, m) as a
+    foxglove.SceneUpdate: the table a cube, the mouth and the targets spheres (frame "world"), the cup a
+    cylinder on the hand's axis in frame "hand" (frame_locked, so it moves with /tf's hand)."""
+    stamp = topics.seconds_nanos(t_ns)
+    (cx, cy), (hx, hy), th = scene["table_centre_xy"], scene["table_half_xy"], scene["table_thickness"]
+    color = lambda r, g, b, a=1.0: {"r": r, "g": g, "b": b, "a": a}  # noqa: E731
+    sphere = lambda p, d, c: {"pose": _pose(p), "size": {"x": d, "y": d, "z": d}, "color": c}  # noqa: E731
+    r, hh = scene["cup_radius"], scene["cup_half_height"]
+    ents = [
+        _entity("table", "world", stamp, cubes=[{"pose": _pose((cx, cy, scene["table_top_z"] - th / 2)),
+                                                 "size": {"x": 2 * hx, "y": 2 * hy, "z": th},
+                                                 "color": color(0.55, 0.4, 0.3)}]),
+        _entity("mouth", "world", stamp, spheres=[sphere(scene["mouth"], 0.04, color(0.9, 0.2, 0.2, 0.8))]),
+        _entity("targets", "world", stamp, spheres=[sphere(p, 0.03, color(0.1, 0.8, 0.2, 0.8))
+                                                    for p in scene["targets"]]),
+        _entity("cup", topics.TF_FRAMES[-1], stamp, cylinders=[{
+            "pose": _pose((scene["cup_centre_x"], 0.0, 0.0), _Z_TO_X),
+            "size": {"x": 2 * r, "y": 2 * r, "z": 2 * hh}, "bottom_scale": 1.0, "top_scale": 1.0,
+            "color": color(0.3, 0.5, 0.9)}]),
+    ]
+    return {"deletions": [], "entities": ents}
+
+
+def scene_cup(q, t_ns: int) -> dict:
+    """/scene/cup at joint angles q: the held cup's tilt, the hand's direction from vertical
+    (armbridge.synergy.hand_direction; the cup sits on the hand's axis)."""
+    from armbridge.synergy.geometry import hand_direction
+
+    tilt = math.acos(max(-1.0, min(1.0, float(hand_direction(q)[2]))))
+    return {"timestamp": topics.seconds_nanos(t_ns), "tilt_rad": tilt, "tilt_deg": math.degrees(tilt)}
+
+
 # ---- events and counters ---------------------------------------------------------------------------
 def bridge_state(t) -> dict:
     """/bridge/state of a armbridge.daemon.safety.Transition."""

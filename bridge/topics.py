@@ -43,6 +43,10 @@ BRIDGE_STATE = "/bridge/state"
 BRIDGE_TIMING = "/bridge/timing"
 LINK_STATS = "/link/stats"
 TF = "/tf"
+#: the simulator's scene (table, cup, mouth, targets) as a foxglove.SceneUpdate, once at the start, and
+#: the held cup's tilt (recorded when the daemon was given a scene: armbridge.publish.scene_update)
+SCENE = "/scene"
+SCENE_CUP = "/scene/cup"
 
 MESSAGE_ENCODING = "json"
 SCHEMA_ENCODING = "jsonschema"
@@ -50,6 +54,7 @@ SCHEMA_ENCODING = "jsonschema"
 #: Metadata record names and the attachment name the daemon passes to the recorder.
 METADATA_ARMBRIDGE = "armbridge"
 METADATA_GEOMETRY = "geometry"
+METADATA_SCENE = "scene"   # key "scene": the scene's numbers as JSON (armbridge.firmware_sim.scene.Scene.to_dict)
 ATTACHMENT_CONFIG = "config.toml"
 ATTACHMENT_CONFIG_MEDIA_TYPE = "application/toml"
 
@@ -235,6 +240,16 @@ LINK_STATS_SCHEMA["required"].remove("arrival")  # recordings made before it hav
 FRAME_TRANSFORMS_SCHEMA_PATH = Path(__file__).resolve().parent / "schemas" / "foxglove.FrameTransforms.json"
 FRAME_TRANSFORMS_SCHEMA_BYTES = FRAME_TRANSFORMS_SCHEMA_PATH.read_bytes()
 FRAME_TRANSFORMS_SCHEMA = json.loads(FRAME_TRANSFORMS_SCHEMA_BYTES)
+# the same for /scene (bridge/schemas/README.md)
+SCENE_UPDATE_SCHEMA_PATH = Path(__file__).resolve().parent / "schemas" / "foxglove.SceneUpdate.json"
+SCENE_UPDATE_SCHEMA_BYTES = SCENE_UPDATE_SCHEMA_PATH.read_bytes()
+SCENE_UPDATE_SCHEMA = json.loads(SCENE_UPDATE_SCHEMA_BYTES)
+SCENE_CUP_SCHEMA = _obj("armbridge.SceneCup", "The held cup's tilt, from the recorded joint state with the host's "
+                        "kinematics (the cup is rigidly on the hand's axis: its tilt is the hand's)", {
+    "timestamp": _time("host receive time of the joint state it was computed from"),
+    "tilt_rad": _num("angle of the cup's axis (the hand's direction) from vertical, rad"),
+    "tilt_deg": _num("the same in degrees"),
+})
 
 
 @dataclasses.dataclass(frozen=True)
@@ -263,6 +278,8 @@ SCHEMAS: dict[str, TopicSchema] = {
     BRIDGE_TIMING: _entry(BRIDGE_TIMING_SCHEMA),
     LINK_STATS: _entry(LINK_STATS_SCHEMA),
     TF: _entry(FRAME_TRANSFORMS_SCHEMA, FRAME_TRANSFORMS_SCHEMA_BYTES),
+    SCENE: _entry(SCENE_UPDATE_SCHEMA, SCENE_UPDATE_SCHEMA_BYTES),
+    SCENE_CUP: _entry(SCENE_CUP_SCHEMA),
 }
 
 

@@ -9,6 +9,7 @@ armbridge.publish; `armbridge run` is armbridge.daemon.cli.
 
 from __future__ import annotations
 
+import json
 import logging
 import math
 import threading
@@ -83,7 +84,8 @@ class Daemon:
     def __init__(self, config: Config, link_urls: list[str], *, operator_url: str = "",
                  record: bool | None = None, out_dir: str | Path | None = None, prefix: str | None = None,
                  rerun: str | None = None, clock: Clock | None = None, foxglove: str | None = None,
-                 foxglove_rate_hz: float = 30.0, metadata: dict[str, dict[str, str]] | None = None):
+                 foxglove_rate_hz: float = 30.0, metadata: dict[str, dict[str, str]] | None = None,
+                 scene: dict | None = None):
         from armbridge import synergy
         from armbridge.drivers.link import open_link
         from armbridge.drivers.motor_controller import EncoderCalibration, MotorController
@@ -152,6 +154,11 @@ class Daemon:
                         "checked against [encoders]; a joint may move against its command")
         self.board = TransducerBoard(self.arm_link, source=TRANSDUCER)
 
+        # the scene the simulator runs (armbridge.firmware_sim.scene.Scene.to_dict), handed over by whoever
+        # started it (armbridge evaluate --scene): recorded as /scene, its metadata record and /scene/cup
+        self.scene = scene
+        if scene is not None:
+            metadata = {**(metadata or {}), topics.METADATA_SCENE: {"scene": json.dumps(scene)}}
         self.recorder: Sink | None = None
         if self.record:
             from armbridge.recorder import FLUSH_PERIOD_NS, ProcessRecorder, RecorderConfig
@@ -203,6 +210,7 @@ class Daemon:
         self._arm_acks: list = []  # (link, command, sender) of arm requests awaiting their verdict
         self._last_stats_ns = 0
         self._last_tf_ns = 0
+        self._scene_written = False
         self._last_out = None
         self._t0_ns = 0
         self._notify = SdNotify()
@@ -689,6 +697,11 @@ class Daemon:
             self._last_tf_ns = t_rx
             rec.write(topics.TF, t_rx, publish.frame_transforms(js.position_rad[:5], self.syn_config.geometry,
                                                                 t_rx))
+            if self.scene is not None:
+                if not self._scene_written:
+                    self._scene_written = True
+                    rec.write(topics.SCENE, t_rx, publish.scene_update(self.scene, t_rx))
+                rec.write(topics.SCENE_CUP, t_rx, publish.scene_cup(js.position_rad[:5], t_rx))
 
     def _write_stats(self, now_ns: int) -> None:
         rec = self.recorder

@@ -2,6 +2,7 @@
 
     armbridge evaluate [--scheme synergy,sequential,c0] [--task tac,feeding,fitts] [--trials N] [--seed S]
                        [--jobs J] [--out DIR] [--config FILE] [--json] [--report OUT.md]
+                       [--plant builtin|mujoco] [--scene]
 
 For every scheme x task, N trials: the real daemon against the simulator with the simulated patient
 (armbridge.firmware_sim.patient), in lockstep, one MCAP recording per trial in DIR (default
@@ -99,6 +100,11 @@ def cli(argv: list[str], prog: str = "armbridge evaluate") -> int:
     ap.add_argument("--json", action="store_true", help="one JSON object on stdout: trials and aggregate")
     ap.add_argument("--report", metavar="OUT.md", help="a Markdown report with plots beside it")
     ap.add_argument("--rate", type=float, default=None, metavar="HZ", help="joint-state rate (default 100)")
+    ap.add_argument("--plant", choices=("builtin", "mujoco"), default="builtin",
+                    help="the simulator's plant (armbridge sim --plant; mujoco needs the armbridge[mujoco] extra)")
+    ap.add_argument("--scene", action="store_true",
+                    help="with --plant mujoco: the simulator's table, cup in the hand, mouth and targets, recorded as "
+                         "/scene (foxglove.SceneUpdate) and the cup's tilt as /scene/cup")
     args = ap.parse_args(argv)
     from armbridge.evaluate.runner import RATE_HZ, TrialJob, eval_config, run_trials
 
@@ -110,6 +116,13 @@ def cli(argv: list[str], prog: str = "armbridge evaluate") -> int:
     rate = args.rate or RATE_HZ
     if not 10.0 <= rate <= 1000.0:
         bad.append(f"--rate must be within 10..1000 Hz (got {rate:g})")
+    if args.scene and args.plant != "mujoco":
+        bad.append("--scene needs --plant mujoco")
+    if args.plant == "mujoco":
+        try:
+            import mujoco  # noqa: F401 - the optional extra, said here rather than in every trial
+        except ImportError:
+            bad.append("--plant mujoco needs the mujoco package: pip install 'armbridge[mujoco]'")
     if args.report and not Path(args.report).resolve().parent.is_dir():
         bad.append(f"--report {args.report}: its folder does not exist")
     try:
@@ -139,7 +152,8 @@ def cli(argv: list[str], prog: str = "armbridge evaluate") -> int:
 
     print(f"{prog}: {len(jobs)} trials ({', '.join(args.scheme)} x {', '.join(args.task)} x {args.trials}), "
           f"{args.jobs} job(s), recordings in {out}", file=sys.stderr, flush=True)
-    results = run_trials(jobs, out, n_jobs=args.jobs, config_path=args.config, rate_hz=rate, progress=progress)
+    results = run_trials(jobs, out, n_jobs=args.jobs, config_path=args.config, rate_hz=rate, progress=progress,
+                         plant=args.plant, scene=args.scene)
     wall = time.monotonic() - t0
     from armbridge.evaluate.metrics import aggregate
     agg = aggregate(results)

@@ -97,9 +97,22 @@ def _fork_simulator(sim_config) -> tuple[int, str]:
     return pid, device
 
 
+def trial_scene(spec):
+    """The simulator's scene for a trial (armbridge.firmware_sim.scene.Scene): the default table and cup,
+    the trial's targets as markers and, in feeding, its target as the mouth."""
+    from armbridge.firmware_sim.scene import Scene
+
+    points = tuple(tuple(t.position_m) for t in spec.targets)
+    if spec.task == "feeding":
+        return Scene(mouth=points[-1], targets=points[:-1])
+    return Scene(targets=points)
+
+
 def run_trial(job: TrialJob, out_dir: Path, config_path: str | None = None, rate_hz: float = RATE_HZ,
-              wall_limit_s: float = 300.0) -> dict:
-    """One trial; its figures (from its recording), with `recording`, `wall_s`, `device_s` and `faults`."""
+              wall_limit_s: float = 300.0, plant: str = "builtin", scene: bool = False) -> dict:
+    """One trial; its figures (from its recording), with `recording`, `wall_s`, `device_s` and `faults`.
+    `plant`: the simulator's plant; `scene` (MuJoCo only): the table, the cup in the hand, the mouth and
+    the targets in the simulator, and recorded (/scene, /scene/cup)."""
     from armbridge.daemon import Daemon
     from armbridge.evaluate.metrics import EVALUATION_METADATA, session_metrics
     from armbridge.evaluate.tasks import trial_spec
@@ -110,13 +123,15 @@ def run_trial(job: TrialJob, out_dir: Path, config_path: str | None = None, rate
     cfg = eval_config(job.scheme, config_path)
     spec = trial_spec(job.task, job.scheme, job.index, cfg.synergy)
     trial_ns = int((spec.go_s + spec.timeout_s * len(spec.targets) + 3.0) * 1e9)
+    sc = trial_scene(spec) if scene else None
     t0 = time.monotonic()
     pid, device = _fork_simulator(SimConfig(transport="udp", lockstep=True, seed=job.seed, rate_hz=rate_hz,
-                                            baud=0, patient=spec))
+                                            baud=0, patient=spec, plant=plant, scene=sc or False))
     try:
         meta = {EVALUATION_METADATA: {"trial": json.dumps(spec.to_dict()), "id": job.trial_id,
                                       "seed": str(job.seed), "task": job.task, "scheme": job.scheme}}
-        daemon = Daemon(cfg, [device], out_dir=out_dir, prefix=job.trial_id, metadata=meta)
+        daemon = Daemon(cfg, [device], out_dir=out_dir, prefix=job.trial_id, metadata=meta,
+                        scene=sc.to_dict() if sc else None)
         done = threading.Event()
 
         def watch():
@@ -149,11 +164,11 @@ def run_trial(job: TrialJob, out_dir: Path, config_path: str | None = None, rate
     return out
 
 
-def _worker(jobs, out_dir, config_path, rate_hz, queue) -> None:
+def _worker(jobs, out_dir, config_path, rate_hz, queue, plant, scene) -> None:
     logging.getLogger("armbridge").setLevel(logging.ERROR)
     for job in jobs:
         try:
-            queue.put(run_trial(job, Path(out_dir), config_path, rate_hz))
+            queue.put(run_trial(job, Path(out_dir), config_path, rate_hz, plant=plant, scene=scene))
         except Exception as err:  # noqa: BLE001 - one broken trial is reported, the rest go on
             queue.put({"trial_id": job.trial_id, "task": job.task, "scheme": job.scheme, "index": job.index,
                        "seed": job.seed, "completed": False, "error": f"{type(err).__name__}: {err}"})
@@ -161,9 +176,9 @@ def _worker(jobs, out_dir, config_path, rate_hz, queue) -> None:
 
 
 def run_trials(jobs: list[TrialJob], out_dir: Path, n_jobs: int = 1, config_path: str | None = None,
-               rate_hz: float = RATE_HZ, progress=None) -> list[dict]:
+               rate_hz: float = RATE_HZ, progress=None, plant: str = "builtin", scene: bool = False) -> list[dict]:
     """Every job, in `n_jobs` forked worker processes (1: in this one); results in job order.
-    `progress(done, total, result)` is called as each trial finishes."""
+    `progress(done, total, result)` is called as each trial finishes; `plant`, `scene`: as run_trial."""
     import multiprocessing as mp
 
     from armbridge import synergy
@@ -171,11 +186,14 @@ def run_trials(jobs: list[TrialJob], out_dir: Path, n_jobs: int = 1, config_path
 
     synergy.warmup()      # compiled (or loaded) once, before the workers and simulators are forked
     dynamics.warmup()
+    if plant == "mujoco":
+        from armbridge.firmware_sim import mujoco_plant
+        mujoco_plant.warmup()
     results: dict[str, dict] = {}
     if n_jobs <= 1:
         for k, job in enumerate(jobs, 1):
             try:
-                r = run_trial(job, out_dir, config_path, rate_hz)
+                r = run_trial(job, out_dir, config_path, rate_hz, plant=plant, scene=scene)
             except Exception as err:  # noqa: BLE001
                 r = {"trial_id": job.trial_id, "task": job.task, "scheme": job.scheme, "index": job.index,
                      "seed": job.seed, "completed": False, "error": f"{type(err).__name__}: {err}"}
@@ -185,7 +203,8 @@ def run_trials(jobs: list[TrialJob], out_dir: Path, n_jobs: int = 1, config_path
     else:
         ctx = mp.get_context("fork")
         queue = ctx.Queue()
-        procs = [ctx.Process(target=_worker, args=(jobs[i::n_jobs], str(out_dir), config_path, rate_hz, queue))
+        procs = [ctx.Process(target=_worker, args=(jobs[i::n_jobs], str(out_dir), config_path, rate_hz, queue,
+                                                          plant, scene))
                  for i in range(n_jobs)]
         for p in procs:
             p.start()
