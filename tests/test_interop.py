@@ -90,8 +90,81 @@ def test_every_foxglove_message_validates_against_the_official_schema(demo_run):
     assert not validator.is_valid(broken)
 
 
-def _npm_foxglove_schema(cache: Path) -> dict:
-    """FrameTransforms as the npm package exports it (node + npm pack, cached), or skip."""
+def _official_validator(path: Path):
+    jsonschema = pytest.importorskip("jsonschema", reason="jsonschema is in the test extra")
+    official = json.loads(path.read_bytes())
+    validator = jsonschema.validators.validator_for(official)(official)
+    validator.check_schema(official)
+    return validator
+
+
+def _assert_valid(validator, m):
+    errs = list(validator.iter_errors(m))
+    assert not errs, f"{errs[0].message} at {list(errs[0].absolute_path)}"
+
+
+def test_scene_update_validates_against_the_official_schema():
+    """/scene's message (armbridge.publish.scene_update of the simulator's default Scene) validates against
+    the vendored foxglove.SceneUpdate document, which is what the recorder stores as its schema; a missing
+    required list (cylinders) or a cup outside the hand's frame is caught."""
+    from armbridge import publish
+    from armbridge.firmware_sim.scene import Scene
+
+    assert topics.SCHEMAS[topics.SCENE].data == topics.SCENE_UPDATE_SCHEMA_PATH.read_bytes()
+    assert topics.SCHEMAS[topics.SCENE].name == "foxglove.SceneUpdate"
+    validator = _official_validator(topics.SCENE_UPDATE_SCHEMA_PATH)
+    m = json.loads(topics.encode(publish.scene_update(Scene().to_dict(), 1_800_000_000_123_456_789)))
+    _assert_valid(validator, m)
+    by_id = {e["id"]: e for e in m["entities"]}
+    assert set(by_id) == {"table", "mouth", "targets", "cup"}
+    assert by_id["cup"]["frame_id"] == "hand" and by_id["cup"]["frame_locked"] and len(by_id["targets"]["spheres"]) == 2
+    assert abs(by_id["table"]["cubes"][0]["pose"]["position"]["z"] + by_id["table"]["cubes"][0]["size"]["z"] / 2
+               - Scene().table_top_z) < 1e-12
+    broken = json.loads(json.dumps(m))
+    del broken["entities"][3]["cylinders"]
+    assert not validator.is_valid(broken)
+
+
+@pytest.mark.slow
+def test_feeding_on_the_mujoco_scene_records_the_scene_and_the_cup_tilt(tmp_path):
+    """`armbridge evaluate --task feeding --plant mujoco --scene`'s trial: the recording has /scene (one
+    foxglove.SceneUpdate, official schema, the mouth at the trial's target), /scene/cup valid against its
+    schema with the tilt the trial's figures report (max within 0.5 deg: /scene/cup is at the /tf rate),
+    and `armbridge view` sends the scene to Rerun."""
+    from armbridge.evaluate.runner import TrialJob, run_trial
+    from armbridge.offline.recording import load_session
+    from armbridge.offline.view import build
+    rr = pytest.importorskip("rerun")
+
+    r = run_trial(TrialJob("feeding", "synergy", 0, 1000), tmp_path, plant="mujoco", scene=True)
+    assert r["completed"] and not r["faults"], r
+    rec = read_recording(Path(r["recording"][0]))
+    assert rec.schema_data[topics.SCENE] == topics.SCENE_UPDATE_SCHEMA_PATH.read_bytes()
+    scene_v = _official_validator(topics.SCENE_UPDATE_SCHEMA_PATH)
+    (_, scene), = rec.topics[topics.SCENE]
+    _assert_valid(scene_v, scene)
+    mouth = [e for e in scene["entities"] if e["id"] == "mouth"][0]["spheres"][0]["pose"]["position"]
+    spec = json.loads(rec.metadata["evaluation"]["trial"])
+    assert [mouth[k] for k in "xyz"] == pytest.approx(spec["targets"][0]["position_m"])
+    cup_v = _official_validator_from(topics.SCENE_CUP_SCHEMA)
+    tilts = [m["tilt_deg"] for _, m in rec.topics[topics.SCENE_CUP]]
+    for _, m in rec.topics[topics.SCENE_CUP]:
+        _assert_valid(cup_v, m)
+    assert len(tilts) > 20 and abs(max(tilts) - r["max_tilt_deg"]) < 0.5
+    session = load_session(r["recording"], topics=(topics.JOINT_STATE,))
+    stream = rr.RecordingStream("armbridge-test")
+    stream.memory_recording()
+    rows = build(session, stream)
+    assert rows["scene/table"] == 1 and rows["scene/cup"] == rows["arm/links"] > 20
+
+
+def _official_validator_from(schema: dict):
+    jsonschema = pytest.importorskip("jsonschema", reason="jsonschema is in the test extra")
+    return jsonschema.validators.validator_for(schema)(schema)
+
+
+def _npm_foxglove_schema(cache: Path, name: str = "FrameTransforms") -> dict:
+    """A schema (FrameTransforms) as the npm package exports it (node + npm pack, cached), or skip."""
     node, npm = shutil.which("node"), shutil.which("npm")
     if not node or not npm:
         pytest.skip("node/npm not installed: cannot compare with the npm package @foxglove/schemas")
@@ -105,16 +178,18 @@ def _npm_foxglove_schema(cache: Path) -> dict:
             pytest.skip(f"npm pack {FOXGLOVE_SCHEMAS_NPM} failed (no registry?): {r.stderr.strip()[-300:]}")
         with tarfile.open(tgz) as t:
             t.extractall(cache, filter="data")
-    r = subprocess.run([node, "-e", "process.stdout.write(JSON.stringify(require(process.argv[1]).FrameTransforms))",
-                        str(pkg / "dist" / "jsonschema" / "index.js")], capture_output=True, text=True, timeout=60)
+    r = subprocess.run([node, "-e", "process.stdout.write(JSON.stringify(require(process.argv[1])[process.argv[2]]))",
+                        str(pkg / "dist" / "jsonschema" / "index.js"), name], capture_output=True, text=True, timeout=60)
     assert r.returncode == 0, r.stderr
     return json.loads(r.stdout)
 
 
 def test_vendored_schema_is_the_published_package():
-    """bridge/schemas/foxglove.FrameTransforms.json equals what @foxglove/schemas exports."""
+    """bridge/schemas/foxglove.FrameTransforms.json and foxglove.SceneUpdate.json equal what
+    @foxglove/schemas exports."""
     cache = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "armbridge-tests" / "foxglove-schemas"
     assert _npm_foxglove_schema(cache) == topics.FRAME_TRANSFORMS_SCHEMA
+    assert _npm_foxglove_schema(cache, "SceneUpdate") == topics.SCENE_UPDATE_SCHEMA
 
 
 # ---- Parquet: DuckDB --------------------------------------------------------------------------------

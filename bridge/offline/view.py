@@ -8,6 +8,8 @@ Entities (timeline "time", host log time):
     signals/{u1,u2,u3,v_w,phi,theta}, joints/{gamma_s,...}, setpoint/{S1..S4}, timing/latency_us,
     synergy/scale     Scalars
     bridge/state      TextLog       daemon state transitions and faults
+    scene/table       Boxes3D       (static) the simulator's table, when the recording has a scene
+    scene/mouth, scene/targets  Points3D (static); scene/cup LineStrips3D the held cup's axis (bottom -> top)
 
 Everything goes through `rr.send_columns` (one call per entity), because a row-wise `rr.log` costs
 tens to hundreds of µs and an hour at 1 kHz has millions of rows.
@@ -99,6 +101,9 @@ def build(session: Session, rec, rate_3d_hz: float = 50.0) -> dict[str, int]:
             for k in ("arm/links", "arm/wrist", "arm/velocity", "arm/hand"):
                 rows[k] = len(sel)
             rows["arm/wrist_path"] = 1
+            scene = _scene(session)
+            if scene is not None:
+                rows.update(_send_scene(rr, rec, scene, tq[sel], pts_all[sel], tcol))
     ps = session.topics.get(topics.PATIENT_SIGNALS)
     if ps is not None and len(ps["log_time_ns"]):
         t = ps["log_time_ns"]
@@ -126,6 +131,36 @@ def build(session: Session, rec, rate_3d_hz: float = 50.0) -> dict[str, int]:
                         columns=rr.TextLog.columns(text=text, level=levels), recording=rec)
         rows["bridge/state"] = len(text)
     return rows
+
+
+def _scene(session: Session) -> dict | None:
+    """The scene's numbers from the recording's "scene" metadata record (None: none, or unreadable)."""
+    import json
+
+    text = session.metadata.get(topics.METADATA_SCENE, {}).get("scene")
+    if not text:
+        return None
+    try:
+        return json.loads(text)
+    except ValueError as err:
+        log.warning("bad scene metadata: %s", err)
+        return None
+
+
+def _send_scene(rr, rec, scene: dict, t_ns, pts, tcol) -> dict[str, int]:
+    """The scene: table, mouth and targets static, the cup's axis along the hand at the arm's samples."""
+    (cx, cy), (hx, hy), th = scene["table_centre_xy"], scene["table_half_xy"], scene["table_thickness"]
+    rr.log("scene/table", rr.Boxes3D(centers=[[cx, cy, scene["table_top_z"] - th / 2]],
+                                     half_sizes=[[hx, hy, th / 2]], colors=[[140, 100, 75]]), static=True, recording=rec)
+    rr.log("scene/mouth", rr.Points3D([scene["mouth"]], radii=0.02, colors=[[230, 50, 50]]), static=True, recording=rec)
+    rr.log("scene/targets", rr.Points3D(scene["targets"] or np.zeros((0, 3)), radii=0.015, colors=[[25, 200, 50]]),
+           static=True, recording=rec)
+    u = pts[:, 6] - pts[:, 5]
+    u = u / np.linalg.norm(u, axis=1, keepdims=True)
+    c, hh = scene["cup_centre_x"], scene["cup_half_height"]
+    strips = np.stack([pts[:, 5] + (c - hh) * u, pts[:, 5] + (c + hh) * u], axis=1)
+    rr.send_columns("scene/cup", indexes=tcol(t_ns), columns=rr.LineStrips3D.columns(strips=strips), recording=rec)
+    return {"scene/table": 1, "scene/mouth": 1, "scene/targets": 1, "scene/cup": len(strips)}
 
 
 def viewer_unavailable() -> str:
