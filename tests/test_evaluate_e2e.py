@@ -81,3 +81,26 @@ def test_the_cli_reports_what_analyze_recomputes(tmp_path):
         assert not _no_motion_outside_active(r["recording"]), r["trial_id"]
     report = (tmp_path / "report.md").read_text()
     assert "| tac | synergy |" in report and (tmp_path / "report-fitts.png").is_file()
+
+
+def test_scene_needs_the_mujoco_plant(tmp_path, capsys):
+    """`--scene` on the built-in plant is a bad argument (exit 2, said), before any trial runs."""
+    from armbridge.evaluate.cli import cli
+
+    assert cli(["--task", "feeding", "--scene", "--out", str(tmp_path / "o")]) == 2
+    assert "--scene needs --plant mujoco" in capsys.readouterr().err
+    assert not list((tmp_path / "o").glob("*.mcap"))
+
+
+def test_trial_scene_puts_the_mouth_at_the_feeding_target():
+    """The simulator's scene of a feeding trial has its target as the mouth; other tasks' targets are markers."""
+    from armbridge.config import from_mapping
+    from armbridge.evaluate.runner import trial_scene
+    from armbridge.evaluate.tasks import trial_spec
+
+    cfg = from_mapping({}).synergy
+    feed = trial_spec("feeding", "synergy", 1, cfg)
+    sc = trial_scene(feed)
+    assert sc.mouth == tuple(feed.targets[0].position_m) and sc.targets == ()
+    fitts = trial_spec("fitts", "synergy", 0, cfg)
+    assert trial_scene(fitts).targets == tuple(tuple(t.position_m) for t in fitts.targets)

@@ -207,8 +207,9 @@ def test_a_real_daemon_serves_every_topic_with_the_recordings_schemas_and_nothin
         s = topics.SCHEMAS[topic]
         assert (ch["encoding"], ch["schemaName"], ch["schemaEncoding"]) == ("json", s.name, "jsonschema")
         assert ch["schema"].encode() == s.data
-    # and every one received messages valid against that schema (/bridge/state: the latched state)
-    assert set(got) == set(topics.SCHEMAS), {t: len(v) for t, v in got.items()}
+    # and every one received messages valid against that schema (/bridge/state: the latched state), but
+    # the scene's topics, written only when the daemon was handed a scene (this one was not)
+    assert set(got) == set(topics.SCHEMAS) - {topics.SCENE, topics.SCENE_CUP}, {t: len(v) for t, v in got.items()}
     for topic, msgs in got.items():
         validator = jsonschema.Draft202012Validator(json.loads(topics.SCHEMAS[topic].data))
         for _, m in msgs:
