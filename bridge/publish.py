@@ -17,7 +17,7 @@ from typing import Iterator
 
 from armbridge import __version__, topics
 from armbridge.config import to_toml
-from armbridge.synergy import FRAME_NAMES, MovementType, relative_frames
+from armbridge.synergy import FRAME_NAMES, MovementType, hand_direction, relative_frames
 from armbridge.drivers.dialect import dialect_hash
 
 MEMORY_KEYS = ("phi", "theta", "alpha_s", "gamma_w")
@@ -169,8 +169,6 @@ def scene_update(scene: dict, t_ns: int) -> dict:
 def scene_cup(q, t_ns: int) -> dict:
     """/scene/cup at joint angles q: the held cup's tilt, the hand's direction from vertical
     (armbridge.synergy.hand_direction; the cup sits on the hand's axis)."""
-    from armbridge.synergy.geometry import hand_direction
-
     tilt = math.acos(max(-1.0, min(1.0, float(hand_direction(q)[2]))))
     return {"timestamp": topics.seconds_nanos(t_ns), "tilt_rad": tilt, "tilt_deg": math.degrees(tilt)}
 

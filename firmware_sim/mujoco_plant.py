@@ -55,9 +55,10 @@ ELBOW_R, WRIST_R, HAND_R = 0.04, 0.035, 0.03   # m, radii of the point masses' s
 #: at the 2-step floor MuJoCo allows at the 1 kHz regulator rate (a softer one lets S4 lag -gamma_E/2
 #: and a joint sink into its stop)
 SOLREF_STIFF = (0.002, 1.0)
-#: The scene (`scene=True` or an armbridge.firmware_sim.scene.Scene, armbridge sim --scene): its numbers
-#: live in firmware_sim/scene.py. Only the hand and the cup collide, and only with the table: the
-#: contact is reported as ARM_JOINT_FLAGS_CONTACT on W and ARM_FAULT_CONTACT.
+# The scene (`scene=True` or an armbridge.firmware_sim.scene.Scene, armbridge sim --scene): its numbers
+# live in firmware_sim/scene.py. Only the hand and the cup collide, and only with the table: the
+# contact is reported as ARM_JOINT_FLAGS_CONTACT on W and ARM_FAULT_CONTACT.
+
 #: solver impedance (d0, d_width, width m|rad) of the coupling and the stops: close to 1, so a steady load
 #: (gravity on the upper arm through S4) leaves a small violation (MuJoCo's soft constraints yield in
 #: proportion to 1 - d)

@@ -52,13 +52,3 @@ class Scene:
         d = asdict(self)
         d["targets"] = [list(t) for t in self.targets]
         return {k: list(v) if isinstance(v, tuple) else v for k, v in d.items()}
-
-    @classmethod
-    def from_dict(cls, d: dict) -> "Scene":
-        out = dict(d)
-        for k in ("table_centre_xy", "table_half_xy", "mouth"):
-            if k in out:
-                out[k] = tuple(float(v) for v in out[k])
-        if "targets" in out:
-            out["targets"] = tuple(tuple(float(v) for v in t) for t in out["targets"])
-        return cls(**out)

@@ -100,7 +100,9 @@ def cli(argv: list[str], prog: str = "armbridge evaluate") -> int:
     ap.add_argument("--json", action="store_true", help="one JSON object on stdout: trials and aggregate")
     ap.add_argument("--report", metavar="OUT.md", help="a Markdown report with plots beside it")
     ap.add_argument("--rate", type=float, default=None, metavar="HZ", help="joint-state rate (default 100)")
-    ap.add_argument("--plant", choices=("builtin", "mujoco"), default="builtin",
+    from armbridge.firmware_sim.controller import PLANTS
+
+    ap.add_argument("--plant", choices=PLANTS, default="builtin",
                     help="the simulator's plant (armbridge sim --plant; mujoco needs the armbridge[mujoco] extra)")
     ap.add_argument("--scene", action="store_true",
                     help="with --plant mujoco: the simulator's table, cup in the hand, mouth and targets, recorded as "
