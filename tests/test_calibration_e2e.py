@@ -38,11 +38,13 @@ def _refused_never_armed(rec, words):
     (["--rig-profile", "bench-rig"], "",
      "controller calibration mismatch: S2 encoder sign: controller -1, host config +1 (and 9 more)"),
     # a plain controller, a host configured for the bench rig (rig.toml's encoders): arms on 8161f93
-    ([], encoder_tables(),
-     "controller calibration mismatch: S2 encoder sign: controller +1, host config -1 (and 9 more)"),
+    pytest.param([], encoder_tables(),
+                 "controller calibration mismatch: S2 encoder sign: controller +1, host config -1 (and 9 more)",
+                 marks=pytest.mark.slow),
     # the bench rig with a controller flashed for S2 mounted +1 (its encoder is mounted -1)
-    (["--rig-profile", "bench-rig", "--flash", "ENC_SIGN_S2=1"], encoder_tables(),
-     "controller calibration mismatch: S2 encoder sign: controller +1, host config -1"),
+    pytest.param(["--rig-profile", "bench-rig", "--flash", "ENC_SIGN_S2=1"], encoder_tables(),
+                 "controller calibration mismatch: S2 encoder sign: controller +1, host config -1",
+                 marks=pytest.mark.slow),
     # ... flashed for E on a 100:1 gear (it has 160:1)
     (["--rig-profile", "bench-rig", "--flash", "ENC_GEAR_E=100"], encoder_tables(),
      "controller calibration mismatch: E encoder gear ratio: controller 100, host config 160"),

@@ -368,8 +368,9 @@ def _assert_fault_then_still(rec, words, after_s: float = 0.2):
 @pytest.mark.parametrize("sim_extra, words", [
     (["--at", "4.0:FLT_FW=1"], "firmware fault"),
     # a stalled joint: the firmware's stall flag or the host's no-motion check, whichever comes first
-    (["--at", "4.0:FLT_STALL=3"], ("stall", "encoder stuck")),
-    (["--at", "4.0:FLT_ENC_JUMP=1"], ""),       # an encoder jumping: encoder fault or limit violation
+    # (these two also run in tests/test_fault_campaign.py; here in the slow run)
+    pytest.param(["--at", "4.0:FLT_STALL=3"], ("stall", "encoder stuck"), marks=pytest.mark.slow),
+    pytest.param(["--at", "4.0:FLT_ENC_JUMP=1"], "", marks=pytest.mark.slow),  # encoder fault or limit
     (["--at", "4.0:FLT_DROP=1"], "stale"),      # every frame dropped: stale state / link down
 ])
 def test_each_fault_trigger_stops_the_arm(tmp_path, sim_extra, words):
@@ -643,6 +644,7 @@ def test_replay_reports_the_first_divergence(demo, tmp_path):
     assert "DIVERGES at tick 99" in r.stdout and "joint S1" in r.stdout and "0.001" in r.stdout
 
 
+@pytest.mark.slow  # the what-if pipeline is also in test_a_whatif_replay_with_the_recorded_config...
 def test_replay_what_if_writes_a_new_recording(demo, tmp_path):
     """`replay --config` with a slower v_max re-runs the session open loop: a new recording whose
     set-points differ while the arm was moving, with the new config in its metadata."""
@@ -664,9 +666,26 @@ def test_replay_what_if_writes_a_new_recording(demo, tmp_path):
     assert np.all(np.abs(new_v[moving, 1]) < np.abs(old_v[moving, 1]) + 1e-12)
 
 
+def _recorded_transducer_frames(path) -> list[tuple[int, list[int]]]:
+    """(log time ns, channels) of every ARM_TRANSDUCER frame the daemon received, as recorded raw."""
+    from mcap.reader import make_reader
+
+    from armbridge.drivers import armlink
+
+    mav, out = armlink.MAVLink(None, 0, 0), []
+    with open(path, "rb") as f:
+        for _, ch, msg in make_reader(f).iter_messages(log_time_order=True):
+            if ch.topic.startswith("/mavlink/rx/") and ch.topic != "/mavlink/rx/operator":
+                for m in mav.parse_buffer(msg.data) or []:
+                    if m.get_type() == "ARM_TRANSDUCER":
+                        out.append((msg.log_time, list(m.channels)))
+    return out
+
+
 def test_replay_feeds_the_patient_stream_to_a_live_link(demo):
-    """`replay --to udp://...` acts as the transducer board: the recorded samples arrive in order, with
-    their channels, buttons and selector, at the recorded pace times 1/rate."""
+    """`replay --to udp://...` acts as the transducer board: every recorded sample (the raw ARM_TRANSDUCER
+    frames, not /patient/signals, which holds the one each tick acted on) arrives in order, with its
+    channels, at the recorded pace times 1/rate."""
     from armbridge.drivers.link import open_link
 
     _, rec = demo
@@ -693,9 +712,9 @@ def test_replay_feeds_the_patient_stream_to_a_live_link(demo):
                 got.append((time.monotonic(), list(rx.msg.channels), rx.msg.buttons, rx.msg.selector))
         out, err = p.communicate(timeout=10)
     assert p.returncode == 0, out + err
-    sig = rec.topics["/patient/signals"]
+    sig = _recorded_transducer_frames(rec.path)
     assert len(got) >= 0.95 * len(sig)
-    recorded = [d["raw"] for _, d in sig]
+    recorded = [channels for _, channels in sig]
     assert [g[1] for g in got[:50]] == recorded[:50]
     span_rec = (sig[-1][0] - sig[0][0]) / 1e9
     span = got[-1][0] - got[0][0]

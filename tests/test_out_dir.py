@@ -62,7 +62,9 @@ def _assert_refused(res: subprocess.CompletedProcess, prog: str, path: Path, rea
     assert len(lines) == 1 and any(lines[0].startswith(f"{h}{path}: {reason}") for h in heads), lines
 
 
-@pytest.mark.parametrize("case", ["under-a-file", "a-file", "under-proc", "proc", "not-writable"])
+@pytest.mark.parametrize("case", ["under-a-file", pytest.param("a-file", marks=pytest.mark.slow),
+                                  pytest.param("under-proc", marks=pytest.mark.slow), "proc",
+                                  pytest.param("not-writable", marks=pytest.mark.slow)])
 def test_run_refuses_a_bad_recording_folder_in_one_line(tmp_path, case):
     """`armbridge run --out X` with X under a regular file, a file, under /proc, /proc, or a folder it
     cannot write: exit 2, one line naming the folder and the reason, no traceback, no link opened

@@ -133,7 +133,9 @@ def _writer_file(d: Path) -> Path:
     return path
 
 
-@pytest.fixture(scope="module", params=["recorder", "mcap-writer"])
+# the damage matrix on the recorder's own files in the default run; on the reference writer's files too
+# in the slow run (.ci/run runs both)
+@pytest.fixture(scope="module", params=["recorder", pytest.param("mcap-writer", marks=pytest.mark.slow)])
 def original(request, tmp_path_factory) -> Original:
     d = tmp_path_factory.mktemp(request.param)
     return _describe(_recorder_file(d) if request.param == "recorder" else _writer_file(d))

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import hashlib
 
+import pytest
+
 from armbridge.firmware_sim import SimConfig
 from armbridge.firmware_sim.testhost import connected
 
@@ -63,6 +65,7 @@ def test_time_advances_one_period_per_setpoint_and_on_timeout():
         assert len(quiet) == 3 and sim.stats["lockstep_timeouts"] >= 2
 
 
+@pytest.mark.slow
 def test_lockstep_output_does_not_depend_on_how_the_simulator_waits():
     """`armbridge sim --lockstep --lockstep-spin 300` in its own process (polling for the set-point
     instead of sleeping) streams byte-identical joint states and transducer samples to the in-process
