@@ -35,6 +35,9 @@ log = logging.getLogger("armbridge.calibrate")
 RAIL_FRACTION = 0.01
 #: keys written per channel; the others (gain, cutoff, saturation, valid range) are kept as configured
 WRITTEN_KEYS = ("neutral", "deadband", "full_scale")
+#: default phase lengths, s: the neutral hold and each channel's excursion (`armbridge sim --scenario
+#: calibration` plays its sweeps to fit these)
+QUIET_S, EXCURSION_S = 3.0, 4.0
 
 
 class CalibrationError(ValueError):
@@ -211,9 +214,9 @@ def _parser(prog: str) -> argparse.ArgumentParser:
     g = ap.add_mutually_exclusive_group()
     g.add_argument("--write", action="store_true", help="edit --config in place (the old file kept as FILE.bak)")
     g.add_argument("--out", metavar="FILE", help="write the updated config to FILE")
-    ap.add_argument("--quiet-s", type=float, default=3.0, metavar="S", help="neutral hold (default 3 s)")
-    ap.add_argument("--excursion-s", type=float, default=4.0, metavar="S",
-                    help="excursion per channel (default 4 s)")
+    ap.add_argument("--quiet-s", type=float, default=QUIET_S, metavar="S", help=f"neutral hold (default {QUIET_S:g} s)")
+    ap.add_argument("--excursion-s", type=float, default=EXCURSION_S, metavar="S",
+                    help=f"excursion per channel (default {EXCURSION_S:g} s)")
     ap.add_argument("--wait-s", type=float, default=5.0, metavar="S",
                     help="give up if no transducer sample arrives within this (default 5 s)")
     ap.add_argument("--yes", action="store_true", help="do not wait for Enter: run the phases on a timer")
@@ -224,7 +227,7 @@ def _parser(prog: str) -> argparse.ArgumentParser:
 def cli(argv: list[str], prog: str = "armbridge calibrate") -> int:
     args = _parser(prog).parse_args(argv)
     logging.basicConfig(level=args.log_level.upper(), format="%(levelname)s %(name)s: %(message)s")
-    from armbridge.config import ConfigError, from_mapping, load_config
+    from armbridge.config import ConfigError, load_config
     from armbridge.drivers.link import LinkError, open_link
 
     if args.write and not args.config:
@@ -276,15 +279,7 @@ def cli(argv: list[str], prog: str = "armbridge calibrate") -> int:
     finally:
         link.close()
 
-    results = []
-    for ch, role in roles.items():
-        q, e = quiet[:, ch], excursions[ch][:, ch]
-        sigma = float(np.std(q)) if q.size else float("nan")
-        try:
-            cal = calibrate_checked(ch, q, e, mapping.channels()[ch])
-            results.append(ChannelResult(ch, role, q.size, e.size, sigma, calibration=cal))
-        except CalibrationError as err:
-            results.append(ChannelResult(ch, role, q.size, e.size, sigma, error=str(err)))
+    results = channel_results(mapping, quiet, excursions)
     print(format_table(results), flush=True)
     bad = [r for r in results if r.calibration is None]
     if bad:
@@ -298,20 +293,14 @@ def cli(argv: list[str], prog: str = "armbridge calibrate") -> int:
 
     src = Path(args.config) if args.config else None
     text = src.read_text(encoding="utf-8") if src else ""
-    stamp = f"written by armbridge calibrate {time.strftime('%Y-%m-%dT%H:%M:%S')}"
-    new_text = updated_config_text(text, {r.channel: r.calibration for r in results}, stamp)
     dest = src if args.write else Path(args.out)
-    try:  # the result must load exactly as the daemon will load it
-        from_mapping(tomllib.loads(new_text), source=str(dest), text=new_text)
-    except (ConfigError, tomllib.TOMLDecodeError) as err:
-        print(f"{prog}: the updated config would not load, nothing written: {err}", file=sys.stderr)
+    try:
+        new_text = checked_config_text(text, results, str(dest), "armbridge calibrate")
+    except CalibrationError as err:
+        print(f"{prog}: {err}", file=sys.stderr)
         return 1
     try:
-        if args.write:
-            shutil.copy2(src, src.with_name(src.name + ".bak"))
-        tmp = dest.with_name(f".{dest.name}.tmp{os.getpid()}")
-        tmp.write_text(new_text, encoding="utf-8")
-        os.replace(tmp, dest)  # never a half-written config
+        write_config(dest, new_text, backup=args.write)
     except OSError as err:
         print(f"{prog}: cannot write {dest}: {err}", file=sys.stderr)
         return 1
@@ -319,5 +308,51 @@ def cli(argv: list[str], prog: str = "armbridge calibrate") -> int:
     return 0
 
 
-__all__ = ["CalibrationError", "ChannelResult", "calibrate_checked", "cli", "format_table",
-           "mapped_channels", "updated_config_text"]
+def channel_results(mapping, quiet, excursions: dict) -> list[ChannelResult]:
+    """Each mapped raw channel's calibration or rejection, in u order. Pure.
+
+    mapping: the configured SignalMapping; quiet: the neutral hold, counts (N x 4); excursions: raw channel
+    -> that channel's excursion, counts (M x 4, only its own column is used)."""
+    results = []
+    for ch, role in mapped_channels(mapping).items():
+        q = np.asarray(quiet, dtype=float).reshape(-1, 4)[:, ch]
+        e = np.asarray(excursions.get(ch, ()), dtype=float).reshape(-1, 4)[:, ch]
+        sigma = float(np.std(q)) if q.size else float("nan")
+        try:
+            cal = calibrate_checked(ch, q, e, mapping.channels()[ch])
+            results.append(ChannelResult(ch, role, q.size, e.size, sigma, calibration=cal))
+        except CalibrationError as err:
+            results.append(ChannelResult(ch, role, q.size, e.size, sigma, error=str(err)))
+    return results
+
+
+def checked_config_text(text: str, results: list[ChannelResult], source: str, writer: str) -> str:
+    """`text` with the accepted calibrations written in (updated_config_text), validated with the daemon's
+    own loader; CalibrationError when a channel was rejected or the result would not load. Pure."""
+    from armbridge.config import ConfigError, from_mapping
+
+    bad = [r for r in results if r.calibration is None]
+    if bad:
+        raise CalibrationError("calibration rejected, nothing written: " + "; ".join(r.error for r in bad))
+    stamp = f"written by {writer} {time.strftime('%Y-%m-%dT%H:%M:%S')}"
+    new_text = updated_config_text(text, {r.channel: r.calibration for r in results}, stamp)
+    try:  # the result must load exactly as the daemon will load it
+        from_mapping(tomllib.loads(new_text), source=source, text=new_text)
+    except (ConfigError, tomllib.TOMLDecodeError) as err:
+        raise CalibrationError(f"the updated config would not load, nothing written: {err}") from err
+    return new_text
+
+
+def write_config(dest: Path, new_text: str, backup: bool) -> None:
+    """Write `new_text` to `dest` atomically (temporary file + rename: never a half-written config);
+    with `backup`, the previous file is kept as DEST.bak first. OSError when it cannot."""
+    dest = Path(dest)
+    if backup:
+        shutil.copy2(dest, dest.with_name(dest.name + ".bak"))
+    tmp = dest.with_name(f".{dest.name}.tmp{os.getpid()}")
+    tmp.write_text(new_text, encoding="utf-8")
+    os.replace(tmp, dest)
+
+
+__all__ = ["CalibrationError", "ChannelResult", "calibrate_checked", "channel_results", "checked_config_text",
+           "cli", "format_table", "mapped_channels", "updated_config_text", "write_config"]

@@ -41,8 +41,9 @@ class Rig:
         self.console: subprocess.Popen | None = None
         self.url = ""
 
-    def start_daemon(self) -> None:
-        self.sim = SimulatorProcess(scenario=str(self.scenario), rate_hz=250.0, baud=921600, seed=1,
+    def start_daemon(self, scenario: str | None = None) -> None:
+        """The simulator (the patient at rest, or `scenario`) and the daemon serving the live feed."""
+        self.sim = SimulatorProcess(scenario=scenario or str(self.scenario), rate_hz=250.0, baud=921600, seed=1,
                                     extra=["--param", "WD_TIMEOUT_MS=400"])
         self.daemon = DaemonProcess(self.sim.device, self.logs, self.config, [
             "--operator", f"udp://127.0.0.1:{self.operator_port}?listen=1",

@@ -118,6 +118,45 @@ def test_the_page_follows_the_daemon_arms_stops_refuses_survives_a_restart_and_o
     page.close()
 
 
+def test_the_calibration_steps_complete_against_the_calibration_scenario_and_write_on_confirmation(browser, rig):
+    import tomllib
+
+    url = rig.start_console()
+    page = browser.new_page(viewport={"width": 1280, "height": 1000})
+    page.goto(url + "/")
+    _state(page, "DISCONNECTED")
+    # started before the daemon: the steps wait for the first sample, then run back to back (the
+    # scenario's clock starts when the daemon is first heard, as with `calibrate --yes`)
+    page.click("#cal-auto")
+    page.wait_for_selector('#cal-phase[data-phase="waiting"]')
+    rig.start_daemon(scenario="calibration")
+    page.wait_for_selector('#cal-phase[data-phase="recording"]', timeout=30000)
+    expect(page.locator("#cal-prompt")).to_contain_text("Move the u1 source", timeout=10000)
+    assert page.locator("#cal-live .row").count() == 1   # the live span of the channel being moved
+    _shot(page, "console-calibration-step")
+    page.wait_for_selector('#cal-phase[data-phase="done"]', timeout=30000)
+    assert page.get_attribute("#banner", "data-state") == "DISARMED"   # the rig never armed
+    rows = page.locator("#cal-results tbody tr")
+    assert rows.count() == 3 and all(rows.nth(k).locator("td").last.text_content() == "ok" for k in range(3))
+    shown = tomllib.loads(page.text_content("#cal-mapping"))["synergy"]["mapping"]
+    for ch in ("ch0", "ch1", "ch2"):   # the simulator's raw = 32768 + u * 16384, sigma ~49 counts
+        assert abs(shown[ch]["neutral"] - 32768) < 20, shown
+        assert abs(shown[ch]["full_scale"] / 16384 - 1) < 0.03, shown
+        assert 100 < shown[ch]["deadband"] < 320, shown
+    before = rig.config.read_text()
+    page.click("#cal-write")   # the first click only asks
+    page.wait_for_timeout(300)
+    assert rig.config.read_text() == before
+    if SHOTS:
+        page.locator("#calibration-panel").screenshot(path=str(Path(SHOTS) / "console-calibration.png"))
+    page.click("#cal-confirm")
+    page.wait_for_selector('#cal-phase[data-phase="written"]')
+    assert (rig.config.parent / (rig.config.name + ".bak")).read_text() == before
+    written = tomllib.loads(rig.config.read_text())["synergy"]["mapping"]
+    assert all(written[ch]["neutral"] == shown[ch]["neutral"] for ch in ("ch0", "ch1", "ch2"))
+    page.close()
+
+
 class _Evil(http.server.BaseHTTPRequestHandler):
     """Another site open in the same browser, whose script tries to arm through the console."""
     target = ""

@@ -49,6 +49,7 @@ EVENT_PERIOD_S = 0.1       # the page's updates, 10 Hz
 STATIC_TYPES = {".html": "text/html; charset=utf-8", ".js": "text/javascript; charset=utf-8",
                 ".css": "text/css; charset=utf-8", ".png": "image/png", ".svg": "image/svg+xml"}
 JOINT_NAMES = ("gamma_s", "beta_s", "alpha_s", "gamma_e", "gamma_w")
+HAND_DRAWN_M = 0.08        # length of the hand drawn beyond the wrist, m (a pointer, not the hand's size)
 
 
 class _Worker:
@@ -169,6 +170,7 @@ class LiveClient(_Worker):
         self.up = False
         self.error = "not connected yet"
         self.session = ""
+        self.on_signals = None             # called with each /patient/signals message (the calibration)
         super().__init__("console-live")
 
     def _run(self) -> None:
@@ -194,6 +196,8 @@ class LiveClient(_Worker):
                             self.latest[topic], self.alarm = msg, None
                         else:
                             self.latest[topic] = msg
+                            if topic == topics.PATIENT_SIGNALS and self.on_signals is not None:
+                                self.on_signals(msg)
             except Exception as err:  # refused, closed, reset: the daemon is (re)starting or gone
                 self.error = f"{type(err).__name__}: {err}" if str(err) else type(err).__name__
             self.up = False
@@ -209,8 +213,13 @@ def _finite(x):
 class Console:
     """The console's state and actions, independent of HTTP (tests drive it directly too)."""
 
-    def __init__(self, config, operator: OperatorClient, live: LiveClient, logs_dir: Path) -> None:
+    def __init__(self, config, operator: OperatorClient, live: LiveClient, logs_dir: Path,
+                 config_path: Path | None = None) -> None:
+        from armbridge.console.calibration import CalibrationFlow
+
         self.config, self.operator, self.live, self.logs_dir = config, operator, live, Path(logs_dir)
+        self.calibration = CalibrationFlow(config.synergy.mapping, config_path)
+        live.on_signals = lambda msg: self.calibration.add(msg.get("raw"))
         lims = config.synergy.geometry.limits.by_slot()
         self.limits = [[lim.pos_min, lim.pos_max] for lim in lims[:5]]
         self.neutral_tolerance = config.daemon.neutral_tolerance
@@ -242,6 +251,8 @@ class Console:
             "neutral_tolerance": self.neutral_tolerance, "limits": self.limits, "joint_names": JOINT_NAMES,
             "last_command": self.last_command,
         }
+        self.calibration.observe(out["state"])
+        out["calibration"] = self.calibration.snapshot()
         sig = latest.get(topics.PATIENT_SIGNALS)
         if sig:
             out["signals"] = {"u": [_finite(x) for x in sig.get("u", [])], "v_w": _finite(sig.get("v_w")),
@@ -265,8 +276,26 @@ class Console:
     def _points(self, q) -> list:
         from armbridge.synergy.geometry import frames
 
-        pos, _rot = frames(q, self.geometry)
-        return [[0.0, 0.0, 0.0]] + [[round(float(v), 4) for v in p] for p in pos[:6]]
+        pos, rot = frames(q, self.geometry)
+        hand = pos[6] + HAND_DRAWN_M * rot[6][:, 0]   # the hand points along its frame's x axis
+        return [[0.0, 0.0, 0.0]] + [[round(float(v), 4) for v in p] for p in (*pos[:6], hand)]
+
+    def calibrate(self, what: str, body: dict) -> dict:
+        """A calibration step from the page: start {auto}, next, cancel, write {digest}. CalibrationRefused
+        says why not."""
+        cal = self.calibration
+        if what == "start":
+            cal.start(bool(body.get("auto")), self.snapshot()["state"])
+        elif what == "next":
+            cal.next()
+        elif what == "cancel":
+            cal.cancel()
+        elif what == "write":
+            path = cal.write(str(body.get("digest", "")))
+            log.warning("calibration written to %s (previous version kept as %s.bak)", path, Path(path).name)
+        else:
+            raise ValueError(what)
+        return cal.snapshot()
 
     def command(self, what: str) -> dict:
         """"arm", "disarm" or "stop" over the operator link; the daemon's verdict. STOP is a disarm sent at
@@ -377,6 +406,13 @@ class Handler(BaseHTTPRequestHandler):
                 return self._events()
             if path == "/api/recordings":
                 return self._json(c.recordings())
+            if path == "/api/calibration/config.toml":
+                snap = c.calibration.snapshot()
+                if snap["phase"] not in ("done", "written"):
+                    return self._json({"error": f"no calibration result (calibration {snap['phase']})"},
+                                      HTTPStatus.NOT_FOUND)
+                return self._send(200, c.calibration.text.encode(), "application/toml",
+                                  {"Content-Disposition": 'attachment; filename="calibrated.toml"'})
             parts = [unquote(p) for p in path.split("/")[1:]]
             if len(parts) == 4 and parts[:2] == ["api", "recordings"] and parts[3] == "report":
                 return self._json(c.report(parts[2], self.server.cache_dir))
@@ -404,9 +440,28 @@ class Handler(BaseHTTPRequestHandler):
             return self._json({"error": "forbidden: not the console's own page"}, HTTPStatus.FORBIDDEN)
         path = urlsplit(self.path).path
         what = path[len("/api/"):] if path.startswith("/api/") else ""
+        if what.startswith("calibration/"):
+            return self._calibration(what[len("calibration/"):])
         if what not in ("arm", "disarm", "stop"):
             return self._json({"error": "not found"}, HTTPStatus.NOT_FOUND)
         return self._json(self.server.console.command(what))
+
+    def _calibration(self, what: str) -> None:
+        from armbridge.console.calibration import CalibrationRefused
+
+        if what not in ("start", "next", "cancel", "write"):
+            return self._json({"error": "not found"}, HTTPStatus.NOT_FOUND)
+        try:
+            n = int(self.headers.get("Content-Length") or 0)
+            body = json.loads(self.rfile.read(n) or b"{}") if 0 <= n <= 4096 else None
+            if not isinstance(body, dict):
+                raise ValueError("expected a JSON object of at most 4096 bytes")
+        except ValueError as err:
+            return self._json({"error": f"bad request: {err}"}, HTTPStatus.BAD_REQUEST)
+        try:
+            return self._json(self.server.console.calibrate(what, body))
+        except CalibrationRefused as err:
+            return self._json({"error": str(err)}, HTTPStatus.CONFLICT)
 
     def _events(self) -> None:
         self.send_response(200)
@@ -472,7 +527,8 @@ def cli(argv: list[str], prog: str = "armbridge console") -> int:
     cache = Path(tempfile.mkdtemp(prefix="armbridge-console-"))
     operator = OperatorClient(url, signing).start()
     live = LiveClient(args.live).start()
-    console = Console(config, operator, live, Path(args.logs or config.recording.dir))
+    console = Console(config, operator, live, Path(args.logs or config.recording.dir),
+                      Path(args.config) if args.config else None)
     try:
         server = ConsoleServer((host, port), console, cache)
     except OSError as err:

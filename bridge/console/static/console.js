@@ -93,6 +93,8 @@ function render(s) {
   });
 
   drawArm(s.arm_points);
+  armPoints = s.arm_points || null; draw3d();
+  if (s.calibration) renderCalibration(s.calibration, s);
 
   const texts = $("texts"); texts.replaceChildren();
   for (const [t, text] of (s.texts || []).slice().reverse()) {
@@ -122,6 +124,79 @@ function drawArm(points) {
   }
 }
 
+// ---- the arm in 3D: a perspective stick figure of the FK points on a canvas, no library ---------------
+// body frame (Oxyz)_0: x forward, y left, z up, shoulder at the origin (armbridge.synergy.geometry)
+let armPoints = null;
+const cam = { yaw: -0.9, pitch: 0.55, dist: 1.6, target: [0.25, -0.05, -0.2] };
+const GROUND_Z = -0.55;  // m: the grid's plane, below the shoulder
+
+function project(p, w, h) {
+  // orbit camera around target: yaw about z, then pitch; returns [sx, sy, depth]
+  const d = [p[0] - cam.target[0], p[1] - cam.target[1], p[2] - cam.target[2]];
+  const cy = Math.cos(cam.yaw), sy = Math.sin(cam.yaw), cp = Math.cos(cam.pitch), sp = Math.sin(cam.pitch);
+  const x1 = cy * d[0] - sy * d[1], y1 = sy * d[0] + cy * d[1];    // turned about z
+  const right = y1, up = sp * x1 + cp * d[2], fwd = cp * x1 - sp * d[2];  // camera looks along +x1, tilted down
+  const depth = cam.dist + fwd;
+  const f = 1.5 * h / Math.max(depth, 0.05);
+  return [w / 2 - f * right, h / 2 - f * up, depth];
+}
+
+function draw3d() {
+  const c = $("arm3d"); if (!c) return;
+  const dpr = window.devicePixelRatio || 1;   // drawn at the screen's resolution, sizes in CSS pixels
+  const w = c.clientWidth || 640, h = c.clientHeight || 360;
+  if (c.width !== Math.round(w * dpr)) { c.width = Math.round(w * dpr); c.height = Math.round(h * dpr); }
+  const g = c.getContext("2d");
+  g.setTransform(dpr, 0, 0, dpr, 0, 0);
+  g.clearRect(0, 0, w, h);
+  const line = (a, b, color, width) => {
+    const p = project(a, w, h), q = project(b, w, h);
+    g.strokeStyle = color; g.lineWidth = width; g.beginPath(); g.moveTo(p[0], p[1]); g.lineTo(q[0], q[1]); g.stroke();
+  };
+  g.lineCap = "round";
+  for (let k = -5; k <= 10; k++) {   // the grid, 0.1 m
+    line([k / 10, -0.6, GROUND_Z], [k / 10, 0.6, GROUND_Z], "#e5e7eb", 1);
+    if (k >= -6 && k <= 6) line([-0.5, k / 10, GROUND_Z], [1.0, k / 10, GROUND_Z], "#e5e7eb", 1);
+  }
+  line([0, 0, 0], [0, 0, GROUND_Z], "#cbd5e1", 8);   // the patient's trunk, for orientation
+  for (const [axis, color, name] of [[[0.15, 0, 0], "#dc2626", "x"], [[0, 0.15, 0], "#16a34a", "y"], [[0, 0, 0.15], "#2563eb", "z"]]) {
+    line([0, 0, 0], axis, color, 2);
+    const p = project(axis.map((v) => v * 1.2), w, h); g.fillStyle = color; g.font = "13px system-ui"; g.fillText(name, p[0], p[1]);
+  }
+  if (!armPoints) {
+    g.fillStyle = "#6b7280"; g.font = "15px system-ui"; g.fillText("no joint positions", 12, 22); return;
+  }
+  const pts = armPoints;
+  for (let i = 1; i < pts.length; i++) {   // the shadow on the grid helps to read depth
+    line([pts[i - 1][0], pts[i - 1][1], GROUND_Z], [pts[i][0], pts[i][1], GROUND_Z], "rgba(29,35,48,.15)", 6);
+  }
+  const wristAt = pts.length - 2;
+  for (let i = 1; i < pts.length; i++) {
+    const depth = project(pts[i], w, h)[2];
+    line(pts[i - 1], pts[i], i === pts.length - 1 ? "#2563eb" : "#1d2330", Math.max(3, 9 / depth));
+  }
+  pts.forEach((p, i) => {
+    const [x, y, depth] = project(p, w, h);
+    g.fillStyle = i === wristAt ? "#2563eb" : "#fff"; g.strokeStyle = "#1d2330"; g.lineWidth = 2;
+    g.beginPath(); g.arc(x, y, Math.max(3, (i === wristAt ? 8 : 5) / depth), 0, 2 * Math.PI); g.fill(); g.stroke();
+  });
+  const wp = pts[wristAt];
+  g.fillStyle = "#1d2330"; g.font = "13px system-ui";
+  g.fillText(`wrist ${wp.map((v) => v.toFixed(2)).join(", ")} m`, 12, h - 12);
+}
+
+(function orbit() {
+  const c = $("arm3d"); let drag = null;
+  c.addEventListener("pointerdown", (e) => { drag = [e.clientX, e.clientY]; c.setPointerCapture(e.pointerId); });
+  c.addEventListener("pointerup", () => { drag = null; });
+  c.addEventListener("pointermove", (e) => {
+    if (!drag) return;
+    cam.yaw += (e.clientX - drag[0]) * 0.01;
+    cam.pitch = Math.min(1.5, Math.max(-0.2, cam.pitch + (e.clientY - drag[1]) * 0.01));
+    drag = [e.clientX, e.clientY]; draw3d();
+  });
+})();
+
 async function command(what) {
   busy = true;
   if (last) render(last);
@@ -143,6 +218,70 @@ async function command(what) {
     busy = false;
     if (last) render(last);
   }
+}
+
+// ---- calibration: the console process runs the steps; the page shows them and asks -------------------
+const COUNTS = [0, 65535];
+let calShown = "";   // the digest of the result on the page: the write names exactly it
+
+function renderCalibration(c, s) {
+  const running = ["waiting", "ready", "recording"].includes(c.phase);
+  $("cal-phase").textContent = c.phase + (c.auto && running ? " (back to back)" : "");
+  $("cal-phase").dataset.phase = c.phase;
+  $("cal-guided").disabled = $("cal-auto").disabled = running || s.state === "ACTIVE";
+  $("cal-next").disabled = c.phase !== "ready";
+  $("cal-cancel").disabled = !running;
+  const step = c.steps[c.step];
+  let prompt = "";
+  if (c.phase === "waiting") prompt = `${step.prompt} — waiting for transducer samples… (${fmt(c.waited_s, 0)} s)`;
+  else if (c.phase === "ready") prompt = `Next: ${step.prompt}. Press “Start step” when ready.`;
+  else if (c.phase === "recording") prompt = `${step.prompt} — ${fmt(c.remaining_s, 1)} s left`;
+  else if (c.phase === "done") prompt = "Done: check the result below before writing it.";
+  else if (c.phase === "written") prompt = `Written to ${c.written} (previous version kept as .bak).`;
+  $("cal-prompt").textContent = prompt;
+
+  const ol = $("cal-steps"); ol.replaceChildren();
+  for (const st of c.steps) {
+    ol.appendChild(el("li", { class: "cal-" + st.status }, `${st.role || "neutral"}: ${st.prompt}  [${st.status}, ${st.samples} samples]`));
+  }
+  // live feedback: each channel of the step, its span so far over the count range, the neutral found
+  const live = $("cal-live"); live.replaceChildren();
+  if (running && c.live) {
+    for (const ch of c.live.channels) {
+      const raw = c.live.raw ? c.live.raw[ch.channel] : null;
+      const b = bar(COUNTS[0], COUNTS[1], raw, ch.n ? [ch.min, ch.max] : null);
+      if (ch.neutral !== undefined) { const z = el("div", { class: "zero" }); z.style.left = (100 * ch.neutral / COUNTS[1]) + "%"; b.appendChild(z); }
+      const txt = ch.n ? (c.step === 0 ? `mean ${fmt(ch.mean, 0)}, σ ${fmt(ch.sigma, 1)}` :
+                          `span ${fmt(ch.min, 0)}…${fmt(ch.max, 0)}`) : "–";
+      live.appendChild(row(`ch${ch.channel}`, b, ""));
+      live.appendChild(el("div", { class: "cal-figures" }, `ch${ch.channel}: now ${raw ?? "–"} counts, ${txt}, ${ch.n} samples`));
+    }
+  }
+  $("cal-message").textContent = c.error || "";
+  $("cal-message").className = c.error ? "refused" : "";
+  const body = $("cal-results").tBodies[0]; body.replaceChildren();
+  for (const r of c.results || []) {
+    const tr = el("tr");
+    for (const v of [r.channel, r.role, fmt(r.neutral, 1), fmt(r.deadband, 1), fmt(r.full_scale, 1), fmt(r.noise_sigma, 2),
+                     `${r.n_quiet} + ${r.n_excursion}`, r.error ? `REJECTED: ${r.error}` : "ok"]) tr.appendChild(el("td", {}, String(v)));
+    body.appendChild(tr);
+  }
+  const out = $("cal-output");
+  out.hidden = !(c.phase === "done" || c.phase === "written");
+  if (c.mapping_toml && calShown !== c.digest) {
+    $("cal-mapping").textContent = c.mapping_toml; calShown = c.digest; $("cal-confirm").hidden = true;
+  }
+  $("cal-write").hidden = !c.config || c.phase !== "done";
+  $("cal-write").textContent = `Write to ${c.config}…`;
+  if (c.phase !== "done") $("cal-confirm").hidden = true;
+}
+
+async function calibration(what, body = {}) {
+  const r = await fetch(`/api/calibration/${what}`, { method: "POST", body: JSON.stringify(body),
+    headers: { "X-Console-Token": TOKEN, "Content-Type": "application/json" } });
+  const d = await r.json();
+  if (!r.ok) { $("cal-message").textContent = d.error; $("cal-message").className = "refused"; }
+  else if (last) { last.calibration = d; render(last); }
 }
 
 async function loadRecordings() {
@@ -188,6 +327,16 @@ function connect() {
 $("arm").addEventListener("click", () => command("arm"));
 $("disarm").addEventListener("click", () => command("disarm"));
 $("stop").addEventListener("click", () => command("stop"));  // never disabled: the daemon obeys a stop from anyone
+$("cal-guided").addEventListener("click", () => calibration("start", { auto: false }));
+$("cal-auto").addEventListener("click", () => calibration("start", { auto: true }));
+$("cal-next").addEventListener("click", () => calibration("next"));
+$("cal-cancel").addEventListener("click", () => calibration("cancel"));
+// writing takes two clicks: the second names the file and the result shown (its digest)
+$("cal-write").addEventListener("click", () => {
+  const b = $("cal-confirm"); b.hidden = false;
+  b.textContent = `Confirm: overwrite ${last.calibration.config} with the mapping shown (previous kept as .bak)`;
+});
+$("cal-confirm").addEventListener("click", () => calibration("write", { digest: calShown }));
 connect();
 loadRecordings();
 setInterval(loadRecordings, 10000);
