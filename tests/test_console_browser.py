@@ -72,6 +72,9 @@ def test_the_page_follows_the_daemon_arms_stops_refuses_survives_a_restart_and_o
     assert "ARM accepted" in page.text_content("#command-result")
     page.wait_for_timeout(500)
     _shot(page, "console-active")
+    assert page.evaluate("document.getElementById('arm3d').width") > 0
+    if SHOTS:   # the arm in 3D, drawn on the canvas from the joint positions
+        page.locator("#arm-panel").screenshot(path=str(Path(SHOTS) / "console-arm3d.png"))
 
     # STOP: always there, obeyed
     page.click("#stop")

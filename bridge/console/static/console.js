@@ -127,7 +127,7 @@ function drawArm(points) {
 // ---- the arm in 3D: a perspective stick figure of the FK points on a canvas, no library ---------------
 // body frame (Oxyz)_0: x forward, y left, z up, shoulder at the origin (armbridge.synergy.geometry)
 let armPoints = null;
-const cam = { yaw: -0.9, pitch: 0.55, dist: 1.6, target: [0.25, -0.05, -0.2] };
+const cam = { yaw: -1.92, pitch: 0.45, dist: 1.6, target: [0.25, 0.05, -0.2] };  // from the patient's right, in front, above
 const GROUND_Z = -0.55;  // m: the grid's plane, below the shoulder
 
 function project(p, w, h) {
