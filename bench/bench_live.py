@@ -2,16 +2,22 @@
 conditions, the receive -> send latency of every tick from the recording's /bridge/timing (the figures of
 `armbridge analyze`) and the late ticks.
 
-    .venv/bin/python bench/bench_live.py [--rounds 3] [--seconds 10] [--rate 500]
+    .venv/bin/python bench/bench_live.py [--rounds 3] [--seconds 10] [--rate 500] [--conditions off,idle,viewer]
 
 Conditions: `off` (no --foxglove), `idle` (--foxglove, nobody connected), `viewer` (--foxglove and a
-client subscribed to every channel, reading all). Prints one line per run and the medians per condition.
+client subscribed to every channel, reading all), `console` (the viewer, and `armbridge console` on the
+feed and the operator link with its page open in headless Chromium, /usr/bin/chromium via Playwright,
+both started before the daemon), `console-nice` (the same, the console and the browser under nice 19).
+Every run has the same `--operator` link. Besides the host-side latency, the device-side loop timing
+from the raw frames (`armbridge analyze`'s wire section): the share of states answered within 1 period,
+the lag's p99 and max in periods. Prints one line per run and the medians per condition.
 """
 
 from __future__ import annotations
 
 import argparse
 import re
+import socket
 import statistics
 import sys
 import tempfile
@@ -44,29 +50,88 @@ def _viewer(log_text, stop: threading.Event, counts: dict) -> None:
         pass
 
 
+class _Console:
+    """`armbridge console` on the daemon's feed and operator link, its page open in headless Chromium,
+    started BEFORE the daemon (the page waits, reconnecting) so that their start-up is not in the run."""
+
+    def __init__(self, live_port: int, operator_port: int, nice: int = 0) -> None:
+        import subprocess
+
+        from console_helpers import read_console_url
+        from e2e import ARMBRIDGE
+        from playwright.sync_api import sync_playwright
+
+        prefix = ["nice", "-n", str(nice)] if nice else []
+        self.proc = subprocess.Popen(prefix + ARMBRIDGE + ["console", "--operator", f"udp://127.0.0.1:{operator_port}",
+                                                  "--live", f"ws://127.0.0.1:{live_port}", "--listen", "127.0.0.1:0"],
+                                     stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+        url = read_console_url(self.proc)
+        self.pw = sync_playwright().start()
+        exe = "/usr/bin/chromium"
+        if nice:   # the browser and all its processes at a lower priority than the loop
+            wrapper = Path(tempfile.mkdtemp()) / "chromium-nice"
+            wrapper.write_text(f'#!/bin/sh\nexec nice -n {nice} {exe} "$@"\n')
+            wrapper.chmod(0o755)
+            exe = str(wrapper)
+        self.browser = self.pw.chromium.launch(executable_path=exe, args=["--no-sandbox"])
+        self.page = self.browser.new_page(viewport={"width": 1280, "height": 1000})
+        self.page.goto(url + "/")
+        self.page.wait_for_selector("#arm3d")
+        time.sleep(2)   # let the browser settle: its start-up is not what is measured
+
+    def states(self, seconds: float) -> set:
+        """The banner's states seen while the daemon runs (polled from this thread: Playwright's is one)."""
+        seen, deadline = set(), time.monotonic() + seconds
+        while time.monotonic() < deadline:
+            seen.add(self.page.get_attribute("#banner", "data-state"))
+            time.sleep(0.5)
+        return seen
+
+    def close(self) -> None:
+        self.browser.close()
+        self.pw.stop()
+        self.proc.terminate()
+        self.proc.wait(10)
+
+
 def run(condition: str, seconds: float, rate: float, tmp: Path) -> dict:
+    from console_helpers import free_port
+
     out = tmp / condition / str(time.monotonic_ns())
     cfg = write_config(tmp)
-    extra = ["--duration", str(seconds)]
+    operator_port = free_port(socket.SOCK_DGRAM)
+    extra = ["--duration", str(seconds), "--operator", f"udp://127.0.0.1:{operator_port}?listen=1"]
+    live_port = free_port()
     if condition != "off":
-        extra += ["--foxglove", "127.0.0.1:0"]
+        extra += ["--foxglove", f"127.0.0.1:{live_port}"]
+    console = _Console(live_port, operator_port, nice=19 if condition == "console-nice" else 0) \
+        if condition.startswith("console") else None
     counts: dict = {}
     stop = threading.Event()
     with SimulatorProcess(scenario="demo", rate_hz=rate, baud=921600, seed=1,
                           extra=["--param", "WD_TIMEOUT_MS=400"]) as sim:
         d = DaemonProcess(sim.device, out, cfg, extra).start()
-        t = None
-        if condition == "viewer":
-            t = threading.Thread(target=_viewer, args=(lambda: d.log, stop, counts), daemon=True)
+        threads = []
+        if condition in ("viewer", "console", "console-nice"):
+            threads.append(threading.Thread(target=_viewer, args=(lambda: d.log, stop, counts), daemon=True))
+        for t in threads:
             t.start()
+        seen = console.states(seconds) if console else set()
         d.wait(seconds + 60)
         stop.set()
-        if t:
-            t.join(5)
+        for t in threads:
+            t.join(15)
+    if console:
+        console.close()
     rec = sorted(out.glob("*.mcap"))[0]
     r = analyze(load_for_analysis(rec))
-    return {"p50_us": r["latency_us"]["p50"], "p99_us": r["latency_us"]["p99"],
-            "late_pct": r["late_ticks"]["percent"], "ticks": r["ticks"], "viewer_msgs": sum(counts.values())}
+    lag = (r.get("wire") or {}).get("lag_periods") or {}
+    res = {"duration_s": round(r["duration_s"], 2), "p50_us": r["latency_us"]["p50"], "p99_us": r["latency_us"]["p99"],
+           "late_pct": r["late_ticks"]["percent"], "ticks": r["ticks"], "viewer_msgs": sum(counts.values()),
+           "share_1": lag.get("share_1"), "lag_p99": lag.get("p99"), "lag_max": lag.get("max")}
+    if console:
+        res["page_states"] = sorted(x for x in seen if x)
+    return res
 
 
 def main() -> int:
@@ -74,8 +139,9 @@ def main() -> int:
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--seconds", type=float, default=10.0)
     ap.add_argument("--rate", type=float, default=500.0)
+    ap.add_argument("--conditions", default="off,idle,viewer", help="comma-separated, run alternately")
     args = ap.parse_args()
-    results: dict[str, list] = {"off": [], "idle": [], "viewer": []}
+    results: dict[str, list] = {c: [] for c in args.conditions.split(",")}
     with tempfile.TemporaryDirectory() as tmp:
         for k in range(args.rounds):
             for cond in results:
@@ -84,8 +150,11 @@ def main() -> int:
                 print(f"round {k} {cond:6s} {r}", flush=True)
     for cond, rs in results.items():
         med = {key: statistics.median(r[key] for r in rs) for key in ("p50_us", "p99_us", "late_pct")}
-        print(f"{cond:6s} medians of {len(rs)}: latency p50 {med['p50_us']:.1f} us, p99 {med['p99_us']:.1f} us, "
-              f"late {med['late_pct']:.2f} %")
+        wire = {key: statistics.median(r[key] for r in rs if r[key] is not None) if any(r[key] is not None for r in rs)
+                else float("nan") for key in ("share_1", "lag_p99", "lag_max")}
+        print(f"{cond:7s} medians of {len(rs)}: latency p50 {med['p50_us']:.1f} us, p99 {med['p99_us']:.1f} us, "
+              f"late {med['late_pct']:.2f} %; device side: answered within 1 period {100 * wire['share_1']:.2f} %, "
+              f"lag p99 {wire['lag_p99']:g}, max {wire['lag_max']:g} periods")
     return 0
 
 

@@ -156,3 +156,18 @@ def test_state_without_a_daemon_and_paths_outside_the_logs_folder(console):
         assert _request(url, "GET", path)[0] == 404, path
     assert _request(url, "GET", "/static/console.js")[0] == 200
 
+
+
+def test_calibration_steps_only_from_the_own_page_and_nothing_to_write_before_a_result(console):
+    url, daemon, log = console
+    token = _token(url)
+    for headers in ({}, {"X-Console-Token": "guess"}, {"X-Console-Token": token, "Origin": "http://evil.example"}):
+        assert _request(url, "POST", "/api/calibration/start", headers)[0] == 403, headers
+    assert json.loads(_request(url, "GET", "/api/state")[2])["calibration"]["phase"] == "idle"
+    status, _, body = _request(url, "POST", "/api/calibration/write", {"X-Console-Token": token})
+    assert status == 409 and "nothing to write" in json.loads(body)["error"]
+    assert _request(url, "GET", "/api/calibration/config.toml")[0] == 404
+    status, _, body = _request(url, "POST", "/api/calibration/start", {"X-Console-Token": token})
+    c = json.loads(body)
+    assert status == 200 and c["phase"] == "waiting" and [s["key"] for s in c["steps"]] == ["neutral", "ch0", "ch1", "ch2"]
+    assert daemon.commands == []   # calibrating commands nothing

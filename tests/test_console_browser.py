@@ -136,6 +136,7 @@ def test_the_calibration_steps_complete_against_the_calibration_scenario_and_wri
     page.wait_for_selector('#cal-phase[data-phase="recording"]', timeout=30000)
     expect(page.locator("#cal-prompt")).to_contain_text("Move the u1 source", timeout=10000)
     assert page.locator("#cal-live .row").count() == 1   # the live span of the channel being moved
+    page.wait_for_timeout(1500)   # into the sweep: the span shows
     _shot(page, "console-calibration-step")
     page.wait_for_selector('#cal-phase[data-phase="done"]', timeout=30000)
     assert page.get_attribute("#banner", "data-state") == "DISARMED"   # the rig never armed
@@ -150,8 +151,10 @@ def test_the_calibration_steps_complete_against_the_calibration_scenario_and_wri
     page.click("#cal-write")   # the first click only asks
     page.wait_for_timeout(300)
     assert rig.config.read_text() == before
-    if SHOTS:
-        page.locator("#calibration-panel").screenshot(path=str(Path(SHOTS) / "console-calibration.png"))
+    if SHOTS:   # the panel from the whole page: an element shot would have the sticky header over it
+        page.evaluate("window.scrollTo(0, 0)")
+        page.screenshot(path=str(Path(SHOTS) / "console-calibration.png"), full_page=True,
+                        clip=page.locator("#calibration-panel").bounding_box())
     page.click("#cal-confirm")
     page.wait_for_selector('#cal-phase[data-phase="written"]')
     assert (rig.config.parent / (rig.config.name + ".bak")).read_text() == before

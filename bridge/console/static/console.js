@@ -259,6 +259,7 @@ function renderCalibration(c, s) {
   }
   $("cal-message").textContent = c.error || "";
   $("cal-message").className = c.error ? "refused" : "";
+  $("cal-results").hidden = !(c.results && c.results.length);
   const body = $("cal-results").tBodies[0]; body.replaceChildren();
   for (const r of c.results || []) {
     const tr = el("tr");
