@@ -81,22 +81,25 @@ def test_a_tac_trial_scored_by_hand():
     q = np.vstack([np.tile(START_POSE, (150, 1)), _line(START_POSE, q_target, 201)[1:], np.tile(q_target, (200, 1))])
     t = np.arange(len(q)) * dt
     modes = np.array(["TANGENTIAL"] * len(q))
-    r = M.trial_metrics(spec, t, q, modes, armed_s=0.5)   # armed at 0.5 s: the target appears at 1.5 s
+    r = M.trial_metrics(spec, t, q, modes, armed_s=0.5)   # armed at 0.5 s: the target appears go_s later
+    onset = 0.5 + spec["go_s"]
+    i_on = int(round(onset / dt))
+    assert i_on < 150   # the arm is still at rest then
     tgt = spec["targets"][0]
     p, h = G.wrist_position(q), G.hand_direction(q)
     ok = (np.linalg.norm(p - tgt["position_m"], axis=1) <= tgt["position_tol_m"]) & \
         (np.arccos(np.clip(h @ np.array(tgt["direction"]), -1, 1)) <= tgt["direction_tol_rad"])
     enter = int(np.argmax(ok[150:])) + 150
-    assert r["completed"] and r["completion_time_s"] == pytest.approx(t[enter] - 1.5)
+    assert r["completed"] and r["completion_time_s"] == pytest.approx(t[enter] - onset)
     m = r["targets"][0]
     assert m["resolved_s"] == pytest.approx(t[enter] + 0.5)
-    d = np.linalg.norm(p[150] - tgt["position_m"])
+    d = np.linalg.norm(p[i_on] - tgt["position_m"])
     assert m["id_bits"] == pytest.approx(math.log2(d / (2 * tgt["position_tol_m"]) + 1))
     assert r["throughput_bps"] == pytest.approx(m["id_bits"] / r["completion_time_s"])
     end = int(round(m["resolved_s"] / dt))
-    assert r["joint_travel_rad"] == pytest.approx(np.sum(np.abs(np.diff(q[150:end + 1], axis=0))))
+    assert r["joint_travel_rad"] == pytest.approx(np.sum(np.abs(np.diff(q[i_on:end + 1], axis=0))))
     assert r["overshoots"] == 0 and r["selector_switches"] == 0
-    assert r["time_per_type_s"] == {"TANGENTIAL": pytest.approx(m["resolved_s"] - 1.5)}
+    assert r["time_per_type_s"] == {"TANGENTIAL": pytest.approx(m["resolved_s"] - onset)}
     assert r["max_tilt_deg"] is None and "spilled" not in r
 
 
@@ -109,7 +112,7 @@ def test_a_trial_that_never_gets_there_fails_at_its_timeout():
     t = np.arange(2000) * 0.01
     r = M.trial_metrics(spec, t, q, None, armed_s=0.5)
     assert not r["completed"] and r["completion_time_s"] is None
-    assert r["targets"][0]["resolved_s"] == pytest.approx(1.5 + spec["timeout_s"])
+    assert r["targets"][0]["resolved_s"] == pytest.approx(0.5 + spec["go_s"] + spec["timeout_s"])
     assert r["max_tilt_deg"] == pytest.approx(0.0, abs=1e-6) and r["spilled"] is False
 
 

@@ -83,7 +83,8 @@ class Daemon:
     def __init__(self, config: Config, link_urls: list[str], *, operator_url: str = "",
                  record: bool | None = None, out_dir: str | Path | None = None, prefix: str | None = None,
                  rerun: str | None = None, clock: Clock | None = None, foxglove: str | None = None,
-                 foxglove_rate_hz: float = 30.0, metadata: dict[str, dict[str, str]] | None = None):
+                 foxglove_rate_hz: float = 30.0, metadata: dict[str, dict[str, str]] | None = None,
+                 recorder: str = "process"):
         from armbridge import synergy
         from armbridge.drivers.link import open_link
         from armbridge.drivers.motor_controller import EncoderCalibration, MotorController
@@ -154,9 +155,13 @@ class Daemon:
 
         self.recorder: Sink | None = None
         if self.record:
-            from armbridge.recorder import FLUSH_PERIOD_NS, ProcessRecorder, RecorderConfig
+            from armbridge.recorder import FLUSH_PERIOD_NS, ProcessRecorder, RecorderConfig, ThreadRecorder
+            if recorder not in ("process", "thread"):
+                raise ValueError(f"recorder must be 'process' or 'thread', got {recorder!r}")
             self._flush_period_ns = FLUSH_PERIOD_NS
-            self.recorder = ProcessRecorder(
+            # "thread" (armbridge evaluate, lockstep): no child process to start per run; the writing then
+            # shares the loop's GIL, which only a real-time run must avoid
+            self.recorder = (ProcessRecorder if recorder == "process" else ThreadRecorder)(
                 RecorderConfig(out_dir=Path(out_dir or rec_cfg.dir), prefix=prefix,
                                rotate_bytes=rec_cfg.rotate_bytes, rotate_seconds=rec_cfg.rotate_seconds,
                                queue_size=rec_cfg.queue_size, min_free_bytes=rec_cfg.min_free_bytes,

@@ -44,7 +44,7 @@ def trial_line(r: dict) -> str:
             f"eff={_f(r.get('path_efficiency'))} over={r.get('overshoots', '-')} "
             f"tp={_f(r.get('throughput_bps'))}bit/s dir={_f(r.get('direction_error_deg'), '.1f')}deg "
             f"tilt={_f(r.get('max_tilt_deg'), '.1f')}deg sw={r.get('selector_switches', '-')} "
-            f"travel={_f(r.get('joint_travel_rad'))}rad")
+            f"travel={_f(r.get('joint_travel_rad'))}rad" + (f" FAULT {'; '.join(r['faults'])}" if r.get("faults") else ""))
 
 
 COLUMNS = (("trials", "trials", "d"), ("completion_rate", "done", ".0%"), ("completion_time_s", "time s", ".2f"),
@@ -145,11 +145,14 @@ def cli(argv: list[str], prog: str = "armbridge evaluate") -> int:
     agg = aggregate(results)
     errors = [r for r in results if r.get("error")]
     summary = {"wall_s": wall, "trials": len(jobs), "jobs": args.jobs, "rate_hz": rate, "seed": args.seed,
-               "out": str(out), "errors": len(errors) + len(jobs) - len(results)}
+               "out": str(out), "errors": len(errors) + len(jobs) - len(results),
+               # trials re-run because a loaded host stalled them (armbridge.evaluate.runner.STALE_FAULTS)
+               "stall_retries": sum(r.get("stall_retries", 0) for r in results)}
     if args.json:
         print(json.dumps({"summary": summary, "aggregate": agg, "trials": results}, default=float))
     else:
-        print(f"\n{len(results)} trials in {wall:.1f} s wall ({args.jobs} job(s), {rate:g} Hz lockstep)")
+        print(f"\n{len(results)} trials in {wall:.1f} s wall ({args.jobs} job(s), {rate:g} Hz lockstep, "
+              f"{summary['stall_retries']} re-run after a host stall)")
         print("\n".join(aggregate_table(agg)))
         print()
         print("\n".join(ratio_table(agg)))

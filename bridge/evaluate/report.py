@@ -89,7 +89,8 @@ def write_report(path: Path, results: list[dict], agg: dict, summary: dict, argv
     files = make_plots(results, agg, out_dir, path.stem)
     md = ["# armbridge evaluation", "",
           f"`armbridge evaluate {shlex.join(argv)}`: {summary['trials']} trials in {summary['wall_s']:.0f} s wall, "
-          f"{summary['jobs']} job(s), {summary['rate_hz']:g} Hz lockstep; recordings in `{summary['out']}`. "
+          f"{summary['jobs']} job(s), {summary['rate_hz']:g} Hz lockstep, {summary.get('stall_retries', 0)} re-run "
+          f"after a host stall; recordings in `{summary['out']}`. "
           "Medians over trials (completion time: over completed trials); docs/evaluation.md defines every column.",
           "", *aggregate_table(agg), "", *ratio_table(agg), ""]
     for name, f in files.items():

@@ -29,8 +29,14 @@ RATE_HZ = 100.0   # joint-state (and transducer) rate of the evaluation: 10x few
 #: device time runs several times faster than the host's clock, so the staleness bounds (wall time) are
 #: what a loaded machine needs, and the arming hold is short in wall time (the patient holds neutral for
 #: half a second of device time before it presses ARM).
+#: /tf (3D view only; no figure reads it) at 10 Hz of host time instead of 50: at 50 its forward kinematics
+#: cost ~10 % of a lockstep trial's CPU.
 EVAL_DAEMON = {"stale_state_s": 0.5, "stale_transducer_s": 0.5, "heartbeat_timeout_s": 3.0,
-               "arm_neutral_hold_s": 0.02, "enable_timeout_s": 2.0, "realtime_priority": 0, "lock_memory": False}
+               "arm_neutral_hold_s": 0.02, "enable_timeout_s": 2.0, "realtime_priority": 0, "lock_memory": False,
+               "tf_rate_hz": 10.0}
+#: The recorder on a thread of the worker, not a child process: a lockstep trial has no deadline the
+#: shared GIL could miss, and a child process per trial costs ~0.2 s of start-up (a fresh interpreter).
+EVAL_RECORDER = "thread"
 #: The signal mapping of the evaluation: phi over the whole circle (u2 = +-1 is +-pi), so every wrist
 #: direction is reachable with u1 >= 0 (the default +-pi/2 cannot move the wrist back toward the body).
 EVAL_MAPPING = {"phi_range": math.pi, "max_age_s": 0.5}
@@ -97,9 +103,34 @@ def _fork_simulator(sim_config) -> tuple[int, str]:
     return pid, device
 
 
+#: A trial whose only faults are these wall-clock staleness verdicts is re-run (at most this many times):
+#: in lockstep nothing is late in device time, so such a fault says the machine paused the simulator or
+#: the daemon (a loaded host), not how the patient did. The same seed gives the same trial.
+STALE_FAULTS = ("stale joint state", "stale transducer data")
+STALE_RETRIES = 2
+
+
+def _stalled(result: dict) -> bool:
+    faults = result.get("faults") or []
+    return bool(faults) and all(f.startswith(STALE_FAULTS) for f in faults)
+
+
 def run_trial(job: TrialJob, out_dir: Path, config_path: str | None = None, rate_hz: float = RATE_HZ,
               wall_limit_s: float = 300.0) -> dict:
-    """One trial; its figures (from its recording), with `recording`, `wall_s`, `device_s` and `faults`."""
+    """One trial (re-run when a loaded machine stalled it: STALE_FAULTS); its figures, from its recording,
+    with `recording`, `wall_s`, `device_s`, `faults` and `stall_retries`."""
+    for attempt in range(STALE_RETRIES + 1):
+        r = _run_once(job, out_dir, config_path, rate_hz, wall_limit_s)
+        if not _stalled(r) or attempt == STALE_RETRIES:
+            r["stall_retries"] = attempt
+            return r
+        log.warning("%s: %s (a stalled host, not a result): run again", job.trial_id, "; ".join(r["faults"]))
+        for path in r["recording"]:
+            Path(path).unlink(missing_ok=True)
+    raise AssertionError("unreachable")
+
+
+def _run_once(job: TrialJob, out_dir: Path, config_path: str | None, rate_hz: float, wall_limit_s: float) -> dict:
     from armbridge.daemon import Daemon
     from armbridge.evaluate.metrics import EVALUATION_METADATA, session_metrics
     from armbridge.evaluate.tasks import trial_spec
@@ -116,7 +147,7 @@ def run_trial(job: TrialJob, out_dir: Path, config_path: str | None = None, rate
     try:
         meta = {EVALUATION_METADATA: {"trial": json.dumps(spec.to_dict()), "id": job.trial_id,
                                       "seed": str(job.seed), "task": job.task, "scheme": job.scheme}}
-        daemon = Daemon(cfg, [device], out_dir=out_dir, prefix=job.trial_id, metadata=meta)
+        daemon = Daemon(cfg, [device], out_dir=out_dir, prefix=job.trial_id, metadata=meta, recorder=EVAL_RECORDER)
         done = threading.Event()
 
         def watch():
@@ -171,6 +202,9 @@ def run_trials(jobs: list[TrialJob], out_dir: Path, n_jobs: int = 1, config_path
 
     synergy.warmup()      # compiled (or loaded) once, before the workers and simulators are forked
     dynamics.warmup()
+    # imported once here too: otherwise every forked worker imports the daemon, recorder and reader itself
+    import armbridge.daemon.loop, armbridge.evaluate.metrics, armbridge.evaluate.tasks  # noqa: F401, E401
+    import armbridge.offline.recording, armbridge.recorder  # noqa: F401, E401
     results: dict[str, dict] = {}
     if n_jobs <= 1:
         for k, job in enumerate(jobs, 1):

@@ -53,7 +53,7 @@ FITTS_AXES = ((0.0, 1.0, 0.0), (0.0, 0.0, 1.0))
 FITTS_REPEATS = 3   # movements counted per trial (A -> B, B -> A, A -> B)
 
 #: Trial timing (short trials, so that hundreds run in minutes; MiniVIE's TAC uses 2 s dwell, 45 s timeout).
-GO_S = 1.0   # s after arming
+GO_S = 0.5   # s after arming (> the reaction time: the patient sees the rig armed before the target)
 TAC_DWELL_S, TAC_TIMEOUT_S = 0.5, 15.0
 FEEDING_DWELL_S, FEEDING_TIMEOUT_S = 0.5, 15.0
 FITTS_DWELL_S, FITTS_TIMEOUT_S = 0.3, 10.0

@@ -1,0 +1,38 @@
+"""armbridge.evaluate.runner without a simulator: a trial stalled by a loaded host (only wall-clock
+staleness faults) is run again with its recording removed; any other fault is a result, kept."""
+
+from __future__ import annotations
+
+from armbridge.evaluate import runner
+from armbridge.evaluate.runner import TrialJob
+
+
+def _fake_runs(monkeypatch, tmp_path, fault_lists):
+    calls = []
+
+    def once(job, out_dir, config_path, rate_hz, wall_limit_s):
+        k = len(calls)
+        path = tmp_path / f"{job.trial_id}-{k}.mcap"
+        path.write_bytes(b"x")
+        calls.append(path)
+        return {"trial_id": job.trial_id, "faults": fault_lists[k], "recording": [str(path)]}
+
+    monkeypatch.setattr(runner, "_run_once", once)
+    return calls
+
+
+def test_a_stalled_trial_runs_again_and_its_recording_is_removed(monkeypatch, tmp_path):
+    calls = _fake_runs(monkeypatch, tmp_path, [["stale joint state (504 ms > 500 ms)"],
+                                               ["stale transducer data (0.6 s > 0.5 s)"], []])
+    r = runner.run_trial(TrialJob("tac", "synergy", 0, 1), tmp_path)
+    assert r["stall_retries"] == 2 and r["faults"] == [] and len(calls) == 3
+    assert [p.exists() for p in calls] == [False, False, True]
+
+
+def test_a_real_fault_is_a_result_and_retries_are_bounded(monkeypatch, tmp_path):
+    calls = _fake_runs(monkeypatch, tmp_path, [["stale joint state (504 ms > 500 ms)", "position limit"]])
+    r = runner.run_trial(TrialJob("tac", "synergy", 0, 1), tmp_path)
+    assert r["stall_retries"] == 0 and len(calls) == 1 and calls[0].exists()
+    calls = _fake_runs(monkeypatch, tmp_path, [["stale joint state (1 s)"]] * (runner.STALE_RETRIES + 1))
+    r = runner.run_trial(TrialJob("tac", "synergy", 1, 1), tmp_path)
+    assert r["stall_retries"] == runner.STALE_RETRIES and r["faults"] and calls[-1].exists()
