@@ -62,6 +62,10 @@ class DaemonConfig:
     device_time_jump_s: float = _f(0.05, unit="s", min=0.001, max=10.0,
                                    doc="a device time running ahead of the host clock by more than this "
                                        "is a jump: the frame is not fresh")
+    device_clock_drift_ppm: float = _f(200.0, unit="ppm", min=0.0, max=900000.0,
+                                       doc="how much slower than the host's clock a device clock may run "
+                                           "before its samples count as ageing (the staleness bounds); a "
+                                           "lockstep simulator on a loaded host runs slower than real time")
     stream_restart_frames: int = _f(5, min=2, max=1000,
                                     doc="consecutive self-consistent frames after an anomaly that start a "
                                         "new stream baseline (a rebooted device); FAULT while ACTIVE")

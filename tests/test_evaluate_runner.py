@@ -36,3 +36,22 @@ def test_a_real_fault_is_a_result_and_retries_are_bounded(monkeypatch, tmp_path)
     calls = _fake_runs(monkeypatch, tmp_path, [["stale joint state (1 s)"]] * (runner.STALE_RETRIES + 1))
     r = runner.run_trial(TrialJob("tac", "synergy", 1, 1), tmp_path)
     assert r["stall_retries"] == runner.STALE_RETRIES and r["faults"] and calls[-1].exists()
+
+
+def test_a_lockstep_stream_slower_than_real_time_does_not_age_under_the_evaluation_config():
+    """A loaded host runs lockstep at 0.6x real time: with the daemon's default drift allowance the joint
+    state ages past the evaluation's 0.5 s bound within seconds (the stall faults seen at load 7); with
+    the evaluation's it stays young, and a stopped stream still ages by its arrival time."""
+    from armbridge.daemon.monitor import FRESH, StreamFreshness
+
+    cfg = runner.eval_config("synergy").daemon
+    ages = {}
+    for ppm in (200.0, cfg.device_clock_drift_ppm):
+        f = StreamFreshness("joint state", drift_ppm=ppm)
+        for k in range(300):   # 3 s of device time over 5 s of host time
+            assert f.judge(k, k * 10_000_000, int(k * 16.7e6)) == FRESH
+        now = int(299 * 16.7e6)
+        ages[ppm] = (f.age_s(now), f.age_s(now + int(3e9)))
+    assert ages[200.0][0] > cfg.stale_state_s
+    young, stopped = ages[cfg.device_clock_drift_ppm]
+    assert young < 0.05 and stopped >= 3.0

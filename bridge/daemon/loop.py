@@ -131,7 +131,8 @@ class Daemon:
             vel_max=tuple(lim.vel_max for lim in lims), position_tolerance_rad=dc.position_tolerance_rad,
             velocity_factor=dc.velocity_tolerance_factor, direction_window_s=dc.direction_window_s,
             direction_min_rad=dc.direction_min_rad), fault_bits=_JOINT_FAULT_BITS)
-        fresh = dict(max_jump_s=dc.device_time_jump_s, restart_frames=dc.stream_restart_frames)
+        fresh = dict(max_jump_s=dc.device_time_jump_s, restart_frames=dc.stream_restart_frames,
+                     drift_ppm=dc.device_clock_drift_ppm)
         self.fresh_state = StreamFreshness("joint state", persist_s=dc.stale_state_s, **fresh)
         self.fresh_sample = StreamFreshness("transducer", persist_s=dc.stale_transducer_s, **fresh)
         self.drive = DriveGuard(confirm_s=dc.disable_confirm_s)

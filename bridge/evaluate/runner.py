@@ -33,7 +33,10 @@ RATE_HZ = 100.0   # joint-state (and transducer) rate of the evaluation: 10x few
 #: cost ~10 % of a lockstep trial's CPU.
 EVAL_DAEMON = {"stale_state_s": 0.5, "stale_transducer_s": 0.5, "heartbeat_timeout_s": 3.0,
                "arm_neutral_hold_s": 0.02, "enable_timeout_s": 2.0, "realtime_priority": 0, "lock_memory": False,
-               "tf_rate_hz": 10.0}
+               "tf_rate_hz": 10.0, "device_clock_drift_ppm": 800000.0}
+#: device_clock_drift_ppm: a loaded host runs the lockstep trial slower than real time (0.6x measured at a
+#: load average of 7 on 2 cores), which the freshness monitor would otherwise take for growing delay and
+#: fault after 0.5 s of accumulated lag; at 800000 ppm a stopped simulator is still stale after 5 x 0.5 s.
 #: The recorder on a thread of the worker, not a child process: a lockstep trial has no deadline the
 #: shared GIL could miss, and a child process per trial costs ~0.2 s of start-up (a fresh interpreter).
 EVAL_RECORDER = "thread"
