@@ -19,10 +19,13 @@ so the patient knows when to go on; the host recomputes it from the recording
 (armbridge.offline.evaluation), which is what the figures come from.
 
 How it drives each scheme (the host's armbridge.synergy.schemes):
-- synergy: TAC: first (TRANSLATORY: the hand keeps its world direction) to a point `approach_m` back from
-  the target along the target's hand direction, then (TANGENTIAL: the hand turns to the wrist velocity)
-  along that direction into it, slowly at the end, so the hand arrives pointing the right way; a hand
-  still off by more than 0.9 x the tolerance: back out a few centimetres (TRANSLATORY) and in again.
+- synergy: TAC, as the paper's movement types intend: first orient (TANGENTIAL: the hand turns to the
+  wrist velocity, so the wrist runs along the target's hand direction as far as the hand has to turn,
+  blend_per_m), then carry the hand to the target in TRANSLATORY (it keeps that world direction); off
+  again by 0.9 x the tolerance: orient again. Stopped by the hand's range (the wrist gets nowhere for a
+  second) the other way round: TRANSLATORY to a point `approach_m` back from the target along its
+  direction, then TANGENTIAL along it into the target, slowly at the end; a hand still off by more than
+  0.9 x the tolerance there: back out a few centimetres (TRANSLATORY) and in again.
   Feeding and Fitts in TRANSLATORY.
   The wrist velocity is asked for directly: (phi, theta) = the direction, u1 = the speed.
 - c0: the same wrist-velocity commands; the hand is fixed to the arm, so its direction is whatever the
@@ -297,11 +300,12 @@ class Patient:
         self._press_bit = 0
         self._next_press_s = params.arm_at_s
         self.enabled_at: float | None = None
-        self._phase = "via"              # TAC synergy: via -> final -> settle
+        self._phase = "orient"           # TAC synergy: orient -> translate; stuck: via -> final (-> back)
         self._phase_target = -1
         self._finished_at: float | None = None
         self._stopped = False
         self.switches = 0
+        self.fallbacks = 0               # TAC synergy: orient-then-translate stuck, the run-in way taken
         self._progress: deque = deque()  # (t, perceived wrist) at plans: is the wrist getting anywhere?
         self._unstick_until = -1.0
         self._back_to = 0.0
@@ -402,7 +406,7 @@ class Patient:
             if t_s < self._unstick_until:
                 goal = int(FIXED_HAND)
             else:
-                goal = int(TANGENTIAL if s.task == "tac" and self._phase == "final" else TRANSLATORY)
+                goal = int(TANGENTIAL if s.task == "tac" and self._phase in ("orient", "final") else TRANSLATORY)
         else:
             if self.selector == int(STOP):
                 goal = 1
@@ -438,13 +442,19 @@ class Patient:
         p, s = self.p, self.spec
         m = p.inside_margin
         if s.scheme == "synergy" and self.u_cmd[0] > 0 and self._stuck(self._next_plan_s, pos):
-            if self._phase in ("via", "final"):
+            if self._phase in ("orient", "translate"):
+                self._phase = "via"             # the hand's range stops this way: the run-in way instead
+                self.fallbacks += 1
+            elif self._phase in ("via", "final"):
                 self._start_back(tgt, pos, h)   # out along the direction in TRANSLATORY; in again: a fresh branch
             else:
                 self._unstick_until = self._next_plan_s + 1.0
         if self._phase_target != self.monitor.index:
             self._phase_target = self.monitor.index
-            self._phase = "via" if (s.scheme == "synergy" and s.task == "tac" and tgt.direction) else "direct"
+            self._phase = "orient" if (s.scheme == "synergy" and s.task == "tac" and tgt.direction) else "direct"
+        if self._phase in ("orient", "translate"):
+            self._orient_then_translate(tgt, pos, h)
+            return
         if self._phase in ("via", "final", "back"):
             d = tgt.direction
             if self._phase == "via":
@@ -484,6 +494,28 @@ class Patient:
             self.u_cmd = (0.0, 0.0, 0.0)
             return
         self.u_cmd = self._u_for_velocity(self._velocity(e, tgt.position_tol_m))
+
+    def _orient_then_translate(self, tgt: Target, pos, h) -> None:
+        """TAC in synergy as the paper's movement types intend: first orient (TANGENTIAL: the hand turns
+        to the wrist's velocity, its offset shrinking by blend_per_m per metre, so the wrist runs along the
+        target's direction as far as the hand still has to turn), then carry the hand to the target in
+        TRANSLATORY (it keeps the world direction it has). Off again by 0.9 x the tolerance: orient again."""
+        p, d, m = self.p, tgt.direction, self.p.inside_margin
+        off = angle_between(h, d)
+        if self._phase == "orient":
+            if off < 0.5 * m * tgt.direction_tol_rad:
+                self._phase = "translate"   # _choose_mode moves the selector; nothing moves meanwhile
+                self.u_cmd = (0.0, 0.0, 0.0)
+            else:
+                self.u_cmd = self._u_along(d, self._speed(off / self.spec.blend_per_m + 0.02))
+            return
+        if off > 0.9 * tgt.direction_tol_rad:
+            self._phase = "orient"
+            self.u_cmd = (0.0, 0.0, 0.0)
+            return
+        e = _sub(tgt.position_m, pos)
+        self.u_cmd = (0.0, 0.0, 0.0) if _norm(e) < m * tgt.position_tol_m else \
+            self._u_for_velocity(self._velocity(e, tgt.position_tol_m))
 
     def _run_in(self, h, d) -> float:
         """How far from the target the run in TANGENTIAL starts: the hand turns toward the wrist velocity by

@@ -16,7 +16,7 @@ from armbridge.synergy import geometry as G
 from tests.test_patient import _Ctl, _spec, _target
 
 
-def _closed_loop(scheme, task="tac", seconds=20.0, **kw):
+def _closed_loop(scheme, task="tac", seconds=20.0, trace=None, **kw):
     """The patient against the host's scheme and an ideal arm that follows every set-point (100 Hz)."""
     cfg = SynergyConfig.default()
     cfg = replace(cfg, scheme=scheme, mapping=replace(cfg.mapping, phi_range=math.pi))
@@ -29,6 +29,8 @@ def _closed_loop(scheme, task="tac", seconds=20.0, **kw):
     for k in range(int(seconds / dt)):
         t = k * dt
         m = board.sample(t, int(t * 1e6))
+        if trace is not None:
+            trace.append((t, int(m.selector), q.copy()))
         active = board.patient.enabled_at is not None and not m.buttons & P.STOP_BUTTON
         inp = SynergyInputs(dt_s=dt if k else 0.0, q_measured=tuple(q.tolist()), raw_channels=tuple(
             float(c) for c in m.channels), sample_age_s=0.0, selector=int(m.selector), active=bool(active))
@@ -53,3 +55,20 @@ def test_with_c0_the_wrist_arrives_but_the_hand_cannot_be_turned():
     tgt = _target()
     assert np.linalg.norm(G.wrist_position(q) - tgt.position_m) < tgt.position_tol_m
     assert patient.monitor.results == [(False, pytest.approx(16.0))]   # timed out: direction never within 10 deg
+
+
+def test_synergy_orients_the_hand_first_then_translates_it():
+    """Reach and orient in synergy as the movement types intend: TANGENTIAL until the hand points along
+    the target's direction, then TRANSLATORY (the hand keeps it) to the target; no fallback needed."""
+    trace = []
+    patient, _ = _closed_loop("synergy", trace=trace)
+    assert patient.monitor.results[0][0] and patient.fallbacks == 0
+    tgt = _target()
+    types = [sel for _, sel, _ in trace if sel in (int(P.TANGENTIAL), int(P.TRANSLATORY))]
+    assert types[0] == int(P.TANGENTIAL) and int(P.TRANSLATORY) in types
+    q_switch = next(q for _, sel, q in trace if sel == int(P.TRANSLATORY))
+    h = G.hand_direction(q_switch)
+    assert math.acos(min(1.0, float(np.dot(h, tgt.direction)))) < tgt.direction_tol_rad
+    d0 = np.linalg.norm(G.wrist_position(np.array(trace[0][2])) - tgt.position_m)
+    assert np.linalg.norm(G.wrist_position(q_switch) - tgt.position_m) > tgt.position_tol_m  # translating was left to do
+    assert d0 > tgt.position_tol_m
