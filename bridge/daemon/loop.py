@@ -85,7 +85,7 @@ class Daemon:
                  record: bool | None = None, out_dir: str | Path | None = None, prefix: str | None = None,
                  rerun: str | None = None, clock: Clock | None = None, foxglove: str | None = None,
                  foxglove_rate_hz: float = 30.0, metadata: dict[str, dict[str, str]] | None = None,
-                 scene: dict | None = None):
+                 scene: dict | None = None, recorder: str = "process"):
         from armbridge import synergy
         from armbridge.drivers.link import open_link
         from armbridge.drivers.motor_controller import EncoderCalibration, MotorController
@@ -132,7 +132,8 @@ class Daemon:
             vel_max=tuple(lim.vel_max for lim in lims), position_tolerance_rad=dc.position_tolerance_rad,
             velocity_factor=dc.velocity_tolerance_factor, direction_window_s=dc.direction_window_s,
             direction_min_rad=dc.direction_min_rad), fault_bits=_JOINT_FAULT_BITS)
-        fresh = dict(max_jump_s=dc.device_time_jump_s, restart_frames=dc.stream_restart_frames)
+        fresh = dict(max_jump_s=dc.device_time_jump_s, restart_frames=dc.stream_restart_frames,
+                     drift_ppm=dc.device_clock_drift_ppm)
         self.fresh_state = StreamFreshness("joint state", persist_s=dc.stale_state_s, **fresh)
         self.fresh_sample = StreamFreshness("transducer", persist_s=dc.stale_transducer_s, **fresh)
         self.drive = DriveGuard(confirm_s=dc.disable_confirm_s)
@@ -161,9 +162,13 @@ class Daemon:
             metadata = {**(metadata or {}), topics.METADATA_SCENE: {"scene": json.dumps(scene)}}
         self.recorder: Sink | None = None
         if self.record:
-            from armbridge.recorder import FLUSH_PERIOD_NS, ProcessRecorder, RecorderConfig
+            from armbridge.recorder import FLUSH_PERIOD_NS, ProcessRecorder, RecorderConfig, ThreadRecorder
+            if recorder not in ("process", "thread"):
+                raise ValueError(f"recorder must be 'process' or 'thread', got {recorder!r}")
             self._flush_period_ns = FLUSH_PERIOD_NS
-            self.recorder = ProcessRecorder(
+            # "thread" (armbridge evaluate, lockstep): no child process to start per run; the writing then
+            # shares the loop's GIL, which only a real-time run must avoid
+            self.recorder = (ProcessRecorder if recorder == "process" else ThreadRecorder)(
                 RecorderConfig(out_dir=Path(out_dir or rec_cfg.dir), prefix=prefix,
                                rotate_bytes=rec_cfg.rotate_bytes, rotate_seconds=rec_cfg.rotate_seconds,
                                queue_size=rec_cfg.queue_size, min_free_bytes=rec_cfg.min_free_bytes,
