@@ -45,7 +45,12 @@ EVAL_RECORDER = "thread"
 EVAL_MAPPING = {"phi_range": math.pi, "max_age_s": 0.5}
 
 
-def eval_config(scheme: str, base_path: str | None = None):
+#: /tf (and with a scene /scene/cup, the cup's tilt) at the daemon's usual rate when a scene is recorded:
+#: there the recording is looked at, and the tilt's peak must be in it
+SCENE_TF_RATE_HZ = 50.0
+
+
+def eval_config(scheme: str, base_path: str | None = None, scene: bool = False):
     """The daemon configuration of a trial: `base_path` (or the built-in defaults) with the scheme, the
     evaluation's mapping and the lockstep relaxations above."""
     import tomllib
@@ -56,6 +61,8 @@ def eval_config(scheme: str, base_path: str | None = None):
     if base_path:
         data = tomllib.loads(Path(base_path).read_text(encoding="utf-8"))
     data.setdefault("daemon", {}).update(EVAL_DAEMON)
+    if scene:
+        data["daemon"]["tf_rate_hz"] = SCENE_TF_RATE_HZ
     syn = data.setdefault("synergy", {})
     syn["scheme"] = scheme
     syn.setdefault("mapping", {}).update(EVAL_MAPPING)
@@ -155,7 +162,7 @@ def _run_once(job: TrialJob, out_dir: Path, config_path: str | None, rate_hz: fl
     from armbridge.offline.recording import load_session
     from armbridge import topics
 
-    cfg = eval_config(job.scheme, config_path)
+    cfg = eval_config(job.scheme, config_path, scene=scene)
     spec = trial_spec(job.task, job.scheme, job.index, cfg.synergy)
     trial_ns = int((spec.go_s + spec.timeout_s * len(spec.targets) + 3.0) * 1e9)
     sc = trial_scene(spec) if scene else None
