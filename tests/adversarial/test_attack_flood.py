@@ -72,20 +72,25 @@ def test_arm_link_flood_of_garbage_and_foreign_frames_is_survived(tmp_path):
     and 40 kB/s on top of the real stream, within a 921600-baud line's budget. The daemon stays ACTIVE,
     answers the states, records every real frame."""
     rng = random.Random(11)
+    mav_src = (1, 77)
+    # built before the session: the harness shares the daemon's process (and its GIL) and must not spend
+    # the attack's second packing frames; the injecting thread only hands them to the relay
+    batches = []
+    for k in range(200):
+        junk = bytes(rng.randrange(256) for _ in range(200))
+        frames = [junk] + [pack_as(armlink.MAVLink_param_request_list_message(*DAEMON), mav_src, k + i)
+                           for i in range(8)]
+        frames += [raw_frame(60000 + i, bytes(rng.randrange(256) for _ in range(30)), mav_src) for i in range(4)]
+        frames += [pack_as(armlink.MAVLink_heartbeat_message(18, 8, 0, 0, 4, 3), mav_src, k) for _ in range(4)]
+        batches.append(frames)
 
     def flood(c):
         def run():
-            mav_src = (1, 77)
             end = time.monotonic() + 1.0
-            k = 0
-            while time.monotonic() < end:
-                junk = bytes(rng.randrange(256) for _ in range(200))
-                frames = [junk] + [pack_as(armlink.MAVLink_param_request_list_message(*DAEMON), mav_src, k + i)
-                                   for i in range(8)]
-                frames += [raw_frame(60000 + i, bytes(rng.randrange(256) for _ in range(30)), mav_src) for i in range(4)]
-                frames += [pack_as(armlink.MAVLink_heartbeat_message(18, 8, 0, 0, 4, 3), mav_src, k) for _ in range(4)]
+            for frames in batches:
+                if time.monotonic() >= end:
+                    break
                 c.relay.inject(TO_DAEMON, frames, "flood")
-                k += 1
                 time.sleep(0.005)
         threading.Thread(target=run, daemon=True).start()
     s = run_attack(tmp_path, actions=[(T0, "flood", flood)])
