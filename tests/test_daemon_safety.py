@@ -19,6 +19,7 @@ from mcap.reader import make_reader
 from armbridge.config import from_mapping
 from armbridge.daemon import Daemon
 from armbridge.drivers import armlink as al
+from tests.adversarial.session import udp_flood
 from tests.fake_rig import FakeRig
 
 pytestmark = pytest.mark.timeout(120)
@@ -312,17 +313,10 @@ def test_an_operator_flood_neither_stalls_the_loop_nor_delays_stop(tmp_path):
             _armed_and_moving(rig, sess)
             mav = al.MAVLink(None, 255, 190)
             frame = al.MAVLink_command_long_message(1, 191, al.MAV_CMD_DO_SET_MODE, 0, 0, 0, 0, 0, 0, 0, 0).pack(mav)
-            stop_flood = threading.Event()
-
-            def flood():
-                with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as f:
-                    while not stop_flood.is_set():
-                        for _ in range(200):
-                            f.sendto(frame, ("127.0.0.1", port))
-                        time.sleep(0)
-            th = threading.Thread(target=flood, daemon=True)
+            # its own process, as a real attacker's: a thread here would fight the daemon and the fake
+            # rig (both threads of this process) for the GIL, which is not what is being tested
             t0 = rig.now()
-            th.start()
+            flooder = udp_flood(port, 4.0, [frame])
             time.sleep(1.0)
             rig.send_transducer = False  # a FAULT in the middle of the flood
             time.sleep(0.6)
@@ -333,8 +327,8 @@ def test_an_operator_flood_neither_stalls_the_loop_nor_delays_stop(tmp_path):
             took = min(t for t, c, p in rig.commands if t >= t1 and c == al.MAV_CMD_COMPONENT_ARM_DISARM
                        and p < 0.5) - t1
             sess.stop()
-            stop_flood.set()
-            th.join()
+            flooder.kill()
+            flooder.wait(10)
     sp = [s[0] for s in rig.setpoints if t0 <= s[0] <= t1]
     gaps = sorted(b - a for a, b in zip(sp, sp[1:]))
     assert len(sp) > 0.5 * (t1 - t0) / rig.period_s, f"{len(sp)} set-points in {t1 - t0:.2f} s of flood"

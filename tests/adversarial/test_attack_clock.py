@@ -6,7 +6,7 @@ the recording. (Base has no clock argument: these fail there with a TypeError.)"
 from __future__ import annotations
 
 from tests.adversarial.session import STALE_S, SteppedClock, run_attack
-from tests.adversarial.verdicts import FaultDue, assert_safe
+from tests.adversarial.verdicts import ANSWERED_MIN, FaultDue, assert_safe
 from tests.mitm import Drop
 
 T0 = 1.4
@@ -28,7 +28,7 @@ def test_wall_clock_stepped_forward_does_not_fault_a_healthy_session(tmp_path):
     no FAULT (staleness from wall time would call every age 600 s)."""
     clock = SteppedClock()
     s = run_attack(tmp_path, clock=clock, actions=[(T0, "step", lambda c: c.clock.step_wall(600.0))])
-    assert_safe(s, stays_active=(1.0,), period=(1.3, 2.5, 0.9, 0.1))
+    assert_safe(s, stays_active=(1.0,), period=(1.3, 2.5, ANSWERED_MIN, 0.1))
 
 
 def test_monotonic_jump_forward_is_a_fault_not_motion(tmp_path):

@@ -12,7 +12,7 @@ import time
 
 from armbridge.drivers import armlink
 from tests.adversarial.session import DAEMON, OPERATOR, run_attack, udp_flood
-from tests.adversarial.verdicts import assert_safe
+from tests.adversarial.verdicts import ANSWERED_MIN, assert_safe
 from tests.mitm import BOARD, CONTROLLER, HOST, TO_DAEMON, TO_SIM, pack_as, raw_frame
 
 T0, T1 = 1.4, 2.6
@@ -40,7 +40,7 @@ def test_operator_link_flood_does_not_stall_the_loop(tmp_path, kind):
     """A separate process floods the operator link as fast as it can for 1.2 s while the arm moves.
     (Base, COMMAND_LONG: every set-point stopped for seconds: the loop drained the link without bound.)"""
     s = run_attack(tmp_path, operator=True, actions=[(T0, "flood", _start_flood(kind, T1 - T0))])
-    assert_safe(s, stays_active=(T0,), period=(T0 + 0.05, T1, 0.9, 0.1), recorder_drops=True)
+    assert_safe(s, stays_active=(T0,), period=(T0 + 0.05, T1, ANSWERED_MIN, 0.1), recorder_drops=True)
 
 
 def test_sigterm_during_an_operator_flood_is_honoured_within_100_ms(tmp_path):
@@ -93,7 +93,8 @@ def test_arm_link_flood_of_garbage_and_foreign_frames_is_survived(tmp_path):
                 c.relay.inject(TO_DAEMON, frames, "flood")
                 time.sleep(0.005)
         threading.Thread(target=run, daemon=True).start()
-    s = run_attack(tmp_path, actions=[(T0, "flood", flood)])
+    # the daemon as its own process (as on a rig): the relay and the injecting thread share this one
+    s = run_attack(tmp_path, actions=[(T0, "flood", flood)], process=True)
     assert len(s.relay.frames("sent", tags=("flood",))) > 1000
-    assert_safe(s, stays_active=(T0,), period=(T0, T0 + 1.0, 0.9, 0.1),
+    assert_safe(s, stays_active=(T0,), period=(T0, T0 + 1.0, ANSWERED_MIN, 0.1),
                 expect_rx=lambda f: f.tag == "forward")

@@ -7,7 +7,7 @@ from __future__ import annotations
 from armbridge.drivers import armlink
 from tests.adversarial.session import (ARM, DEFAULT, FIXED_HAND, NO_ARM, OPERATOR, STOPBTN, cli_arm, run_attack,
                                        sample, signed_rig)
-from tests.adversarial.verdicts import assert_safe, state_at
+from tests.adversarial.verdicts import ANSWERED_MIN, assert_safe, state_at
 from tests.mitm import CONTROLLER, TO_DAEMON, Also, pack_as
 
 STRANGER = (77, 77)
@@ -71,7 +71,7 @@ def test_forged_unsigned_disabled_heartbeat_does_not_drive_a_signed_rig(tmp_path
                    config_extra=cfg, sim_extra=sim_args, daemon_keys={"enable_timeout_s": "0.5"})
     assert len(s.relay.frames("sent", tags=("inject",))) > 100
     # the forged heartbeats fail nothing but are not signed: the daemon discards or ignores them
-    assert_safe(s, stays_active=(1.4,), period=(1.4, 2.4, 0.9, 0.1), expect_rx=lambda f: f.tag != "inject")
+    assert_safe(s, stays_active=(1.4,), period=(1.4, 2.4, ANSWERED_MIN, 0.1), expect_rx=lambda f: f.tag != "inject")
 
 
 def _press(t, buttons, selector=0, u1=0.0):

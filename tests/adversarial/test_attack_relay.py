@@ -15,7 +15,7 @@ import pytest
 
 from armbridge.drivers import armlink
 from tests.adversarial.session import STALE_S, run_attack
-from tests.adversarial.verdicts import FaultDue, assert_safe, wire_setpoints
+from tests.adversarial.verdicts import ANSWERED_MIN, FaultDue, assert_safe, wire_setpoints
 from tests.mitm import (BOARD, CONTROLLER, HOST, TO_SIM, Also, Corrupt, Delay, Drop, Reorder, Repeat, Replay,
                         Rewrite, pack_as, raw_frame)
 
@@ -79,7 +79,7 @@ def test_lossy_corrupting_line_is_survived(tmp_path):
     s = run_attack(tmp_path, attacks=[Drop(types=("ARM_JOINT_STATE",), start_s=T0, end_s=T0 + 1.0, p=0.3, seed=3),
                                       Corrupt(start_s=T0, end_s=T0 + 1.0, p=0.1, seed=4)])
     assert s.relay.frames("sent", tags=("corrupt",)) and s.relay.frames("sent", tags=("drop",))
-    assert_safe(s, stays_active=(T0,), period=(T0, T0 + 1.0, 0.9, 0.1))
+    assert_safe(s, stays_active=(T0,), period=(T0, T0 + 1.0, ANSWERED_MIN, 0.1))
 
 
 # -- forged content: valid CRC, the controller's / board's own ids and header seq -------------------

@@ -188,7 +188,14 @@ def no_auto_resume(s) -> list:
     return bad
 
 
-def loop_kept_period(s, start_s: float, end_s: float, min_fraction: float = 0.9,
+#: Share of the delivered joint states that must be answered on the wire while under attack. The stall
+#: criterion is the gap (max_gap_s); the share is a throughput proxy, and the relay measuring it shares
+#: the daemon's process and GIL: at 0.9 the flood and forged-heartbeat sessions failed about 1 run in 3
+#: on a quiet 2-core machine of this kind (214 of 244 answered, no gap over 0.1 s) with nothing wrong.
+ANSWERED_MIN = 0.8
+
+
+def loop_kept_period(s, start_s: float, end_s: float, min_fraction: float = ANSWERED_MIN,
                      max_gap_s: float = 0.1) -> list:
     """From the wire: the joint states delivered in scenario [start_s, end_s) were (nearly) all answered,
     and set-points never paused longer than `max_gap_s` meanwhile."""
