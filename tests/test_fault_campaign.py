@@ -18,7 +18,10 @@ _spec.loader.exec_module(fc)
 
 
 def _run(tmp_path, faults):
-    r = fc.run_one(faults, tmp_path / "run", seed=7, duration_s=4.0)
+    # the daemon's --duration is wall time, the faults' times device time: the run lasts until 1.5 s
+    # after the last fault (a loaded machine's lockstep runs near real time; a drop at 4.34 s with a 4 s
+    # run ended before the daemon could see the silence, seed 3 on CI)
+    r = fc.run_one(faults, tmp_path / "run", seed=7, duration_s=max(4.0, max(f.t_s for f in faults) + 1.5))
     assert r.applied, r.violations
     return r
 
