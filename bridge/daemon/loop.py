@@ -161,6 +161,7 @@ class Daemon:
         if scene is not None:
             metadata = {**(metadata or {}), topics.METADATA_SCENE: {"scene": json.dumps(scene)}}
         self.recorder: Sink | None = None
+        self._flush_period_ns = 0
         if self.record:
             from armbridge.recorder import FLUSH_PERIOD_NS, ProcessRecorder, RecorderConfig, ThreadRecorder
             if recorder not in ("process", "thread"):
@@ -193,7 +194,6 @@ class Daemon:
             from armbridge.live.feed import Tee
             from armbridge.live.foxglove_server import FoxgloveLive
             self.recorder = Tee(self.recorder, FoxgloveLive(foxglove, rate_hz=foxglove_rate_hz))
-            self._flush_period_ns = getattr(self, "_flush_period_ns", 0)
 
         # per-tick memory
         self._seq = 0
