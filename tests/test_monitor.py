@@ -70,6 +70,35 @@ def test_a_relay_that_starts_holding_frames_back_makes_them_old():
     assert f.age_s(now) == pytest.approx(0.150, abs=1e-3)
 
 
+def test_a_late_sample_then_a_device_gap_is_not_a_jump():
+    """A host or relay stall delays one state by 80 ms; the device then pauses 100 ms (its own stall,
+    periods skipped) and the next state arrives promptly. Its device time advanced 80 ms more than the
+    host clock since the late one, but it was not taken after it arrived: fresh, and so is the stream
+    after it (judged against the late sample alone, every later one was a "jump" until the stream
+    "restarted", which faults an ACTIVE rig)."""
+    f = StreamFreshness("s", max_jump_s=0.05, restart_frames=5)
+    frames = _stream(50)
+    for s, d, h in frames:
+        assert f.judge(s, d, h) == FRESH
+    s, d, h = frames[-1]
+    assert f.judge(s + 1, d + P, h + P + 80 * MS) == FRESH           # late by 80 ms
+    after = _stream(20, seq0=s + 2, dev0=d + P + 100 * MS, host0=h + P + 100 * MS)
+    assert [f.judge(*x) for x in after] == [FRESH] * 20
+    assert f.counts[RESTART] == 0 and f.rejected == 0
+    assert f.age_s(after[-1][2]) == pytest.approx(0.0, abs=1e-4)
+
+
+def test_a_device_clock_ahead_of_its_arrival_is_a_jump_even_after_a_late_sample():
+    """The lenient reference (the smallest latency seen) still catches a forged time: 60 ms ahead of
+    where the stream's own history puts it."""
+    f = StreamFreshness("s", max_jump_s=0.05)
+    for x in _stream(50):
+        f.judge(*x)
+    s, d, h = x
+    assert f.judge(s + 1, d + P + 60 * MS, h + P) == TIME_JUMP
+    assert f.judge(s + 1, d + P + 40 * MS, h + P) == FRESH
+
+
 def test_a_slow_device_clock_is_not_taken_for_growing_delay():
     """A device crystal 100 ppm slow over ten minutes: within the drift allowance, no false age."""
     f = StreamFreshness("s", drift_ppm=200)

@@ -42,7 +42,7 @@ class StreamFreshness:
     """Freshness of one device stream (ARM_JOINT_STATE or ARM_TRANSDUCER) by content.
 
     A sample is fresh only if its seq advanced (mod 2**32, by less than half the range) and its device
-    time moved forward, by no more than the host's clock did plus `max_jump_s`. The host-device
+    time moved forward, to no later than `max_jump_s` after its arrival on the host clock. The host-device
     clock offset is tracked as the smallest latency seen (the largest device-minus-host time), allowed
     to decay by `drift_ppm` so a device clock running slow is not taken for growing delay. The age of
     the newest fresh sample is measured from when its device time says it was taken, mapped onto the
@@ -85,7 +85,7 @@ class StreamFreshness:
         if self.last_seq is None:
             return True
         return self._anomaly(int(seq), int(dev_ns), int(host_ns), self.last_seq, self.last_dev_ns,
-                             self.last_fresh_host_ns) == FRESH
+                             self.last_fresh_host_ns, self._offset_ns) == FRESH
 
     def persistent_s(self, now_host_ns: int) -> float:
         """How long anomalies have kept recurring (no clean gap of persist_s between them), 0 if they
@@ -100,7 +100,8 @@ class StreamFreshness:
         if self.last_seq is None:
             self._accept(seq, dev_ns, host_ns, reset_offset=True)
             return FRESH
-        verdict = self._anomaly(seq, dev_ns, host_ns, self.last_seq, self.last_dev_ns, self.last_fresh_host_ns)
+        verdict = self._anomaly(seq, dev_ns, host_ns, self.last_seq, self.last_dev_ns, self.last_fresh_host_ns,
+                                self._offset_ns)
         if verdict == FRESH:
             self._cand.clear()
             self._accept(seq, dev_ns, host_ns)
@@ -117,7 +118,7 @@ class StreamFreshness:
             return RESTART
         return verdict
 
-    def _anomaly(self, seq, dev_ns, host_ns, prev_seq, prev_dev, prev_host) -> str:
+    def _anomaly(self, seq, dev_ns, host_ns, prev_seq, prev_dev, prev_host, offset_ns=None) -> str:
         d = (seq - prev_seq) % _U32
         if d == 0:
             return REPEAT
@@ -127,9 +128,19 @@ class StreamFreshness:
             return TIME_FROZEN
         if dev_ns < prev_dev:
             return TIME_BACK
-        # device time may not advance further than host time did since the previous sample (a backlog
-        # read at once advances it less, a gap the same): beyond max_jump_s it jumped
-        if (dev_ns - prev_dev) - (host_ns - prev_host) > self.max_jump_s * 1e9:
+        if offset_ns is None:
+            # a candidate stream has no history: device time may not advance further than host time did
+            # since its previous sample, plus max_jump_s
+            ahead = (dev_ns - prev_dev) - (host_ns - prev_host)
+        else:
+            # the established stream: the sample may not claim to have been taken more than max_jump_s
+            # after it arrived, on the smallest latency seen so far (the offset; a device clock running
+            # fast by up to drift_ppm since then is allowed for). Not judged against the previous
+            # sample alone: that one may have arrived late (a host or relay stall), and a prompt sample
+            # after a device-side gap would then look like a jump, and every one after it, until the
+            # stream "restarted" and faulted a healthy rig.
+            ahead = (dev_ns - host_ns) - offset_ns - int((host_ns - self._offset_host_ns) * self.drift_ppm * 1e-6)
+        if ahead > self.max_jump_s * 1e9:
             return TIME_JUMP
         return FRESH
 
