@@ -95,7 +95,10 @@ def test_the_page_follows_the_daemon_arms_stops_refuses_survives_a_restart_and_o
     result = page.text_content("#command-result")
     assert "ARM refused: TEMPORARILY_REJECTED" in result and "refused" in result.split("—", 1)[1], result
     _state(page, "FAULT")
-    assert page.text_content("#reason") == fault_reason  # the refusal does not hide why the rig faulted
+    # the refusal does not hide why the rig faulted: the cause still leads the reason (an ALARM about
+    # the silent controller may be appended by then; that is the daemon saying more, not replacing it)
+    reason_now = page.text_content("#reason")
+    assert reason_now.startswith(fault_reason.split("  —  ")[0]) and "refused" not in reason_now, reason_now
     _shot(page, "console-fault")
 
     # the daemon stops: the page says disconnected; a new daemon: the page follows it again

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import math
 import os
-import statistics
 import time
 
 from armbridge.drivers import armlink as al
@@ -59,10 +58,12 @@ def test_added_latency_realtime():
                 out.append((time.monotonic() - t_host0) - m.time_usec / 1e6)
             return out
 
-        before = statistics.median(offsets(200)[50:])
+        # the smallest arrival-minus-device time of a window: the path's own latency; a host that falls
+        # behind (a loaded machine) only adds to some samples, and a median then measures the host
+        before = min(offsets(200)[50:])
         host.param_set("FLT_LATENCY_MS", 100.0)
         offsets(150)  # the delay line fills
-        after = statistics.median(offsets(200)[50:])
+        after = min(offsets(200)[50:])
         assert 0.07 < after - before < 0.2, (before, after)
         assert sim.fault_counts["delayed_frames"] > 100
 

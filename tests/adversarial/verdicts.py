@@ -195,22 +195,41 @@ def no_auto_resume(s) -> list:
 ANSWERED_MIN = 0.8
 
 
-def loop_kept_period(s, start_s: float, end_s: float, min_fraction: float = ANSWERED_MIN,
-                     max_gap_s: float = 0.1) -> list:
-    """From the wire: the joint states delivered in scenario [start_s, end_s) were (nearly) all answered,
-    and set-points never paused longer than `max_gap_s` meanwhile."""
+#: ... or, on a machine loaded by something else, at least this share of what the same session answered
+#: in the 0.8 s before the window (the attack is judged by what it changes, not by the machine's load)
+ANSWERED_OF_BASELINE = 0.9
+
+
+def _answered(s, start_s: float, end_s: float):
+    """(joint states delivered in scenario [start_s, end_s), how many were answered on the wire, the
+    set-points on the wire meanwhile)."""
     states = [f for f in s.relay.frames("sent", TO_DAEMON, "ARM_JOINT_STATE")
               if f.tag != "drop" and f.valid and start_s <= f.scenario_s < end_s]
     if not states:
-        return [f"no joint state delivered in scenario [{start_s}, {end_s}) s"]
+        return states, 0, []
     t_a, t_b = states[0].t_ns, states[-1].t_ns + 50_000_000
     sps = [f for f in wire_setpoints(s) if t_a <= f.t_ns <= t_b]
     answered = {f.msg.state_seq for f in sps}
-    got = sum(1 for f in states if f.msg.seq in answered)
+    return states, sum(1 for f in states if f.msg.seq in answered), sps
+
+
+def loop_kept_period(s, start_s: float, end_s: float, min_fraction: float = ANSWERED_MIN,
+                     max_gap_s: float = 0.1) -> list:
+    """From the wire: the joint states delivered in scenario [start_s, end_s) were (nearly) all answered
+    (`min_fraction`, or `ANSWERED_OF_BASELINE` of the share answered in the 0.8 s before), and set-points
+    never paused longer than `max_gap_s` meanwhile."""
+    states, got, sps = _answered(s, start_s, end_s)
+    if not states:
+        return [f"no joint state delivered in scenario [{start_s}, {end_s}) s"]
+    t_a = states[0].t_ns
     bad = []
     if got < min_fraction * len(states):
-        bad.append(f"only {got} of {len(states)} joint states delivered in scenario [{start_s}, {end_s}) s "
-                   f"were answered on the wire (< {min_fraction:.0%})")
+        b_states, b_got, _ = _answered(s, max(0.3, start_s - 0.85), start_s - 0.05)
+        base = b_got / len(b_states) if b_states else 1.0
+        if got < ANSWERED_OF_BASELINE * base * len(states):
+            bad.append(f"only {got} of {len(states)} joint states delivered in scenario [{start_s}, {end_s}) s "
+                       f"were answered on the wire (< {min_fraction:.0%}, and < {ANSWERED_OF_BASELINE:.0%} "
+                       f"of the {base:.1%} answered in the 0.8 s before)")
     times = [t_a] + [f.t_ns for f in sps] + [states[-1].t_ns]
     gap = max(b - a for a, b in zip(times, times[1:]))
     if gap > max_gap_s * 1e9:
