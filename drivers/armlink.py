@@ -414,6 +414,20 @@ enums["ARM_CONTROLLER_STATE"][3] = EnumEntry("ARM_CONTROLLER_STATE_FAULT", """Fa
 ARM_CONTROLLER_STATE_ENUM_END = 4
 enums["ARM_CONTROLLER_STATE"][4] = EnumEntry("ARM_CONTROLLER_STATE_ENUM_END", """""")
 
+# ARM_HOST_STATE
+enums["ARM_HOST_STATE"] = Enum()
+enums["ARM_HOST_STATE"].bitmask = False
+ARM_HOST_STATE_DISCONNECTED = 0
+enums["ARM_HOST_STATE"][0] = EnumEntry("ARM_HOST_STATE_DISCONNECTED", """The controller or the transducer board is not heard, or not confirmed disabled; zero set-points.""")
+ARM_HOST_STATE_DISARMED = 1
+enums["ARM_HOST_STATE"][1] = EnumEntry("ARM_HOST_STATE_DISARMED", """Ready; zero set-points until the operator or the patient arms.""")
+ARM_HOST_STATE_ACTIVE = 2
+enums["ARM_HOST_STATE"][2] = EnumEntry("ARM_HOST_STATE_ACTIVE", """Armed: the patient's signals drive the arm.""")
+ARM_HOST_STATE_FAULT = 3
+enums["ARM_HOST_STATE"][3] = EnumEntry("ARM_HOST_STATE_FAULT", """Faulted; zero set-points until a new, explicit arm.""")
+ARM_HOST_STATE_ENUM_END = 4
+enums["ARM_HOST_STATE"][4] = EnumEntry("ARM_HOST_STATE_ENUM_END", """""")
+
 # ARM_BUTTONS
 enums["ARM_BUTTONS"] = Enum()
 enums["ARM_BUTTONS"].bitmask = True

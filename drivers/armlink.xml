@@ -49,6 +49,13 @@
       <entry value="2" name="ARM_CONTROLLER_STATE_ESTOP"><description>Emergency stop latched; needs disable then enable.</description></entry>
       <entry value="3" name="ARM_CONTROLLER_STATE_FAULT"><description>Fault latched; needs disable then enable.</description></entry>
     </enum>
+    <enum name="ARM_HOST_STATE">
+      <description>The host daemon's safety state, its HEARTBEAT.custom_mode on every link (base_mode has MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, and MAV_MODE_FLAG_SAFETY_ARMED exactly in ARM_HOST_STATE_ACTIVE).</description>
+      <entry value="0" name="ARM_HOST_STATE_DISCONNECTED"><description>The controller or the transducer board is not heard, or not confirmed disabled; zero set-points.</description></entry>
+      <entry value="1" name="ARM_HOST_STATE_DISARMED"><description>Ready; zero set-points until the operator or the patient arms.</description></entry>
+      <entry value="2" name="ARM_HOST_STATE_ACTIVE"><description>Armed: the patient's signals drive the arm.</description></entry>
+      <entry value="3" name="ARM_HOST_STATE_FAULT"><description>Faulted; zero set-points until a new, explicit arm.</description></entry>
+    </enum>
     <enum name="ARM_BUTTONS" bitmask="true">
       <description>Transducer board buttons, ARM_TRANSDUCER.buttons.</description>
       <entry value="1" name="ARM_BUTTONS_ARM"><description>Arm request (held).</description></entry>

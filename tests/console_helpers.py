@@ -41,14 +41,16 @@ class Rig:
         self.console: subprocess.Popen | None = None
         self.url = ""
 
-    def start_daemon(self, scenario: str | None = None) -> None:
-        """The simulator (the patient at rest, or `scenario`) and the daemon serving the live feed."""
+    def start_daemon(self, scenario: str | None = None, live: bool = True) -> None:
+        """The simulator (the patient at rest, or `scenario`) and the daemon, serving the live feed unless
+        `live` is False (then the console has the operator link alone)."""
         self.sim = SimulatorProcess(scenario=scenario or str(self.scenario), rate_hz=250.0, baud=921600, seed=1,
                                     extra=["--param", "WD_TIMEOUT_MS=400"])
         self.daemon = DaemonProcess(self.sim.device, self.logs, self.config, [
             "--operator", f"udp://127.0.0.1:{self.operator_port}?listen=1",
-            "--foxglove", f"127.0.0.1:{self.live_port}"]).start()
-        assert wait_for(lambda: "Foxglove live on" in self.daemon.log or self.daemon.proc.poll() is not None, 30)
+            *(["--foxglove", f"127.0.0.1:{self.live_port}"] if live else [])]).start()
+        ready = "Foxglove live on" if live else "DISCONNECTED -> DISARMED"
+        assert wait_for(lambda: ready in self.daemon.log or self.daemon.proc.poll() is not None, 30)
         assert self.daemon.proc.poll() is None, self.daemon.log[-3000:]
 
     def stop_sim(self) -> None:

@@ -171,3 +171,58 @@ def test_calibration_steps_only_from_the_own_page_and_nothing_to_write_before_a_
     c = json.loads(body)
     assert status == 200 and c["phase"] == "waiting" and [s["key"] for s in c["steps"]] == ["neutral", "ch0", "ch1", "ch2"]
     assert daemon.commands == []   # calibrating commands nothing
+
+
+def test_without_the_live_feed_the_state_comes_from_the_daemons_heartbeat_on_the_operator_link(tmp_path):
+    """A daemon run without --foxglove: the console still shows its safety state (ARM_HOST_STATE in the
+    daemon's HEARTBEAT) and the reason of its last transition (STATUSTEXT), arms and stops it; the
+    daemon's HEARTBEAT says armed (MAV_MODE_FLAG_SAFETY_ARMED, MAV_STATE_ACTIVE) exactly while ACTIVE."""
+    from console_helpers import Rig
+
+    from armbridge.daemon.operator import host_state
+
+    rig = Rig(tmp_path)
+    try:
+        rig.start_daemon(live=False)
+        url = rig.start_console()
+        token = _token(url)
+
+        def state():
+            return json.loads(_request(url, "GET", "/api/state")[2])
+
+        assert wait_for(lambda: state()["state"] == "DISARMED", 15), state()
+        s = state()
+        assert s["connected"] and s["state_source"] == "heartbeat" and not s["live"]["up"], s
+        status, _, body = _request(url, "POST", "/api/arm", {"X-Console-Token": token})
+        assert status == 200 and json.loads(body)["result"] == "ACCEPTED", body
+        assert wait_for(lambda: state()["state"] == "ACTIVE", 5), state()
+        assert "armed" in state()["reason"], state()
+        status, _, body = _request(url, "POST", "/api/stop", {"X-Console-Token": token})
+        assert status == 200 and json.loads(body)["result"] == "ACCEPTED", body
+        assert wait_for(lambda: state()["state"] == "DISARMED", 5), state()
+        assert "disarmed" in state()["reason"], state()
+        rig.stop_daemon()
+        # the daemon gone: DISCONNECTED once its heartbeat times out, whatever the last one said
+        assert wait_for(lambda: state()["state"] == "DISCONNECTED", 10), state()
+        assert not state()["connected"]
+    finally:
+        rig.close()
+    # the wire, from the recording: every HEARTBEAT the daemon sent on the operator link reports a state,
+    # armed exactly in ACTIVE
+    from mcap.reader import make_reader
+
+    mav = armlink.MAVLink(None)
+    seen = []
+    (path,) = (rig.logs).glob("*.mcap")
+    with open(path, "rb") as fh:
+        for _, ch, msg in make_reader(fh).iter_messages(topics=["/mavlink/tx/operator"]):
+            m = mav.decode(bytearray(msg.data))
+            if m.get_type() == "HEARTBEAT":
+                st = host_state(m)
+                assert st is not None, m
+                assert bool(m.base_mode & armlink.MAV_MODE_FLAG_SAFETY_ARMED) == (st == "ACTIVE")
+                assert m.system_status == {"DISARMED": armlink.MAV_STATE_STANDBY, "ACTIVE": armlink.MAV_STATE_ACTIVE,
+                                           "FAULT": armlink.MAV_STATE_CRITICAL,
+                                           "DISCONNECTED": armlink.MAV_STATE_UNINIT}[st]
+                seen.append(st)
+    assert "DISARMED" in seen, seen

@@ -79,6 +79,7 @@ class OperatorClient(_Worker):
     def __init__(self, url: str, signing=None, sender: tuple[int, int] = GROUND_STATION) -> None:
         self.url, self.signing, self.sender = url, signing, tuple(sender)
         self.last_heartbeat = 0.0          # time.monotonic() of the daemon's last HEARTBEAT
+        self.heartbeat = None              # ... and the message (its safety state: ARM_HOST_STATE)
         self.texts: list[tuple[float, str]] = []   # (time.time(), text), the last 20
         self.error = ""
         self._commands: list = []          # (arm: bool, reply dict, Event), taken by the thread
@@ -88,6 +89,20 @@ class OperatorClient(_Worker):
     @property
     def up(self) -> bool:
         return time.monotonic() - self.last_heartbeat < OPERATOR_TIMEOUT_S
+
+    def state(self) -> tuple[str, str] | None:
+        """(state, reason) from the operator link alone: the state the daemon's last HEARTBEAT reports,
+        the reason its last transition STATUSTEXT into that state gave (50 characters); None while the
+        link is down or the daemon reports no state."""
+        from armbridge.daemon.operator import host_state
+
+        hb = self.heartbeat
+        state = host_state(hb) if hb is not None and self.up else None
+        if state is None:
+            return None
+        reason = next((t.split(": ", 1)[1] for _, t in reversed(self.texts) if t.startswith(state + ": ")),
+                      "(the reason comes with the next transition)")
+        return state, reason
 
     def command(self, arm: bool, timeout_s: float = ACK_TIMEOUT_S + 1.0) -> dict:
         """Send an arm (True) or disarm request; the daemon's verdict: {"result": name | None, "texts": [...]}."""
@@ -134,7 +149,7 @@ class OperatorClient(_Worker):
             if reply_msg is not None:
                 kind, value = reply_msg
                 if kind == "heartbeat":
-                    self.last_heartbeat = now
+                    self.last_heartbeat, self.heartbeat = now, value
                 elif kind == "text":
                     self.texts = (self.texts + [(time.time(), value)])[-20:]
                     if pending is not None:
@@ -234,11 +249,20 @@ class Console:
         latest = dict(live.latest)
         state = latest.get(topics.BRIDGE_STATE)
         connected = live.up and state is not None
+        # without the live feed (a daemon run without --foxglove, or the feed down) the state still comes
+        # from the operator link: the daemon's HEARTBEAT and its transition STATUSTEXT
+        from_link = None if connected else op.state()
+        if connected:
+            shown, reason, source = state["state"], state.get("reason", ""), "live"
+        elif from_link is not None:
+            (shown, reason), source = from_link, "heartbeat"
+        else:
+            shown, source = "DISCONNECTED", ""
+            reason = (f"no live feed from {live.url} ({live.error}) and no HEARTBEAT from the daemon at {op.url}"
+                      if not live.up else "waiting for the daemon's state")
         out = {
-            "connected": connected, "time": time.time(),
-            "state": state["state"] if connected else "DISCONNECTED",
-            "reason": state.get("reason", "") if connected else
-            (f"no live feed from {live.url} ({live.error})" if not live.up else "waiting for the daemon's state"),
+            "connected": connected or from_link is not None, "time": time.time(),
+            "state": shown, "reason": reason, "state_source": source,
             "event": state.get("event", "") if connected else "",
             "alarm": (live.alarm or {}).get("reason", "") if connected else "",
             "live": {"up": live.up, "url": live.url, "error": live.error},

@@ -22,6 +22,7 @@ import numpy as np
 from armbridge import __version__, publish, topics
 from armbridge.config import Config, validate_for_run
 from armbridge.daemon import scheduling
+from armbridge.daemon.operator import host_heartbeat
 from armbridge.daemon.authority import command_source, trusted
 from armbridge.daemon.clock import Clock
 from armbridge.daemon.inputs import InputAssembler
@@ -116,12 +117,13 @@ class Daemon:
         self.links = {}
         for name, url in plan.links:
             self.links[name] = open_link(url, source_system=HOST[0], source_component=HOST[1],
-                                         signing=plan.signing, name=name, clock_ns=self.clock.host_ns)
+                                         signing=plan.signing, name=name, clock_ns=self.clock.host_ns,
+                                         heartbeat=self._heartbeat)
         self.operator = None
         if plan.operator_url:
             # signed like every other link: commands authenticate by their signature (armbridge.daemon.authority)
             self.operator = open_link(plan.operator_url, source_system=HOST[0], source_component=HOST[1],
-                                      signing=plan.signing, heartbeat=True, name="operator",
+                                      signing=plan.signing, heartbeat=self._heartbeat, name="operator",
                                       clock_ns=self.clock.host_ns)
         self.arm_link = self.links["arm"]
         cal = [EncoderCalibration(**asdict(config.encoders[n])) for n in JOINT_SLOTS]
@@ -377,6 +379,11 @@ class Daemon:
             self._handle_command(rx, self.links[link_name])
         elif mid == armlink.MAVLINK_MSG_ID_STATUSTEXT:
             log.info("%s/%s says: %s", *src, msg.text)
+
+    def _heartbeat(self):
+        """The HEARTBEAT every link of the daemon sends once a second: its safety state (ARM_HOST_STATE),
+        read by whichever thread sends it (one enum attribute)."""
+        return host_heartbeat(self.supervisor.state.value)
 
     def _on_drive_report(self, state: int, now_ns: int) -> None:
         self.drive.on_report(state == armlink.ARM_CONTROLLER_STATE_ENABLED,

@@ -27,6 +27,36 @@ DEFAULT_URL = "udp://127.0.0.1:14560"
 RESULTS = {v: k for k, v in vars(armlink).items() if k.startswith("MAV_RESULT_") and isinstance(v, int)}
 
 
+#: The daemon's safety state in its HEARTBEAT (ARM_HOST_STATE in custom_mode) and as MAV_STATE in
+#: system_status, so a stock ground station shows it too (MAVProxy, QGroundControl: armed, critical).
+_HOST_STATES = ("DISCONNECTED", "DISARMED", "ACTIVE", "FAULT")
+_MAV_STATE = {"DISCONNECTED": armlink.MAV_STATE_UNINIT, "DISARMED": armlink.MAV_STATE_STANDBY,
+              "ACTIVE": armlink.MAV_STATE_ACTIVE, "FAULT": armlink.MAV_STATE_CRITICAL}
+
+
+def host_heartbeat(state: str) -> armlink.MAVLink_heartbeat_message:
+    """The daemon's HEARTBEAT in safety state `state` (a bridge.daemon.safety.State value): what an
+    operator tool knows of the rig from the operator link alone, once a second."""
+    base = armlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+    if state == "ACTIVE":
+        base |= armlink.MAV_MODE_FLAG_SAFETY_ARMED
+    return armlink.MAVLink_heartbeat_message(
+        type=armlink.MAV_TYPE_ONBOARD_CONTROLLER, autopilot=armlink.MAV_AUTOPILOT_INVALID, base_mode=base,
+        custom_mode=getattr(armlink, f"ARM_HOST_STATE_{state}"), system_status=_MAV_STATE[state],
+        mavlink_version=3)
+
+
+def host_state(msg) -> str | None:
+    """The safety state a daemon's HEARTBEAT reports, or None if it reports none (another component,
+    a daemon from before ARM_HOST_STATE, or values out of range: nothing is guessed)."""
+    if not msg.base_mode & armlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED or not 0 <= msg.custom_mode < len(_HOST_STATES):
+        return None
+    state = _HOST_STATES[msg.custom_mode]
+    if bool(msg.base_mode & armlink.MAV_MODE_FLAG_SAFETY_ARMED) != (state == "ACTIVE"):
+        return None   # inconsistent flags: not a state to show
+    return state
+
+
 def arm_command(arm: bool) -> armlink.MAVLink_command_long_message:
     """COMMAND_LONG MAV_CMD_COMPONENT_ARM_DISARM to the daemon: param1 1 asks to arm, 0 disarms."""
     # param3 carries nothing: the daemon knows the sender by its link, ids and signature

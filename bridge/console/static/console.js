@@ -51,7 +51,9 @@ function render(s) {
   banner.className = "state-" + s.state;
   banner.dataset.state = s.state;
   $("state").textContent = s.state;
-  $("reason").textContent = (s.reason || "") + (s.alarm ? `  —  ALARM: ${s.alarm}` : "");
+  $("reason").textContent = (s.reason || "") + (s.alarm ? `  —  ALARM: ${s.alarm}` : "") +
+    (s.state_source === "heartbeat" ? "  (from the daemon's HEARTBEAT on the operator link; no live feed: " +
+     "signals and joints need `armbridge run --foxglove`)" : "");
   // the daemon decides whether to arm, and says why not: the page only leaves out what cannot be sent
   $("arm").disabled = busy || !s.connected || !s.operator.up || s.state === "ACTIVE";
   $("disarm").disabled = busy || !s.connected || s.state !== "ACTIVE";
