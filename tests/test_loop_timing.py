@@ -222,9 +222,13 @@ def _independent(path: Path) -> dict:
             states.append((m.seq, m.setpoint_seq))
         elif m is not None and m.get_type() == "ARM_CONTROLLER_STATUS":
             trips.append(m.watchdog_trips)
+    newest = -1
     for f in tx:
         m = mav.parse_char(f)
         if m is not None and m.get_type() == "ARM_SETPOINT":
+            if m.state_seq < newest:   # answers no state (the zeros at shutdown carry state_seq 0)
+                continue
+            newest = m.state_seq
             answer[m.seq] = m.state_seq
     last = max(answer.values())
     lags = [k - answer[a] for k, a in states if a in answer and k - answer[a] >= 1 and k <= last + 1]
@@ -301,3 +305,19 @@ def test_analyze_prefers_the_links_recorded_verdict():
     assert a["cause"] == "host" and a["message"] == "late host" and a["bursty"] is False and a["reads"] == 512
     assert a["source"].startswith("/link/stats")
     assert _recorded_arrival(Session(paths=[], topics={})) is None
+
+
+def test_the_zero_set_points_at_shutdown_answer_no_state():
+    """The daemon's last set-points (at shutdown) carry state_seq 0: they answer no state. The states
+    sampled while one is in force are not judged: taken for answers to state 0, the first of them
+    showed a lag as long as the whole run (seen as `lag max` ~ the state count in bench runs)."""
+    n, last = 400, 390
+    s = np.arange(1, n + 1)
+    # set-point k (1..last) answers state k; then three shutdown zeros (seqs last+1..last+3), state_seq 0,
+    # applied before state last+1 was sampled
+    sp_seq = np.arange(1, last + 4)
+    sp_state = np.r_[np.arange(1, last + 1), [0, 0, 0]]
+    applied = np.where(s <= last, s - 1, last + 3)   # state k runs on the answer to k-1, then the last zero
+    w = wire_lag(s, s * T_US, applied, sp_seq, sp_state)
+    assert w["lag_periods"]["max"] == 1 and w["lag_periods"]["share_1"] == 1.0, w["lag_periods"]
+    assert w["not_answers"] == 3 and w["misses"]["lost"] == 0 and w["misses"]["skipped"] == 0

@@ -209,6 +209,13 @@ def wire_lag(state_seq, state_t_dev_us, state_setpoint_seq, sp_seq, sp_state_seq
     if not len(s) or not len(q):
         out.update(empty)
         return out
+    # answers only advance: a set-point sent after one that answered a newer state answers none (the
+    # daemon's zero set-points at shutdown carry state_seq 0; taken for answers, the state after them
+    # showed a lag as long as the whole run). The states they are in force for are not judged.
+    not_answer = r < np.maximum.accumulate(r)
+    out["not_answers"] = int(np.count_nonzero(not_answer))
+    sp_t = None if sp_state_t_dev_us is None else np.asarray(sp_state_t_dev_us, np.int64)[~not_answer]
+    q, r = q[~not_answer], r[~not_answer]
     # the set-point in force at each state -> the state it answered (the last one sent with that seq)
     order = np.argsort(q, kind="stable")
     qs, rs = q[order], r[order]
@@ -217,8 +224,7 @@ def wire_lag(state_seq, state_t_dev_us, state_setpoint_seq, sp_seq, sp_state_seq
     pos = np.minimum(np.searchsorted(qs, a), len(qs) - 1)
     found = qs[pos] == a
     answered = np.where(found, rs[pos], -1)
-    answered_t = None if sp_state_t_dev_us is None else \
-        np.asarray(sp_state_t_dev_us, np.int64)[order][last_of][pos]
+    answered_t = None if sp_t is None else sp_t[order][last_of][pos]
     first_ans, last_ans = int(r.min()), int(r.max())
     lag = s - answered
     judged = found & (lag >= 1) & (s <= last_ans + 1)
