@@ -274,6 +274,10 @@ class PatientParams:
     select_s: float = 0.25           # moving the selector by one position
     stop_after_s: float = 0.3        # after the last target: relax, then STOP
     inside_margin: float = 0.6       # the patient stops correcting inside this fraction of a tolerance
+    # feeding, sequential (assumptions; the cup spills past ~14 deg): carry with the shoulder or elbow
+    # until the cup leans this far, then re-level with the hand group to within level_done_rad
+    level_keep_rad: float = math.radians(6.0)
+    level_done_rad: float = math.radians(1.5)
 
     def with_(self, **kw) -> "PatientParams":
         d = {f: getattr(self, f) for f in self.__dataclass_fields__}
@@ -309,6 +313,7 @@ class Patient:
         self._progress: deque = deque()  # (t, perceived wrist) at plans: is the wrist getting anywhere?
         self._unstick_until = -1.0
         self._back_to = 0.0
+        self._relevel = False            # feeding, sequential: re-levelling the cup with the hand group
 
     # -- perception ----------------------------------------------------------------------------------
     def _perceived_q(self, t_s: float, q) -> tuple:
@@ -597,6 +602,9 @@ class Patient:
             dq = np.zeros(5)
             dq[j] = eps
             jac[:, j] = (self._residual(tgt, q + dq) - self._residual(tgt, q - dq)) / (2 * eps)
+        if self.spec.level:
+            self._plan_carry(q, r, jac)
+            return
         e0 = float(r @ r)
         gains = []
         steps = []
@@ -619,6 +627,71 @@ class Patient:
         for k, (slot, dq) in enumerate(zip(joints, steps[cur])):
             rate = dq / tau
             us[k] = max(-p.u_max, min(p.u_max, rate / self.spec.joint_rate[slot]))
+        self.u_cmd = (0.0, us[0], us[1])
+
+
+    def _plan_carry(self, q, r, jac) -> None:
+        """Feeding, sequential: no joint group can carry the cup and keep it level at once (gamma_w is in
+        the hand group, the carrying joints beta_s and gamma_e tilt it). The patient carries with the
+        shoulder or elbow group, on the position alone, until the cup leans `level_keep_rad` (a move is
+        cut where it would lean further), then re-levels with the hand group, on the tilt alone, to within
+        `level_done_rad`, and carries on: every re-levelling costs selector moves and dwells."""
+        p = self.p
+        tilt = angle_between(hand_direction(q), UP)
+        if self._relevel and tilt <= p.level_done_rad:
+            self._relevel = False
+        elif not self._relevel and tilt >= 0.95 * p.level_keep_rad:
+            self._relevel = True
+        hand = next(k for k, g in enumerate(self.spec.groups) if 4 in g)
+        rows = slice(3, 6) if self._relevel else slice(0, 3)
+        rr = r[rows]
+        e0 = float(rr @ rr)
+        best, best_gain, steps = None, -math.inf, {}
+        for k, joints in enumerate(self.spec.groups):
+            if (k == hand) != self._relevel:
+                continue
+            jg = jac[rows, list(joints)]
+            step = np.clip(-np.linalg.solve(jg.T @ jg + 1e-3 * np.eye(len(joints)), jg.T @ rr), -0.6, 0.6)
+            if not self._relevel:
+                step = self._level_kept(q, joints, step)
+            steps[k] = step
+            gain = e0 - float(np.sum((rr + jg @ step) ** 2))
+            if gain > best_gain:
+                best, best_gain = k, gain
+        cur = self.selector - 1
+        if cur not in steps or steps[cur] is None or best_gain > 0 and \
+                e0 - float(np.sum((rr + jac[rows, list(self.spec.groups[cur])] @ steps[cur]) ** 2)) < 0.35 * best_gain:
+            if best is not None and best != cur:
+                self._selector_goal = best + 1
+                self.u_cmd = (0.0, 0.0, 0.0)
+                return
+        self._drive_group(cur, steps[cur])
+
+    def _level_kept(self, q, joints, step) -> np.ndarray:
+        """The part of a carrying step the patient expects to keep the cup within `level_keep_rad` of
+        vertical (tilt grows along the step); nothing of it if the cup leans that far already."""
+        keep = self.p.level_keep_rad
+
+        def tilt(frac):
+            qq = np.array(q, dtype=float)
+            qq[list(joints)] += frac * step
+            return angle_between(hand_direction(qq), UP)
+
+        if tilt(1.0) <= keep:
+            return step
+        lo, hi = 0.0, 1.0
+        for _ in range(12):
+            mid = 0.5 * (lo + hi)
+            lo, hi = (mid, hi) if tilt(mid) <= keep else (lo, mid)
+        return lo * step
+
+    def _drive_group(self, cur: int, step) -> None:
+        """u2, u3 for the selected group's planned step, covered in a sub-movement of ~2 / speed gain s."""
+        p = self.p
+        us = [0.0, 0.0]
+        tau = 2.0 / p.speed_gain_per_s
+        for k, (slot, dq) in enumerate(zip(self.spec.groups[cur], step)):
+            us[k] = max(-p.u_max, min(p.u_max, dq / tau / self.spec.joint_rate[slot]))
         self.u_cmd = (0.0, us[0], us[1])
 
 

@@ -72,3 +72,39 @@ def test_synergy_orients_the_hand_first_then_translates_it():
     d0 = np.linalg.norm(G.wrist_position(np.array(trace[0][2])) - tgt.position_m)
     assert np.linalg.norm(G.wrist_position(q_switch) - tgt.position_m) > tgt.position_tol_m  # translating was left to do
     assert d0 > tgt.position_tol_m
+
+
+def test_the_sequential_patient_carries_the_cup_without_spilling_it():
+    """Feeding under the joint-by-joint scheme: no group carries the cup and keeps it level at once, so
+    the patient carries with the shoulder or elbow until the cup leans ~6 deg, re-levels with the hand
+    group, and carries on. It gets closer to the mouth and never tilts the cup to the spill angle
+    (before, its steps traded the tilt for the distance: 45 deg, every trial spilled)."""
+    from armbridge.evaluate import tasks as T
+    from armbridge.evaluate.metrics import SPILL_TILT_RAD
+
+    cfg = SynergyConfig.default()
+    cfg = replace(cfg, scheme="sequential", mapping=replace(cfg.mapping, phi_range=math.pi))
+    spec = T.trial_spec("feeding", "sequential", 0, cfg)
+    ctl = _Ctl(spec.initial_pose)
+    board = P.PatientBoard(spec, 5, ctl)
+    syn, sch = SynergyState.initial(), SchemeState.initial()
+    q = np.array(spec.initial_pose)
+    mouth = np.array(spec.targets[0].position_m)
+    d0 = np.linalg.norm(G.wrist_position(q, cfg.geometry) - mouth)
+    dt, max_tilt, relevels = 0.01, 0.0, 0
+    for k in range(int(15.0 / dt)):
+        t = k * dt
+        was = getattr(board.patient, "_relevel", False)
+        m = board.sample(t, int(t * 1e6))
+        active = board.patient.enabled_at is not None and not m.buttons & P.STOP_BUTTON
+        inp = SynergyInputs(dt_s=dt if k else 0.0, q_measured=tuple(q.tolist()), raw_channels=tuple(
+            float(c) for c in m.channels), sample_age_s=0.0, selector=int(m.selector), active=bool(active))
+        out, syn, sch = step_scheme(cfg, syn, sch, inp)
+        q = q + np.array(out.qdot_cmd[:5]) * dt
+        ctl.plant.q = list(q) + [-q[3] / 2]
+        max_tilt = max(max_tilt, P.angle_between(P.hand_direction(q), P.UP))
+        relevels += int(getattr(board.patient, "_relevel", False) and not was)
+    d = np.linalg.norm(G.wrist_position(q, cfg.geometry) - mouth)
+    assert max_tilt < SPILL_TILT_RAD, math.degrees(max_tilt)
+    assert d < d0 - 0.05, (d0, d)        # it carried the cup at least 5 cm toward the mouth
+    assert relevels >= 1 and board.patient.switches >= 4
