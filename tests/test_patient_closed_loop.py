@@ -16,11 +16,16 @@ from armbridge.synergy import geometry as G
 from tests.test_patient import _Ctl, _spec, _target
 
 
-def _closed_loop(scheme, task="tac", seconds=20.0, trace=None, **kw):
-    """The patient against the host's scheme and an ideal arm that follows every set-point (100 Hz)."""
+def _config(scheme):
     cfg = SynergyConfig.default()
-    cfg = replace(cfg, scheme=scheme, mapping=replace(cfg.mapping, phi_range=math.pi))
-    spec = _spec(scheme=scheme, task=task, **kw)
+    return replace(cfg, scheme=scheme, mapping=replace(cfg.mapping, phi_range=math.pi))
+
+
+def _closed_loop(scheme, task="tac", seconds=20.0, trace=None, spec=None, **kw):
+    """The patient against the host's scheme and an ideal arm that follows every set-point (100 Hz).
+    `trace` gets (t, selector, q, patient) after every step."""
+    cfg = _config(scheme)
+    spec = spec or _spec(scheme=scheme, task=task, **kw)
     ctl = _Ctl(spec.initial_pose)
     board = P.PatientBoard(spec, 5, ctl)
     syn, sch = SynergyState.initial(), SchemeState.initial()
@@ -30,7 +35,7 @@ def _closed_loop(scheme, task="tac", seconds=20.0, trace=None, **kw):
         t = k * dt
         m = board.sample(t, int(t * 1e6))
         if trace is not None:
-            trace.append((t, int(m.selector), q.copy()))
+            trace.append((t, int(m.selector), q.copy(), getattr(board.patient, "_relevel", False)))
         active = board.patient.enabled_at is not None and not m.buttons & P.STOP_BUTTON
         inp = SynergyInputs(dt_s=dt if k else 0.0, q_measured=tuple(q.tolist()), raw_channels=tuple(
             float(c) for c in m.channels), sample_age_s=0.0, selector=int(m.selector), active=bool(active))
@@ -64,9 +69,9 @@ def test_synergy_orients_the_hand_first_then_translates_it():
     patient, _ = _closed_loop("synergy", trace=trace)
     assert patient.monitor.results[0][0] and patient.fallbacks == 0
     tgt = _target()
-    types = [sel for _, sel, _ in trace if sel in (int(P.TANGENTIAL), int(P.TRANSLATORY))]
+    types = [sel for _, sel, _, _ in trace if sel in (int(P.TANGENTIAL), int(P.TRANSLATORY))]
     assert types[0] == int(P.TANGENTIAL) and int(P.TRANSLATORY) in types
-    q_switch = next(q for _, sel, q in trace if sel == int(P.TRANSLATORY))
+    q_switch = next(q for _, sel, q, _ in trace if sel == int(P.TRANSLATORY))
     h = G.hand_direction(q_switch)
     assert math.acos(min(1.0, float(np.dot(h, tgt.direction)))) < tgt.direction_tol_rad
     d0 = np.linalg.norm(G.wrist_position(np.array(trace[0][2])) - tgt.position_m)
@@ -82,29 +87,15 @@ def test_the_sequential_patient_carries_the_cup_without_spilling_it():
     from armbridge.evaluate import tasks as T
     from armbridge.evaluate.metrics import SPILL_TILT_RAD
 
-    cfg = SynergyConfig.default()
-    cfg = replace(cfg, scheme="sequential", mapping=replace(cfg.mapping, phi_range=math.pi))
+    cfg = _config("sequential")
     spec = T.trial_spec("feeding", "sequential", 0, cfg)
-    ctl = _Ctl(spec.initial_pose)
-    board = P.PatientBoard(spec, 5, ctl)
-    syn, sch = SynergyState.initial(), SchemeState.initial()
-    q = np.array(spec.initial_pose)
+    trace = []
+    patient, q = _closed_loop("sequential", seconds=15.0, trace=trace, spec=spec)
     mouth = np.array(spec.targets[0].position_m)
-    d0 = np.linalg.norm(G.wrist_position(q, cfg.geometry) - mouth)
-    dt, max_tilt, relevels = 0.01, 0.0, 0
-    for k in range(int(15.0 / dt)):
-        t = k * dt
-        was = getattr(board.patient, "_relevel", False)
-        m = board.sample(t, int(t * 1e6))
-        active = board.patient.enabled_at is not None and not m.buttons & P.STOP_BUTTON
-        inp = SynergyInputs(dt_s=dt if k else 0.0, q_measured=tuple(q.tolist()), raw_channels=tuple(
-            float(c) for c in m.channels), sample_age_s=0.0, selector=int(m.selector), active=bool(active))
-        out, syn, sch = step_scheme(cfg, syn, sch, inp)
-        q = q + np.array(out.qdot_cmd[:5]) * dt
-        ctl.plant.q = list(q) + [-q[3] / 2]
-        max_tilt = max(max_tilt, P.angle_between(P.hand_direction(q), P.UP))
-        relevels += int(getattr(board.patient, "_relevel", False) and not was)
+    d0 = np.linalg.norm(G.wrist_position(np.array(spec.initial_pose), cfg.geometry) - mouth)
     d = np.linalg.norm(G.wrist_position(q, cfg.geometry) - mouth)
+    max_tilt = max(P.angle_between(P.hand_direction(x[2]), P.UP) for x in trace)
+    relevels = sum(1 for a, b in zip(trace, trace[1:]) if b[3] and not a[3])
     assert max_tilt < SPILL_TILT_RAD, math.degrees(max_tilt)
     assert d < d0 - 0.05, (d0, d)        # it carried the cup at least 5 cm toward the mouth
-    assert relevels >= 1 and board.patient.switches >= 4
+    assert relevels >= 1 and patient.switches >= 4
