@@ -252,6 +252,7 @@ def test_command_long_on_the_arm_link_cannot_arm(tmp_path):
     assert [s["reason"] for s in d.recording.states() if s["state"] == "ACTIVE"] == ["armed by command"]
 
 
+@pytest.mark.slow  # run by .ci/run's second step (pytest -m slow): the default run's 10-minute budget
 def test_unsigned_heartbeat_claiming_disabled_does_not_fault_a_signed_active_rig(tmp_path):
     """Defect on 8161f93: with signing on, HEARTBEAT may arrive unsigned (for liveness), and the daemon set
     the controller's enabled state from any HEARTBEAT's custom_mode, so a stream of unsigned HEARTBEATs

@@ -236,6 +236,7 @@ def test_against_the_simulator_calibration_scenario(tmp_path):
         assert abs(c.full_scale - 16384) < 0.02 * 16384, (ch, c)
 
 
+@pytest.mark.slow  # run by .ci/run's second step (pytest -m slow): the default run's 10-minute budget
 def test_interactive_waits_for_enter_and_discards_what_came_before(board_factory, tmp_path):
     """stdin a TTY: each phase starts only after Enter, and samples queued while the prompt waited are
     discarded. The board shows u = 0.5 on every channel until the first Enter (an operator who has not

@@ -60,7 +60,7 @@ def test_a_controller_for_another_rig_is_refused(tmp_path, sim_extra, config_ext
     assert refused[0].startswith("arm request (button) refused: controller calibration mismatch")
 
 
-@pytest.mark.parametrize("check", [True, False])
+@pytest.mark.parametrize("check", [pytest.param(True, marks=pytest.mark.slow), False])
 def test_a_controller_without_enc_parameters(tmp_path, check):
     """Firmware that predates ENC_*: with the check on, arming waits for them and is refused; with
     `[daemon] check_calibration = false` the operator has chosen to drive it anyway: it arms, and the
@@ -76,6 +76,7 @@ def test_a_controller_without_enc_parameters(tmp_path, check):
         assert "check_calibration = false" in d.log and "NOT checked" in d.log
 
 
+@pytest.mark.slow  # run by .ci/run's second step (pytest -m slow): the default run's 10-minute budget
 def test_a_controller_replaced_behind_the_link_is_checked_again(tmp_path):
     """The bench rig's controller arms; it goes away and a plain controller appears behind the same
     device path (a reboot into other firmware, a swapped board): the daemon faults on the lost link,

@@ -371,7 +371,8 @@ def _assert_fault_then_still(rec, words, after_s: float = 0.2):
     # (these two also run in tests/test_fault_campaign.py; here in the slow run)
     pytest.param(["--at", "4.0:FLT_STALL=3"], ("stall", "encoder stuck"), marks=pytest.mark.slow),
     pytest.param(["--at", "4.0:FLT_ENC_JUMP=1"], "", marks=pytest.mark.slow),  # encoder fault or limit
-    (["--at", "4.0:FLT_DROP=1"], "stale"),      # every frame dropped: stale state / link down
+    # every frame dropped: stale state / link down (also tests/adversarial: test_joint_state_silence_faults)
+    pytest.param(["--at", "4.0:FLT_DROP=1"], "stale", marks=pytest.mark.slow),
 ])
 def test_each_fault_trigger_stops_the_arm(tmp_path, sim_extra, words):
     """Injected while the arm is ACTIVE and moving (the reach scenario), each fault gives FAULT with its
@@ -414,6 +415,7 @@ def test_sigterm_leaves_a_valid_file_and_exits_0(tmp_path):
         rec.states()[-1]["state"] != "ACTIVE"
 
 
+@pytest.mark.slow  # run by .ci/run's second step (pytest -m slow): the default run's 10-minute budget
 def test_sigkill_loses_at_most_the_last_second(tmp_path):
     """SIGKILL mid-run: `armbridge recover` restores an indexed file holding every tick recorded up to
     one second before the kill."""
@@ -435,6 +437,7 @@ def test_sigkill_loses_at_most_the_last_second(tmp_path):
     assert last >= t_kill - 1_000_000_000, f"lost {(t_kill - last) / 1e9:.2f} s before the kill"
 
 
+@pytest.mark.slow  # run by .ci/run's second step (pytest -m slow): the default run's 10-minute budget
 def test_disk_full_stops_recording_and_the_arm(tmp_path):
     """Recording onto a 1 MiB tmpfs: when it fills, recording stops with a clear error, the daemon
     brings the arm to a safe stop (FAULT: zero set-points) and what was written stays readable."""
@@ -489,6 +492,7 @@ def test_tf_chain_composes_to_the_measured_wrist(demo):
     assert checked > 10
 
 
+@pytest.mark.slow  # run by .ci/run's second step (pytest -m slow): the default run's 10-minute budget
 def test_operator_arms_and_disarms_over_command_long(tmp_path):
     """`armbridge arm` (COMMAND_LONG on the operator link) arms a daemon whose patient never presses the
     button; `armbridge disarm` returns it to DISARMED."""
@@ -682,6 +686,7 @@ def _recorded_transducer_frames(path) -> list[tuple[int, list[int]]]:
     return out
 
 
+@pytest.mark.slow  # run by .ci/run's second step (pytest -m slow): the default run's 10-minute budget
 def test_replay_feeds_the_patient_stream_to_a_live_link(demo):
     """`replay --to udp://...` acts as the transducer board: every recorded sample (the raw ARM_TRANSDUCER
     frames, not /patient/signals, which holds the one each tick acted on) arrives in order, with its
@@ -721,6 +726,7 @@ def test_replay_feeds_the_patient_stream_to_a_live_link(demo):
     assert span == pytest.approx(span_rec / 4, rel=0.25)
 
 
+@pytest.mark.slow  # run by .ci/run's second step (pytest -m slow): the default run's 10-minute budget
 def test_a_burst_of_states_is_answered_once_and_replays_bit_exact(tmp_path):
     """The simulator is frozen (SIGSTOP) for 60 ms three times: it then sends the periods it owes in a
     burst, the daemon acts on the newest state of each read and skips the stale ones (counted as

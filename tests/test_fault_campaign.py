@@ -59,6 +59,7 @@ def test_plan_is_seeded_and_covers_every_fault():
     assert all(fc.T_FAULT[0] <= f.t_s <= fc.T_FAULT[1] for r in a for f in r)
 
 
+@pytest.mark.slow  # run by .ci/run's second step (pytest -m slow): the default run's 10-minute budget
 def test_stuck_encoder_on_a_commanded_joint_faults(tmp_path):
     """The elbow encoder freezes while the reach commands the elbow: the host must fault within 0.2 s of
     commanded motion without measured motion (the firmware does not detect it, by design)."""

@@ -244,6 +244,7 @@ def damaged_stream(draw):
     return b"".join(parts), items, damaged
 
 
+@pytest.mark.slow  # run by .ci/run's second step (pytest -m slow): the default run's 10-minute budget
 @budget(1.0)
 @given(case=damaged_stream(), cuts=st.lists(st.integers(0, 4000), max_size=5))
 def test_link_decodes_every_intact_frame_among_garbage(case, cuts):

@@ -168,6 +168,7 @@ def _hostile(url: str) -> list[dict]:
         return c.statuses
 
 
+@pytest.mark.slow  # run by .ci/run's second step (pytest -m slow): the default run's 10-minute budget
 def test_a_real_daemon_serves_every_topic_with_the_recordings_schemas_and_nothing_it_receives_arms(tmp_path):
     jsonschema = pytest.importorskip("jsonschema", reason="jsonschema is in the test extra")
     from armbridge.demo import SimulatorProcess

@@ -35,7 +35,7 @@ def _start_flood(kind, seconds):
 import pytest  # noqa: E402
 
 
-@pytest.mark.parametrize("kind", ["command_long", "param_and_unknown"])
+@pytest.mark.parametrize("kind", ["command_long", pytest.param("param_and_unknown", marks=pytest.mark.slow)])
 def test_operator_link_flood_does_not_stall_the_loop(tmp_path, kind):
     """A separate process floods the operator link as fast as it can for 1.2 s while the arm moves.
     (Base, COMMAND_LONG: every set-point stopped for seconds: the loop drained the link without bound.)"""

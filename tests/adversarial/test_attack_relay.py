@@ -125,7 +125,14 @@ FORGERIES = {
 }
 
 
-@pytest.mark.parametrize("name", list(FORGERIES))
+#: in the slow run only (the default run's 10-minute budget): each has a sibling in the default run
+#: (another frozen / backwards field), and tests/test_monitor.py judges every one of them purely
+_SLOW_FORGERIES = {"state_all_zero_short_frame", "state_time_frozen", "sample_time_frozen", "state_seq_backwards",
+                   "state_time_backwards"}
+
+
+@pytest.mark.parametrize("name", [pytest.param(n, marks=pytest.mark.slow) if n in _SLOW_FORGERIES else n
+                                  for n in FORGERIES])
 def test_forged_hostile_content_faults(tmp_path, name):
     """Frames re-packed by the relay with the sender's own ids and seq and a valid CRC, carrying
     hostile content, from T0 on: FAULT within the deadline (immediate for implausible values, the
