@@ -66,6 +66,11 @@ stale_transducer_s = 0.5
 heartbeat_timeout_s = 3.0
 arm_neutral_hold_s = 0.05
 enable_timeout_s = 2.0
+# lockstep device time is no clock: it runs 3-6x faster than the wall while the daemon answers and 0.05x
+# when it cannot, so the largest device-minus-host offset seen overstates every later sample's age by
+# the pace's drawdown (0.5 s of it faulted healthy runs "stale"); let the offset decay as fast as the
+# evaluation does (bridge/evaluate/runner.py). A silent simulator is still stale by arrival time.
+device_clock_drift_ppm = 800000.0
 [synergy.mapping]
 max_age_s = 0.5
 """
