@@ -27,7 +27,10 @@ def test_overload_is_paced_to_the_line_and_counted():
         host.recv(0.3)
         rate = _bytes_rate(host, 1.0)
         assert 0.8 * 11520 < rate < 1.05 * 11520, rate
-        assert sim.stats["tx_overflow_frames"] > 500
+        # ~5x the line: most frames cannot go. A share of what the simulator made, not a count: a loaded
+        # machine runs fewer periods (it skips them rather than bursting): 460 dropped once, < 500 wanted
+        st = sim.stats
+        assert st["tx_overflow_frames"] > 0.5 * st["frames_generated"] > 200, st
         assert host.bad_frames == 0
 
 
