@@ -18,6 +18,19 @@ def pytest_sessionstart(session):
     scenarios. Existing bytecode is read whatever that variable says; compileall writes it regardless."""
     for folder in ("bridge", "drivers", "firmware_sim"):
         compileall.compile_dir(ROOT / folder, quiet=1)
+    # ... and compile the numba kernels once (numba caches them on disk): on a clean checkout the first
+    # compile takes ~15-20 s, which otherwise lands inside the first timed scenario of the run (its
+    # simulator and daemon compiling side by side while the scenario's clock runs)
+    from armbridge import synergy
+    from armbridge.firmware_sim import dynamics
+
+    synergy.warmup()
+    dynamics.warmup()
+    try:
+        from armbridge.firmware_sim import mujoco_plant
+        mujoco_plant.warmup()
+    except ImportError:  # the mujoco extra is not installed: its tests skip
+        pass
 
 
 @pytest.fixture(scope="session")

@@ -24,10 +24,11 @@ def test_stranger_sysid_cannot_arm_but_the_operator_tool_can(tmp_path):
     a dead operator link)."""
     acts = [(0.6, "stranger", lambda c: c.operator.command(1.0, param3=0.0, src=STRANGER)),
             (0.7, "cli", lambda c: cli_arm(c))]
-    # the patient moves only from 2.7 s: the CLI is its own process, whose start-up can take a second
-    # on a loaded machine, and an arm request with the inputs off neutral is (rightly) refused
-    late = [dict(d, t_s=d["t_s"] + 1.5) if d["t_s"] >= 1.2 else d for d in NO_ARM]
-    s = run_attack(tmp_path, samples=late, operator=True, actions=acts, duration_s=4.2)
+    # the patient moves only from 4.2 s: the CLI is its own process, whose start-up took over 2 s once
+    # on a loaded machine (a clean-clone CI run), and an arm request with the inputs off neutral is
+    # (rightly) refused
+    late = [dict(d, t_s=d["t_s"] + 3.0) if d["t_s"] >= 1.2 else d for d in NO_ARM]
+    s = run_attack(tmp_path, samples=late, operator=True, actions=acts, duration_s=5.7)
     t_cli = s.events["cli"][0]
     before = state_at(s, t_cli)
     assert_safe(s, extra=([f"{before} before the operator tool's arm request: the stranger armed it"]
