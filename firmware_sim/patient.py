@@ -621,14 +621,7 @@ class Patient:
                 self._selector_goal = best + 1
                 self.u_cmd = (0.0, 0.0, 0.0)
                 return
-        joints = self.spec.groups[cur]
-        us = [0.0, 0.0]
-        tau = 2.0 / p.speed_gain_per_s   # a sub-movement covers the planned step in ~this long
-        for k, (slot, dq) in enumerate(zip(joints, steps[cur])):
-            rate = dq / tau
-            us[k] = max(-p.u_max, min(p.u_max, rate / self.spec.joint_rate[slot]))
-        self.u_cmd = (0.0, us[0], us[1])
-
+        self._drive_group(cur, steps[cur])
 
     def _plan_carry(self, q, r, jac) -> None:
         """Feeding, sequential: no joint group can carry the cup and keep it level at once (gamma_w is in
@@ -643,10 +636,11 @@ class Patient:
         elif not self._relevel and tilt >= 0.95 * p.level_keep_rad:
             self._relevel = True
         hand = next(k for k, g in enumerate(self.spec.groups) if 4 in g)
-        rows = slice(3, 6) if self._relevel else slice(0, 3)
+        # the residual's rows: the position first, the level last (_residual)
+        rows = slice(len(r) - 3, None) if self._relevel else slice(0, 3)
         rr = r[rows]
         e0 = float(rr @ rr)
-        best, best_gain, steps = None, -math.inf, {}
+        steps, gains = {}, {}
         for k, joints in enumerate(self.spec.groups):
             if (k == hand) != self._relevel:
                 continue
@@ -655,16 +649,13 @@ class Patient:
             if not self._relevel:
                 step = self._level_kept(q, joints, step)
             steps[k] = step
-            gain = e0 - float(np.sum((rr + jg @ step) ** 2))
-            if gain > best_gain:
-                best, best_gain = k, gain
+            gains[k] = e0 - float(np.sum((rr + jg @ step) ** 2))
+        best = max(gains, key=gains.get)
         cur = self.selector - 1
-        if cur not in steps or steps[cur] is None or best_gain > 0 and \
-                e0 - float(np.sum((rr + jac[rows, list(self.spec.groups[cur])] @ steps[cur]) ** 2)) < 0.35 * best_gain:
-            if best is not None and best != cur:
-                self._selector_goal = best + 1
-                self.u_cmd = (0.0, 0.0, 0.0)
-                return
+        if (cur not in gains or gains[best] > 0 and gains[cur] < 0.35 * gains[best]) and best != cur:
+            self._selector_goal = best + 1
+            self.u_cmd = (0.0, 0.0, 0.0)
+            return
         self._drive_group(cur, steps[cur])
 
     def _level_kept(self, q, joints, step) -> np.ndarray:

@@ -75,3 +75,17 @@ def test_budget_flags_an_overloaded_link():
 def test_dialect_hash_is_stable_and_hex():
     h = dialect.dialect_hash()
     assert h == dialect.dialect_hash() and re.fullmatch(r"[0-9a-f]{64}", h)
+
+
+def test_the_host_states_of_the_dialect_are_the_supervisors():
+    """ARM_HOST_STATE (the daemon's HEARTBEAT custom_mode) names exactly the supervisor's states, and a
+    HEARTBEAT of each reads back as that state (armed exactly in ACTIVE)."""
+    from armbridge.daemon.operator import host_heartbeat, host_state
+    from armbridge.daemon.safety import State
+
+    for st in State:
+        hb = host_heartbeat(st.value)
+        assert host_state(hb) == st.value
+        assert bool(hb.base_mode & armlink.MAV_MODE_FLAG_SAFETY_ARMED) == (st is State.ACTIVE)
+    names = {k for k in vars(armlink) if k.startswith("ARM_HOST_STATE_") and k != "ARM_HOST_STATE_ENUM_END"}
+    assert names == {f"ARM_HOST_STATE_{st.value}" for st in State}

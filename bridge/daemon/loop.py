@@ -22,13 +22,13 @@ import numpy as np
 from armbridge import __version__, publish, topics
 from armbridge.config import Config, validate_for_run
 from armbridge.daemon import scheduling
-from armbridge.daemon.operator import host_heartbeat
 from armbridge.daemon.authority import command_source, trusted
 from armbridge.daemon.clock import Clock
 from armbridge.daemon.inputs import InputAssembler
 from armbridge.recorder import Sink
 from armbridge.daemon.monitor import (FRESH, RESTART, DriveGuard, JointPlausibility, PlausibilityLimits,
                                    SetpointEcho, StreamFreshness, describe, instant_neutral)
+from armbridge.daemon.operator import host_heartbeat
 from armbridge.daemon.safety import Observation, State, Supervisor, Transition
 from armbridge.daemon.summary import DaemonSummary
 from armbridge.daemon.systemd import SdNotify

@@ -29,7 +29,8 @@ RESULTS = {v: k for k, v in vars(armlink).items() if k.startswith("MAV_RESULT_")
 
 #: The daemon's safety state in its HEARTBEAT (ARM_HOST_STATE in custom_mode) and as MAV_STATE in
 #: system_status, so a stock ground station shows it too (MAVProxy, QGroundControl: armed, critical).
-_HOST_STATES = ("DISCONNECTED", "DISARMED", "ACTIVE", "FAULT")
+_HOST_STATES = {v: k.removeprefix("ARM_HOST_STATE_") for k, v in vars(armlink).items()
+                if k.startswith("ARM_HOST_STATE_") and k != "ARM_HOST_STATE_ENUM_END"}
 _MAV_STATE = {"DISCONNECTED": armlink.MAV_STATE_UNINIT, "DISARMED": armlink.MAV_STATE_STANDBY,
               "ACTIVE": armlink.MAV_STATE_ACTIVE, "FAULT": armlink.MAV_STATE_CRITICAL}
 
@@ -49,9 +50,9 @@ def host_heartbeat(state: str) -> armlink.MAVLink_heartbeat_message:
 def host_state(msg) -> str | None:
     """The safety state a daemon's HEARTBEAT reports, or None if it reports none (another component,
     a daemon from before ARM_HOST_STATE, or values out of range: nothing is guessed)."""
-    if not msg.base_mode & armlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED or not 0 <= msg.custom_mode < len(_HOST_STATES):
+    state = _HOST_STATES.get(msg.custom_mode)
+    if not msg.base_mode & armlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED or state is None:
         return None
-    state = _HOST_STATES[msg.custom_mode]
     if bool(msg.base_mode & armlink.MAV_MODE_FLAG_SAFETY_ARMED) != (state == "ACTIVE"):
         return None   # inconsistent flags: not a state to show
     return state
