@@ -2,6 +2,7 @@
 
     .venv/bin/python bench/bench_wire.py [--seconds 60] [--rates 250,500,1000] [--loads quiet,busy]
                                          [--sim-priority 50] [--daemon-priority 50] [--json OUT.jsonl]
+                                         [--keep DIR]
 
 For each load and rate: the simulator (`armbridge sim`, 921600 baud at 250 and 500 Hz, 2 Mbaud at 1 kHz,
 SCHED_FIFO at --sim-priority where permitted, so that it, like a real controller, is not the one held
@@ -18,6 +19,7 @@ receive -> send time of the daemon). Prints a Markdown table, not a pass/fail ve
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import subprocess
@@ -87,18 +89,31 @@ def baud_for(rate: float) -> int:
     return 2_000_000 if rate > 500 else 921_600
 
 
-def run_row(rate: float, seconds: float, load: str, tmp: Path, sim_priority: int, daemon_priority: int) -> dict:
+def pin_process(pid: int, cpus: set[int]) -> None:
+    """Every thread of process `pid` onto `cpus` (threads it starts later inherit it)."""
+    for tid in os.listdir(f"/proc/{pid}/task"):
+        try:
+            os.sched_setaffinity(int(tid), cpus)
+        except OSError:  # a thread that ended meanwhile
+            pass
+
+
+def run_row(rate: float, seconds: float, load: str, tmp: Path, sim_priority: int, daemon_priority: int,
+            config_extra: str = "", daemon_cpus: tuple[int, ...] = (), sim_cpus: tuple[int, ...] = ()) -> dict:
     baud = baud_for(rate)
     row = tmp / f"{load}-{int(rate)}"
     row.mkdir(parents=True)
     cfg = row / "bench.toml"
-    cfg.write_text(CONFIG.replace("[daemon]\n", f"[daemon]\nrealtime_priority = {daemon_priority}\n", 1))
+    cfg.write_text(CONFIG.replace("[daemon]\n", f"[daemon]\nrealtime_priority = {daemon_priority}\n"
+                                  f"cpus = {list(daemon_cpus)}\n", 1) + config_extra)
     sim_json = row / "sim.json"
     busy: list[subprocess.Popen] = []
     try:
         # the load starts once the simulator is up (its start-up is not what is measured)
         with SimulatorProcess(scenario="tremor", rate_hz=rate, baud=baud, seed=3, startup_timeout_s=120.0,
                               extra=["--stats-json", str(sim_json), "--realtime-priority", str(sim_priority)]) as sim:
+            if sim_cpus:
+                pin_process(sim.proc.pid, set(sim_cpus))
             if load == "busy":
                 busy = [subprocess.Popen([sys.executable, "-c", BUSY]) for _ in range(os.cpu_count() or 1)]
             cmd = [sys.executable, "-m", "armbridge.cli", "run", "--link", sim.device, "--config", str(cfg),
@@ -154,6 +169,10 @@ def table(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def _cpus(text: str) -> tuple[int, ...]:
+    return tuple(int(c) for c in text.split(",") if c.strip())
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--seconds", type=float, default=60.0, help="per row (default 60)")
@@ -164,6 +183,15 @@ def main() -> int:
     ap.add_argument("--daemon-priority", type=int, default=50,
                     help="[daemon] realtime_priority (default 50, the daemon's own default; 0: normal scheduling)")
     ap.add_argument("--json", metavar="OUT.jsonl", help="also write each row's figures as JSON Lines")
+    ap.add_argument("--config-extra", metavar="TOML", default="",
+                    help="TOML tables appended to the daemon's config, for an A/B of one setting "
+                         "(e.g. '[recording]\\nprocess_priority = \"batch\"'); not [daemon]")
+    ap.add_argument("--daemon-cpus", default="", metavar="LIST",
+                    help="[daemon] cpus: the control thread's CPUs, e.g. 0 (default: not pinned)")
+    ap.add_argument("--sim-cpus", default="", metavar="LIST",
+                    help="pin the simulator's threads to these CPUs, e.g. 0 (default: not pinned)")
+    ap.add_argument("--keep", metavar="DIR", type=Path,
+                    help="keep each row's recording, config and simulator status under DIR/<load>-<rate>/")
     args = ap.parse_args()
     rates = [float(r) for r in args.rates.split(",")]
     loads = [x.strip() for x in args.loads.split(",")]
@@ -172,10 +200,14 @@ def main() -> int:
     print("command: " + " ".join([Path(sys.executable).name, "bench/bench_wire.py"] + sys.argv[1:]))
     print(f"load average at start: {' '.join(f'{x:.2f}' for x in os.getloadavg())}; {os.cpu_count()} cores")
     rows = []
-    with tempfile.TemporaryDirectory() as tmp:
+    if args.keep is not None and args.keep.exists() and any(args.keep.iterdir()):
+        ap.error(f"--keep {args.keep}: not empty")
+    with (contextlib.nullcontext(str(args.keep)) if args.keep else tempfile.TemporaryDirectory()) as tmp:
         for load in loads:
             for rate in rates:
-                x = run_row(rate, args.seconds, load, Path(tmp), args.sim_priority, args.daemon_priority)
+                x = run_row(rate, args.seconds, load, Path(tmp), args.sim_priority, args.daemon_priority,
+                            args.config_extra.replace("\\n", "\n"), _cpus(args.daemon_cpus),
+                            _cpus(args.sim_cpus))
                 rows.append(x)
                 print(f"  done: {load} {rate:g} Hz (load average {os.getloadavg()[0]:.2f})", flush=True)
                 if args.json:

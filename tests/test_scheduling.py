@@ -25,19 +25,73 @@ def test_not_permitted_is_one_warning_naming_what_would_permit_it(monkeypatch, c
     monkeypatch.setattr(os, "sched_setscheduler", refuse)
     monkeypatch.setattr(os, "geteuid", lambda: 1000)
     monkeypatch.setattr(scheduling.resource, "getrlimit", lambda _: (8 << 20, 8 << 20))
+    monkeypatch.setattr(scheduling, "kernel_preemption", lambda: ("full", "kernel config"))
     before = os.sched_getscheduler(0)
     with caplog.at_level(logging.INFO, logger="armbridge.daemon"):
         got = scheduling.realtime(50, lock_memory=True)
     assert (got.priority, got.memory_locked, got.cpus) == (0, False, None)
     assert os.sched_getscheduler(0) == before
     lines = [(r.levelno, r.getMessage()) for r in caplog.records]
-    assert lines[0] == (logging.INFO, "control loop: normal scheduling")
+    assert lines[0] == (logging.INFO, "control loop: normal scheduling, kernel preemption full (kernel config)")
     warnings = [m for lvl, m in lines if lvl == logging.WARNING]
     assert len(warnings) == 1 and len(lines) == 2
     assert "SCHED_FIFO priority 50 (Operation not permitted; needs root, CAP_SYS_NICE or an RLIMIT_RTPRIO " \
            "of 50: systemd's LimitRTPRIO=50)" in warnings[0]
     assert "locked memory (RLIMIT_MEMLOCK is 8388608 bytes, not unlimited: systemd's LimitMEMLOCK=infinity" \
            in warnings[0]
+
+
+CONFIG_NONE_DYNAMIC = "CONFIG_PREEMPT_BUILD=y\nCONFIG_PREEMPT_NONE=y\n# CONFIG_PREEMPT is not set\n" \
+                      "CONFIG_PREEMPT_COUNT=y\nCONFIG_PREEMPTION=y\nCONFIG_PREEMPT_DYNAMIC=y\n"
+
+
+@pytest.mark.parametrize("said, model, source", [
+    ({"debugfs": "none voluntary (full) lazy\n", "config": CONFIG_NONE_DYNAMIC}, "full", "sched/preempt"),
+    ({"version": "#1 SMP PREEMPT_RT Thu Jan 1 00:00:00 UTC 2026"}, "rt", "uname -v"),
+    ({"config": CONFIG_NONE_DYNAMIC, "cmdline": "quiet preempt=full ro"}, "full", "preempt= on the kernel command line"),
+    ({"config": CONFIG_NONE_DYNAMIC, "cmdline": "quiet"}, "none", "kernel config, dynamic default"),
+    ({"config": "CONFIG_PREEMPT_VOLUNTARY=y\n", "cmdline": "preempt=full"}, "voluntary", "kernel config"),
+    ({"config": "CONFIG_PREEMPT=y\nCONFIG_PREEMPTION=y\n"}, "full", "kernel config"),
+    ({"config": "CONFIG_PREEMPT_LAZY=y\nCONFIG_PREEMPT_DYNAMIC=y\n"}, "lazy", "kernel config, dynamic default"),
+    ({"version": "#1 SMP PREEMPT Mon Jan 5 2026"}, "full", "uname -v"),
+    ({"version": "#1 SMP PREEMPT_DYNAMIC @0", "cmdline": "preempt=voluntary"}, "voluntary",
+     "preempt= on the kernel command line"),
+    ({"version": "#1 SMP PREEMPT_DYNAMIC @0"}, "unknown", ""),
+    ({}, "unknown", ""),
+])
+def test_the_kernels_preemption_model_is_read_from_what_it_says_of_itself(said, model, source):
+    """The model in force (debugfs) beats the boot choice (preempt= on a dynamic kernel, ignored on a static
+    one), which beats the build configuration; a kernel that says nothing readable is "unknown"."""
+    assert scheduling.preemption_model(**said) == (model, source)
+
+
+@pytest.mark.parametrize("model, priority, warned", [("none", 50, True), ("voluntary", 50, True),
+                                                      ("full", 50, False), ("rt", 50, False),
+                                                      ("unknown", 50, False), ("none", 0, False)])
+def test_a_kernel_that_does_not_preempt_its_own_code_is_one_warning_with_the_remedy(monkeypatch, caplog, model,
+                                                                                    priority, warned):
+    """A real-time loop on a kernel that runs its own code to the end (here kdamond held the PTY's delivery
+    worker 1-4 ms every 512 ms, whatever the loop's priority) is told so, with what to boot instead; a loop
+    that asked for no real-time priority, or a preemptible kernel, is not."""
+    monkeypatch.setattr(os, "sched_setscheduler", lambda *_: None)
+    monkeypatch.setattr(scheduling, "kernel_preemption", lambda: (model, "kernel config, dynamic default"))
+    with caplog.at_level(logging.INFO, logger="armbridge.daemon"):
+        got = scheduling.realtime(priority, lock_memory=False)
+    assert got.kernel_preemption == (model, "kernel config, dynamic default")
+    assert f"kernel preemption {model} (kernel config, dynamic default)" in caplog.records[0].getMessage()
+    kernel = [r.getMessage() for r in caplog.records
+              if r.levelno == logging.WARNING and "preempts none of its own code" in r.getMessage()]
+    assert len(kernel) == (1 if warned else 0)
+    if warned:
+        assert f"preemption model '{model}'" in kernel[0] and "boot with preempt=full" in kernel[0] \
+            and "PREEMPT_RT" in kernel[0]
+
+
+def test_the_running_kernels_model_is_read_without_raising():
+    """On this machine, whatever it is: one of the models, and a source whenever it is known."""
+    model, source = scheduling.kernel_preemption()
+    assert model in ("none", "voluntary", "full", "lazy", "rt", "unknown")
+    assert (model == "unknown") == (source == "")
 
 
 def test_a_cpu_that_does_not_exist_is_refused_with_the_cpus_there_are(caplog):

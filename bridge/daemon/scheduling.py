@@ -7,8 +7,11 @@ collector from holding a tick off.
     restore(applied)                            # the thread and process as they were (the loop ended)
 
 `realtime` asks for each where it is permitted and says in one log line what it got (INFO) and, when
-anything was refused, in one WARNING line what was refused, why, and what would permit it. Nothing here
-raises: a daemon without the privileges runs with normal scheduling. docs/daemon.md "Scheduling" has the
+anything was refused, in one WARNING line what was refused, why, and what would permit it. It also reads
+the kernel's preemption model (`kernel_preemption`): on a kernel that does not preempt its own code
+(`none`, `voluntary`), a kernel thread holds its CPU for milliseconds whatever the loop's priority, and
+one WARNING line says so and what to boot instead. Nothing here raises: a daemon without the privileges
+runs with normal scheduling. docs/daemon.md "Scheduling" has the
 figures. The recorder process picks its own policy (`[recording] process_priority`, armbridge.recorder.process).
 """
 
@@ -18,8 +21,10 @@ import ctypes
 import ctypes.util
 import errno
 import gc
+import gzip
 import logging
 import os
+import re
 import resource
 import sys
 from dataclasses import dataclass, field
@@ -37,6 +42,8 @@ class Applied:
 
     priority: int = 0
     memory_locked: bool = False
+    # the kernel's preemption model ("none", "voluntary", "full", "lazy", "rt" or "unknown") and where it was read
+    kernel_preemption: tuple[str, str] = ("unknown", "")
     cpus: tuple[int, ...] | None = None
     refused: list[str] = field(default_factory=list)
     # what to put back (restore): the policy and priority, the affinity before
@@ -86,16 +93,78 @@ def realtime(priority: int, *, lock_memory: bool = True, cpus=()) -> Applied:
         except (OSError, ValueError, AttributeError) as err:
             got.refused.append(f"CPU affinity {list(want)} ({_why(err)}; the CPUs this process may use: "
                                f"{sorted(os.sched_getaffinity(0)) if hasattr(os, 'sched_getaffinity') else '?'})")
+    got.kernel_preemption = kernel_preemption()
     parts = [f"SCHED_FIFO priority {got.priority}" if got.priority else "normal scheduling"]
     if got.memory_locked:
         parts.append("memory locked")
     if got.cpus is not None:
         parts.append(f"CPUs {list(got.cpus)}")
+    model, source = got.kernel_preemption
+    parts.append(f"kernel preemption {model}" + (f" ({source})" if source else ""))
     log.info("control loop: %s", ", ".join(parts))
     if got.refused:
         log.warning("control loop: not permitted: %s; a busy machine can then hold ticks off (docs/daemon.md "
                     "\"Scheduling\")", "; ".join(got.refused))
+    if priority > 0 and model in NON_PREEMPTIBLE:
+        log.warning("control loop: the kernel preempts none of its own code (preemption model %r, from %s): a "
+                    "kernel thread (a memory monitor such as kdamond, writeback) keeps its CPU for milliseconds "
+                    "whatever the loop's priority, and the worker that delivers the serial port's bytes waits "
+                    "behind it; boot with preempt=full%s, or a PREEMPT_RT kernel (docs/daemon.md \"Scheduling\")",
+                    model, source, "" if "dynamic" in source else " (a PREEMPT_DYNAMIC kernel)")
     return got
+
+
+#: preemption models in which kernel code runs until it yields (the loop's priority cannot cut it short)
+NON_PREEMPTIBLE = ("none", "voluntary")
+_CONFIG_MODELS = (("CONFIG_PREEMPT_RT", "rt"), ("CONFIG_PREEMPT_LAZY", "lazy"), ("CONFIG_PREEMPT", "full"),
+                  ("CONFIG_PREEMPT_VOLUNTARY", "voluntary"), ("CONFIG_PREEMPT_NONE", "none"))
+
+
+def preemption_model(*, debugfs: str | None = None, cmdline: str = "", version: str = "",
+                     config: str | None = None) -> tuple[str, str]:
+    """The kernel's preemption model and where it was read, from what the kernel says of itself. Pure.
+
+    debugfs: /sys/kernel/debug/sched/preempt ("none voluntary (full) lazy": the one in force, on a
+    PREEMPT_DYNAMIC kernel); cmdline: /proc/cmdline (`preempt=` picks the model of a PREEMPT_DYNAMIC kernel at
+    boot); version: `uname -v` ("PREEMPT_RT", or "PREEMPT" of a kernel built fully preemptible); config: the
+    kernel's build configuration (its PREEMPT choice is a dynamic kernel's default)."""
+    if debugfs:
+        m = re.search(r"\((\w+)\)", debugfs)
+        if m:
+            return m.group(1), "sched/preempt"
+    words = version.split()
+    if "PREEMPT_RT" in words:
+        return "rt", "uname -v"
+    built: str | None = None
+    if config:
+        on = {m.group(1) for m in re.finditer(r"^(CONFIG_PREEMPT\w*)=y\s*$", config, re.M)}
+        built = next((model for key, model in _CONFIG_MODELS if key in on), None)
+        dynamic = "CONFIG_PREEMPT_DYNAMIC" in on
+    else:
+        dynamic = "PREEMPT_DYNAMIC" in words
+    m = re.search(r"(?:^|\s)preempt=(none|voluntary|full|lazy)(?:\s|$)", cmdline)
+    if m and dynamic:
+        return m.group(1), "preempt= on the kernel command line"
+    if built:
+        return built, "kernel config" + (", dynamic default" if dynamic else "")
+    if "PREEMPT" in words and not dynamic:
+        return "full", "uname -v"
+    return "unknown", ""
+
+
+def kernel_preemption() -> tuple[str, str]:
+    """`preemption_model` of the running kernel (what of it is readable here). Never raises."""
+    def read(path: str, opener=open) -> str | None:
+        try:
+            with opener(path, "rt") as fh:
+                return fh.read()
+        except (OSError, EOFError, ValueError):
+            return None
+
+    release = os.uname().release
+    config = read("/proc/config.gz", gzip.open) or read(f"/boot/config-{release}")
+    return preemption_model(debugfs=read("/sys/kernel/debug/sched/preempt"), cmdline=read("/proc/cmdline") or "",
+                            version=os.uname().version, config=config)
 
 
 def restore(got: Applied) -> None:
