@@ -400,10 +400,12 @@ class Relay:
         with self._lock:
             self.attacks.append(attack)
 
-    def inject(self, direction: str, frames: list[bytes], tag: str = "inject") -> None:
-        """Send frames (bytes) toward one side as soon as possible, logged in `sent`."""
+    def inject(self, direction: str, frames: list[bytes], tag: str = "inject", decode: bool = True) -> None:
+        """Send frames (bytes) toward one side as soon as possible, logged in `sent`. decode=False logs
+        them undecoded (type "RAW"): a flood of thousands a second, decoded here, would spend this
+        process's CPU (which the relay and an in-process simulator need) on the harness, not the attack."""
         with self._lock:
-            self._inbox.append((direction, list(frames), tag))
+            self._inbox.append((direction, list(frames), tag, decode))
         os.write(self._wake_w, b"x")
 
     def next_seq(self, src: tuple) -> int:
@@ -519,8 +521,12 @@ class Relay:
             if hb is not None:
                 self._emit(TO_DAEMON, hb.raw, "introduce")
 
-    def _emit(self, direction: str, raw: bytes, tag: str) -> None:
-        self._log_sent(raw, direction, tag, time.monotonic_ns(), time.time_ns())
+    def _emit(self, direction: str, raw: bytes, tag: str, decode: bool = True) -> None:
+        if decode:
+            self._log_sent(raw, direction, tag, time.monotonic_ns(), time.time_ns())
+        else:
+            self.sent.append(Frame(time.monotonic_ns(), time.time_ns(), direction, bytes(raw), "RAW", None, None,
+                                   None, tag, self.scenario_s))
         self._out_end(direction).write(raw)
 
     def _log_sent(self, raw, direction, tag, t, w, written: bool = True) -> None:
@@ -535,9 +541,9 @@ class Relay:
     def _drain_inbox(self) -> None:
         with self._lock:
             inbox, self._inbox = self._inbox, []
-        for direction, frames, tag in inbox:
+        for direction, frames, tag, decode in inbox:
             for raw in frames:
-                self._emit(direction, raw, tag)
+                self._emit(direction, raw, tag, decode)
 
     def _release_delayed(self) -> None:
         now = time.monotonic_ns()

@@ -90,7 +90,7 @@ def test_arm_link_flood_of_garbage_and_foreign_frames_is_survived(tmp_path):
             for frames in batches:
                 if time.monotonic() >= end:
                     break
-                c.relay.inject(TO_DAEMON, frames, "flood")
+                c.relay.inject(TO_DAEMON, frames, "flood", decode=False)
                 time.sleep(0.005)
         threading.Thread(target=run, daemon=True).start()
     # the daemon as its own process (as on a rig): the relay and the injecting thread share this one
