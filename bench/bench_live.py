@@ -3,6 +3,7 @@ conditions, the receive -> send latency of every tick from the recording's /brid
 `armbridge analyze`) and the late ticks.
 
     .venv/bin/python bench/bench_live.py [--rounds 3] [--seconds 10] [--rate 500] [--conditions off,idle,viewer]
+                                         [--sim-priority 50] [--loop-cpus 0]
 
 Conditions: `off` (no --foxglove), `idle` (--foxglove, nobody connected), `viewer` (--foxglove and a
 client subscribed to every channel, reading all), `console` (the viewer, and `armbridge console` on the
@@ -10,12 +11,16 @@ feed and the operator link with its page open in headless Chromium, /usr/bin/chr
 both started before the daemon), `console-nice` (the same, the console and the browser under nice 19).
 Every run has the same `--operator` link. Besides the host-side latency, the device-side loop timing
 from the raw frames (`armbridge analyze`'s wire section): the share of states answered within 1 period,
-the lag's p99 and max in periods. Prints one line per run and the medians per condition.
+the lag's p99 and max in periods. The simulator runs SCHED_FIFO (--sim-priority) as in bench_wire: it stands
+for a controller on its own MCU, which the browser's CPU cannot slow; its own stalls are printed beside the
+figures. Prints one line per run and the medians per condition.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
+import os
 import re
 import socket
 import statistics
@@ -26,10 +31,12 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from e2e import DaemonProcess, wait_for, write_config  # noqa: E402
+from e2e import RELAXED_CONFIG, DaemonProcess, wait_for, write_config  # noqa: E402
 
 from armbridge.demo import SimulatorProcess  # noqa: E402
+from bench_wire import pin_process  # noqa: E402
 from armbridge.offline.analysis import analyze, load_for_analysis  # noqa: E402
 
 
@@ -54,7 +61,7 @@ class _Console:
     """`armbridge console` on the daemon's feed and operator link, its page open in headless Chromium,
     started BEFORE the daemon (the page waits, reconnecting) so that their start-up is not in the run."""
 
-    def __init__(self, live_port: int, operator_port: int, nice: int = 0) -> None:
+    def __init__(self, live_port: int, operator_port: int, nice: int = 0, cpus: tuple[int, ...] = ()) -> None:
         import subprocess
 
         from console_helpers import read_console_url
@@ -62,15 +69,17 @@ class _Console:
         from playwright.sync_api import sync_playwright
 
         prefix = ["nice", "-n", str(nice)] if nice else []
+        if cpus:  # the console and the browser (all its processes) kept on these CPUs
+            prefix = ["taskset", "-c", ",".join(map(str, cpus))] + prefix
         self.proc = subprocess.Popen(prefix + ARMBRIDGE + ["console", "--operator", f"udp://127.0.0.1:{operator_port}",
                                                   "--live", f"ws://127.0.0.1:{live_port}", "--listen", "127.0.0.1:0"],
                                      stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
         url = read_console_url(self.proc)
         self.pw = sync_playwright().start()
         exe = "/usr/bin/chromium"
-        if nice:   # the browser and all its processes at a lower priority than the loop
-            wrapper = Path(tempfile.mkdtemp()) / "chromium-nice"
-            wrapper.write_text(f'#!/bin/sh\nexec nice -n {nice} {exe} "$@"\n')
+        if prefix:   # the browser and all its processes at a lower priority than the loop, or off its CPUs
+            wrapper = Path(tempfile.mkdtemp()) / "chromium-wrapped"
+            wrapper.write_text(f'#!/bin/sh\nexec {" ".join(prefix)} {exe} "$@"\n')
             wrapper.chmod(0o755)
             exe = str(wrapper)
         self.browser = self.pw.chromium.launch(executable_path=exe, args=["--no-sandbox"])
@@ -94,22 +103,31 @@ class _Console:
         self.proc.wait(10)
 
 
-def run(condition: str, seconds: float, rate: float, tmp: Path) -> dict:
+def run(condition: str, seconds: float, rate: float, tmp: Path, sim_priority: int = 50,
+        loop_cpus: tuple[int, ...] = ()) -> dict:
     from console_helpers import free_port
 
     out = tmp / condition / str(time.monotonic_ns())
-    cfg = write_config(tmp)
+    cfg = write_config(tmp, base=RELAXED_CONFIG.replace("[daemon]\n", f"[daemon]\ncpus = {list(loop_cpus)}\n", 1))
+    others = tuple(sorted(set(os.sched_getaffinity(0)) - set(loop_cpus))) if loop_cpus else ()
     operator_port = free_port(socket.SOCK_DGRAM)
     extra = ["--duration", str(seconds), "--operator", f"udp://127.0.0.1:{operator_port}?listen=1"]
     live_port = free_port()
     if condition != "off":
         extra += ["--foxglove", f"127.0.0.1:{live_port}"]
-    console = _Console(live_port, operator_port, nice=19 if condition == "console-nice" else 0) \
+    console = _Console(live_port, operator_port, nice=19 if condition == "console-nice" else 0, cpus=others) \
         if condition.startswith("console") else None
     counts: dict = {}
     stop = threading.Event()
+    sim_json = out.parent / f"sim-{out.name}.json"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    # the simulator stands for a motor controller (its own MCU, which a browser on the PC cannot slow):
+    # SCHED_FIFO where permitted, as in bench_wire, and its own stalls reported beside the figures
     with SimulatorProcess(scenario="demo", rate_hz=rate, baud=921600, seed=1,
-                          extra=["--param", "WD_TIMEOUT_MS=400"]) as sim:
+                          extra=["--param", "WD_TIMEOUT_MS=400", "--stats-json", str(sim_json),
+                                 "--realtime-priority", str(sim_priority)]) as sim:
+        if loop_cpus:
+            pin_process(sim.proc.pid, set(loop_cpus))
         d = DaemonProcess(sim.device, out, cfg, extra).start()
         threads = []
         if condition in ("viewer", "console", "console-nice"):
@@ -129,6 +147,11 @@ def run(condition: str, seconds: float, rate: float, tmp: Path) -> dict:
     res = {"duration_s": round(r["duration_s"], 2), "p50_us": r["latency_us"]["p50"], "p99_us": r["latency_us"]["p99"],
            "late_pct": r["late_ticks"]["percent"], "ticks": r["ticks"], "viewer_msgs": sum(counts.values()),
            "share_1": lag.get("share_1"), "lag_p99": lag.get("p99"), "lag_max": lag.get("max")}
+    try:
+        st = json.loads(sim_json.read_text())["timing"]
+        res["sim_stalls"], res["sim_tick_late_max_us"] = st["stalls"], round(st["tick_late_us"]["max"])
+    except (OSError, ValueError, KeyError, TypeError):
+        res["sim_stalls"] = None
     if console:
         res["page_states"] = sorted(x for x in seen if x)
     return res
@@ -140,21 +163,30 @@ def main() -> int:
     ap.add_argument("--seconds", type=float, default=10.0)
     ap.add_argument("--rate", type=float, default=500.0)
     ap.add_argument("--conditions", default="off,idle,viewer", help="comma-separated, run alternately")
+    ap.add_argument("--sim-priority", type=int, default=50,
+                    help="the simulator's SCHED_FIFO priority (0: normal scheduling, where the browser's CPU "
+                         "slows the 'controller' itself; default 50)")
+    ap.add_argument("--loop-cpus", default="", metavar="LIST",
+                    help="the daemon's control thread ([daemon] cpus) and the simulator on these CPUs, the console "
+                         "and the browser on the others (default: nothing pinned)")
     args = ap.parse_args()
     results: dict[str, list] = {c: [] for c in args.conditions.split(",")}
     with tempfile.TemporaryDirectory() as tmp:
         for k in range(args.rounds):
             for cond in results:
-                r = run(cond, args.seconds, args.rate, Path(tmp))
+                r = run(cond, args.seconds, args.rate, Path(tmp), args.sim_priority,
+                        tuple(int(c) for c in args.loop_cpus.split(",") if c.strip()))
                 results[cond].append(r)
                 print(f"round {k} {cond:6s} {r}", flush=True)
     for cond, rs in results.items():
         med = {key: statistics.median(r[key] for r in rs) for key in ("p50_us", "p99_us", "late_pct")}
         wire = {key: statistics.median(r[key] for r in rs if r[key] is not None) if any(r[key] is not None for r in rs)
                 else float("nan") for key in ("share_1", "lag_p99", "lag_max")}
+        stalls = [r["sim_stalls"] for r in rs if r.get("sim_stalls") is not None]
         print(f"{cond:7s} medians of {len(rs)}: latency p50 {med['p50_us']:.1f} us, p99 {med['p99_us']:.1f} us, "
               f"late {med['late_pct']:.2f} %; device side: answered within 1 period {100 * wire['share_1']:.2f} %, "
-              f"lag p99 {wire['lag_p99']:g}, max {wire['lag_max']:g} periods")
+              f"lag p99 {wire['lag_p99']:g}, max {wire['lag_max']:g} periods; simulator stalls "
+              f"{statistics.median(stalls) if stalls else '-'}")
     return 0
 
 

@@ -7,6 +7,7 @@ import logging
 import os
 import subprocess
 import sys
+import threading
 from pathlib import Path
 
 import pytest
@@ -186,3 +187,47 @@ def test_recorder_priority_auto_follows_the_loop(tmp_path, monkeypatch, priority
     d.run(duration_s=0.1)
     fifo = priority > 0 and os.geteuid() == 0
     assert policies == [os.SCHED_OTHER if fifo else os.SCHED_IDLE]
+
+
+def _cpus_allowed(pid: int) -> set[int]:
+    return set(os.sched_getaffinity(pid))
+
+
+@pytest.mark.skipif(len(os.sched_getaffinity(0)) < 2, reason="needs two CPUs to keep the recorder off the loop's")
+def test_the_recorder_process_runs_off_the_cpus_the_loop_is_pinned_to(tmp_path, monkeypatch):
+    """[daemon] cpus pins the control thread; the recorder process, started from that thread, would inherit
+    its CPUs and compress its chunks beside the loop (measured: a ~1 ms pass every 0.5 s that held the
+    kernel's delivery of one state in two hundred). It runs on the CPUs the loop is not pinned to."""
+    from armbridge.daemon import Daemon
+    from armbridge.recorder import ProcessRecorder
+    mine = sorted(os.sched_getaffinity(0))
+    loop_cpu = mine[0]
+    cfg = from_mapping({"daemon": {"realtime_priority": 0, "lock_memory": False, "cpus": [loop_cpu]},
+                        "recording": {"min_free_bytes": 0}})
+    d = Daemon(cfg, ["loop://rec-cpus"], out_dir=tmp_path, prefix="c")
+    seen = []
+    start = ProcessRecorder.start
+
+    def spy(self):
+        r = start(self)  # returns once the child has applied its config and created the file
+        seen.append((_cpus_allowed(self.pid), _cpus_allowed(threading.get_native_id())))
+        return r
+    monkeypatch.setattr(ProcessRecorder, "start", spy)
+    d.run(duration_s=0.1)
+    recorder, control = seen[0]
+    assert control == {loop_cpu}
+    assert recorder == set(mine) - {loop_cpu}
+    assert os.sched_getaffinity(0) == set(mine)  # the thread got its CPUs back
+
+
+def test_other_cpus_are_the_ones_before_less_the_loops_or_all_when_none_is_left():
+    before = {0, 1, 2, 3}
+    assert scheduling.other_cpus(scheduling.Applied(cpus=(1,), previous=(0, 0, before))) == (0, 2, 3)
+    assert scheduling.other_cpus(scheduling.Applied(cpus=(0, 1, 2, 3), previous=(0, 0, before))) == (0, 1, 2, 3)
+
+
+def test_a_recorder_config_with_cpus_that_are_not_cpu_numbers_is_refused(tmp_path):
+    from armbridge.recorder.sink import RecorderConfig
+    with pytest.raises(ValueError, match="cpus must be CPU numbers"):
+        RecorderConfig(out_dir=tmp_path, cpus=(0, -1))
+    assert RecorderConfig(out_dir=tmp_path, cpus=[1, 0]).cpus == (1, 0)

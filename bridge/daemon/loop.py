@@ -284,6 +284,10 @@ class Daemon:
                     # a SCHED_FIFO loop cannot be held off by the recorder, which must then keep up under
                     # a CPU load (SCHED_IDLE gets no CPU on a busy machine: its backlog fills, it drops)
                     self.recorder.config.process_priority = "normal" if sched.priority else "idle"
+                if sched.cpus is not None and not self.recorder.config.cpus:
+                    # started from the pinned control thread, the recorder would inherit its CPUs and
+                    # compress its chunks beside the loop: it gets the others
+                    self.recorder.config.cpus = scheduling.other_cpus(sched)
                 self.recorder.start()
             self._t0_ns = self.clock.host_ns()
             self._notify.send("READY=1", f"STATUS=armbridge {__version__}: {self.supervisor.state.value}")

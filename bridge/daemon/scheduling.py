@@ -167,6 +167,14 @@ def kernel_preemption() -> tuple[str, str]:
                             version=os.uname().version, config=config)
 
 
+def other_cpus(got: Applied) -> tuple[int, ...]:
+    """The CPUs the process could use before `realtime` pinned the control thread, less the loop's own
+    (all of them when that leaves none): where the loop's helpers (the recorder process) should run."""
+    before = set(got.previous[2]) if got.previous and got.previous[2] else set(os.sched_getaffinity(0))
+    rest = before - set(got.cpus or ())
+    return tuple(sorted(rest or before))
+
+
 def restore(got: Applied) -> None:
     """Undo `realtime` (the daemon's loop ended; in a test process the thread lives on). Never raises."""
     try:

@@ -562,6 +562,7 @@ class _Child:
         cfg: RecorderConfig = init["config"]
         cfg.prefix = init["prefix"]
         _set_priority(cfg.process_priority)
+        _set_cpus(cfg.cpus)
         self.writer = w = RecordingWriter(cfg, init["metadata"], init["attachments"])
         try:
             w.open()
@@ -665,6 +666,16 @@ def _set_priority(how: str) -> None:
             os.nice(10)
     except OSError as err:
         log.warning("cannot set the recorder process's CPU priority to %s: %s", how, err)
+
+
+def _set_cpus(cpus: tuple[int, ...]) -> None:
+    """Keep this process (and the threads it starts) on `cpus` (RecorderConfig.cpus; empty: as inherited)."""
+    if not cpus:
+        return
+    try:
+        os.sched_setaffinity(0, cpus)
+    except (OSError, ValueError) as err:
+        log.warning("cannot keep the recorder process on CPUs %s: %s", list(cpus), err)
 
 
 def main(argv: list[str]) -> int:

@@ -58,9 +58,16 @@ class RecorderConfig:
     # otherwise idle CPU, never delays the control loop; under sustained full load it falls behind,
     # then drops, counted), "batch" (SCHED_BATCH at nice 10: a guaranteed share), "normal" (inherited)
     process_priority: str = "idle"
+    # the recorder process's CPUs (empty: inherited). The daemon sets them to the CPUs its control thread
+    # is not pinned to: the recorder's chunk compression (~1 ms a chunk) beside the loop delayed the
+    # kernel's delivery of the serial port's bytes, which shares the loop's CPU
+    cpus: tuple[int, ...] = ()
 
     def __post_init__(self) -> None:
         self.out_dir = Path(self.out_dir)
+        self.cpus = tuple(self.cpus)
+        if not all(type(c) is int and c >= 0 for c in self.cpus):
+            raise ValueError(f"cpus must be CPU numbers (integers >= 0), not {list(self.cpus)}")
         if self.queue_size < 1:
             raise ValueError(f"queue_size must be >= 1, not {self.queue_size}")
         if not self.chunk_seconds > 0:
