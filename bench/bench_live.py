@@ -66,7 +66,6 @@ class _Console:
 
         from console_helpers import read_console_url
         from e2e import ARMBRIDGE
-        from playwright.sync_api import sync_playwright
 
         prefix = ["nice", "-n", str(nice)] if nice else []
         if cpus:  # the console and the browser (all its processes) kept on these CPUs
@@ -74,7 +73,16 @@ class _Console:
         self.proc = subprocess.Popen(prefix + ARMBRIDGE + ["console", "--operator", f"udp://127.0.0.1:{operator_port}",
                                                   "--live", f"ws://127.0.0.1:{live_port}", "--listen", "127.0.0.1:0"],
                                      stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
-        url = read_console_url(self.proc)
+        try:
+            self._open_page(read_console_url(self.proc), prefix)
+        except BaseException:  # no browser (or no page): the console process must not outlive the bench
+            self.proc.kill()
+            self.proc.wait()
+            raise
+
+    def _open_page(self, url: str, prefix: list[str]) -> None:
+        from playwright.sync_api import sync_playwright
+
         self.pw = sync_playwright().start()
         exe = "/usr/bin/chromium"
         if prefix:   # the browser and all its processes at a lower priority than the loop, or off its CPUs
