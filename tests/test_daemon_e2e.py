@@ -728,18 +728,20 @@ def test_replay_feeds_the_patient_stream_to_a_live_link(demo):
 
 @pytest.mark.slow  # run by .ci/run's second step (pytest -m slow): the default run's 10-minute budget
 def test_a_burst_of_states_is_answered_once_and_replays_bit_exact(tmp_path):
-    """The simulator is frozen (SIGSTOP) for 60 ms three times: it then sends the periods it owes in a
-    burst, the daemon acts on the newest state of each read and skips the stale ones (counted as
-    coalesced, still recorded raw), and `armbridge replay` applies the same rule: bit-identical."""
+    """The daemon is frozen (SIGSTOP) for 60 ms three times while the simulator streams: the states pile
+    up in the line and arrive in one read, the daemon acts on the newest state of each read and skips the
+    stale ones (counted as coalesced, still recorded raw), and `armbridge replay` applies the same rule:
+    bit-identical. (The simulator is not the one frozen: after a stall of its own it sends one state, not
+    the periods it owes, as a controller would.)"""
     out = tmp_path / "logs"
     with SimulatorProcess(scenario="reach", rate_hz=500, baud=921600, seed=1, extra=SIM_RELAXED) as sim:
         d = DaemonProcess(sim.device, out, write_config(tmp_path), ["--duration", "6"]).start()
         assert wait_for(lambda: recordings(out) and recordings(out)[0].stat().st_size > 20000, 30)
         for _ in range(3):
             time.sleep(0.5)
-            sim.proc.send_signal(signal.SIGSTOP)
+            d.proc.send_signal(signal.SIGSTOP)
             time.sleep(0.06)
-            sim.proc.send_signal(signal.SIGCONT)
+            d.proc.send_signal(signal.SIGCONT)
         assert d.wait(30) == 0, d.log[-2000:]
         stdout = d.proc.stdout.read()
     line = next(ln for ln in stdout.splitlines() if ln.startswith("ticks:"))

@@ -55,3 +55,30 @@ def test_a_lockstep_stream_slower_than_real_time_does_not_age_under_the_evaluati
     assert ages[200.0][0] > cfg.stale_state_s
     young, stopped = ages[cfg.device_clock_drift_ppm]
     assert young < 0.05 and stopped >= 3.0
+
+
+def test_a_lockstep_trial_records_its_poses_at_the_tf_rate_of_device_time(tmp_path):
+    """A lockstep trial runs several times faster than real time: /tf is decimated on the device's clock,
+    so a recording holds the same poses on a fast machine as on a slow one (on the host's clock, a
+    quiet machine recorded 14 /scene/cup poses where the feeding trial's device time called for over 20)."""
+    import json
+
+    from mcap.reader import make_reader
+
+    from armbridge import topics
+
+    r = runner.run_trial(TrialJob("tac", "synergy", 0, 1), tmp_path)
+    assert not r["faults"], r
+    t_dev, n_tf = [], 0
+    for path in r["recording"]:
+        with open(path, "rb") as fh:
+            for _, ch, m in make_reader(fh).iter_messages(topics=[topics.JOINT_STATE, topics.TF]):
+                if ch.topic == topics.TF:
+                    n_tf += 1
+                else:
+                    t = json.loads(m.data)["t_device"]
+                    t_dev.append(t["sec"] + t["nsec"] / 1e9)
+    span_s = max(t_dev) - min(t_dev)
+    assert span_s > 1.5 * r["wall_s"], (span_s, r["wall_s"])  # lockstep ran faster than real time
+    expected = span_s * runner.EVAL_DAEMON["tf_rate_hz"]
+    assert abs(n_tf - expected) <= 2, (n_tf, expected, span_s, r["wall_s"])

@@ -216,7 +216,7 @@ class Daemon:
         self._stop_request = ""
         self._arm_acks: list = []  # (link, command, sender) of arm requests awaiting their verdict
         self._last_stats_ns = 0
-        self._last_tf_ns = 0
+        self._last_tf_ns = -(1 << 62)  # device time (ns) of the last /tf: the first state writes one
         self._scene_written = False
         self._last_out = None
         self._t0_ns = 0
@@ -709,8 +709,12 @@ class Daemon:
                 late=late):
             rec.write(topic, t_ns, msg, publish_time_ns=publish_ns)
         rate = self.config.daemon.tf_rate_hz
-        if rate > 0 and t_rx - self._last_tf_ns >= 1e9 / rate:
-            self._last_tf_ns = t_rx
+        # decimated on the device's clock, not the host's: a lockstep evaluation runs many times faster
+        # than real time, and its recordings would otherwise hold fewer poses the faster the machine (14
+        # instead of > 20 in a feeding trial on a quiet one). A clock that went back (a reboot) starts over.
+        t_dev = js.time_ns
+        if rate > 0 and (t_dev - self._last_tf_ns >= 1e9 / rate or t_dev < self._last_tf_ns):
+            self._last_tf_ns = t_dev
             rec.write(topics.TF, t_rx, publish.frame_transforms(js.position_rad[:5], self.syn_config.geometry,
                                                                 t_rx))
             if self.scene is not None:

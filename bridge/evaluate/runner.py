@@ -29,8 +29,10 @@ RATE_HZ = 100.0   # joint-state (and transducer) rate of the evaluation: 10x few
 #: device time runs several times faster than the host's clock, so the staleness bounds (wall time) are
 #: what a loaded machine needs, and the arming hold is short in wall time (the patient holds neutral for
 #: half a second of device time before it presses ARM).
-#: /tf (3D view only; no figure reads it) at 10 Hz of host time instead of 50: at 50 its forward kinematics
-#: cost ~10 % of a lockstep trial's CPU.
+#: /tf (3D view only; no figure reads it) at 10 Hz of device time instead of 50 (the daemon decimates it on
+#: the device's clock): ~55 poses in a 5.5 s trial, which made a trial ~7 % longer in wall time than the
+#: 2 poses the host's clock gave at 20x real time (median wall per device second 0.0466 against 0.0436, 6
+#: TAC trials each way).
 EVAL_DAEMON = {"stale_state_s": 0.5, "stale_transducer_s": 0.5, "heartbeat_timeout_s": 3.0,
                "arm_neutral_hold_s": 0.02, "enable_timeout_s": 2.0, "realtime_priority": 0, "lock_memory": False,
                "tf_rate_hz": 10.0, "device_clock_drift_ppm": 800000.0}

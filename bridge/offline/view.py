@@ -57,6 +57,18 @@ def _every(n: int, t_ns: np.ndarray, rate_hz: float) -> np.ndarray:
     return np.nonzero(np.diff(np.concatenate([[-1], bucket])) > 0)[0]
 
 
+def _device_time_ns(js: dict) -> np.ndarray | None:
+    """The joint states' device time (ns), from t_device (sec, nsec) or an older recording's t_device_ns;
+    None when absent or not increasing (a reboot in the session: the host's clock is used instead)."""
+    if "t_device.sec" in js and "t_device.nsec" in js:
+        t = np.asarray(js["t_device.sec"], np.int64) * 1_000_000_000 + np.asarray(js["t_device.nsec"], np.int64)
+    elif "t_device_ns" in js:
+        t = np.asarray(js["t_device_ns"], np.int64)
+    else:
+        return None
+    return t if len(t) and np.all(np.diff(t) >= 0) else None
+
+
 def build(session: Session, rec, rate_3d_hz: float = 50.0) -> dict[str, int]:
     """Send the session to the Rerun recording stream `rec` in columns; returns rows per entity."""
     import rerun as rr
@@ -85,7 +97,10 @@ def build(session: Session, rec, rate_3d_hz: float = 50.0) -> dict[str, int]:
             wrist = pts_all[:, 5]
             ts = (tq - tq[0]) / 1e9
             vel = np.gradient(wrist, ts, axis=0) if len(ts) > 2 and np.all(np.diff(ts) > 0) else np.zeros_like(wrist)
-            sel = _every(len(tq), tq, rate_3d_hz)
+            # decimated on the device's clock where the recording has it: a lockstep evaluation runs many
+            # times faster than real time, and on the host's clock its 3D view would hold a handful of poses
+            t_dev = _device_time_ns(js)
+            sel = _every(len(tq), tq if t_dev is None else t_dev[ok], rate_3d_hz)
             pts = pts_all[sel]
             rr.send_columns("arm/links", indexes=tcol(tq[sel]),
                             columns=rr.LineStrips3D.columns(strips=pts), recording=rec)
