@@ -149,7 +149,7 @@ def _fmt(x, f=".2f"):
 
 def table(rows: list[dict]) -> str:
     head = ("| load | rate | baud | states | lag=1 | lag<=2 | p99 | p99.9 | max | p99 ms | max ms | skipped | lost "
-            "| wd trips | ctl CPU % | sim stalls | floor (periods / ms, round trip us) |")
+            "| wd trips | ctl CPU % | sim stalls, its loop's longest turn | floor (periods / ms, round trip us) |")
     lines = [head, "|" + "---|" * (head.count("|") - 1)]
     for x in rows:
         w = x["wire"]
@@ -164,7 +164,8 @@ def table(rows: list[dict]) -> str:
             f"{_fmt(lp.get('p99'), 'g')} | {_fmt(lp.get('p999'), 'g')} | {_fmt(lp.get('max'), 'g')} | "
             f"{_fmt(lm.get('p99'), '.1f')} | {_fmt(lm.get('max'), '.1f')} | {mi.get('skipped', '-')} | "
             f"{mi.get('lost', '-')} | {_fmt(w.get('watchdog_trips'), 'd')} | {_fmt(x['ctl_cpu_pct'], '.1f')} | "
-            f"{st.get('stalls', '-')} ({st.get('stall_periods', '-')} periods) | {floor} |"
+            f"{st.get('stalls', '-')} ({st.get('stall_periods', '-')} periods), work max "
+            f"{_fmt((st.get('work_us') or {}).get('max'), '.0f')} us | {floor} |"
             + ("" if x["exit"] == 0 else f" daemon exit {x['exit']}: {x['stderr_tail']}"))
     return "\n".join(lines)
 

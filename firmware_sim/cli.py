@@ -243,9 +243,11 @@ def cli(argv: list[str], prog: str = "armbridge sim") -> int:
         log.log(logging.WARNING if a["late"] or a["unanswered"] or timing["stalls"] else logging.INFO,
                 "loop timing: %d periods judged, %d with the answer to the previous state in force, %d late "
                 "(longest lag %s periods), %d states never answered; watchdog trips %d; simulator stalls %d "
-                "(%d periods skipped), states sent late by p99 %s us, max %.0f us", a["periods"], a["in_time"],
+                "(%d periods skipped), states sent late by p99 %s us, max %.0f us; loop turns worked p99.9 %s us, "
+                "max %.0f us", a["periods"], a["in_time"],
                 a["late"], a["lag_max"], a["unanswered"], timing["watchdog_trips"], timing["stalls"],
-                timing["stall_periods"], timing["tick_late_us"]["p99"], timing["tick_late_us"]["max"])
+                timing["stall_periods"], timing["tick_late_us"]["p99"], timing["tick_late_us"]["max"],
+                timing["work_us"]["p999"], timing["work_us"]["max"])
         if args.stats_json:
             try:
                 with open(args.stats_json, "w") as fh:

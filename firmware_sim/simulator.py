@@ -234,6 +234,10 @@ class Simulator:
         # real time: how late each state went out (µs, 100 µs bins) and the stalls (periods slept through)
         self._late_hist: Counter[int] = Counter()
         self._late_max_us = 0.0
+        # how long each turn of the real-time loop worked before it slept (µs, 100 µs bins): a turn that
+        # works longer than a period holds the state it stamped, which a host then sees as late
+        self._work_hist: Counter[int] = Counter()
+        self._work_max_us = 0.0
         self._stalls = 0
         self._stall_periods = 0
         self._stall_max_periods = 0
@@ -257,24 +261,26 @@ class Simulator:
         force (`answers`: armbridge.firmware_sim.controller.AnswerTiming), and the simulator's own lateness: stalls
         (wakes more than a period late; the periods slept through ran silently) and how late each state
         went out after its due time (real time only)."""
-        lat = self._late_hist
-        n = sum(lat.values())
-
-        def pct(p: float):
+        def pct(hist: Counter, p: float):
+            n = sum(hist.values())
             if not n:
                 return None
             need, acc = p / 100.0 * n, 0
-            for b in sorted(lat):
-                acc += lat[b]
+            for b in sorted(hist):
+                acc += hist[b]
                 if acc >= need:
                     return (b + 1) * 100.0  # upper edge of the bin
             return None
 
+        def figures(hist: Counter, max_us: float, count: str) -> dict:
+            return {"p50": pct(hist, 50), "p99": pct(hist, 99), "p999": pct(hist, 99.9), "max": max_us,
+                    count: sum(hist.values())}
+
         return {"answers": self.controller.answers.summary(), "watchdog_trips": self.controller.watchdog_trips,
                 "stalls": self._stalls, "stall_periods": self._stall_periods,
                 "stall_max_periods": self._stall_max_periods,
-                "tick_late_us": {"p50": pct(50), "p99": pct(99), "p999": pct(99.9), "max": self._late_max_us,
-                                 "ticks": n}}
+                "tick_late_us": figures(self._late_hist, self._late_max_us, "ticks"),
+                "work_us": figures(self._work_hist, self._work_max_us, "turns")}
 
     def open(self) -> str:
         """Open the transport; returns the device (PTY path, symlink, or udp://, tcp:// address)."""
@@ -637,6 +643,7 @@ class Simulator:
         self._ready.set()
         while not self._stop.is_set():
             now = self._now()
+            woke = time.perf_counter()
             self._timed_faults(now)
             period_us, period_s, n_sub = self._period()
             missed = int((now - self._t_us / 1e6) / period_s) - 1  # periods slept through, beyond the due one
@@ -666,6 +673,11 @@ class Simulator:
             if fds and not self._in.unpaced and self._in.available(now) < 64:
                 fds = []
                 wait = min(wait, self._in.wait_for(64, now))
+            if self._gate:  # streaming: a host is waiting for the states
+                work_us = (time.perf_counter() - woke) * 1e6
+                self._work_hist[int(work_us // 100)] += 1
+                if work_us > self._work_max_us:
+                    self._work_max_us = work_us
             if wait > 0:
                 if fds:
                     select.select(fds, [], [], wait)

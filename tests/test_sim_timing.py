@@ -85,6 +85,10 @@ def test_a_stall_is_not_caught_up_in_a_burst():
     assert burst <= 3, f"{burst} states within one period after the stall"
     assert st["stalls"] >= 1 and st["stall_max_periods"] >= 13
     assert st["tick_late_us"]["ticks"] > 200
+    # the turn that held the state 30 ms shows in the simulator's own status as work, not only as the
+    # lateness of the wake after it
+    assert st["work_us"]["max"] >= 30_000 and st["work_us"]["turns"] > 200
+    assert st["work_us"]["p50"] < 2000
 
 
 def test_the_patient_script_starts_with_the_first_state_streamed_not_before_a_stall():
@@ -161,5 +165,5 @@ def test_cli_stats_json_and_realtime_priority(tmp_path):
     d = json.loads(out.read_text())
     a = d["timing"]["answers"]
     assert a["periods"] >= 90 and a["in_time"] + a["late"] == a["periods"]
-    assert {"stalls", "stall_periods", "tick_late_us", "watchdog_trips"} <= set(d["timing"])
+    assert {"stalls", "stall_periods", "tick_late_us", "work_us", "watchdog_trips"} <= set(d["timing"])
     assert d["stats"]["setpoints"] >= 90
