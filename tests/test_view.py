@@ -114,3 +114,15 @@ def test_view_without_a_viewer_says_what_to_do_in_one_line(saved, tmp_path, case
     assert out.returncode == 1, out.stderr
     assert len(lines) == 1 and "--save" in lines[0] and "--serve" in lines[0], out.stderr
     assert "Traceback" not in out.stderr and time.monotonic() - t0 < 20
+
+
+def test_the_3d_is_decimated_on_device_time_from_either_form_of_recording():
+    """The device time of both forms of joint-state columns (the time object, an older file's int ns);
+    none when a state lacks it or it goes back (a reboot: the view then falls back to the host's clock)."""
+    from armbridge.offline.view import _device_time_ns
+    new = {"t_device.sec": np.array([1, 1, 2]), "t_device.nsec": np.array([0, 500_000_000, 0])}
+    assert _device_time_ns(new).tolist() == [1_000_000_000, 1_500_000_000, 2_000_000_000]
+    assert _device_time_ns({"t_device_ns": np.array([5, 6, 7])}).tolist() == [5, 6, 7]
+    assert _device_time_ns({"t_device_ns": np.array([5, 7, 6])}) is None
+    assert _device_time_ns({"t_device.sec": np.array([1.0, np.nan]), "t_device.nsec": np.array([0.0, np.nan])}) is None
+    assert _device_time_ns({"position": np.zeros((2, 5))}) is None

@@ -58,15 +58,13 @@ def _every(n: int, t_ns: np.ndarray, rate_hz: float) -> np.ndarray:
 
 
 def _device_time_ns(js: dict) -> np.ndarray | None:
-    """The joint states' device time (ns), from t_device (sec, nsec) or an older recording's t_device_ns;
-    None when absent or not increasing (a reboot in the session: the host's clock is used instead)."""
-    if "t_device.sec" in js and "t_device.nsec" in js:
-        t = np.asarray(js["t_device.sec"], np.int64) * 1_000_000_000 + np.asarray(js["t_device.nsec"], np.int64)
-    elif "t_device_ns" in js:
-        t = np.asarray(js["t_device_ns"], np.int64)
-    else:
+    """The joint states' device time (int ns, either form of recording: topics.ns_columns); None when a
+    state lacks it or it goes back (a reboot in the session: the host's clock is used instead)."""
+    t = topics.ns_columns(topics.JOINT_STATE, js).get("t_device_ns")
+    if t is None:
         return None
-    return t if len(t) and np.all(np.diff(t) >= 0) else None
+    t = np.asarray(t)
+    return t if t.dtype.kind in "iu" and len(t) and np.all(np.diff(t) >= 0) else None
 
 
 def build(session: Session, rec, rate_3d_hz: float = 50.0) -> dict[str, int]:
