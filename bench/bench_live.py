@@ -36,7 +36,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from e2e import RELAXED_CONFIG, DaemonProcess, wait_for, write_config  # noqa: E402
 
 from armbridge.demo import SimulatorProcess  # noqa: E402
-from bench_wire import pin_process  # noqa: E402
+from bench_wire import _cpus, pin_process  # noqa: E402
 from armbridge.offline.analysis import analyze, load_for_analysis  # noqa: E402
 
 
@@ -183,7 +183,7 @@ def main() -> int:
         for k in range(args.rounds):
             for cond in results:
                 r = run(cond, args.seconds, args.rate, Path(tmp), args.sim_priority,
-                        tuple(int(c) for c in args.loop_cpus.split(",") if c.strip()))
+                        _cpus(args.loop_cpus))
                 results[cond].append(r)
                 print(f"round {k} {cond:6s} {r}", flush=True)
     for cond, rs in results.items():
