@@ -8,7 +8,11 @@ conditions, the receive -> send latency of every tick from the recording's /brid
 Conditions: `off` (no --foxglove), `idle` (--foxglove, nobody connected), `viewer` (--foxglove and a
 client subscribed to every channel, reading all), `console` (the viewer, and `armbridge console` on the
 feed and the operator link with its page open in headless Chromium, /usr/bin/chromium via Playwright,
-both started before the daemon), `console-nice` (the same, the console and the browser under nice 19).
+both started before the daemon, the browser as a desktop user's runs: without the privilege to raise its
+threads' priority), `console-privileged` (the same, the browser with root's CAP_SYS_NICE: Chromium then
+raises its compositor and IO threads to nice -8, above the kernel worker that delivers the serial port's
+bytes), `console-nice` (as `console`, the console and the browser under nice 19). Each console run
+prints the browser's CPU (% of one core over the run) and the lowest nice among its threads.
 Every run has the same `--operator` link. Besides the host-side latency, the device-side loop timing
 from the raw frames (`armbridge analyze`'s wire section): the share of states answered within 1 period,
 the lag's p99 and max in periods. The simulator runs SCHED_FIFO (--sim-priority) as in bench_wire: it stands
@@ -61,7 +65,8 @@ class _Console:
     """`armbridge console` on the daemon's feed and operator link, its page open in headless Chromium,
     started BEFORE the daemon (the page waits, reconnecting) so that their start-up is not in the run."""
 
-    def __init__(self, live_port: int, operator_port: int, nice: int = 0, cpus: tuple[int, ...] = ()) -> None:
+    def __init__(self, live_port: int, operator_port: int, nice: int = 0, cpus: tuple[int, ...] = (),
+                 privileged: bool = False) -> None:
         import subprocess
 
         from console_helpers import read_console_url
@@ -74,7 +79,11 @@ class _Console:
                                                   "--live", f"ws://127.0.0.1:{live_port}", "--listen", "127.0.0.1:0"],
                                      stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
         try:
-            self._open_page(read_console_url(self.proc), prefix)
+            # An operator's browser runs as their desktop user, who may not raise a thread's priority
+            # (RLIMIT_NICE 0). This bench runs as root: without dropping CAP_SYS_NICE, Chromium would
+            # set its compositor and IO threads to nice -8, which a rig's browser cannot do.
+            browser = prefix if privileged or os.geteuid() != 0 else ["setpriv", "--bounding-set", "-sys_nice"] + prefix
+            self._open_page(read_console_url(self.proc), browser)
         except BaseException:  # no browser (or no page): the console process must not outlive the bench
             self.proc.kill()
             self.proc.wait()
@@ -95,6 +104,12 @@ class _Console:
         self.page.goto(url + "/")
         self.page.wait_for_selector("#arm3d")
         time.sleep(2)   # let the browser settle: its start-up is not what is measured
+        self.cpu0 = browser_cpu()
+
+    def cpu_and_nice(self, seconds: float) -> tuple[float, int | None]:
+        """The browser's CPU since it settled (% of one core over `seconds`) and its threads' lowest nice."""
+        cpu, nice = browser_cpu(with_nice=True)
+        return round(100 * (cpu - self.cpu0[0]) / seconds, 1), nice
 
     def states(self, seconds: float) -> set:
         """The banner's states seen while the daemon runs (polled from this thread: Playwright's is one)."""
@@ -111,6 +126,24 @@ class _Console:
         self.proc.wait(10)
 
 
+def browser_cpu(with_nice: bool = False) -> tuple[float, int | None]:
+    """CPU seconds of every running Chromium process, and the lowest nice among their threads."""
+    tick, total, nice = os.sysconf("SC_CLK_TCK"), 0.0, None
+    for proc in Path("/proc").iterdir():
+        try:
+            if not proc.name.isdigit() or not (proc / "comm").read_text().startswith("chromium"):
+                continue
+            f = (proc / "stat").read_text().rsplit(")", 1)[1].split()
+            total += (int(f[11]) + int(f[12])) / tick
+            if with_nice:
+                for task in (proc / "task").iterdir():
+                    n = int((task / "stat").read_text().rsplit(")", 1)[1].split()[16])
+                    nice = n if nice is None else min(nice, n)
+        except (OSError, ValueError, IndexError):
+            continue  # a process that ended meanwhile
+    return total, nice
+
+
 def run(condition: str, seconds: float, rate: float, tmp: Path, sim_priority: int = 50,
         loop_cpus: tuple[int, ...] = ()) -> dict:
     from console_helpers import free_port
@@ -123,8 +156,8 @@ def run(condition: str, seconds: float, rate: float, tmp: Path, sim_priority: in
     live_port = free_port()
     if condition != "off":
         extra += ["--foxglove", f"127.0.0.1:{live_port}"]
-    console = _Console(live_port, operator_port, nice=19 if condition == "console-nice" else 0, cpus=others) \
-        if condition.startswith("console") else None
+    console = _Console(live_port, operator_port, nice=19 if condition == "console-nice" else 0, cpus=others,
+                       privileged=condition == "console-privileged") if condition.startswith("console") else None
     counts: dict = {}
     stop = threading.Event()
     sim_json = out.parent / f"sim-{out.name}.json"
@@ -138,11 +171,12 @@ def run(condition: str, seconds: float, rate: float, tmp: Path, sim_priority: in
             pin_process(sim.proc.pid, set(loop_cpus))
         d = DaemonProcess(sim.device, out, cfg, extra).start()
         threads = []
-        if condition in ("viewer", "console", "console-nice"):
+        if condition == "viewer" or condition.startswith("console"):
             threads.append(threading.Thread(target=_viewer, args=(lambda: d.log, stop, counts), daemon=True))
         for t in threads:
             t.start()
         seen = console.states(seconds) if console else set()
+        browser = console.cpu_and_nice(seconds) if console else None
         d.wait(seconds + 60)
         stop.set()
         for t in threads:
@@ -162,6 +196,7 @@ def run(condition: str, seconds: float, rate: float, tmp: Path, sim_priority: in
         res["sim_stalls"] = None
     if console:
         res["page_states"] = sorted(x for x in seen if x)
+        res["browser_cpu_pct"], res["browser_min_nice"] = browser
     return res
 
 
@@ -194,7 +229,9 @@ def main() -> int:
         print(f"{cond:7s} medians of {len(rs)}: latency p50 {med['p50_us']:.1f} us, p99 {med['p99_us']:.1f} us, "
               f"late {med['late_pct']:.2f} %; device side: answered within 1 period {100 * wire['share_1']:.2f} %, "
               f"lag p99 {wire['lag_p99']:g}, max {wire['lag_max']:g} periods; simulator stalls "
-              f"{statistics.median(stalls) if stalls else '-'}")
+              f"{statistics.median(stalls) if stalls else '-'}" + (
+                  f"; browser CPU {statistics.median(r['browser_cpu_pct'] for r in rs):.1f} % of a core, its threads' "
+                  f"lowest nice {min(r['browser_min_nice'] for r in rs)}" if cond.startswith("console") else ""))
     return 0
 
 
