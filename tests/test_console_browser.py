@@ -124,6 +124,48 @@ def test_the_page_follows_the_daemon_arms_stops_refuses_survives_a_restart_and_o
     page.close()
 
 
+def test_the_page_redraws_only_what_changed(browser, rig):
+    """An update that changes nothing changes nothing on the page, and a moved joint moves its row's marks
+    in place: the browser shares the rig PC's CPUs with the control loop, and rebuilding every panel 10
+    times a second was a repaint of the whole page each time (docs/console.md, "Loop timing")."""
+    rig.start_daemon()
+    url = rig.start_console()
+    page = browser.new_page(viewport={"width": 1280, "height": 1000})
+    page.goto(url + "/")
+    _state(page, "DISARMED")
+    page.wait_for_selector("#joints .row")
+    # the same snapshot twice (synchronously, so no update from the console comes between): the second
+    # render makes no DOM mutation at all
+    mutations = page.evaluate("""() => {
+      render(last);
+      const obs = new MutationObserver(() => {});
+      obs.observe(document.body, { subtree: true, childList: true, attributes: true, characterData: true });
+      render(last);
+      const records = obs.takeRecords(); obs.disconnect();
+      return records.map((m) => `${m.type} ${m.target.id || m.target.className || m.target.nodeName} ${m.attributeName || ""}`);
+    }""")
+    assert mutations == [], mutations
+    # joint 1 moved: its mark moves within the same row; no row is rebuilt, the others do not change
+    moved = page.evaluate("""() => {
+      const rows = [...document.querySelectorAll("#joints .row")];
+      const s = structuredClone(last);
+      const [lo, hi] = s.limits[0];
+      s.joints[0] = lo + 0.75 * (hi - lo);
+      const obs = new MutationObserver(() => {});
+      obs.observe(document.getElementById("joints"), { subtree: true, childList: true, attributes: true, characterData: true });
+      render(s);
+      const records = obs.takeRecords();
+      render(s);   // and drawn again unchanged: nothing (a style the browser writes back differently would be set anew)
+      const again = obs.takeRecords().length; obs.disconnect();
+      const now = [...document.querySelectorAll("#joints .row")];
+      return { same_rows: rows.length === now.length && rows.every((r, i) => r === now[i]),
+               outside_row_0: records.filter((m) => !rows[0].contains(m.target)).length,
+               mark_left: rows[0].querySelector(".mark").style.left, again };
+    }""")
+    assert moved == {"same_rows": True, "outside_row_0": 0, "mark_left": "75%", "again": 0}, moved
+    page.close()
+
+
 def test_the_calibration_steps_complete_against_the_calibration_scenario_and_write_on_confirmation(browser, rig):
     import tomllib
 

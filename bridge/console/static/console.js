@@ -9,6 +9,19 @@ let busy = false;
 
 function fmt(x, digits = 3) { return (x === null || x === undefined) ? "–" : Number(x).toFixed(digits); }
 
+// The page is redrawn only where what it shows changed: on the rig's PC the browser shares the CPUs with
+// the control loop, and a repaint of the whole page 10 times a second is CPU taken from it.
+const shown = {};
+function changed(key, ...what) {
+  const sig = JSON.stringify(what);
+  if (shown[key] === sig) return false;
+  shown[key] = sig;
+  return true;
+}
+function setText(id, text) { const e = $(id); if (e.textContent !== text) e.textContent = text; }
+function setClass(e, cls) { if (e.className !== cls) e.className = cls; }
+function setDisabled(id, off) { const e = $(id); if (e.disabled !== off) e.disabled = off; }
+
 function el(tag, attrs = {}, text = "") {
   const e = document.createElement(tag);
   for (const [k, v] of Object.entries(attrs)) e.setAttribute(k, v);
@@ -16,26 +29,40 @@ function el(tag, attrs = {}, text = "") {
   return e;
 }
 
-// a horizontal bar over [lo, hi]: the band [blo, bhi] shaded, the value marked, an optional set-point
-function bar(lo, hi, value, band, setpoint) {
+// a horizontal bar over [lo, hi]: the band [blo, bhi] shaded, the value marked, an optional set-point.
+// Its parts are made once and moved in place: a rebuilt panel costs the browser a layout and a repaint.
+function barShell() {
   const b = el("div", { class: "bar" });
-  const pct = (v) => 100 * (Math.min(Math.max(v, lo), hi) - lo) / (hi - lo);
-  if (band) {
-    const s = el("div", { class: "band" });
-    s.style.left = pct(band[0]) + "%"; s.style.width = (pct(band[1]) - pct(band[0])) + "%";
-    b.appendChild(s);
+  for (const part of ["band", "zero", "sp", "mark"]) b.appendChild(el("div", { class: part }));
+  return b;
+}
+
+function setHidden(e, hide) { if (e.hidden !== hide) e.hidden = hide; }
+function setStyle(e, key, value) { if (e.style[key] !== value) e.style[key] = value; }
+
+function setBar(b, lo, hi, value, band, setpoint) {
+  const [sBand, sZero, sSp, sMark] = b.children;
+  const num = (v) => +(100 * (Math.min(Math.max(v, lo), hi) - lo) / (hi - lo)).toFixed(2);
+  const per = (x) => `${+x.toFixed(2)}%`;   // as the browser writes it back ("75%"), so an unchanged one compares equal
+  setHidden(sBand, !band);
+  if (band) { setStyle(sBand, "left", per(num(band[0]))); setStyle(sBand, "width", per(num(band[1]) - num(band[0]))); }
+  setHidden(sZero, !(lo < 0 && hi > 0));
+  if (lo < 0 && hi > 0) setStyle(sZero, "left", per(num(0)));
+  const hasSp = setpoint !== undefined && setpoint !== null;
+  setHidden(sSp, !hasSp);
+  if (hasSp) {
+    const from = num(value ?? 0), to = num((value ?? 0) + setpoint * 0.25);  // 0.25 s of the commanded rate
+    setStyle(sSp, "left", per(Math.min(from, to)));
+    setStyle(sSp, "width", per(Math.max(Math.abs(to - from), 0.5)));
   }
-  if (lo < 0 && hi > 0) { const z = el("div", { class: "zero" }); z.style.left = pct(0) + "%"; b.appendChild(z); }
-  if (setpoint !== undefined && setpoint !== null) {
-    const sp = el("div", { class: "sp" });
-    const from = pct(value ?? 0), to = pct((value ?? 0) + setpoint * 0.25);  // 0.25 s of the commanded rate
-    sp.style.left = Math.min(from, to) + "%"; sp.style.width = Math.max(Math.abs(to - from), 0.5) + "%";
-    b.appendChild(sp);
-  }
-  if (value !== null && value !== undefined) {
-    const m = el("div", { class: "mark" + (value < lo || value > hi ? " out" : "") });
-    m.style.left = pct(value) + "%"; b.appendChild(m);
-  }
+  const hasValue = value !== null && value !== undefined;
+  setHidden(sMark, !hasValue);
+  if (hasValue) { setClass(sMark, "mark" + (value < lo || value > hi ? " out" : "")); setStyle(sMark, "left", per(num(value))); }
+}
+
+function bar(lo, hi, value, band, setpoint) {
+  const b = barShell();
+  setBar(b, lo, hi, value, band, setpoint);
   return b;
 }
 
@@ -45,62 +72,89 @@ function row(label, barEl, valueText) {
   return r;
 }
 
+// rows of label | bar | value, kept and updated in place: items [{label, lo, hi, value, band, setpoint, text}]
+function updateRows(container, items) {
+  while (container.children.length > items.length) container.lastChild.remove();
+  items.forEach((it, i) => {
+    let r = container.children[i];
+    if (!r) { r = row("", barShell(), ""); container.appendChild(r); }
+    const [label, b, val] = r.children;
+    if (label.textContent !== it.label) label.textContent = it.label;
+    setBar(b, it.lo, it.hi, it.value, it.band, it.setpoint);
+    if (val.textContent !== it.text) val.textContent = it.text;
+  });
+}
+
+// table rows of [dot, name | detail], updated in place
+function updateLinkRows(body, items) {
+  while (body.rows.length > items.length) body.lastChild.remove();
+  items.forEach(([name, up, detail], i) => {
+    let tr = body.rows[i];
+    if (!tr) {
+      tr = el("tr"); const td = el("td"); td.appendChild(el("span", { class: "dot" })); td.appendChild(document.createTextNode(""));
+      tr.appendChild(td); tr.appendChild(el("td")); body.appendChild(tr);
+    }
+    const [dot, text] = tr.cells[0].childNodes;
+    setClass(dot, "dot" + (up ? " up" : ""));
+    if (text.data !== name) text.data = name;
+    if (tr.cells[1].textContent !== detail) tr.cells[1].textContent = detail;
+  });
+}
+
 function render(s) {
   last = s;
   const banner = $("banner");
-  banner.className = "state-" + s.state;
-  banner.dataset.state = s.state;
-  $("state").textContent = s.state;
-  $("reason").textContent = (s.reason || "") + (s.alarm ? `  —  ALARM: ${s.alarm}` : "") +
+  setClass(banner, "state-" + s.state);
+  if (banner.dataset.state !== s.state) banner.dataset.state = s.state;
+  setText("state", s.state);
+  setText("reason", (s.reason || "") + (s.alarm ? `  —  ALARM: ${s.alarm}` : "") +
     (s.state_source === "heartbeat" ? "  (from the daemon's HEARTBEAT on the operator link; no live feed: " +
-     "signals and joints need `armbridge run --foxglove`)" : "");
+     "signals and joints need `armbridge run --foxglove`)" : ""));
   // the daemon decides whether to arm, and says why not: the page only leaves out what cannot be sent
-  $("arm").disabled = busy || !s.connected || !s.operator.up || s.state === "ACTIVE";
-  $("disarm").disabled = busy || !s.connected || s.state !== "ACTIVE";
+  setDisabled("arm", busy || !s.connected || !s.operator.up || s.state === "ACTIVE");
+  setDisabled("disarm", busy || !s.connected || s.state !== "ACTIVE");
 
-  const links = $("links").tBodies[0];
-  links.replaceChildren();
-  const dotRow = (name, up, detail) => {
-    const tr = el("tr"); const td = el("td"); td.appendChild(el("span", { class: "dot" + (up ? " up" : "") }));
-    td.appendChild(document.createTextNode(name)); tr.appendChild(td); tr.appendChild(el("td", {}, detail));
-    links.appendChild(tr);
-  };
-  dotRow("console ← live feed", s.live.up, s.live.up ? s.live.url : `${s.live.url}: ${s.live.error}`);
-  dotRow("console → operator link", s.operator.up, `${s.operator.url} as ${s.operator.sender.join("/")}` +
-         (s.operator.signed ? ", signed" : ", unsigned") + (s.operator.up ? "" : " (no daemon heartbeat)") +
-         (s.operator.error ? `: ${s.operator.error}` : ""));
+  const links = [
+    ["console ← live feed", s.live.up, s.live.up ? s.live.url : `${s.live.url}: ${s.live.error}`],
+    ["console → operator link", s.operator.up, `${s.operator.url} as ${s.operator.sender.join("/")}` +
+     (s.operator.signed ? ", signed" : ", unsigned") + (s.operator.up ? "" : " (no daemon heartbeat)") +
+     (s.operator.error ? `: ${s.operator.error}` : "")],
+  ];
   for (const l of s.links || []) {
-    dotRow(`daemon: ${l.link} link`, l.up, `in ${l.frames_in}  out ${l.frames_out}  crc ${l.crc_errors}  gaps ${l.seq_gaps}` +
-           `  sig ${l.signature_rejects}  reconnects ${l.reconnects}`);
+    links.push([`daemon: ${l.link} link`, l.up, `in ${l.frames_in}  out ${l.frames_out}  crc ${l.crc_errors}  gaps ${l.seq_gaps}` +
+                `  sig ${l.signature_rejects}  reconnects ${l.reconnects}`]);
   }
+  updateLinkRows($("links").tBodies[0], links);
 
   const syn = s.synergy || {};
-  $("mode").textContent = syn.mode || "–";
-  $("limit").textContent = syn.mode ? `scale ${fmt(syn.scale, 2)}` + (syn.limit && syn.limit !== "none" ? `, limited by ${syn.limit}` : "") : "";
+  setText("mode", syn.mode || "–");
+  setText("limit", syn.mode ? `scale ${fmt(syn.scale, 2)}` + (syn.limit && syn.limit !== "none" ? `, limited by ${syn.limit}` : "") : "");
 
-  const sig = $("signals"); sig.replaceChildren();
   const tol = s.neutral_tolerance;
   const u = (s.signals && s.signals.u) || [null, null, null];
-  ["u1", "u2", "u3"].forEach((name, i) => sig.appendChild(row(name, bar(-1, 1, u[i], [-tol, tol]), fmt(u[i], 2))));
-  $("signal-extra").textContent = s.signals ?
+  updateRows($("signals"), ["u1", "u2", "u3"].map((name, i) =>
+    ({ label: name, lo: -1, hi: 1, value: u[i], band: [-tol, tol], text: fmt(u[i], 2) })));
+  setText("signal-extra", s.signals ?
     `v_w ${fmt(s.signals.v_w, 3)} m/s, phi ${fmt(s.signals.phi, 2)} rad, theta ${fmt(s.signals.theta, 2)} rad, selector ${s.signals.selector}` +
-    (s.signals.valid === false ? ` — invalid: ${s.signals.reason}` : "") : "";
+    (s.signals.valid === false ? ` — invalid: ${s.signals.reason}` : "") : "");
 
-  const j = $("joints"); j.replaceChildren();
   const q = s.joints || [];
   const v = (s.setpoint && s.setpoint.velocity) || [];
-  s.joint_names.forEach((name, i) => {
-    const [lo, hi] = s.limits[i];
-    j.appendChild(row(name, bar(lo, hi, q[i], null, v[i]), q[i] === undefined ? "–" : `${fmt(q[i], 2)} rad`));
-  });
+  updateRows($("joints"), s.joint_names.map((name, i) => ({
+    label: name, lo: s.limits[i][0], hi: s.limits[i][1], value: q[i], setpoint: v[i],
+    text: q[i] === undefined ? "–" : `${fmt(q[i], 2)} rad` })));
 
-  drawArm(s.arm_points);
-  armPoints = s.arm_points || null; draw3d();
-  if (s.calibration) renderCalibration(s.calibration, s);
+  if (changed("arm", s.arm_points)) {
+    drawArm(s.arm_points);
+    armPoints = s.arm_points || null; draw3d();
+  }
+  if (s.calibration && changed("calibration", s.calibration, s.state)) renderCalibration(s.calibration, s);
 
-  const texts = $("texts"); texts.replaceChildren();
-  for (const [t, text] of (s.texts || []).slice().reverse()) {
-    texts.appendChild(el("li", {}, `${new Date(t * 1000).toLocaleTimeString()}  ${text}`));
+  if (changed("texts", s.texts)) {
+    const texts = $("texts"); texts.replaceChildren();
+    for (const [t, text] of (s.texts || []).slice().reverse()) {
+      texts.appendChild(el("li", {}, `${new Date(t * 1000).toLocaleTimeString()}  ${text}`));
+    }
   }
 }
 
@@ -197,6 +251,7 @@ function draw3d() {
     cam.pitch = Math.min(1.5, Math.max(-0.2, cam.pitch + (e.clientY - drag[1]) * 0.01));
     drag = [e.clientX, e.clientY]; draw3d();
   });
+  window.addEventListener("resize", draw3d);   // drawn on change only: a new size is one
 })();
 
 async function command(what) {
