@@ -12,6 +12,10 @@ Why a subclass of the generated codec: pymavlink's `MAVLink.check_signature` rec
 timestamp *before* it verifies the signature, so one forged frame carrying a far-future timestamp and a
 wrong signature makes every later genuine frame of that stream look like a replay (a lock-out attack).
 `ArmlinkMAVLink.check_signature` verifies the signature first and only then advances the timestamp. It
+refuses a timestamp more than a minute ahead of this machine's clock (accepted, one frame from a clock
+set an hour ahead would make every genuine new stream "a minute in the past": no operator disarm for an
+hour) and, for a stream it has not heard yet, one signed before the link was opened (a frame copied from
+an earlier session's recording, replayed to a restarted daemon whose replay memory starts empty). It
 also refuses a frame whose signature failed even when its type may arrive unsigned (pymavlink would fall
 back to "allowed unsigned" and accept a forged HEARTBEAT), and it re-synchronises the parser after a bad
 frame (see `parse_char`) so a stray start byte in line noise cannot swallow the valid frames after it.
@@ -38,6 +42,8 @@ KEY_LEN = 32
 #: MAVLink signing timestamps count 10 µs units since 2015-01-01 00:00:00 UTC.
 _SIGNING_EPOCH_S = 1420070400
 DEFAULT_ALLOW_UNSIGNED = frozenset({"HEARTBEAT"})
+#: How far ahead of this machine's clock a signed frame's timestamp may be (10 µs units: 60 s).
+FUTURE_LIMIT = 6000 * 1000
 #: Never accepted unsigned while signing is on: a forged set-point moves the arm.
 NEVER_UNSIGNED = frozenset({"ARM_SETPOINT"})
 
@@ -185,6 +191,7 @@ class ArmlinkMAVLink(codec.FastMAVLink):
         super().__init__(file, srcSystem, srcComponent)
         self._allowed_unsigned: frozenset[int] = frozenset()
         self._last_signature_failed = False
+        self._not_before = 0   # signing timestamp: new streams signed earlier are refused (configure_signing)
 
     def configure_signing(self, config: SigningConfig | None) -> None:
         s = self.signing
@@ -195,6 +202,7 @@ class ArmlinkMAVLink(codec.FastMAVLink):
         s.link_id = int(config.link_id)
         s.sign_outgoing = config.sign_outgoing
         s.timestamp = signing_timestamp_now()
+        self._not_before = s.timestamp
         s.stream_timestamps = {}
         self._allowed_unsigned = config.allow_unsigned_ids - {armlink.MAVLINK_MSG_ID_ARM_SETPOINT}
         s.allow_unsigned_callback = ArmlinkMAVLink._allow_unsigned
@@ -218,6 +226,10 @@ class ArmlinkMAVLink(codec.FastMAVLink):
         if not hmac.compare_digest(expected, sig.signature):
             return False
         timestamp = sig.timestamp
+        if timestamp > signing_timestamp_now() + FUTURE_LIMIT:
+            # from a clock set wrong (or a key holder's game): accepted, it would move the link's
+            # reference past every genuine frame, and no operator tool could send a disarm for hours
+            return False
         stream_key = (sig.link_id, srcSystem, srcComponent)
         last = self.signing.stream_timestamps.get(stream_key)
         if last is not None:
@@ -225,6 +237,10 @@ class ArmlinkMAVLink(codec.FastMAVLink):
                 return False  # replay, or an old frame
         elif timestamp + 6000 * 1000 < self.signing.timestamp:
             return False  # a new stream more than a minute in the past
+        elif timestamp < self._not_before:
+            # signed before this link was opened: a frame from an earlier session (a recording holds
+            # them), which this process's empty replay memory cannot otherwise tell from a fresh one
+            return False
         self.signing.stream_timestamps[stream_key] = timestamp
         self.signing.timestamp = max(self.signing.timestamp, timestamp)
         self._last_signature_failed = False

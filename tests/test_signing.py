@@ -7,6 +7,7 @@ import stat
 import struct
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -121,6 +122,37 @@ def test_replayed_wrongly_signed_and_unsigned_frames_are_rejected():
     assert mav.parse_buffer(Packer(1, 3).pack(setpoint()))[0]._kind == KIND_UNSIGNED
     assert mav.parse_buffer(Packer(1, 4, bytes(32)).pack(hb))[0]._kind == KIND_SIGNATURE  # forged HB
     assert accepted(mav, Packer(1, 5).pack(hb))
+
+
+def test_a_frame_signed_before_the_link_opened_is_refused_for_a_stream_not_heard_yet():
+    """A signed arm copied from an earlier session's recording, replayed to a restarted daemon: its replay
+    memory starts empty, and the frame is less than a minute old. Refused: a stream the link has not
+    heard yet must be signed after the link was opened. A frame signed after that is accepted. (Base:
+    accepted, and the restarted daemon armed.)"""
+    old = Packer(255, 190, KEY).pack(setpoint(1))       # signed now, as in the first session
+    time.sleep(0.02)
+    mav = ArmlinkMAVLink(None)
+    mav.configure_signing(SigningConfig(KEY))            # the restarted daemon's link
+    assert mav.parse_buffer(old)[0]._kind == KIND_SIGNATURE
+    assert accepted(mav, Packer(255, 190, KEY).pack(setpoint(2)))
+
+
+def test_a_frame_stamped_more_than_a_minute_ahead_is_refused_and_locks_no_one_out():
+    """A genuine key holder's frame stamped an hour ahead (a clock in local time before NTP stepped it
+    back) is refused; an operator tool with a correct clock is then accepted as a new stream. (Base: the
+    frame was accepted, moved the link's reference an hour ahead, and every later new stream, the
+    operator's disarm among them, was "more than a minute in the past".)"""
+    from armbridge.drivers.signing import FUTURE_LIMIT
+
+    mav = ArmlinkMAVLink(None)
+    mav.configure_signing(SigningConfig(KEY))
+    ahead = Packer(255, 190, KEY)
+    ahead.mav.signing.timestamp = signing_timestamp_now() + 3600 * 100_000
+    assert mav.parse_buffer(ahead.pack(setpoint(1)))[0]._kind == KIND_SIGNATURE
+    assert accepted(mav, Packer(255, 191, KEY).pack(setpoint(2)))
+    near = Packer(255, 192, KEY)
+    near.mav.signing.timestamp = signing_timestamp_now() + FUTURE_LIMIT // 2   # within a minute: clock skew
+    assert accepted(mav, near.pack(setpoint(3)))
 
 
 def test_set_points_can_never_be_allowed_unsigned():
