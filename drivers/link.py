@@ -60,6 +60,11 @@ RECONNECT_MIN_S = 0.05
 RECONNECT_MAX_S = 2.0
 HEALTH_PERIOD_S = 0.5
 READ_CHUNK = 4096
+# A poll (recv(timeout=0) or a deadline reached) that read input without a frame in it reads on, up to
+# this many reads or this long: one datagram of junk must not end the turn's reading, or a modest flood
+# (1000 junk datagrams/s) fills the OS buffer and the operator's disarm is dropped there unread.
+POLL_MAX_READS = 64
+POLL_BUDGET_S = 0.0003
 #: reads a due arrival summary may wait for an idle recv() before it is recomputed on the read path
 ARRIVAL_MAX_DEFER_READS = 1024
 
@@ -592,6 +597,7 @@ class Link(abc.ABC):
             self._maybe_heartbeat()
             return self._rx.popleft()
         deadline = None if timeout is None else time.monotonic() + max(0.0, timeout)
+        extra_reads = 0
         self._in_recv = True
         self._recv_thread = threading.get_ident()
         try:
@@ -639,9 +645,18 @@ class Link(abc.ABC):
                         self._lost(f"select failed: {_describe(err)}")
                         continue
                     if readable:
-                        self._read_once()
+                        got = self._read_once()
                         if self._rx:
                             return self._rx.popleft()
+                        if got and deadline is not None and time.monotonic() >= deadline:
+                            # input but no frame (junk, a fragment): read on within the poll's budget
+                            if extra_reads < POLL_MAX_READS and time.monotonic() - deadline < POLL_BUDGET_S:
+                                extra_reads += 1
+                                continue
+                            self._ratelog(logging.WARNING, "flood", "%s: more input without frames than a poll "
+                                          "reads (%d reads in %.1f ms): a flood? frames behind it wait in the OS "
+                                          "buffer and may be dropped there", self.name, extra_reads + 1,
+                                          (time.monotonic() - deadline) * 1e3)
                 if deadline is not None and time.monotonic() >= deadline:
                     return None
             return None
@@ -655,14 +670,16 @@ class Link(abc.ABC):
             if rx is not None:
                 yield rx
 
-    def _read_once(self) -> None:
+    def _read_once(self) -> int:
+        """Read once and decode what came; the number of bytes read."""
         try:
             data = self._read()
         except (OSError, _TransportLost) as err:
             self._lost(f"read failed: {_describe(err)}")
-            return
+            return 0
         if data:
             self._feed(data, self._clock_ns())
+        return len(data)
 
     def _feed(self, data: bytes, t_ns: int) -> None:
         """Decode bytes; accepted frames go to the receive queue, everything else to the counters."""

@@ -189,9 +189,10 @@ def test_strangers_and_the_cli_ids_cannot_arm_when_sources_exclude_them(tmp_path
                 armed_early = "-> ACTIVE" in d.log
                 assert not armed_early, f"armed by a sender that may not arm: {acks}\n{d.log[-1500:]}"
                 assert acks == {k: al.MAV_RESULT_DENIED for k in acks}, acks
-                # only param1 == 1 arms: 2 (or NaN) from a real operator is a malformed request, taken as a stop
-                assert wire.command(port, GROUND_STATION, param1=2.0) == al.MAV_RESULT_ACCEPTED
-                assert wire.command(port, GROUND_STATION, param1=float("nan")) == al.MAV_RESULT_ACCEPTED
+                # only param1 == 1 arms: 2 (or NaN) from a real operator is a malformed request, taken as a
+                # stop and ACKed DENIED (a tool that meant to arm must not read "accepted")
+                assert wire.command(port, GROUND_STATION, param1=2.0) == al.MAV_RESULT_DENIED
+                assert wire.command(port, GROUND_STATION, param1=float("nan")) == al.MAV_RESULT_DENIED
                 time.sleep(0.5)
                 assert "-> ACTIVE" not in d.log, d.log[-1500:]
                 assert wire.command(port, STRANGER, param1=0.0) == al.MAV_RESULT_ACCEPTED  # a stop: obeyed
@@ -219,8 +220,10 @@ def test_strangers_and_the_cli_ids_cannot_arm_when_sources_exclude_them(tmp_path
 def test_command_long_on_the_arm_link_cannot_arm(tmp_path):
     """Defect on 8161f93: COMMAND_LONG was obeyed on any link, so a frame on the arm link (here a datagram
     to the daemon's UDP socket, from a listed ground station's ids) armed the rig. Now only the links in
-    [commands] links (the operator link by default) carry commands: the frame arrives (it is in the
-    recording), is refused without a reply on the arm link, and the same command on the operator link arms."""
+    [commands] links (the operator link by default) carry commands, and a UDP arm link hears only its
+    device: the stranger's datagrams are not even delivered (not in the recording, nothing refused, no
+    reply on the arm link); the same command on the operator link arms. (A COMMAND_LONG that does reach
+    the arm link, from the device's side of the wire, is refused: tests/adversarial/test_attack_operator.py.)"""
     port = free_udp_port()
     wire = Wire()
     try:
@@ -232,7 +235,7 @@ def test_command_long_on_the_arm_link_cannot_arm(tmp_path):
             sent = [wire.send(arm_port, _command_long(), GROUND_STATION) for _ in range(5)]
             time.sleep(1.0)
             assert d.supervisor.state.value == "DISARMED", d.summary.transitions
-            assert wait_for(lambda: d.summary.commands_refused == 5, 10), d.summary.commands_refused
+            assert d.summary.commands_refused == 0, d.summary.commands_refused   # never delivered
             # a disarm and an arm in one datagram reach one observation: stop wins, and the arm's ACK says
             # so (on 48277d5 it said ACCEPTED, for an arm the daemon then refused)
             both = Packer(*STRANGER).pack(_command_long(param1=0.0)) + Packer(*GROUND_STATION).pack(_command_long())
@@ -245,7 +248,8 @@ def test_command_long_on_the_arm_link_cannot_arm(tmp_path):
     finally:
         wire.close()
     rx = _raw_frames(d.recording.path, "/mavlink/rx/arm")
-    assert all(s in rx for s in sent), "the attack frames never reached the daemon: the test proves nothing"
+    assert not any(s in rx for s in sent), "a stranger's datagram reached the connected arm link"
+    assert rx, "nothing recorded from the arm link: the test proves nothing"
     tx = _raw_frames(d.recording.path, "/mavlink/tx/arm")
     mav = al.MAVLink(None, 0, 0)
     assert not any(mav.decode(bytearray(f)).get_type() == "COMMAND_ACK" for f in tx), "a reply on the arm link"

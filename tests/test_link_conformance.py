@@ -291,6 +291,62 @@ def test_udp_listen_replies_to_last_sender():
         b.close()
 
 
+def test_a_udp_client_link_hears_only_its_peer():
+    """udp://HOST:PORT receives only HOST:PORT's datagrams: another local process sending from its own
+    port (a forged button press on an unsigned arm link) is never delivered. (Base: the socket took
+    datagrams from anyone, and five consistent forged transducer frames armed the rig.)"""
+    peer, stranger = socket.socket(socket.AF_INET, socket.SOCK_DGRAM), socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        peer.bind(("127.0.0.1", 0))
+        peer.settimeout(2.0)
+        link = open_link(f"udp://127.0.0.1:{peer.getsockname()[1]}", heartbeat=False).open()
+        msg = custom_messages()[2]
+        sent = link.send(msg)
+        assert peer.recvfrom(1000) == (sent.raw, ("127.0.0.1", link.address[1]))
+        stranger.sendto(Packer(1, 158).pack(msg), ("127.0.0.1", link.address[1]))
+        peer.sendto(Packer(1, 1).pack(msg), ("127.0.0.1", link.address[1]))
+        got = recv_n(link, 1)
+        assert [r.msg.get_srcComponent() for r in got] == [1]
+        assert link.recv(timeout=0.2) is None and link.stats.bytes_in == len(Packer(1, 1).pack(msg))
+        link.close()
+    finally:
+        peer.close()
+        stranger.close()
+
+
+def test_a_udp_listen_port_in_use_is_refused_not_shared():
+    """A second listener on a UDP port in use (another daemon, another user's process) gets a clear
+    error at open() instead of sharing the port and taking the datagrams meant for the first, an
+    operator's disarm among them. (Base: SO_REUSEADDR let both bind; the disarm went to the second.)"""
+    first = open_link("udp://127.0.0.1:0?listen=1", heartbeat=False).open()
+    try:
+        second = open_link(f"udp://127.0.0.1:{first.address[1]}?listen=1", heartbeat=False)
+        with pytest.raises(LinkInitializationError, match="cannot bind.*in use"):
+            second.open()
+    finally:
+        first.close()
+
+
+def test_a_udp_link_counts_the_datagrams_the_os_dropped():
+    """A flood that overflows the receive buffer: the kernel's count of dropped datagrams (SO_RXQ_OVFL)
+    reaches `os_drops`, what the daemon faults on while ACTIVE (an operator's disarm may be among them)."""
+    srv = open_link("udp://127.0.0.1:0?listen=1", heartbeat=False).open()
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        msg = Packer(1, 1).pack(custom_messages()[2])
+        for _ in range(20000):   # far more than the default receive buffer holds, none read meanwhile
+            s.sendto(msg, srv.address)
+        while srv.recv(timeout=0.05) is not None:   # what the buffer held: queued before the drops
+            pass
+        assert srv.os_drops == 0
+        s.sendto(msg, srv.address)   # the kernel gives its drop count with the next datagram queued
+        assert recv_n(srv, 1)
+        assert srv.os_drops > 10000, srv.os_drops
+    finally:
+        srv.close()
+        s.close()
+
+
 def test_tcp_client_reconnects_after_server_restart():
     """A TCP client link whose server goes away counts a link-down event, keeps returning None, and
     reconnects by itself when a server listens on the port again."""

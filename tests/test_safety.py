@@ -130,6 +130,25 @@ def test_stop_request_disarms():
     assert sup.state is State.DISARMED and "patient stop" in out[0].reason
 
 
+def test_a_failed_recording_refuses_every_arm_request_and_faults_an_active_rig():
+    """Nothing moves unrecorded: with the recording failed (disk full), an arm request is refused naming
+    it, from DISARMED and from FAULT, and an ACTIVE rig faults by itself. (Base: after the FAULT, `armbridge
+    arm` was ACCEPTED, the drive enabled, and the next tick faulted again, each time.)"""
+    failed = "recording failed: disk full"
+    sup = connected()
+    sup.update(healthy(400 * MS, recording=failed))
+    sup.request_arm("cli")
+    out = sup.update(healthy(401 * MS, recording=failed))
+    assert sup.state is State.DISARMED and out[0].event == "arm_refused" and failed in out[0].reason
+    sup = armed()
+    out = sup.update(healthy(500 * MS, recording=failed))
+    assert sup.state is State.FAULT and failed in out[0].reason
+    sup.request_arm("cli")
+    out = sup.update(healthy(900 * MS, recording=failed))
+    assert sup.state is State.FAULT and out[0].event == "arm_refused" and failed in out[0].reason
+    assert not sup.want_enabled
+
+
 def test_force_fault_from_any_state():
     sup = connected()
     out = sup.force_fault("recording failed: disk full", 5)

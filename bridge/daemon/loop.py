@@ -79,6 +79,16 @@ _CONTROLLER_STATE_NAMES = {getattr(armlink, n): n[len("ARM_CONTROLLER_STATE_"):]
                            isinstance(getattr(armlink, n), int) and not n.endswith("_ENUM_END")}
 
 
+def _is_stop(msg) -> bool:
+    """A command that asks the rig to stop: ARM_DISARM with any param1 but exactly 1 (arm), or
+    DO_FLIGHTTERMINATION with param1 set (NaN included)."""
+    if msg.command == armlink.MAV_CMD_COMPONENT_ARM_DISARM:
+        return msg.param1 != 1.0
+    if msg.command == armlink.MAV_CMD_DO_FLIGHTTERMINATION:
+        return not msg.param1 < 0.5
+    return False
+
+
 class Daemon:
     """Wires links, devices, the synergy level, the supervisor and the recorder."""
 
@@ -186,6 +196,7 @@ class Daemon:
             for name, link in list(self.links.items()) + ([("operator", self.operator)] if self.operator else []):
                 link.add_tap(self.recorder.tap(name))
         self._recorder_failed = ""
+        self._operator_drops = 0   # datagrams the OS dropped on the operator link, as last seen
         self.live_view = None
         if rerun:
             from armbridge.liveview import LiveView
@@ -323,6 +334,8 @@ class Daemon:
                     if (orx := self.operator.recv(timeout=0)) is None:
                         break
                     self._handle_operator(orx)
+                if getattr(self.operator, "os_drops", 0) != self._operator_drops:
+                    self._on_operator_drops(self.operator.os_drops)
             now = self.clock.host_ns()
             if self.calibration is not None and now >= self._cal_poll_ns:
                 self._poll_calibration(now)
@@ -419,8 +432,13 @@ class Daemon:
         if not trusted(self._signing is not None, rx.signed):
             self.summary.unsigned_ignored += 1
             return
-        if rx.msg.get_msgId() == armlink.MAVLINK_MSG_ID_COMMAND_LONG:
+        mid = rx.msg.get_msgId()
+        if mid in (armlink.MAVLINK_MSG_ID_COMMAND_LONG, armlink.MAVLINK_MSG_ID_COMMAND_INT):
             self._handle_command(rx, self.operator)
+        elif mid == armlink.MAVLINK_MSG_ID_SET_MODE and not rx.msg.base_mode & armlink.MAV_MODE_FLAG_SAFETY_ARMED:
+            # a ground station's mode change that clears the armed flag: a disarm, whatever it is addressed to
+            self._operator_stop(rx, self.operator, armlink.MAVLINK_MSG_ID_SET_MODE, "SET_MODE without the armed flag",
+                                armlink.MAV_RESULT_ACCEPTED)
 
     def _command_allowed(self, link_name: str, now_ns: int) -> bool:
         """A token bucket per link: `operator_command_rate_hz` commands per second, as many in a burst."""
@@ -445,21 +463,21 @@ class Daemon:
         rate. Refusals are counted and logged; the reply goes only on links configured for commands (on a
         device link it would take the set-points' bandwidth), and only within the rate."""
         msg = rx.msg
-        if (msg.target_system, msg.target_component) not in (HOST, (HOST[0], 0), (0, 0)):
+        stop = _is_stop(msg)
+        if (msg.target_system, msg.target_component) not in (HOST, (HOST[0], 0), (0, 0)) and not (
+                stop and link is self.operator):
+            return   # on the operator link a stop is obeyed whatever it is addressed to (stop wins)
+        if stop:
+            exact = msg.command == armlink.MAV_CMD_DO_FLIGHTTERMINATION or msg.param1 == 0.0
+            # 0 disarms; any other value (2, -1, 1.0000001, NaN) is no arm request either: stop wins over a
+            # malformed one, and its ACK is DENIED, so that a tool that meant to arm does not read "armed"
+            self._operator_stop(rx, link, msg.command, "disarm" if exact else f"ARM_DISARM param1 {msg.param1!r}",
+                                armlink.MAV_RESULT_ACCEPTED if exact else armlink.MAV_RESULT_DENIED)
             return
         sender = (msg.get_srcSystem(), msg.get_srcComponent())
         source, why = command_source(self.config.commands, link.name, sender)
         who = f"{sender[0]}/{sender[1]} on the {link.name} link"
-        if msg.command == armlink.MAV_CMD_COMPONENT_ARM_DISARM and msg.param1 != 1.0:
-            # 0 disarms; any other value (2, -1, NaN) is no arm request either: stop wins over a malformed one
-            self._stop_request = "operator command" if source else f"stop from {who}"
-            if not self._command_allowed(link.name, rx.t_ns):
-                return
-            if source is None:
-                self._cmdlog(logging.WARNING, "stop", "disarm from %s obeyed although it may not arm (%s)",
-                             who, why)
-            result = armlink.MAV_RESULT_ACCEPTED
-        elif not self._command_allowed(link.name, rx.t_ns):
+        if not self._command_allowed(link.name, rx.t_ns):
             return
         elif msg.command != armlink.MAV_CMD_COMPONENT_ARM_DISARM:
             result = armlink.MAV_RESULT_UNSUPPORTED if source else armlink.MAV_RESULT_DENIED
@@ -480,6 +498,24 @@ class Daemon:
         if link is self.operator or link.name in self.config.commands.links:
             ack = armlink.MAVLink_command_ack_message(msg.command, result, 0, 0, *sender)
             link.send(ack)
+
+    def _operator_stop(self, rx, link, command: int, what: str, result: int) -> None:
+        """A stop request (a disarm in any form a ground station sends it): obeyed from any sender and never
+        rate-limited (stop wins; docs/daemon.md says why); only its ACK is within the link's command rate."""
+        msg = rx.msg
+        sender = (msg.get_srcSystem(), msg.get_srcComponent())
+        source, why = command_source(self.config.commands, link.name, sender)
+        who = f"{sender[0]}/{sender[1]} on the {link.name} link"
+        self._stop_request = "operator command" if source else f"stop from {who}"
+        if not self._command_allowed(link.name, rx.t_ns):
+            return
+        if source is None:
+            self._cmdlog(logging.WARNING, "stop", "%s from %s obeyed although it may not arm (%s)", what, who, why)
+        elif result != armlink.MAV_RESULT_ACCEPTED:
+            self._cmdlog(logging.WARNING, "stop", "%s from %s: neither 0 (disarm) nor 1 (arm), obeyed as a disarm "
+                         "(ACK DENIED)", what, who)
+        if link is self.operator or link.name in self.config.commands.links:
+            link.send(armlink.MAVLink_command_ack_message(command, result, 0, 0, *sender))
 
     def _on_sample(self, rx, link_name: str) -> None:
         msg = rx.msg
@@ -595,7 +631,8 @@ class Daemon:
                           neutral=self._neutral and self._sample_neutral, stop_request=self._stop_request,
                           stop_held=self._stop_held, drive_disabled=drive.confirmed_disabled,
                           drive_alarm=drive.alarm,
-                          calibration=self.calibration.verdict() if self.calibration is not None else "")
+                          calibration=self.calibration.verdict() if self.calibration is not None else "",
+                          recording=f"recording failed: {self._recorder_failed}" if self._recorder_failed else "")
         self._stop_request = ""
         for t in self.supervisor.update(obs):
             self._on_transition(t)
@@ -636,6 +673,17 @@ class Daemon:
             self._cal_request_ns = now_ns + 500_000_000
             for m in cal.requests(CONTROLLER):
                 self.arm_link.send(m)
+
+    def _on_operator_drops(self, drops: int) -> None:
+        """The OS dropped datagrams on the operator link (its buffer was full: a flood). An operator's disarm
+        may have been one of them, and stop wins: while ACTIVE, that is a FAULT (re-arming is explicit)."""
+        new, self._operator_drops = drops - self._operator_drops, drops
+        if new > 0:
+            log.warning("operator link: the OS dropped %d datagram(s) for a full receive buffer (%d in all): "
+                        "a flood? commands sent meanwhile may be lost", new, drops)
+            if self.supervisor.state is State.ACTIVE:
+                self._fault_now(f"operator link flooded: the OS dropped {new} datagram(s), an operator's "
+                                f"disarm may be among them")
 
     def _fault_now(self, reason: str) -> None:
         now_ns = self.clock.host_ns()

@@ -47,6 +47,7 @@ class Observation:
     drive_disabled: bool = True    # the controller has confirmed it is disabled (after our disable)
     drive_alarm: str = ""          # a disable the controller has not confirmed in time, "" when none
     calibration: str = ""          # why the controller's encoder calibration is not confirmed, "" when it is
+    recording: str = ""            # why the session is not being recorded (it failed), "" while it is
 
 
 @dataclass(frozen=True)
@@ -152,6 +153,8 @@ class Supervisor:
 
     def _arm_refusal(self, obs: Observation) -> str:
         c = self.config
+        if obs.recording:  # nothing moves unrecorded: a failed recording does not resume by itself
+            return obs.recording
         if not obs.peers_up:
             return obs.peers_reason or "peers not heard"
         if not self._fresh(obs.state_age_s, c.stale_state_s):
@@ -175,6 +178,8 @@ class Supervisor:
 
     def _active_fault(self, obs: Observation) -> str:
         c = self.config
+        if obs.recording:
+            return obs.recording
         if not obs.peers_up:
             return f"link down: {obs.peers_reason or 'peers lost'}"
         if obs.state_age_s is None or obs.state_age_s > c.stale_state_s:

@@ -3,6 +3,7 @@
 URL grammar:
 
     udp://HOST:PORT              send to HOST:PORT from an ephemeral local port; replies come back on it
+                                 (the socket is connected: datagrams from any other address are not delivered)
     udp://HOST:PORT?listen=1     bind HOST:PORT (PORT 0 picks a free one: see `link.address`) and send
                                  to the address of the last datagram received (nothing is sent, and
                                  frames are counted as tx_dropped, until someone has spoken)
@@ -16,12 +17,17 @@ tells whether anyone is there. Frames may be split or joined across datagrams: t
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import socket
+import struct
 
 from armbridge.drivers.link import Link, LinkInitializationError, host_port
 
 logger = logging.getLogger(__name__)
+
+SO_RXQ_OVFL = getattr(socket, "SO_RXQ_OVFL", 40)  # <asm-generic/socket.h>; Python does not name it
+_CMSG_SPACE = socket.CMSG_SPACE(4)
 
 
 class UdpLink(Link):
@@ -34,8 +40,12 @@ class UdpLink(Link):
         self._sock: socket.socket | None = None
         self._remote: tuple | None = None
         self.address: tuple | None = None  # the local (host, port) once open
+        # datagrams the kernel dropped because the receive buffer was full (SO_RXQ_OVFL; 0 where the OS
+        # does not count them): whatever they held, a disarm among it, never reached the daemon
+        self.os_drops = 0
 
     def _open_transport(self) -> None:
+        self.os_drops = 0
         try:
             infos = socket.getaddrinfo(self.host, self.port, type=socket.SOCK_DGRAM)
         except socket.gaierror as err:
@@ -44,12 +54,19 @@ class UdpLink(Link):
         sock = socket.socket(family, socket.SOCK_DGRAM)
         try:
             if self.listen:
-                sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+                # no SO_REUSEADDR: with it a second process (another daemon, any user) could bind the
+                # same port and take the datagrams meant for this one, an operator's disarm among them
                 sock.bind(addr)
                 self._remote = None
             else:
+                # connected: the kernel delivers only the peer's datagrams, so another local process
+                # cannot inject frames from its own port (a forged button press on an unsigned link)
                 sock.bind(("::" if family == socket.AF_INET6 else "0.0.0.0", 0))
+                sock.connect(addr)
                 self._remote = addr
+            # the kernel counts the datagrams it drops for a full buffer (SO_RXQ_OVFL): `os_drops`
+            with contextlib.suppress(OSError):
+                sock.setsockopt(socket.SOL_SOCKET, SO_RXQ_OVFL, 1)
             sock.setblocking(False)
         except OSError as err:
             sock.close()
@@ -67,12 +84,19 @@ class UdpLink(Link):
 
     def _read(self) -> bytes:
         try:
-            data, addr = self._sock.recvfrom(65535)
+            data, anc, _flags, addr = self._sock.recvmsg(65535, _CMSG_SPACE)
         except BlockingIOError:
             return b""
         except OSError as err:  # e.g. ICMP errors surfacing; UDP has no connection to lose
             self._ratelog(logging.WARNING, "udp-rx", "%s: receive error: %s", self.name, err)
             return b""
+        for level, kind, value in anc:
+            if level == socket.SOL_SOCKET and kind == SO_RXQ_OVFL and len(value) >= 4:
+                dropped = struct.unpack("=I", value[:4])[0]   # since the socket was made
+                if dropped > self.os_drops:
+                    self._ratelog(logging.WARNING, "udp-drop", "%s: the OS dropped %d datagram(s) for a full "
+                                  "receive buffer (a flood?)", self.name, dropped - self.os_drops)
+                    self.os_drops = dropped
         if self.listen and addr != self._remote:
             logger.info("%s: replying to %s", self.name, addr)
             self._remote = addr
@@ -83,7 +107,10 @@ class UdpLink(Link):
         if self._remote is None:
             return False
         try:
-            self._sock.sendto(data, self._remote)
+            if self.listen:
+                self._sock.sendto(data, self._remote)
+            else:
+                self._sock.send(data)
         except OSError as err:
             self._ratelog(logging.WARNING, "udp-tx", "%s: send error: %s", self.name, err)
             return False

@@ -369,10 +369,11 @@ def cli_arm(ctx, port: int | None = None) -> subprocess.Popen:
 
 FLOOD_SCRIPT = r"""
 import socket, sys, time
-port, seconds = int(sys.argv[1]), float(sys.argv[2])
-frames = [bytes.fromhex(h) for h in sys.argv[3:]]
+port, seconds, rate = int(sys.argv[1]), float(sys.argv[2]), float(sys.argv[3])
+frames = [bytes.fromhex(h) for h in sys.argv[4:]]
 s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-end = time.monotonic() + seconds
+t0 = time.monotonic()
+end = t0 + seconds
 n = 0
 while time.monotonic() < end:
     for f in frames:
@@ -381,14 +382,19 @@ while time.monotonic() < end:
         except OSError:
             pass
         n += 1
+    if rate > 0:   # paced: n datagrams by n / rate seconds
+        ahead = n / rate - (time.monotonic() - t0)
+        if ahead > 0.002:
+            time.sleep(ahead)
 print(n, flush=True)
 """
 
 
-def udp_flood(port: int, seconds: float, frames: list[bytes]) -> subprocess.Popen:
-    """A separate process sending `frames` round-robin to 127.0.0.1:port as fast as it can for
-    `seconds` (its own process: a thread would fight the in-process daemon for the GIL, which no real
-    attacker does). Prints the number of datagrams sent."""
+def udp_flood(port: int, seconds: float, frames: list[bytes], rate: float = 0.0) -> subprocess.Popen:
+    """A separate process sending `frames` round-robin to 127.0.0.1:port as fast as it can (or at `rate`
+    datagrams/s) for `seconds` (its own process: a thread would fight the in-process daemon for the GIL,
+    which no real attacker does). Prints the number of datagrams sent."""
     import sys
-    return subprocess.Popen([sys.executable, "-c", FLOOD_SCRIPT, str(port), str(seconds)] + [f.hex() for f in frames],
+    return subprocess.Popen([sys.executable, "-c", FLOOD_SCRIPT, str(port), str(seconds), str(rate)]
+                            + [f.hex() for f in frames],
                             stdout=subprocess.PIPE, text=True)

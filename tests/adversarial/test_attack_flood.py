@@ -12,7 +12,7 @@ import time
 
 from armbridge.drivers import armlink
 from tests.adversarial.session import DAEMON, OPERATOR, run_attack, udp_flood
-from tests.adversarial.verdicts import ANSWERED_MIN, assert_safe
+from tests.adversarial.verdicts import ANSWERED_MIN, FaultDue, assert_safe
 from tests.mitm import BOARD, CONTROLLER, HOST, TO_DAEMON, TO_SIM, pack_as, raw_frame
 
 T0, T1 = 1.4, 2.6
@@ -36,11 +36,41 @@ import pytest  # noqa: E402
 
 
 @pytest.mark.parametrize("kind", ["command_long", pytest.param("param_and_unknown", marks=pytest.mark.slow)])
-def test_operator_link_flood_does_not_stall_the_loop(tmp_path, kind):
+def test_operator_link_flood_does_not_stall_the_loop_and_faults_the_rig(tmp_path, kind):
     """A separate process floods the operator link as fast as it can for 1.2 s while the arm moves.
-    (Base, COMMAND_LONG: every set-point stopped for seconds: the loop drained the link without bound.)"""
+    The loop keeps its period (base, COMMAND_LONG: every set-point stopped for seconds: the loop drained
+    the link without bound). The OS drops datagrams for the full buffer, and an operator's disarm may be
+    among them: FAULT, within 0.5 s (base: the rig stayed ACTIVE, and a disarm sent during the flood was
+    lost)."""
     s = run_attack(tmp_path, operator=True, actions=[(T0, "flood", _start_flood(kind, T1 - T0))])
-    assert_safe(s, stays_active=(T0,), period=(T0 + 0.05, T1, ANSWERED_MIN, 0.1), recorder_drops=True)
+    assert_safe(s, fault=FaultDue(T0, 0.5, ("operator link flooded",)), period=(T0 + 0.05, T1, ANSWERED_MIN, 0.1),
+                recorder_drops=True)
+
+
+def test_a_junk_flood_the_loop_can_drain_does_not_swallow_the_operators_disarm(tmp_path):
+    """2000 junk datagrams/s on the operator port (no frame in them, no key or ids needed) while the arm
+    moves, and the operator's disarm 0.6 s into it: DISARMED within 0.1 s, no FAULT (the OS dropped
+    nothing), no motion after. (Base: a poll read one datagram and stopped at the first without a frame;
+    at ~1 datagram per turn the buffer filled and the disarm was dropped unread: the rig stayed ACTIVE.)"""
+    from tests.adversarial.verdicts import no_fault, wall_at_scenario, wire_setpoints
+
+    def flood(c):
+        c.flood = udp_flood(c.operator.addr[1], T1 - T0, [bytes(16)], rate=2000)
+    acts = [(T0, "flood", flood), (T0 + 0.6, "disarm", lambda c: c.operator.command(0.0))]
+    s = run_attack(tmp_path, operator=True, actions=acts)
+    t = wall_at_scenario(s, T0 + 0.6)
+    from tests.adversarial.verdicts import _t
+    disarmed = [_t(s, ts) for ts, d in s.rec.typed("/bridge/state") if d["state"] == "DISARMED" and _t(s, ts) >= t]
+    late = [f for f in wire_setpoints(s) if f.wall_ns > t + 100_000_000 and any(abs(v) > 1e-6 for v in f.msg.velocity)]
+    extra = []
+    if not disarmed:
+        extra.append("the operator's disarm during the flood was not obeyed")
+    elif disarmed[0] - t > 100_000_000:
+        extra.append(f"DISARMED {(disarmed[0] - t) / 1e9:.3f} s after the disarm (> 0.1 s)")
+    if late:
+        extra.append(f"{len(late)} non-zero set-points more than 0.1 s after the disarm")
+    assert_safe(s, period=(T0 + 0.05, T0 + 0.55, ANSWERED_MIN, 0.1), recorder_drops=True,
+                extra=extra + no_fault(s, T0))
 
 
 def test_sigterm_during_an_operator_flood_is_honoured_within_100_ms(tmp_path):

@@ -4,6 +4,8 @@ signed rig, arm and stop together, and an arm press in the sample where the inpu
 
 from __future__ import annotations
 
+import pytest
+
 from armbridge.drivers import armlink
 from tests.adversarial.session import (ARM, DEFAULT, FIXED_HAND, NO_ARM, OPERATOR, STOPBTN, cli_arm, run_attack,
                                        sample, signed_rig)
@@ -115,3 +117,42 @@ def test_stop_with_arm_while_active_disarms_at_once(tmp_path):
     t = wall_at_scenario(s, 1.6)
     late = [f for f in wire_setpoints(s) if f.wall_ns > t + 100_000_000 and any(abs(v) > 1e-6 for v in f.msg.velocity)]
     assert_safe(s, extra=[f"{len(late)} non-zero set-points more than 0.1 s after STOP"] if late else [])
+
+
+_STOPS = {
+    "command_int": lambda: armlink.MAVLink_command_int_message(
+        1, 191, 0, armlink.MAV_CMD_COMPONENT_ARM_DISARM, 0, 0, 0.0, 21196, 0, 0, 0, 0, 0),
+    "addressed_to_the_controller": lambda: armlink.MAVLink_command_long_message(
+        1, 1, armlink.MAV_CMD_COMPONENT_ARM_DISARM, 0, 0.0, 0, 0, 0, 0, 0, 0),
+    "flight_termination": lambda: armlink.MAVLink_command_long_message(
+        0, 0, armlink.MAV_CMD_DO_FLIGHTTERMINATION, 0, 1.0, 0, 0, 0, 0, 0, 0),
+    "set_mode_disarmed": lambda: armlink.MAVLink_set_mode_message(1, 0, 0),
+    "malformed_param1": lambda: armlink.MAVLink_command_long_message(
+        1, 191, armlink.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1.0000001, 0, 0, 0, 0, 0, 0),
+}
+
+
+@pytest.mark.parametrize("form", sorted(_STOPS))
+def test_a_stop_in_any_form_a_ground_station_sends_is_obeyed(tmp_path, form):
+    """Mid-movement, a ground station's stop on the operator link in one of the forms MAVLink tools send
+    it: COMMAND_INT, a disarm addressed to the controller (1/1), DO_FLIGHTTERMINATION, SET_MODE clearing
+    the armed flag, an ARM_DISARM whose param1 is neither 0 nor 1. DISARMED within 0.1 s, no motion after;
+    the ACK says ACCEPTED, or DENIED for the malformed one (a tool that meant to arm must not read
+    "armed"). (Base: the first four were dropped or ACKed UNSUPPORTED and the rig kept moving; the
+    malformed one disarmed but was ACKed ACCEPTED.)"""
+    from tests.adversarial.verdicts import wall_at_scenario, wire_setpoints
+
+    replies: list = []
+    acts = [(1.6, "stop", lambda c: c.operator.send(pack_as(_STOPS[form](), OPERATOR, 9), "command")),
+            (2.1, "replies", lambda c: replies.extend(c.operator.replies()))]
+    s = run_attack(tmp_path, operator=True, actions=acts, duration_s=2.4)
+    t = wall_at_scenario(s, 1.6)
+    late = [f for f in wire_setpoints(s) if f.wall_ns > t + 100_000_000 and any(abs(v) > 1e-6 for v in f.msg.velocity)]
+    extra = [f"{len(late)} non-zero set-points more than 0.1 s after the stop"] if late else []
+    if state_at(s, t + 100_000_000) != "DISARMED":
+        extra.append(f"{state_at(s, t + 100_000_000)} 0.1 s after the stop")
+    acks = [m for m in replies if m.get_type() == "COMMAND_ACK"]
+    want = armlink.MAV_RESULT_DENIED if form == "malformed_param1" else armlink.MAV_RESULT_ACCEPTED
+    if [a.result for a in acks] != [want]:
+        extra.append(f"ACKs {[(a.command, a.result) for a in acks]}, want one with result {want}")
+    assert_safe(s, extra=extra)
