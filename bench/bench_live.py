@@ -101,7 +101,7 @@ class _Console:
             exe = str(wrapper)
         self.browser = self.pw.chromium.launch(executable_path=exe, args=["--no-sandbox"])
         self.page = self.browser.new_page(viewport={"width": 1280, "height": 1000})
-        self.page.goto(url + "/")
+        self.page.goto(url)
         self.page.wait_for_selector("#arm3d")
         time.sleep(2)   # let the browser settle: its start-up is not what is measured
         self.cpu0 = browser_cpu()

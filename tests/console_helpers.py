@@ -85,15 +85,20 @@ class Rig:
                 self.daemon.kill()
 
 
+def base_url(url: str) -> str:
+    """http://HOST:PORT of the console's printed URL (without the access key)."""
+    return url.split("/?", 1)[0]
+
+
 def read_console_url(proc: subprocess.Popen, timeout_s: float = 30.0) -> str:
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         r, _, _ = select.select([proc.stdout], [], [], 0.2)
         if r:
             line = proc.stdout.readline()
-            m = re.match(r"console: (http://\S+)/", line)
+            m = re.match(r"console: (http://\S+/\?key=\S+)", line)
             if m:
-                return m.group(1)
+                return m.group(1)   # the URL to open, with the access key
             if not line:
                 break
         if proc.poll() is not None:

@@ -5,6 +5,7 @@ out at once even while an ARM awaits its verdict; no path reaches outside the lo
 
 from __future__ import annotations
 
+import functools
 import http.client
 import json
 import re
@@ -12,7 +13,7 @@ import socket
 import subprocess
 import threading
 import time
-from urllib.parse import urlsplit
+from urllib.parse import parse_qs, urlsplit
 
 import pytest
 
@@ -94,14 +95,23 @@ def console(tmp_path):
         daemon.close()
 
 
-def _request(url: str, method: str, path: str, headers: dict | None = None):
+def _request(url: str, method: str, path: str, headers: dict | None = None, key: bool = True):
+    """One request to the console; with its access key (the printed URL's, as the page's cookie) unless
+    key=False."""
     u = urlsplit(url)
     c = http.client.HTTPConnection(u.hostname, u.port, timeout=10)
-    c.request(method, path, headers=headers or {})
+    headers = dict(headers or {})
+    if key:
+        headers.setdefault("Cookie", f"armbridge-console={parse_qs(u.query)['key'][0]}")
+    c.request(method, path, headers=headers)
     r = c.getresponse()
     body = r.read()
     c.close()
     return r.status, dict(r.getheaders()), body
+
+
+def _state(url: str) -> dict:
+    return json.loads(_request(url, "GET", "/api/state")[2])
 
 
 def _token(url: str) -> str:
@@ -127,6 +137,33 @@ def test_only_the_consoles_own_page_can_command(console):
     assert status == 200 and reply["result"] == "TEMPORARILY_REJECTED", reply
     assert reply["texts"] == ["DISARMED: arm request refused: not neutral"]
     assert [(s, p) for _, s, p in daemon.commands] == [(tuple(GROUND_STATION), 1.0)]
+
+
+def test_without_the_printed_urls_access_key_nothing_is_served_and_nothing_commands(console):
+    """Any local user can connect to a loopback port, and the console signs with the rig's key for whoever
+    it serves: without the access key of the URL it printed, the page (with its token), the state and the
+    recordings are refused (401), and so is every command, with a guessed, a stolen or a non-ASCII token.
+    With the key, the URL sets the cookie and sends the browser to the page without it. (Base: anyone who
+    fetched the page read its token and armed a signed rig through it.)"""
+    url, daemon, log = console
+    token = _token(url)
+    for path in ("/", "/api/state", "/api/events", "/api/recordings", "/api/recordings/a.mcap/report"):
+        status, _, body = _request(url, "GET", path, key=False)
+        assert status == 401 and token.encode() not in body, (path, status, body[:200])
+    for headers in ({"X-Console-Token": token}, {"X-Console-Token": "guess"}, {"X-Console-Token": "caf\u00e9"},
+                    {"X-Console-Token": token, "Cookie": "armbridge-console=guess"}):
+        status, _, body = _request(url, "POST", "/api/arm", headers, key=False)
+        assert status == 401, (headers, status, body)
+    assert _request(url, "GET", "/?key=guess", key=False)[0] == 401
+    time.sleep(0.3)
+    assert daemon.commands == []
+    assert log.read_text().count("request refused: no access key") == 10
+    u = urlsplit(url)
+    status, headers, _ = _request(url, "GET", f"/?{u.query}", key=False)
+    assert status == 303 and headers["Location"] == "/", headers
+    assert headers["Set-Cookie"].startswith(f"armbridge-console={parse_qs(u.query)['key'][0]};")
+    assert "HttpOnly" in headers["Set-Cookie"] and "SameSite=Strict" in headers["Set-Cookie"]
+    assert _request(url, "GET", "/static/console.js", key=False)[0] == 200   # no secret in the code
 
 
 def test_stop_goes_out_at_once_while_an_arm_awaits_its_verdict(console):
@@ -186,9 +223,7 @@ def test_without_the_live_feed_the_state_comes_from_the_daemons_heartbeat_on_the
         rig.start_daemon(live=False)
         url = rig.start_console()
         token = _token(url)
-
-        def state():
-            return json.loads(_request(url, "GET", "/api/state")[2])
+        state = functools.partial(_state, url)
 
         assert wait_for(lambda: state()["state"] == "DISARMED", 15), state()
         s = state()
@@ -226,3 +261,49 @@ def test_without_the_live_feed_the_state_comes_from_the_daemons_heartbeat_on_the
                                            "DISCONNECTED": armlink.MAV_STATE_UNINIT}[st]
                 seen.append(st)
     assert "DISARMED" in seen, seen
+
+
+def test_a_live_feed_that_contradicts_the_daemons_operator_link_changes_neither_the_state_nor_the_guard(tmp_path):
+    """Any local process can serve the console's --live address (a daemon run without --foxglove leaves
+    it free). One that says DISARMED while the daemon, on its own operator link, says ACTIVE: the page
+    shows ACTIVE, calibration is refused (the arm would follow the excursions), and after 2 s the alarm
+    line says the feed is not this daemon's. (Base: the page showed the fake DISARMED, and a calibration
+    started on the really ACTIVE rig.)"""
+    import foxglove
+    from console_helpers import Rig
+
+    from armbridge import topics
+
+    rig = Rig(tmp_path)
+    ctx = foxglove.Context()
+    chan = foxglove.Channel(topics.BRIDGE_STATE, schema=foxglove.Schema(
+        name=topics.SCHEMAS[topics.BRIDGE_STATE].name, encoding="jsonschema",
+        data=topics.SCHEMAS[topics.BRIDGE_STATE].data), message_encoding="json", context=ctx)
+    fake = foxglove.start_server(name="armbridge", host="127.0.0.1", port=rig.live_port, capabilities=[], context=ctx)
+    stop = threading.Event()
+
+    def feed():
+        while not stop.wait(0.05):
+            chan.log(json.dumps({"state": "DISARMED", "previous": "ACTIVE", "event": "transition",
+                                 "reason": "disarmed by the operator"}).encode())
+    threading.Thread(target=feed, daemon=True).start()
+    try:
+        rig.start_daemon(live=False)
+        url = rig.start_console()
+        token = _token(url)
+        state = functools.partial(_state, url)
+
+        assert wait_for(lambda: state()["live"]["up"] and state()["operator"]["up"], 15), state()
+        status, _, body = _request(url, "POST", "/api/arm", {"X-Console-Token": token})
+        assert status == 200 and json.loads(body)["result"] == "ACCEPTED", body
+        assert wait_for(lambda: state()["state"] == "ACTIVE", 5), state()
+        status, _, body = _request(url, "POST", "/api/calibration/start", {"X-Console-Token": token})
+        assert status == 409 and "ACTIVE" in json.loads(body)["error"], body
+        assert wait_for(lambda: "is the feed another process's" in state()["alarm"], 5), state()
+        assert state()["state"] == "ACTIVE" and state()["calibration"]["phase"] == "idle"
+        _request(url, "POST", "/api/stop", {"X-Console-Token": token})
+        assert wait_for(lambda: "-> DISARMED" in rig.daemon.log.split("-> ACTIVE", 1)[-1], 5)
+    finally:
+        stop.set()
+        rig.close()
+        fake.stop()

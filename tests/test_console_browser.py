@@ -14,7 +14,7 @@ from pathlib import Path
 
 import pytest
 
-from console_helpers import Rig, free_port
+from console_helpers import Rig, base_url, free_port
 
 pytestmark = pytest.mark.slow
 CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
@@ -60,7 +60,7 @@ def test_the_page_follows_the_daemon_arms_stops_refuses_survives_a_restart_and_o
     rig.start_daemon()
     url = rig.start_console()
     page = browser.new_page(viewport={"width": 1280, "height": 1000})
-    page.goto(url + "/")
+    page.goto(url)
     _state(page, "DISARMED")
     expect(page.locator("#links")).to_contain_text("daemon: arm link")
     _shot(page, "console-disarmed")
@@ -131,7 +131,7 @@ def test_the_page_redraws_only_what_changed(browser, rig):
     rig.start_daemon()
     url = rig.start_console()
     page = browser.new_page(viewport={"width": 1280, "height": 1000})
-    page.goto(url + "/")
+    page.goto(url)
     _state(page, "DISARMED")
     page.wait_for_selector("#joints .row")
     # the same snapshot twice (synchronously, so no update from the console comes between): the second
@@ -171,7 +171,7 @@ def test_the_calibration_steps_complete_against_the_calibration_scenario_and_wri
 
     url = rig.start_console()
     page = browser.new_page(viewport={"width": 1280, "height": 1000})
-    page.goto(url + "/")
+    page.goto(url)
     _state(page, "DISCONNECTED")
     # started before the daemon: the steps wait for the first sample, then run back to back (the
     # scenario's clock starts when the daemon is first heard, as with `calibrate --yes`)
@@ -234,12 +234,12 @@ class _Evil(http.server.BaseHTTPRequestHandler):
 def test_another_page_in_the_browser_cannot_arm_through_the_console(browser, rig):
     rig.start_daemon()
     url = rig.start_console()
-    _Evil.target = url
+    _Evil.target = base_url(url)
     evil = http.server.ThreadingHTTPServer(("127.0.0.1", free_port()), _Evil)
     threading.Thread(target=evil.serve_forever, daemon=True).start()
     try:
         own = browser.new_page()
-        own.goto(url + "/")
+        own.goto(url)
         _state(own, "DISARMED")
         page = browser.new_page()
         page.goto(f"http://127.0.0.1:{evil.server_address[1]}/")

@@ -11,9 +11,12 @@ Two connections to the daemon, each with exactly the authority the daemon gives 
 Either one can go away (the daemon restarts); both are retried every 0.5 s and the page says
 "disconnected" meanwhile.
 
-The page may command only through its own API, guarded against other pages: a POST must carry the
-per-process token written into the page (another origin cannot read it), a Host header naming this
-console (DNS rebinding), and no foreign Origin. docs/console.md.
+Only whoever has the URL the console prints may use it: the URL carries a per-process access key
+(`/?key=...`, as Jupyter's does), which the page trades for a cookie; without it every request but the
+static files is refused (401). Any local user can connect to a loopback port, and the console signs with
+the rig's key for whoever it serves. The page may command only through its own API, guarded against other
+pages too: a POST must carry the per-process token written into the page (another origin cannot read
+it), a Host header naming this console (DNS rebinding), and no foreign Origin. docs/console.md.
 
 Exit 0 stopped (Ctrl-C, SIGTERM), 2 it could not start (bad arguments, an invalid config or key file, the
 listen address in use).
@@ -30,10 +33,11 @@ import sys
 import threading
 import time
 from http import HTTPStatus
+from http.cookies import CookieError, SimpleCookie
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from importlib import resources
 from pathlib import Path
-from urllib.parse import unquote, urlsplit
+from urllib.parse import parse_qs, unquote, urlsplit
 
 from armbridge import topics
 from armbridge.drivers.names import GROUND_STATION
@@ -45,6 +49,9 @@ DEFAULT_LIVE = "ws://127.0.0.1:8765"
 RETRY_S = 0.5
 OPERATOR_TIMEOUT_S = 3.0   # no daemon HEARTBEAT for this long: the operator link is down
 ACK_TIMEOUT_S = 2.0
+SAFETY_STATES = ("DISCONNECTED", "DISARMED", "ACTIVE", "FAULT")
+MISMATCH_GRACE_S = 2.0   # the feed and the link may disagree this long around a transition
+ACCESS_COOKIE = "armbridge-console"   # holds the access key once the printed URL was opened
 EVENT_PERIOD_S = 0.1       # the page's updates, 10 Hz
 STATIC_TYPES = {".html": "text/html; charset=utf-8", ".js": "text/javascript; charset=utf-8",
                 ".css": "text/css; charset=utf-8", ".png": "image/png", ".svg": "image/svg+xml"}
@@ -79,6 +86,7 @@ class OperatorClient(_Worker):
     def __init__(self, url: str, signing=None, sender: tuple[int, int] = GROUND_STATION) -> None:
         self.url, self.signing, self.sender = url, signing, tuple(sender)
         self.last_heartbeat = 0.0          # time.monotonic() of the daemon's last HEARTBEAT
+        self.heartbeat_wall = 0.0          # ... its time.time(), to compare with the texts'
         self.heartbeat = None              # ... and the message (its safety state: ARM_HOST_STATE)
         self.texts: list[tuple[float, str]] = []   # (time.time(), text), the last 20
         self.error = ""
@@ -100,6 +108,13 @@ class OperatorClient(_Worker):
         state = host_state(hb) if hb is not None and self.up else None
         if state is None:
             return None
+        # a transition's STATUSTEXT ("ACTIVE: armed by command") comes at once, the HEARTBEAT once a second
+        for t, text in reversed(self.texts):
+            named = text.split(": ", 1)[0]
+            if named in SAFETY_STATES:
+                if t > self.heartbeat_wall:
+                    state = named
+                break
         reason = next((t.split(": ", 1)[1] for _, t in reversed(self.texts) if t.startswith(state + ": ")),
                       "(the reason comes with the next transition)")
         return state, reason
@@ -149,7 +164,7 @@ class OperatorClient(_Worker):
             if reply_msg is not None:
                 kind, value = reply_msg
                 if kind == "heartbeat":
-                    self.last_heartbeat, self.heartbeat = now, value
+                    self.last_heartbeat, self.heartbeat, self.heartbeat_wall = now, value, time.time()
                 elif kind == "text":
                     self.texts = (self.texts + [(time.time(), value)])[-20:]
                     if pending is not None:
@@ -241,6 +256,8 @@ class Console:
         self.geometry = config.synergy.geometry
         self.last_command: dict = {}
         self.refused = 0   # POSTs not from the console's own page
+        self._mismatch_since: float | None = None   # the live feed's state differs from the operator link's
+        self.guard_state = "DISCONNECTED"
         self._reports: dict = {}
         self._report_lock = threading.Lock()
 
@@ -249,13 +266,25 @@ class Console:
         latest = dict(live.latest)
         state = latest.get(topics.BRIDGE_STATE)
         connected = live.up and state is not None
-        # without the live feed (a daemon run without --foxglove, or the feed down) the state still comes
-        # from the operator link: the daemon's HEARTBEAT and its transition STATUSTEXT
-        from_link = None if connected else op.state()
-        if connected:
-            shown, reason, source = state["state"], state.get("reason", ""), "live"
-        elif from_link is not None:
+        live_state = state["state"] if connected else None
+        # The operator link is the daemon's own word (signed when signing is on): its HEARTBEAT and its
+        # transition STATUSTEXT. The live feed is whatever answers at --live, which any local process can
+        # serve: it gives the reason and the figures while it agrees, never the state against the link.
+        from_link = op.state()
+        mismatch = ""
+        if from_link is not None:
             (shown, reason), source = from_link, "heartbeat"
+            if live_state == shown:
+                reason, source = state.get("reason", "") or reason, "live"
+                self._mismatch_since = None
+            elif live_state is not None:
+                now = time.monotonic()
+                self._mismatch_since = self._mismatch_since or now
+                if now - self._mismatch_since > MISMATCH_GRACE_S:
+                    mismatch = (f"the live feed at {live.url} says {live_state}, the daemon's operator link says "
+                                f"{shown}: is the feed another process's? its figures are not this daemon's")
+        elif connected:
+            shown, reason, source = live_state, state.get("reason", ""), "live"
         else:
             shown, source = "DISCONNECTED", ""
             reason = (f"no live feed from {live.url} ({live.error}) and no HEARTBEAT from the daemon at {op.url}"
@@ -264,7 +293,7 @@ class Console:
             "connected": connected or from_link is not None, "time": time.time(),
             "state": shown, "reason": reason, "state_source": source,
             "event": state.get("event", "") if connected else "",
-            "alarm": (live.alarm or {}).get("reason", "") if connected else "",
+            "alarm": mismatch or ((live.alarm or {}).get("reason", "") if connected else ""),
             "live": {"up": live.up, "url": live.url, "error": live.error},
             "operator": {"up": op.up, "url": op.url, "error": op.error, "signed": op.signing is not None,
                          "sender": list(op.sender)},
@@ -275,7 +304,9 @@ class Console:
             "neutral_tolerance": self.neutral_tolerance, "limits": self.limits, "joint_names": JOINT_NAMES,
             "last_command": self.last_command,
         }
-        self.calibration.observe(out["state"])
+        # calibrating with the arm live would move it: ACTIVE if either source says so
+        self.guard_state = "ACTIVE" if "ACTIVE" in (shown, live_state) else shown
+        self.calibration.observe(self.guard_state)
         out["calibration"] = self.calibration.snapshot()
         sig = latest.get(topics.PATIENT_SIGNALS)
         if sig:
@@ -309,7 +340,8 @@ class Console:
         says why not."""
         cal = self.calibration
         if what == "start":
-            cal.start(bool(body.get("auto")), self.snapshot()["state"])
+            self.snapshot()
+            cal.start(bool(body.get("auto")), self.guard_state)
         elif what == "next":
             cal.next()
         elif what == "cancel":
@@ -379,6 +411,7 @@ class ConsoleServer(ThreadingHTTPServer):
         super().__init__(addr, Handler)
         self.console, self.cache_dir = console, cache_dir
         self.token = secrets.token_urlsafe(32)
+        self.access_key = secrets.token_urlsafe(24)   # in the printed URL only: who started it can open it
         host, port = self.server_address[:2]
         self.hosts = {f"{h}:{port}" for h in (host, "127.0.0.1", "localhost", "[::1]")}
         self.origins = {f"http://{h}" for h in self.hosts}
@@ -410,10 +443,41 @@ class Handler(BaseHTTPRequestHandler):
         # DNS rebinding: a foreign name that resolves to this address is another site, refused
         return self.headers.get("Host", "") in self.server.hosts
 
+    def _same(self, given: str, secret: str) -> bool:
+        return secrets.compare_digest(given.encode("utf-8", "surrogateescape"), secret.encode())
+
+    def _has_access(self) -> bool:
+        """The request carries the access key in the console's cookie (set from the printed URL)."""
+        jar = SimpleCookie()
+        try:
+            jar.load(self.headers.get("Cookie", ""))
+        except CookieError:
+            return False
+        morsel = jar.get(ACCESS_COOKIE)
+        return morsel is not None and self._same(morsel.value, self.server.access_key)
+
+    def _refuse_access(self) -> None:
+        self.server.console.refused += 1
+        log.warning("request refused: no access key (%s %s from %s)", self.command, urlsplit(self.path).path,
+                    self.address_string())
+        self._json({"error": "open the URL `armbridge console` printed: it carries the access key"},
+                   HTTPStatus.UNAUTHORIZED)
+
     def do_GET(self) -> None:  # noqa: N802 (http.server's name)
         if not self._host_ok():
             return self._json({"error": "unknown Host"}, HTTPStatus.FORBIDDEN)
-        path = urlsplit(self.path).path
+        split = urlsplit(self.path)
+        path = split.path
+        key = parse_qs(split.query).get("key", [""])[0]
+        if key:
+            if not self._same(key, self.server.access_key):
+                return self._refuse_access()
+            # trade the key for a cookie and take it out of the address bar (and the browser's history)
+            return self._send(HTTPStatus.SEE_OTHER, b"", "text/plain", {
+                "Location": path or "/",
+                "Set-Cookie": f"{ACCESS_COOKIE}={self.server.access_key}; Path=/; HttpOnly; SameSite=Strict"})
+        if not path.startswith("/static/") and not self._has_access():
+            return self._refuse_access()
         c = self.server.console
         try:
             if path in ("/", "/index.html"):
@@ -455,8 +519,10 @@ class Handler(BaseHTTPRequestHandler):
 
     def do_POST(self) -> None:  # noqa: N802
         origin = self.headers.get("Origin")
+        if self._host_ok() and not self._has_access():
+            return self._refuse_access()
         if not self._host_ok() or (origin is not None and origin not in self.server.origins) or \
-                not secrets.compare_digest(self.headers.get("X-Console-Token", ""), self.server.token):
+                not self._same(self.headers.get("X-Console-Token", ""), self.server.token):
             # another page (or a script without the page's token) may not command the rig
             self.server.console.refused += 1
             log.warning("command refused: not from the console's own page (Host %r, Origin %r)",
@@ -559,7 +625,8 @@ def cli(argv: list[str], prog: str = "armbridge console") -> int:
         print(f"{prog}: cannot listen on {args.listen}: {err}", file=sys.stderr)
         return 2
     h, p = server.server_address[:2]
-    print(f"console: http://{h}:{p}/", flush=True)
+    # the access key is in this line only (not in any process's arguments): paste it into the browser
+    print(f"console: http://{h}:{p}/?key={server.access_key}", flush=True)
     log.info("operator link %s (%s), live feed %s", url, "signed" if signing else "unsigned", args.live)
     import signal
     signal.signal(signal.SIGTERM, lambda *_: threading.Thread(target=server.shutdown, daemon=True).start())
