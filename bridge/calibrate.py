@@ -16,9 +16,10 @@ excursion), the table and the TOML edit (tomlkit: comments and layout kept). doc
 from __future__ import annotations
 
 import argparse
+import contextlib
 import logging
 import os
-import shutil
+import stat
 import sys
 import time
 import tomllib
@@ -345,13 +346,43 @@ def checked_config_text(text: str, results: list[ChannelResult], source: str, wr
 
 def write_config(dest: Path, new_text: str, backup: bool) -> None:
     """Write `new_text` to `dest` atomically (temporary file + rename: never a half-written config);
-    with `backup`, the previous file is kept as DEST.bak first. OSError when it cannot."""
-    dest = Path(dest)
+    with `backup`, the previous file is kept as DEST.bak first. OSError when it cannot.
+
+    A `dest` that is a symlink is followed: the file it points to is rewritten, keeping its mode (a
+    rename over the link would replace it with a new file of the umask's mode, and leave the target
+    stale). The backup and the temporary file are created new (O_EXCL, never through an existing
+    name): a symlink planted at DEST.bak cannot make the copy overwrite the file it points to."""
+    dest = Path(os.path.realpath(dest))
+    try:
+        mode: int | None = stat.S_IMODE(os.stat(dest).st_mode)
+    except FileNotFoundError:
+        mode = None   # a new config: the umask decides, as for any new file
     if backup:
-        shutil.copy2(dest, dest.with_name(dest.name + ".bak"))
+        bak = dest.with_name(dest.name + ".bak")
+        if bak.is_symlink() or (bak.exists() and not bak.is_file()):
+            raise OSError(f"{bak}: exists and is not a regular file (a symlink?): not overwritten")
+        with contextlib.suppress(FileNotFoundError):
+            bak.unlink()
+        _write_new(bak, dest.read_bytes(), mode)
     tmp = dest.with_name(f".{dest.name}.tmp{os.getpid()}")
-    tmp.write_text(new_text, encoding="utf-8")
+    with contextlib.suppress(FileNotFoundError):
+        tmp.unlink()
+    _write_new(tmp, new_text.encode("utf-8"), mode)
     os.replace(tmp, dest)
+
+
+def _write_new(path: Path, data: bytes, mode: int | None) -> None:
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW | os.O_CLOEXEC,
+                 0o666 if mode is None else mode)
+    try:
+        if mode is not None:
+            os.fchmod(fd, mode)   # the umask may have narrowed it
+        view = memoryview(data)
+        while view:
+            view = view[os.write(fd, view):]
+        os.fsync(fd)
+    finally:
+        os.close(fd)
 
 
 __all__ = ["CalibrationError", "ChannelResult", "calibrate_checked", "channel_results", "checked_config_text",

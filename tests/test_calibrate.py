@@ -283,3 +283,33 @@ def test_interactive_waits_for_enter_and_discards_what_came_before(board_factory
         c = m.channels()[ch]
         assert abs(c.neutral - NEUTRAL) < 5, (ch, c)
         assert abs(c.full_scale - FULL) < 0.01 * FULL, (ch, c)
+
+
+def test_writing_through_a_symlinked_config_keeps_the_link_and_the_mode_and_never_follows_a_planted_backup(tmp_path):
+    """The config a symlink (as /etc/armbridge/rig.toml often is): its target is rewritten with its own
+    mode (0640) and the link stays a link; a symlink planted at rig.toml.bak is refused, not followed
+    (the copy would have overwritten the file it points to). (Base: the link was replaced by a regular
+    file of mode 0644, the target kept the old mapping, and the planted .bak's target was overwritten.)"""
+    import os
+    import stat
+
+    from armbridge.calibrate import write_config
+
+    real = tmp_path / "configs" / "rig-real.toml"
+    real.parent.mkdir()
+    real.write_text("old = 1\n")
+    os.chmod(real, 0o640)
+    link = tmp_path / "rig.toml"
+    link.symlink_to(real)
+    write_config(link, "new = 2\n", backup=True)
+    assert link.is_symlink() and real.read_text() == "new = 2\n"
+    assert stat.S_IMODE(real.stat().st_mode) == 0o640
+    bak = real.with_name("rig-real.toml.bak")
+    assert bak.read_text() == "old = 1\n" and stat.S_IMODE(bak.stat().st_mode) == 0o640
+    victim = tmp_path / "victim.txt"
+    victim.write_text("keep me")
+    bak.unlink()
+    bak.symlink_to(victim)
+    with pytest.raises(OSError, match="not a regular file"):
+        write_config(link, "newer = 3\n", backup=True)
+    assert victim.read_text() == "keep me" and real.read_text() == "new = 2\n"
