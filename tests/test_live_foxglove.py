@@ -226,3 +226,32 @@ def test_a_real_daemon_serves_every_topic_with_the_recordings_schemas_and_nothin
     assert all(m["state"] != "ACTIVE" for _, m in got[topics.BRIDGE_STATE])
     assert "-> ACTIVE" not in d.log and "arm request" not in d.log
     stalled.close()
+
+
+def test_connections_that_hang_up_do_not_flood_the_daemons_log(tmp_path):
+    """Anyone can connect to the Foxglove port and hang up before the handshake, as fast as they like:
+    the SDK logs each as an ERROR line (~1000/s here), which would bury the daemon's own FAULT lines and
+    run into journald's rate limit. At most one such line per 5 s reaches the log, and the next one says
+    how many were held back. (Base: 8157 lines in 8 s.)"""
+    import socket
+
+    from armbridge.demo import SimulatorProcess
+
+    cfg = write_config(tmp_path)
+    with SimulatorProcess(scenario="calibration", rate_hz=250.0, baud=921600, seed=1,
+                          extra=["--param", "WD_TIMEOUT_MS=400"]) as sim:
+        d = DaemonProcess(sim.device, tmp_path / "logs", cfg,
+                          ["--duration", "8", "--foxglove", "127.0.0.1:0"]).start()
+        try:
+            port = _port(d)
+            end, n = time.monotonic() + 5.5, 0
+            while time.monotonic() < end:
+                with socket.create_connection(("127.0.0.1", port), timeout=2):
+                    n += 1
+            assert d.wait(30) == 0, d.log[-2000:]
+        finally:
+            d.kill()
+    lines = [ln for ln in d.log.splitlines() if " foxglove" in ln and ("ERROR" in ln or "WARNING" in ln)]
+    assert n > 200, n
+    assert 1 <= len(lines) <= 3, (n, lines[:5])
+    assert any("held back" in ln for ln in lines), lines

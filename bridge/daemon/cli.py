@@ -28,6 +28,36 @@ log = logging.getLogger("armbridge.daemon")
 def setup_logging(level: str) -> None:
     logging.basicConfig(level=getattr(logging, level.upper(), logging.INFO), stream=sys.stderr,
                         format="%(asctime)s %(levelname)-7s %(name)s: %(message)s")
+    for h in logging.getLogger().handlers:
+        h.addFilter(ForeignLogLimit())
+
+
+class ForeignLogLimit(logging.Filter):
+    """At most one line per `period_s` from each third-party logger and level (the Foxglove SDK logs every
+    failed WebSocket handshake: ~1000 ERROR lines/s from anyone who connects and hangs up, which would
+    bury the daemon's own FAULT lines and run into journald's rate limit). The next line let through says
+    how many were held back. armbridge's own loggers rate-limit where they need to and pass untouched."""
+
+    def __init__(self, period_s: float = 5.0, prefixes: tuple[str, ...] = ("foxglove",)) -> None:
+        super().__init__()
+        self.period_s, self.prefixes = period_s, prefixes
+        self._next: dict = {}
+        self._held: dict = {}
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        if not record.name.startswith(self.prefixes):
+            return True
+        key = (record.name, record.levelno)
+        now = record.created
+        if now < self._next.get(key, 0.0):
+            self._held[key] = self._held.get(key, 0) + 1
+            return False
+        self._next[key] = now + self.period_s
+        held = self._held.pop(key, 0)
+        if held:
+            record.msg = f"{record.getMessage()} ({held} similar line(s) held back in {self.period_s:g} s)"
+            record.args = None
+        return True
 
 
 def build_parser(prog: str) -> argparse.ArgumentParser:
