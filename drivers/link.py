@@ -733,8 +733,12 @@ class Link(abc.ABC):
         # _signed: set by the generated decoder when check_signature passed (never without a key)
         rx = Received(m, bytes(m.get_msgbuf()), t_ns, self._read_id, bool(getattr(m, "_signed", False)))
         self._rx.append(rx)
+        self._heard_from(mono)
         if self._taps:
             self._tap("rx", rx.raw, t_ns)
+
+    def _heard_from(self, mono: float) -> None:
+        """A frame was accepted from the transport's current sender (a hook: UDP learns where to answer)."""
 
     def _reject(self, m: armlink.MAVLink_bad_data, kind: str) -> None:
         c = self._c

@@ -291,6 +291,32 @@ def test_udp_listen_replies_to_last_sender():
         b.close()
 
 
+def test_a_udp_listen_link_answers_every_peer_it_heard_and_no_one_who_sent_only_junk():
+    """Two ground stations on one listening operator link both get what the daemon sends (each its own
+    ACK: before, the second one's HEARTBEATs took the first one's replies, and the first tool said "no
+    COMMAND_ACK" for an arm that happened); a sender of junk alone is answered nothing."""
+    srv = open_link("udp://127.0.0.1:0?listen=1", heartbeat=False).open()
+    socks = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(3)]
+    try:
+        msg = custom_messages()[2]
+        for s in socks:
+            s.bind(("127.0.0.1", 0))
+            s.settimeout(0.5)
+        a, b, junk = socks
+        a.sendto(Packer(255, 190).pack(msg), srv.address)
+        b.sendto(Packer(255, 191).pack(msg), srv.address)
+        junk.sendto(bytes(16), srv.address)
+        assert len(recv_n(srv, 2)) == 2 and srv.recv(timeout=0.1) is None
+        sent = srv.send(msg)
+        assert a.recv(1000) == sent.raw and b.recv(1000) == sent.raw
+        with pytest.raises(socket.timeout):
+            junk.recv(1000)
+    finally:
+        srv.close()
+        for s in socks:
+            s.close()
+
+
 def test_a_udp_client_link_hears_only_its_peer():
     """udp://HOST:PORT receives only HOST:PORT's datagrams: another local process sending from its own
     port (a forged button press on an unsigned arm link) is never delivered. (Base: the socket took

@@ -1,12 +1,15 @@
-"""UDP link: datagrams to a fixed address, or a bound socket that answers whoever spoke last.
+"""UDP link: datagrams to a fixed address, or a bound socket that answers the peers it heard.
 
 URL grammar:
 
     udp://HOST:PORT              send to HOST:PORT from an ephemeral local port; replies come back on it
                                  (the socket is connected: datagrams from any other address are not delivered)
     udp://HOST:PORT?listen=1     bind HOST:PORT (PORT 0 picks a free one: see `link.address`) and send
-                                 to the address of the last datagram received (nothing is sent, and
-                                 frames are counted as tx_dropped, until someone has spoken)
+                                 to every address a frame was accepted from in the last 10 s (at most
+                                 8, the most recent): two ground stations each get their replies.
+                                 Junk, or a frame that fails its signature, makes nobody a peer.
+                                 Nothing is sent, and frames are counted as tx_dropped, until a peer
+                                 has spoken
 
     udp://127.0.0.1:14550
     udp://0.0.0.0:14550?listen=1
@@ -21,10 +24,14 @@ import contextlib
 import logging
 import socket
 import struct
+import time
 
 from armbridge.drivers.link import Link, LinkInitializationError, host_port
 
 logger = logging.getLogger(__name__)
+
+LISTENER_TTL_S = 10.0   # listen: a peer not heard for this long is no longer answered
+MAX_LISTENERS = 8
 
 SO_RXQ_OVFL = getattr(socket, "SO_RXQ_OVFL", 40)  # <asm-generic/socket.h>; Python does not name it
 _CMSG_SPACE = socket.CMSG_SPACE(4)
@@ -38,7 +45,9 @@ class UdpLink(Link):
         self.host, self.port = host_port(url, self._parsed.netloc)
         self.listen = self._parsed.flag("listen")
         self._sock: socket.socket | None = None
-        self._remote: tuple | None = None
+        self._remote: tuple | None = None   # client: the peer; listen: the newest peer (None: nobody yet)
+        self._sender: tuple | None = None   # the address of the datagram being decoded
+        self._listeners: dict[tuple, float] = {}   # listen: peer address -> time.monotonic() last heard
         self.address: tuple | None = None  # the local (host, port) once open
         # datagrams the kernel dropped because the receive buffer was full (SO_RXQ_OVFL; 0 where the OS
         # does not count them): whatever they held, a disarm among it, never reached the daemon
@@ -46,6 +55,7 @@ class UdpLink(Link):
 
     def _open_transport(self) -> None:
         self.os_drops = 0
+        self._listeners = {}
         try:
             infos = socket.getaddrinfo(self.host, self.port, type=socket.SOCK_DGRAM)
         except socket.gaierror as err:
@@ -97,21 +107,38 @@ class UdpLink(Link):
                     self._ratelog(logging.WARNING, "udp-drop", "%s: the OS dropped %d datagram(s) for a full "
                                   "receive buffer (a flood?)", self.name, dropped - self.os_drops)
                     self.os_drops = dropped
-        if self.listen and addr != self._remote:
-            logger.info("%s: replying to %s", self.name, addr)
-            self._remote = addr
-            self._next_heartbeat = 0.0  # introduce ourselves to the new peer at once
+        self._sender = addr
         return data
+
+    def _heard_from(self, mono: float) -> None:
+        if not self.listen or self._sender is None:
+            return
+        addr = self._sender
+        if addr not in self._listeners:
+            logger.info("%s: replying to %s", self.name, addr)
+            self._next_heartbeat = 0.0  # introduce ourselves to the new peer at once
+            if len(self._listeners) >= MAX_LISTENERS:   # the one heard longest ago makes room
+                del self._listeners[min(self._listeners, key=self._listeners.get)]
+        self._listeners[addr] = mono
+        self._remote = addr
 
     def _write(self, data: bytes) -> bool:
         if self._remote is None:
             return False
-        try:
-            if self.listen:
-                self._sock.sendto(data, self._remote)
-            else:
+        if not self.listen:
+            try:
                 self._sock.send(data)
-        except OSError as err:
-            self._ratelog(logging.WARNING, "udp-tx", "%s: send error: %s", self.name, err)
-            return False
-        return True
+            except OSError as err:
+                self._ratelog(logging.WARNING, "udp-tx", "%s: send error: %s", self.name, err)
+                return False
+            return True
+        horizon = time.monotonic() - LISTENER_TTL_S
+        peers = [a for a, t in self._listeners.items() if t >= horizon] or [self._remote]
+        sent = False
+        for addr in peers:
+            try:
+                self._sock.sendto(data, addr)
+                sent = True
+            except OSError as err:
+                self._ratelog(logging.WARNING, "udp-tx", "%s: send error to %s: %s", self.name, addr, err)
+        return sent
