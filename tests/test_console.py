@@ -8,6 +8,7 @@ from __future__ import annotations
 import functools
 import http.client
 import json
+import os
 import re
 import socket
 import subprocess
@@ -263,6 +264,7 @@ def test_without_the_live_feed_the_state_comes_from_the_daemons_heartbeat_on_the
     assert "DISARMED" in seen, seen
 
 
+@pytest.mark.slow  # run by .ci/run's second step (pytest -m slow): the default run's 10-minute budget
 def test_a_live_feed_that_contradicts_the_daemons_operator_link_changes_neither_the_state_nor_the_guard(tmp_path):
     """Any local process can serve the console's --live address (a daemon run without --foxglove leaves
     it free). One that says DISARMED while the daemon, on its own operator link, says ACTIVE: the page
@@ -307,3 +309,21 @@ def test_a_live_feed_that_contradicts_the_daemons_operator_link_changes_neither_
         stop.set()
         rig.close()
         fake.stop()
+
+
+def test_the_console_leaves_no_cache_folder_behind(tmp_path):
+    """The reports' plots go to a cache folder of the console's own: removed when it stops (SIGTERM), so
+    a rig PC that starts the console every day does not collect them in /tmp."""
+    tmp = tmp_path / "tmp"
+    tmp.mkdir()
+    env = dict(os.environ, TMPDIR=str(tmp))
+    proc = subprocess.Popen(ARMBRIDGE + ["console", "--operator", f"udp://127.0.0.1:{free_port(socket.SOCK_DGRAM)}",
+                                         "--live", f"ws://127.0.0.1:{free_port()}", "--listen", "127.0.0.1:0"],
+                            stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True, env=env)
+    try:
+        read_console_url(proc)
+        assert [p.name for p in tmp.iterdir() if p.name.startswith("armbridge-console-")], list(tmp.iterdir())
+    finally:
+        proc.terminate()
+        assert proc.wait(10) == 0
+    assert [p.name for p in tmp.iterdir() if p.name.startswith("armbridge-console-")] == []

@@ -29,6 +29,7 @@ import json
 import logging
 import math
 import secrets
+import shutil
 import sys
 import threading
 import time
@@ -625,11 +626,11 @@ def cli(argv: list[str], prog: str = "armbridge console") -> int:
         print(f"{prog}: cannot listen on {args.listen}: {err}", file=sys.stderr)
         return 2
     h, p = server.server_address[:2]
+    import signal  # before the URL is out: a SIGTERM from then on is a clean stop (the cache removed)
+    signal.signal(signal.SIGTERM, lambda *_: threading.Thread(target=server.shutdown, daemon=True).start())
     # the access key is in this line only (not in any process's arguments): paste it into the browser
     print(f"console: http://{h}:{p}/?key={server.access_key}", flush=True)
     log.info("operator link %s (%s), live feed %s", url, "signed" if signing else "unsigned", args.live)
-    import signal
-    signal.signal(signal.SIGTERM, lambda *_: threading.Thread(target=server.shutdown, daemon=True).start())
     try:
         server.serve_forever(poll_interval=0.2)
     except KeyboardInterrupt:
@@ -638,4 +639,5 @@ def cli(argv: list[str], prog: str = "armbridge console") -> int:
         server.server_close()
         operator.stop()
         live.stop()
+        shutil.rmtree(cache, ignore_errors=True)   # the reports' plots: this process's only
     return 0
