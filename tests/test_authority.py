@@ -261,7 +261,10 @@ def test_unsigned_heartbeat_claiming_disabled_does_not_fault_a_signed_active_rig
     """Defect on 8161f93: with signing on, HEARTBEAT may arrive unsigned (for liveness), and the daemon set
     the controller's enabled state from any HEARTBEAT's custom_mode, so a stream of unsigned HEARTBEATs
     from "(1, 1)" saying DISABLED faulted an ACTIVE rig ("controller not enabled ... after arming"). Now an
-    unsigned frame drives nothing: the rig (armed by the patient's signed button) stays ACTIVE."""
+    unsigned frame drives nothing (tests/adversarial/test_attack_operator.py::
+    test_forged_unsigned_disabled_heartbeat_does_not_drive_a_signed_rig injects them on the wire itself),
+    and here, sent from another local port to the UDP arm link, they are not even delivered: the link's
+    socket is connected to its device. The rig (armed by the patient's signed button) stays ACTIVE."""
     key = _key_file(tmp_path)
     wire = Wire()
     forged = al.MAVLink_heartbeat_message(al.MAV_TYPE_GENERIC, al.MAV_AUTOPILOT_INVALID, 0,
@@ -281,12 +284,12 @@ def test_unsigned_heartbeat_claiming_disabled_does_not_fault_a_signed_active_rig
             time.sleep(0.2)
             assert d.supervisor.state.value == "ACTIVE", d.summary.transitions
             assert not d.summary.faults, d.summary.faults
-            assert d.summary.unsigned_ignored >= len(sent) // 2
     finally:
         wire.close()
     rx = set(_raw_frames(d.recording.path, "/mavlink/rx/arm"))
     delivered = sum(1 for s in sent if s in rx)
-    assert delivered > len(sent) // 2, f"only {delivered}/{len(sent)} forged heartbeats reached the daemon"
+    assert len(sent) > 300 and delivered == 0, f"{delivered}/{len(sent)} forged heartbeats reached the daemon"
+    assert rx, "nothing recorded from the arm link: the test proves nothing"
     assert not [s for s in d.recording.states() if s["state"] == "FAULT"]
     # replay applies the daemon's rule (unsigned frames drive nothing) and stays bit-exact
     r = subprocess.run([sys.executable, "-m", "armbridge.cli", "replay", str(d.recording.path)],

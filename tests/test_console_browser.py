@@ -249,6 +249,8 @@ def test_another_page_in_the_browser_cannot_arm_through_the_console(browser, rig
         assert own.get_attribute("#banner", "data-state") == "DISARMED"
         assert "-> ACTIVE" not in rig.daemon.log and "armed by" not in rig.daemon.log
         log = (rig.tmp / "console.log").read_text()
-        assert log.count("command refused: not from the console's own page") >= 2, log[-2000:]
+        # refused twice over: the other site's requests carry no access-key cookie (SameSite=Strict), nor
+        # the page's token
+        assert log.count("request refused: no access key") >= 2, log[-2000:]
     finally:
         evil.shutdown()

@@ -228,6 +228,7 @@ def test_a_real_daemon_serves_every_topic_with_the_recordings_schemas_and_nothin
     stalled.close()
 
 
+@pytest.mark.slow  # run by .ci/run's second step (pytest -m slow): the default run's 10-minute budget
 def test_connections_that_hang_up_do_not_flood_the_daemons_log(tmp_path):
     """Anyone can connect to the Foxglove port and hang up before the handshake, as fast as they like:
     the SDK logs each as an ERROR line (~1000/s here), which would bury the daemon's own FAULT lines and

@@ -132,7 +132,12 @@ _STOPS = {
 }
 
 
-@pytest.mark.parametrize("form", sorted(_STOPS))
+# two forms in the default run, the other three in the slow one (.ci/run runs both): the 10-minute budget
+_DEFAULT_RUN_STOPS = ("command_int", "addressed_to_the_controller")
+
+
+@pytest.mark.parametrize("form", [f if f in _DEFAULT_RUN_STOPS else pytest.param(f, marks=pytest.mark.slow)
+                                  for f in sorted(_STOPS)])
 def test_a_stop_in_any_form_a_ground_station_sends_is_obeyed(tmp_path, form):
     """Mid-movement, a ground station's stop on the operator link in one of the forms MAVLink tools send
     it: COMMAND_INT, a disarm addressed to the controller (1/1), DO_FLIGHTTERMINATION, SET_MODE clearing
