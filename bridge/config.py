@@ -133,6 +133,11 @@ class RecordingConfig:
                                    "runs SCHED_FIFO, else idle), idle (SCHED_IDLE, only spare CPU), "
                                    "batch (SCHED_BATCH, nice 10) or normal")
 
+    def __post_init__(self):
+        if not str(self.dir).strip():
+            # "" is the working directory, wherever the daemon was started: recordings strewn there
+            raise ValueError('dir is empty: name the recordings folder (e.g. "logs", "/var/lib/armbridge/logs")')
+
 
 @dataclass(frozen=True)
 class SigningConfig:

@@ -152,3 +152,16 @@ def test_recorder_start_still_refuses_a_folder_that_went_bad(tmp_path, kind):
         rec.start()
     rec.close()
     assert out.read_text() == "now a file"
+
+
+def test_an_empty_recording_folder_in_the_config_is_refused_in_one_line(tmp_path):
+    """`[recording] dir = ""` would record into whatever directory the daemon was started from: exit 2,
+    one line naming the file, the table and what to write instead. (Base: `--check-config` said OK.)"""
+    cfg = tmp_path / "rig.toml"
+    cfg.write_text('[links]\narm = "udp://127.0.0.1:9"\n[recording]\ndir = ""\n')
+    res = _run(["run", "--config", str(cfg), "--check-config"], tmp_path)
+    assert res.returncode == 2 and "Traceback" not in res.stderr, res.stderr
+    assert res.stderr.strip().splitlines() == [
+        f'armbridge run: {cfg}: [recording]: dir is empty: name the recordings folder (e.g. "logs", '
+        f'"/var/lib/armbridge/logs")']
+    assert not any(tmp_path.glob("*.mcap"))

@@ -150,3 +150,16 @@ def test_mapping_rejects_inconsistent_calibration():
     with pytest.raises(ValueError, match="valid_min"):
         ChannelCalibration(valid_min=5000, valid_max=4000)
     assert SignalMapping().channels()[0] == ChannelCalibration()
+
+
+def test_two_signals_on_one_raw_channel_is_a_config_error_naming_the_keys():
+    """channel_u1 = channel_u2 (a copy-paste slip in rig.toml): one residual motion would drive both the
+    wrist's speed and its azimuth. Refused with the file, the table and the channels; three different
+    channels load. (Base: `--check-config` accepted it.)"""
+    from armbridge.config import ConfigError, build
+    from armbridge.synergy.config import SynergyConfig
+
+    with pytest.raises(ConfigError, match=r"rig\.toml.*channel_u1, channel_u2, channel_u3 = 0, 0, 2"):
+        build(SynergyConfig, {"mapping": {"channel_u1": 0, "channel_u2": 0, "channel_u3": 2}}, "rig.toml", "synergy")
+    cfg = build(SynergyConfig, {"mapping": {"channel_u1": 3, "channel_u2": 1, "channel_u3": 2}}, "rig.toml", "synergy")
+    assert (cfg.mapping.channel_u1, cfg.mapping.channel_u2, cfg.mapping.channel_u3) == (3, 1, 2)

@@ -67,6 +67,10 @@ class SignalMapping:
     ch3: ChannelCalibration = field(default_factory=ChannelCalibration)
 
     def __post_init__(self):
+        chans = (self.channel_u1, self.channel_u2, self.channel_u3)
+        if len(set(chans)) < 3:
+            raise ValueError(f"channel_u1, channel_u2, channel_u3 = {', '.join(map(str, chans))}: three different "
+                             f"raw channels are needed (one residual motion would drive two of v_w, phi, theta)")
         if self.v_max > 0.0 and self.v_w_rest >= self.v_max:
             raise ValueError(f"v_w_rest ({self.v_w_rest} m/s) must be < v_max ({self.v_max} m/s), "
                              f"or the wrist would never move")
