@@ -677,13 +677,11 @@ class Daemon:
     def _on_operator_drops(self, drops: int) -> None:
         """The OS dropped datagrams on the operator link (its buffer was full: a flood). An operator's disarm
         may have been one of them, and stop wins: while ACTIVE, that is a FAULT (re-arming is explicit)."""
+        # the link logs the drops itself (rate-limited: under a flood they grow every turn)
         new, self._operator_drops = drops - self._operator_drops, drops
-        if new > 0:
-            log.warning("operator link: the OS dropped %d datagram(s) for a full receive buffer (%d in all): "
-                        "a flood? commands sent meanwhile may be lost", new, drops)
-            if self.supervisor.state is State.ACTIVE:
-                self._fault_now(f"operator link flooded: the OS dropped {new} datagram(s), an operator's "
-                                f"disarm may be among them")
+        if new > 0 and self.supervisor.state is State.ACTIVE:
+            self._fault_now(f"operator link flooded: the OS dropped {new} datagram(s), an operator's "
+                            f"disarm may be among them")
 
     def _fault_now(self, reason: str) -> None:
         now_ns = self.clock.host_ns()
