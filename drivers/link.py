@@ -264,13 +264,20 @@ class _RateLimitedLog:
         self._next: dict[str, float] = {}
         self._suppressed: dict[str, int] = collections.Counter()
 
-    def __call__(self, level: int, key: str, fmt: str, *args) -> None:
-        now = time.monotonic()
+    def admit(self, key, now: float | None = None) -> int | None:
+        """None: hold this line back (counted); else how many were held back since the last one let
+        through. `now` on any clock the caller keeps to (default: the monotonic clock)."""
+        now = time.monotonic() if now is None else now
         if now < self._next.get(key, 0.0):
             self._suppressed[key] += 1
-            return
-        n = self._suppressed.pop(key, 0)
+            return None
         self._next[key] = now + self._period
+        return self._suppressed.pop(key, 0)
+
+    def __call__(self, level: int, key: str, fmt: str, *args) -> None:
+        n = self.admit(key)
+        if n is None:
+            return
         if n:
             fmt += " (%d similar suppressed)"
             args = (*args, n)

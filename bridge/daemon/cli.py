@@ -39,21 +39,18 @@ class ForeignLogLimit(logging.Filter):
     how many were held back. armbridge's own loggers rate-limit where they need to and pass untouched."""
 
     def __init__(self, period_s: float = 5.0, prefixes: tuple[str, ...] = ("foxglove",)) -> None:
+        from armbridge.drivers.link import RateLimitedLog
+
         super().__init__()
         self.period_s, self.prefixes = period_s, prefixes
-        self._next: dict = {}
-        self._held: dict = {}
+        self._gate = RateLimitedLog(log, period_s)
 
     def filter(self, record: logging.LogRecord) -> bool:
         if not record.name.startswith(self.prefixes):
             return True
-        key = (record.name, record.levelno)
-        now = record.created
-        if now < self._next.get(key, 0.0):
-            self._held[key] = self._held.get(key, 0) + 1
+        held = self._gate.admit((record.name, record.levelno), record.created)
+        if held is None:
             return False
-        self._next[key] = now + self.period_s
-        held = self._held.pop(key, 0)
         if held:
             record.msg = f"{record.getMessage()} ({held} similar line(s) held back in {self.period_s:g} s)"
             record.args = None
