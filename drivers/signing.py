@@ -14,8 +14,9 @@ wrong signature makes every later genuine frame of that stream look like a repla
 `ArmlinkMAVLink.check_signature` verifies the signature first and only then advances the timestamp. It
 refuses a timestamp more than a minute ahead of this machine's clock (accepted, one frame from a clock
 set an hour ahead would make every genuine new stream "a minute in the past": no operator disarm for an
-hour) and, for a stream it has not heard yet, one signed before the link was opened (a frame copied from
-an earlier session's recording, replayed to a restarted daemon whose replay memory starts empty). It
+hour) and, for a stream it has not heard yet, one signed more than 3 s before the link was opened (a frame
+copied from an earlier session's recording, replayed to a restarted daemon whose replay memory starts
+empty; the 3 s are for a device's frames that waited in the port's buffer while the daemon started). It
 also refuses a frame whose signature failed even when its type may arrive unsigned (pymavlink would fall
 back to "allowed unsigned" and accept a forged HEARTBEAT), and it re-synchronises the parser after a bad
 frame (see `parse_char`) so a stray start byte in line noise cannot swallow the valid frames after it.
@@ -44,6 +45,9 @@ _SIGNING_EPOCH_S = 1420070400
 DEFAULT_ALLOW_UNSIGNED = frozenset({"HEARTBEAT"})
 #: How far ahead of this machine's clock a signed frame's timestamp may be (10 µs units: 60 s).
 FUTURE_LIMIT = 6000 * 1000
+#: How long before the link opened a stream not heard yet may have been signed (10 µs units: 3 s): a
+#: device that streamed before the daemon started has its last frames waiting in the port's buffer.
+NOT_BEFORE_SLACK = 300 * 1000
 #: Never accepted unsigned while signing is on: a forged set-point moves the arm.
 NEVER_UNSIGNED = frozenset({"ARM_SETPOINT"})
 
@@ -202,7 +206,7 @@ class ArmlinkMAVLink(codec.FastMAVLink):
         s.link_id = int(config.link_id)
         s.sign_outgoing = config.sign_outgoing
         s.timestamp = signing_timestamp_now()
-        self._not_before = s.timestamp
+        self._not_before = s.timestamp - NOT_BEFORE_SLACK
         s.stream_timestamps = {}
         self._allowed_unsigned = config.allow_unsigned_ids - {armlink.MAVLINK_MSG_ID_ARM_SETPOINT}
         s.allow_unsigned_callback = ArmlinkMAVLink._allow_unsigned
@@ -238,8 +242,8 @@ class ArmlinkMAVLink(codec.FastMAVLink):
         elif timestamp + 6000 * 1000 < self.signing.timestamp:
             return False  # a new stream more than a minute in the past
         elif timestamp < self._not_before:
-            # signed before this link was opened: a frame from an earlier session (a recording holds
-            # them), which this process's empty replay memory cannot otherwise tell from a fresh one
+            # signed (well) before this link was opened: a frame from an earlier session (a recording
+            # holds them), which this process's empty replay memory cannot otherwise tell from a fresh one
             return False
         self.signing.stream_timestamps[stream_key] = timestamp
         self.signing.timestamp = max(self.signing.timestamp, timestamp)

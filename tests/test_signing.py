@@ -7,7 +7,6 @@ import stat
 import struct
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
@@ -127,13 +126,21 @@ def test_replayed_wrongly_signed_and_unsigned_frames_are_rejected():
 def test_a_frame_signed_before_the_link_opened_is_refused_for_a_stream_not_heard_yet():
     """A signed arm copied from an earlier session's recording, replayed to a restarted daemon: its replay
     memory starts empty, and the frame is less than a minute old. Refused: a stream the link has not
-    heard yet must be signed after the link was opened. A frame signed after that is accepted. (Base:
+    heard yet must be signed after the link was opened (3 s of slack, for a device's frames that waited
+    in the port's buffer: such a frame is accepted). A frame signed after that is accepted. (Base:
     accepted, and the restarted daemon armed.)"""
-    old = Packer(255, 190, KEY).pack(setpoint(1))       # signed now, as in the first session
-    time.sleep(0.02)
+    from armbridge.drivers.signing import NOT_BEFORE_SLACK
+
+    first = Packer(255, 190, KEY)                        # the first session, 10 s before the restart
+    first.mav.signing.timestamp = signing_timestamp_now() - 1_000_000
+    old = first.pack(setpoint(1))
+    buffered = Packer(255, 191, KEY)                     # a device's frame that waited in the port's buffer
+    buffered.mav.signing.timestamp = signing_timestamp_now() - NOT_BEFORE_SLACK // 3
+    waited = buffered.pack(setpoint(1))
     mav = ArmlinkMAVLink(None)
     mav.configure_signing(SigningConfig(KEY))            # the restarted daemon's link
     assert mav.parse_buffer(old)[0]._kind == KIND_SIGNATURE
+    assert accepted(mav, waited)
     assert accepted(mav, Packer(255, 190, KEY).pack(setpoint(2)))
 
 
