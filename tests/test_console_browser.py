@@ -145,6 +145,18 @@ def test_the_page_redraws_only_what_changed(browser, rig):
       return records.map((m) => `${m.type} ${m.target.id || m.target.className || m.target.nodeName} ${m.attributeName || ""}`);
     }""")
     assert mutations == [], mutations
+    # new transducer counts while the calibration is idle: its panel is not redrawn (it was, 10 times a
+    # second: half the page's CPU; the console now leaves them out then, and the page does not look)
+    idle = page.evaluate("""() => {
+      const s = structuredClone(last);
+      s.calibration.live = { raw: [31000, 32000, 33000, 0], channels: [] };
+      const obs = new MutationObserver(() => {});
+      obs.observe(document.getElementById("calibration-panel"), { subtree: true, childList: true, attributes: true, characterData: true });
+      render(s);
+      const n = obs.takeRecords().length; obs.disconnect();
+      return { phase: s.calibration.phase, mutations: n };
+    }""")
+    assert idle == {"phase": "idle", "mutations": 0}, idle
     # joint 1 moved: its mark moves within the same row; no row is rebuilt, the others do not change
     moved = page.evaluate("""() => {
       const rows = [...document.querySelectorAll("#joints .row")];

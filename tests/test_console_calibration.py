@@ -126,3 +126,19 @@ def test_active_refuses_and_stops_it_and_a_still_channel_is_rejected(cfg_file):
     flow.start(auto=True, state="DISARMED")
     clock.t += 31
     assert "no transducer samples" in flow.snapshot()["error"]
+
+
+def test_an_idle_calibrations_snapshot_does_not_change_with_new_samples(cfg_file):
+    """Before a calibration starts, and after it is done, the snapshot carries no live counts: the page
+    redraws its calibration panel when the snapshot changes, and a new sample 10 times a second would
+    redraw it 10 times a second (docs/console.md, "The page draws only what changed")."""
+    clock = Clock()
+    cfg = load_config(str(cfg_file))
+    flow = CalibrationFlow(cfg.synergy.mapping, cfg_file, clock=clock)
+    before = flow.snapshot()
+    _feed(flow, clock, 1.0, rng=np.random.default_rng(3))
+    assert flow.snapshot() == before and "live" not in before
+    flow.start(auto=True, state="DISARMED")
+    _feed(flow, clock, 0.5, rng=np.random.default_rng(4))
+    running = flow.snapshot()
+    assert running["phase"] == "recording" and running["live"]["raw"] is not None   # while a step runs, it does

@@ -178,7 +178,10 @@ class CalibrationFlow:
                 out["remaining_s"] = max(0.0, self.t_step + self.steps[cur]["duration_s"] - now)
             if self.phase == "waiting":
                 out["waited_s"] = now - self.t_wait
-            out["live"] = self._feedback(cur)
+            if self.phase in ("waiting", "ready", "recording"):
+                # only while a step runs: the raw counts change with every sample, and a snapshot that
+                # changes makes the page redraw the panel (docs/console.md, "the page draws only what changed")
+                out["live"] = self._feedback(cur)
             if self.results:
                 out["results"] = [{"channel": r.channel, "role": r.role, "n_quiet": r.n_quiet,
                                    "n_excursion": r.n_excursion, "noise_sigma": _num(r.noise_sigma),

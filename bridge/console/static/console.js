@@ -148,7 +148,9 @@ function render(s) {
     drawArm(s.arm_points);
     armPoints = s.arm_points || null; draw3d();
   }
-  if (s.calibration && changed("calibration", s.calibration, s.state)) renderCalibration(s.calibration, s);
+  // the live counts matter only while a step runs: idle, a new transducer sample is no reason to redraw
+  if (s.calibration && changed("calibration", calRunning(s.calibration) ? s.calibration : { ...s.calibration, live: null },
+                               s.state)) renderCalibration(s.calibration, s);
 
   if (changed("texts", s.texts)) {
     const texts = $("texts"); texts.replaceChildren();
@@ -161,23 +163,31 @@ function render(s) {
 const TOP_DX = 0.85;  // m: where the top view starts, right of the side view
 
 function drawArm(points) {
+  // the axes and labels are made once; the arm's polyline and wrist dot are moved in place
   const svg = $("armview");
-  svg.replaceChildren();
   const NS = "http://www.w3.org/2000/svg";
   const add = (tag, attrs) => { const e = document.createElementNS(NS, tag); for (const [k, v] of Object.entries(attrs)) e.setAttribute(k, v); svg.appendChild(e); return e; };
-  for (const [dx, name] of [[0, "side (x, z)"], [TOP_DX, "top (x, y)"]]) {
-    add("line", { x1: dx - 0.05, y1: 0, x2: dx + 0.7, y2: 0, stroke: "#d1d5db", "stroke-width": 0.004 });
-    add("text", { x: dx - 0.05, y: -0.55, "font-size": 0.05, fill: "#6b7280" }).textContent = name;
-  }
-  if (!points) return;
   // side view: x right, z up (SVG y down); top view shifted right: x right, y up
-  const views = [[0, (p) => [p[0], -p[2]]], [TOP_DX, (p) => [p[0], -p[1]]]];
-  for (const [dx, proj] of views) {
-    const pts = points.map((p) => { const [a, b] = proj(p); return `${(a + dx).toFixed(4)},${b.toFixed(4)}`; }).join(" ");
-    add("polyline", { points: pts, fill: "none", stroke: "#1d2330", "stroke-width": 0.02, "stroke-linejoin": "round", "stroke-linecap": "round" });
-    const w = proj(points[points.length - 1]);
-    add("circle", { cx: w[0] + dx, cy: w[1], r: 0.025, fill: "#2563eb" });
+  const views = [[0, "side (x, z)", (p) => [p[0], -p[2]]], [TOP_DX, "top (x, y)", (p) => [p[0], -p[1]]]];
+  if (!svg.firstChild) {
+    for (const [dx, name] of views) {
+      add("line", { x1: dx - 0.05, y1: 0, x2: dx + 0.7, y2: 0, stroke: "#d1d5db", "stroke-width": 0.004 });
+      add("text", { x: dx - 0.05, y: -0.55, "font-size": 0.05, fill: "#6b7280" }).textContent = name;
+    }
+    for (const [dx] of views) {
+      add("polyline", { class: "arm", "data-dx": dx, fill: "none", stroke: "#1d2330", "stroke-width": 0.02,
+                        "stroke-linejoin": "round", "stroke-linecap": "round" });
+      add("circle", { class: "wrist", r: 0.025, fill: "#2563eb" });
+    }
   }
+  const lines = svg.querySelectorAll("polyline.arm"), dots = svg.querySelectorAll("circle.wrist");
+  views.forEach(([dx, , proj], k) => {
+    setStyle(lines[k], "display", points ? "" : "none"); setStyle(dots[k], "display", points ? "" : "none");  // SVG has no .hidden
+    if (!points) return;
+    lines[k].setAttribute("points", points.map((p) => { const [a, b] = proj(p); return `${(a + dx).toFixed(4)},${b.toFixed(4)}`; }).join(" "));
+    const w = proj(points[points.length - 1]);
+    dots[k].setAttribute("cx", (w[0] + dx).toFixed(4)); dots[k].setAttribute("cy", w[1].toFixed(4));
+  });
 }
 
 // ---- the arm in 3D: a perspective stick figure of the FK points on a canvas, no library ---------------
@@ -281,8 +291,10 @@ async function command(what) {
 const COUNTS = [0, 65535];
 let calShown = "";   // the digest of the result on the page: the write names exactly it
 
+function calRunning(c) { return ["waiting", "ready", "recording"].includes(c.phase); }
+
 function renderCalibration(c, s) {
-  const running = ["waiting", "ready", "recording"].includes(c.phase);
+  const running = calRunning(c);
   $("cal-phase").textContent = c.phase + (c.auto && running ? " (back to back)" : "");
   $("cal-phase").dataset.phase = c.phase;
   $("cal-guided").disabled = $("cal-auto").disabled = running || s.state === "ACTIVE";
