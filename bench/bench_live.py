@@ -17,7 +17,10 @@ Every run has the same `--operator` link. Besides the host-side latency, the dev
 from the raw frames (`armbridge analyze`'s wire section): the share of states answered within 1 period,
 the lag's p99 and max in periods. The simulator runs SCHED_FIFO (--sim-priority) as in bench_wire: it stands
 for a controller on its own MCU, which the browser's CPU cannot slow; its own stalls are printed beside the
-figures. Prints one line per run and the medians per condition.
+figures. Prints one line per run and the medians per condition, with the host's steal (the CPU time the
+hypervisor gave to other machines during the run: this VM shares its host, and a run that lost CPU that
+way is slowed by the host, not by what it measures), and for each condition after the first its per-round
+difference from the first in the share answered within 1 period (the runs alternate, so a round is a pair).
 """
 
 from __future__ import annotations
@@ -105,11 +108,14 @@ class _Console:
         self.page.wait_for_selector("#arm3d")
         time.sleep(2)   # let the browser settle: its start-up is not what is measured
         self.cpu0 = browser_cpu()
+        self.console_cpu0 = process_cpu(self.proc.pid)
 
-    def cpu_and_nice(self, seconds: float) -> tuple[float, int | None]:
-        """The browser's CPU since it settled (% of one core over `seconds`) and its threads' lowest nice."""
+    def cpu_and_nice(self, seconds: float) -> tuple[float, int | None, float]:
+        """The browser's CPU since it settled (% of one core over `seconds`), its threads' lowest nice, and
+        the console process's CPU (%)."""
         cpu, nice = browser_cpu(with_nice=True)
-        return round(100 * (cpu - self.cpu0[0]) / seconds, 1), nice
+        return (round(100 * (cpu - self.cpu0[0]) / seconds, 1), nice,
+                round(100 * (process_cpu(self.proc.pid) - self.console_cpu0) / seconds, 1))
 
     def states(self, seconds: float) -> set:
         """The banner's states seen while the daemon runs (polled from this thread: Playwright's is one)."""
@@ -124,6 +130,12 @@ class _Console:
         self.pw.stop()
         self.proc.terminate()
         self.proc.wait(10)
+
+
+def process_cpu(pid: int) -> float:
+    """CPU seconds of one process so far (user + system)."""
+    f = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(f[11]) + int(f[12])) / os.sysconf("SC_CLK_TCK")
 
 
 def browser_cpu(with_nice: bool = False) -> tuple[float, int | None]:
@@ -142,6 +154,18 @@ def browser_cpu(with_nice: bool = False) -> tuple[float, int | None]:
         except (OSError, ValueError, IndexError):
             continue  # a process that ended meanwhile
     return total, nice
+
+
+def cpu_times() -> list[int]:
+    """The machine's CPU time so far (/proc/stat's first line, in clock ticks): user ... steal."""
+    return [int(x) for x in Path("/proc/stat").read_text().split("\n", 1)[0].split()[1:9]]
+
+
+def steal_pct(before: list[int], after: list[int]) -> float:
+    """The share of the machine's CPU time the hypervisor gave to others meanwhile (steal, %): a run that
+    lost CPU this way was slowed by the host, not by what it measures."""
+    d = [b - a for a, b in zip(before, after)]
+    return round(100 * d[7] / max(sum(d), 1), 2)
 
 
 def run(condition: str, seconds: float, rate: float, tmp: Path, sim_priority: int = 50,
@@ -170,6 +194,7 @@ def run(condition: str, seconds: float, rate: float, tmp: Path, sim_priority: in
         if loop_cpus:
             pin_process(sim.proc.pid, set(loop_cpus))
         d = DaemonProcess(sim.device, out, cfg, extra).start()
+        cpu0 = cpu_times()
         threads = []
         if condition == "viewer" or condition.startswith("console"):
             threads.append(threading.Thread(target=_viewer, args=(lambda: d.log, stop, counts), daemon=True))
@@ -178,6 +203,7 @@ def run(condition: str, seconds: float, rate: float, tmp: Path, sim_priority: in
         seen = console.states(seconds) if console else set()
         browser = console.cpu_and_nice(seconds) if console else None
         d.wait(seconds + 60)
+        steal = steal_pct(cpu0, cpu_times())
         stop.set()
         for t in threads:
             t.join(15)
@@ -188,7 +214,7 @@ def run(condition: str, seconds: float, rate: float, tmp: Path, sim_priority: in
     lag = (r.get("wire") or {}).get("lag_periods") or {}
     res = {"duration_s": round(r["duration_s"], 2), "p50_us": r["latency_us"]["p50"], "p99_us": r["latency_us"]["p99"],
            "late_pct": r["late_ticks"]["percent"], "ticks": r["ticks"], "viewer_msgs": sum(counts.values()),
-           "share_1": lag.get("share_1"), "lag_p99": lag.get("p99"), "lag_max": lag.get("max")}
+           "share_1": lag.get("share_1"), "lag_p99": lag.get("p99"), "lag_max": lag.get("max"), "steal_pct": steal}
     try:
         st = json.loads(sim_json.read_text())["timing"]
         res["sim_stalls"], res["sim_tick_late_max_us"] = st["stalls"], round(st["tick_late_us"]["max"])
@@ -196,7 +222,7 @@ def run(condition: str, seconds: float, rate: float, tmp: Path, sim_priority: in
         res["sim_stalls"] = None
     if console:
         res["page_states"] = sorted(x for x in seen if x)
-        res["browser_cpu_pct"], res["browser_min_nice"] = browser
+        res["browser_cpu_pct"], res["browser_min_nice"], res["console_cpu_pct"] = browser
     return res
 
 
@@ -231,7 +257,19 @@ def main() -> int:
               f"lag p99 {wire['lag_p99']:g}, max {wire['lag_max']:g} periods; simulator stalls "
               f"{statistics.median(stalls) if stalls else '-'}" + (
                   f"; browser CPU {statistics.median(r['browser_cpu_pct'] for r in rs):.1f} % of a core, its threads' "
-                  f"lowest nice {min(r['browser_min_nice'] for r in rs)}" if cond.startswith("console") else ""))
+                  f"lowest nice {min(r['browser_min_nice'] for r in rs)}, the console process "
+                  f"{statistics.median(r['console_cpu_pct'] for r in rs):.1f} %" if cond.startswith("console") else "") +
+              f"; host steal {statistics.median(r['steal_pct'] for r in rs):.2f} %")
+    # the runs alternate, so each round is a pair run minutes apart at most: the noise of the shared host
+    # moves both, and the sign of the per-round difference says more than the medians alone
+    base, *others = results
+    for cond in others:
+        diffs = [r["share_1"] - b["share_1"] for r, b in zip(results[cond], results[base])
+                 if r["share_1"] is not None and b["share_1"] is not None]
+        if diffs:
+            print(f"{cond} against {base}, per round: answered within 1 period "
+                  f"{', '.join(f'{100 * x:+.2f}' for x in diffs)} points; median {100 * statistics.median(diffs):+.2f}, "
+                  f"lower in {sum(x < 0 for x in diffs)} of {len(diffs)} rounds")
     return 0
 
 

@@ -127,6 +127,55 @@ def test_a_port_in_use_is_a_startup_error(tmp_path):
     assert "armbridge run:" in r.stderr and "Traceback" not in r.stderr
 
 
+def test_a_client_given_topics_subscribes_to_those_alone():
+    """The console's client takes only the topics its page shows (armbridge.console.server.LiveClient):
+    the server is asked for nothing else, so neither it nor the console spends CPU on /tf and the rest."""
+    import threading
+
+    import foxglove
+
+    from armbridge.live.client import FoxgloveClient
+
+    subscribed: list[str] = []
+
+    class Listener:
+        def on_subscribe(self, client, channel):
+            subscribed.append(channel.topic)
+
+    ctx = foxglove.Context()
+    chans = {t: foxglove.Channel(t, message_encoding="json", context=ctx) for t in ("/wanted", "/unwanted")}
+    server = foxglove.start_server(host="127.0.0.1", port=0, context=ctx, server_listener=Listener())
+    stop = threading.Event()
+
+    def publish():
+        while not stop.is_set():
+            for t, ch in chans.items():
+                ch.log(json.dumps({"t": t}).encode())
+            time.sleep(0.01)
+
+    pub = threading.Thread(target=publish, daemon=True)
+    pub.start()
+    try:
+        got = set()
+        with FoxgloveClient(f"ws://127.0.0.1:{server.port}", topics=frozenset({"/wanted"})) as c:
+            deadline = time.monotonic() + 3.0
+            while time.monotonic() < deadline and len(got) < 1:
+                m = c.recv(0.1)
+                if m is not None:
+                    got.add(m[0])
+            for _ in range(20):   # and nothing else comes, however long it reads
+                m = c.recv(0.02)
+                if m is not None:
+                    got.add(m[0])
+            advertised = {ch["topic"] for ch in c.channels.values()}
+    finally:
+        stop.set()
+        pub.join(2)
+        server.stop()
+    assert got == {"/wanted"} and advertised == {"/wanted"}
+    assert subscribed == ["/wanted"], subscribed
+
+
 # ---- a real daemon and simulator ----------------------------------------------------------------------
 def _port(daemon: DaemonProcess) -> int:
     found = {}

@@ -191,7 +191,13 @@ class OperatorClient(_Worker):
 
 # ---- the live feed ------------------------------------------------------------------------------------
 class LiveClient(_Worker):
-    """The latest message of every topic of the daemon's Foxglove feed, reconnecting when it goes away."""
+    """The latest message of each topic the page shows from the daemon's Foxglove feed, reconnecting when
+    it goes away."""
+
+    #: what the page shows; /tf and /bridge/timing (a third of the feed's messages) are left to Foxglove:
+    #: this process shares the rig PC's CPUs with the control loop
+    TOPICS = frozenset({topics.BRIDGE_STATE, topics.LINK_STATS, topics.PATIENT_SIGNALS, topics.SYNERGY_STATUS,
+                        topics.JOINT_STATE, topics.SETPOINT})
 
     def __init__(self, url: str) -> None:
         self.url = url
@@ -209,7 +215,7 @@ class LiveClient(_Worker):
 
         while not self._stop.is_set():
             try:
-                with FoxgloveClient(self.url) as c:
+                with FoxgloveClient(self.url, topics=self.TOPICS) as c:
                     self.up, self.error = True, ""
                     while not self._stop.is_set():
                         m = c.recv(0.2)

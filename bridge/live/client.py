@@ -1,5 +1,5 @@
 """A minimal Foxglove WebSocket client (the `websockets` package): subscribes to every channel a server
-advertises and returns its JSON messages decoded. The console (armbridge.console) takes its live picture
+advertises, or to those of the topics it is given, and returns its JSON messages decoded. The console (armbridge.console) takes its live picture
 from the daemon's `--foxglove` server with it; it only ever subscribes.
 
 Protocol (foxglove.sdk.v1, the ws-protocol's JSON control messages): the server sends `serverInfo`, then
@@ -21,10 +21,13 @@ _HEAD = struct.Struct("<BIQ")
 class FoxgloveClient:
     """One connection. `recv` handles the control messages and returns (topic, log_time_ns, message)."""
 
-    def __init__(self, url: str, open_timeout_s: float = 2.0) -> None:
+    def __init__(self, url: str, open_timeout_s: float = 2.0, topics: frozenset[str] | None = None) -> None:
+        """`topics`: subscribe only to the channels of these topics (None: every channel). What is not
+        subscribed is not sent: neither the server nor this process spends CPU on it."""
         from websockets.sync.client import connect
 
         self.url = url
+        self.topics = topics
         # __enter__: the connection object itself, in websockets' older and newer APIs alike
         self._ws = connect(url, subprotocols=SUBPROTOCOLS, open_timeout=open_timeout_s,
                            max_size=2 ** 22).__enter__()
@@ -56,7 +59,8 @@ class FoxgloveClient:
         if op == "serverInfo":
             self.server_info = msg
         elif op == "advertise":
-            new = [c for c in msg.get("channels", []) if c["id"] not in self.channels]
+            new = [c for c in msg.get("channels", []) if c["id"] not in self.channels
+                   and (self.topics is None or c.get("topic") in self.topics)]
             for c in new:
                 self.channels[c["id"]] = c
             if new:  # the subscription id is the channel id: one subscription per channel
