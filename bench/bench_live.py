@@ -11,7 +11,8 @@ feed and the operator link with its page open in headless Chromium, /usr/bin/chr
 both started before the daemon, the browser as a desktop user's runs: without the privilege to raise its
 threads' priority), `console-privileged` (the same, the browser with root's CAP_SYS_NICE: Chromium then
 raises its compositor and IO threads to nice -8, above the kernel worker that delivers the serial port's
-bytes), `console-nice` (as `console`, the console and the browser under nice 19). Each console run
+bytes), `console-nice` (as `console`, the console and the browser under nice 19), `console-nopage` (the
+viewer and the console process, no browser: what the page itself adds is the difference). Each console run
 prints the browser's CPU (% of one core over the run) and the lowest nice among its threads.
 Every run has the same `--operator` link. Besides the host-side latency, the device-side loop timing
 from the raw frames (`armbridge analyze`'s wire section): the share of states answered within 1 period,
@@ -69,7 +70,7 @@ class _Console:
     started BEFORE the daemon (the page waits, reconnecting) so that their start-up is not in the run."""
 
     def __init__(self, live_port: int, operator_port: int, nice: int = 0, cpus: tuple[int, ...] = (),
-                 privileged: bool = False) -> None:
+                 privileged: bool = False, page: bool = True) -> None:
         import subprocess
 
         from console_helpers import read_console_url
@@ -86,7 +87,13 @@ class _Console:
             # (RLIMIT_NICE 0). This bench runs as root: without dropping CAP_SYS_NICE, Chromium would
             # set its compositor and IO threads to nice -8, which a rig's browser cannot do.
             browser = prefix if privileged or os.geteuid() != 0 else ["setpriv", "--bounding-set", "-sys_nice"] + prefix
-            self._open_page(read_console_url(self.proc), browser)
+            url = read_console_url(self.proc)
+            self.page = None
+            if page:
+                self._open_page(url, browser)
+            else:   # the console process alone: what the page adds is the difference
+                time.sleep(2)
+                self.console_cpu0 = process_cpu(self.proc.pid)
         except BaseException:  # no browser (or no page): the console process must not outlive the bench
             self.proc.kill()
             self.proc.wait()
@@ -113,6 +120,8 @@ class _Console:
     def cpu_and_nice(self, seconds: float) -> tuple[float, int | None, float]:
         """The browser's CPU since it settled (% of one core over `seconds`), its threads' lowest nice, and
         the console process's CPU (%)."""
+        if self.page is None:
+            return None, None, round(100 * (process_cpu(self.proc.pid) - self.console_cpu0) / seconds, 1)
         cpu, nice = browser_cpu(with_nice=True)
         return (round(100 * (cpu - self.cpu0[0]) / seconds, 1), nice,
                 round(100 * (process_cpu(self.proc.pid) - self.console_cpu0) / seconds, 1))
@@ -121,13 +130,15 @@ class _Console:
         """The banner's states seen while the daemon runs (polled from this thread: Playwright's is one)."""
         seen, deadline = set(), time.monotonic() + seconds
         while time.monotonic() < deadline:
-            seen.add(self.page.get_attribute("#banner", "data-state"))
+            if self.page is not None:
+                seen.add(self.page.get_attribute("#banner", "data-state"))
             time.sleep(0.5)
         return seen
 
     def close(self) -> None:
-        self.browser.close()
-        self.pw.stop()
+        if self.page is not None:
+            self.browser.close()
+            self.pw.stop()
         self.proc.terminate()
         self.proc.wait(10)
 
@@ -156,6 +167,9 @@ def browser_cpu(with_nice: bool = False) -> tuple[float, int | None]:
     return total, nice
 
 
+QUIET_STEAL_PCT = 1.0   # a run in which the host took less of the CPU than this is a quiet one
+
+
 def cpu_times() -> list[int]:
     """The machine's CPU time so far (/proc/stat's first line, in clock ticks): user ... steal."""
     return [int(x) for x in Path("/proc/stat").read_text().split("\n", 1)[0].split()[1:9]]
@@ -181,7 +195,8 @@ def run(condition: str, seconds: float, rate: float, tmp: Path, sim_priority: in
     if condition != "off":
         extra += ["--foxglove", f"127.0.0.1:{live_port}"]
     console = _Console(live_port, operator_port, nice=19 if condition == "console-nice" else 0, cpus=others,
-                       privileged=condition == "console-privileged") if condition.startswith("console") else None
+                       privileged=condition == "console-privileged",
+                       page=condition != "console-nopage") if condition.startswith("console") else None
     counts: dict = {}
     stop = threading.Event()
     sim_json = out.parent / f"sim-{out.name}.json"
@@ -256,10 +271,17 @@ def main() -> int:
               f"late {med['late_pct']:.2f} %; device side: answered within 1 period {100 * wire['share_1']:.2f} %, "
               f"lag p99 {wire['lag_p99']:g}, max {wire['lag_max']:g} periods; simulator stalls "
               f"{statistics.median(stalls) if stalls else '-'}" + (
-                  f"; browser CPU {statistics.median(r['browser_cpu_pct'] for r in rs):.1f} % of a core, its threads' "
-                  f"lowest nice {min(r['browser_min_nice'] for r in rs)}, the console process "
+                  f"; browser CPU {statistics.median(r['browser_cpu_pct'] or 0 for r in rs):.1f} % of a core, its threads' "
+                  f"lowest nice {min((r['browser_min_nice'] for r in rs if r['browser_min_nice'] is not None), default='-')}, "
+                  f"the console process "
                   f"{statistics.median(r['console_cpu_pct'] for r in rs):.1f} %" if cond.startswith("console") else "") +
               f"; host steal {statistics.median(r['steal_pct'] for r in rs):.2f} %")
+    # the host's own noise, apart: the runs in which the hypervisor took less than QUIET_STEAL_PCT
+    for cond, rs in results.items():
+        quiet = sorted(100 * r["share_1"] for r in rs if r["steal_pct"] < QUIET_STEAL_PCT and r["share_1"] is not None)
+        if quiet:
+            print(f"{cond}: the {len(quiet)} runs with host steal < {QUIET_STEAL_PCT:g} %: answered within 1 period "
+                  f"median {statistics.median(quiet):.2f} % ({quiet[0]:.2f}-{quiet[-1]:.2f})")
     # the runs alternate, so each round is a pair run minutes apart at most: the noise of the shared host
     # moves both, and the sign of the per-round difference says more than the medians alone
     base, *others = results
