@@ -136,11 +136,13 @@ class _Console:
         return seen
 
     def close(self) -> None:
-        if self.page is not None:
-            self.browser.close()
-            self.pw.stop()
-        self.proc.terminate()
-        self.proc.wait(10)
+        try:
+            if self.page is not None:
+                self.browser.close()
+                self.pw.stop()
+        finally:
+            self.proc.terminate()
+            self.proc.wait(10)
 
 
 def process_cpu(pid: int) -> float:
@@ -201,29 +203,31 @@ def run(condition: str, seconds: float, rate: float, tmp: Path, sim_priority: in
     stop = threading.Event()
     sim_json = out.parent / f"sim-{out.name}.json"
     out.parent.mkdir(parents=True, exist_ok=True)
-    # the simulator stands for a motor controller (its own MCU, which a browser on the PC cannot slow):
-    # SCHED_FIFO where permitted, as in bench_wire, and its own stalls reported beside the figures
-    with SimulatorProcess(scenario="demo", rate_hz=rate, baud=921600, seed=1,
-                          extra=["--param", "WD_TIMEOUT_MS=400", "--stats-json", str(sim_json),
-                                 "--realtime-priority", str(sim_priority)]) as sim:
-        if loop_cpus:
-            pin_process(sim.proc.pid, set(loop_cpus))
-        d = DaemonProcess(sim.device, out, cfg, extra).start()
-        cpu0 = cpu_times()
-        threads = []
-        if condition == "viewer" or condition.startswith("console"):
-            threads.append(threading.Thread(target=_viewer, args=(lambda: d.log, stop, counts), daemon=True))
-        for t in threads:
-            t.start()
-        seen = console.states(seconds) if console else set()
-        browser = console.cpu_and_nice(seconds) if console else None
-        d.wait(seconds + 60)
-        steal = steal_pct(cpu0, cpu_times())
-        stop.set()
-        for t in threads:
-            t.join(15)
-    if console:
-        console.close()
+    try:   # a run that raises must not leave the console (and its browser) running into the next
+        # the simulator stands for a motor controller (its own MCU, which a browser on the PC cannot slow):
+        # SCHED_FIFO where permitted, as in bench_wire, and its own stalls reported beside the figures
+        with SimulatorProcess(scenario="demo", rate_hz=rate, baud=921600, seed=1,
+                              extra=["--param", "WD_TIMEOUT_MS=400", "--stats-json", str(sim_json),
+                                     "--realtime-priority", str(sim_priority)]) as sim:
+            if loop_cpus:
+                pin_process(sim.proc.pid, set(loop_cpus))
+            d = DaemonProcess(sim.device, out, cfg, extra).start()
+            cpu0 = cpu_times()
+            threads = []
+            if condition == "viewer" or condition.startswith("console"):
+                threads.append(threading.Thread(target=_viewer, args=(lambda: d.log, stop, counts), daemon=True))
+            for t in threads:
+                t.start()
+            seen = console.states(seconds) if console else set()
+            browser = console.cpu_and_nice(seconds) if console else None
+            d.wait(seconds + 60)
+            steal = steal_pct(cpu0, cpu_times())
+            stop.set()
+            for t in threads:
+                t.join(15)
+    finally:
+        if console:
+            console.close()
     rec = sorted(out.glob("*.mcap"))[0]
     r = analyze(load_for_analysis(rec))
     lag = (r.get("wire") or {}).get("lag_periods") or {}

@@ -1,6 +1,7 @@
 """A minimal Foxglove WebSocket client (the `websockets` package): subscribes to every channel a server
-advertises, or to those of the topics it is given, and returns its JSON messages decoded. The console (armbridge.console) takes its live picture
-from the daemon's `--foxglove` server with it; it only ever subscribes.
+advertises, or to those of the topics it is given, and returns its JSON messages decoded. The console
+(armbridge.console) takes its live picture from the daemon's `--foxglove` server with it; it only ever
+subscribes.
 
 Protocol (foxglove.sdk.v1, the ws-protocol's JSON control messages): the server sends `serverInfo`, then
 `advertise` with the channels (id, topic, encoding, schemaName, schema); the client sends `subscribe`

@@ -175,7 +175,7 @@ function drawArm(points) {
       add("text", { x: dx - 0.05, y: -0.55, "font-size": 0.05, fill: "#6b7280" }).textContent = name;
     }
     for (const [dx] of views) {
-      add("polyline", { class: "arm", "data-dx": dx, fill: "none", stroke: "#1d2330", "stroke-width": 0.02,
+      add("polyline", { class: "arm", fill: "none", stroke: "#1d2330", "stroke-width": 0.02,
                         "stroke-linejoin": "round", "stroke-linecap": "round" });
       add("circle", { class: "wrist", r: 0.025, fill: "#2563eb" });
     }
