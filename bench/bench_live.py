@@ -93,7 +93,7 @@ class _Console:
                 self._open_page(url, browser)
             else:   # the console process alone: what the page adds is the difference
                 time.sleep(2)
-                self.console_cpu0 = process_cpu(self.proc.pid)
+            self.console_cpu0 = process_cpu(self.proc.pid)
         except BaseException:  # no browser (or no page): the console process must not outlive the bench
             self.proc.kill()
             self.proc.wait()
@@ -115,16 +115,15 @@ class _Console:
         self.page.wait_for_selector("#arm3d")
         time.sleep(2)   # let the browser settle: its start-up is not what is measured
         self.cpu0 = browser_cpu()
-        self.console_cpu0 = process_cpu(self.proc.pid)
 
-    def cpu_and_nice(self, seconds: float) -> tuple[float, int | None, float]:
+    def cpu_and_nice(self, seconds: float) -> tuple[float | None, int | None, float]:
         """The browser's CPU since it settled (% of one core over `seconds`), its threads' lowest nice, and
         the console process's CPU (%)."""
+        console = round(100 * (process_cpu(self.proc.pid) - self.console_cpu0) / seconds, 1)
         if self.page is None:
-            return None, None, round(100 * (process_cpu(self.proc.pid) - self.console_cpu0) / seconds, 1)
+            return None, None, console
         cpu, nice = browser_cpu(with_nice=True)
-        return (round(100 * (cpu - self.cpu0[0]) / seconds, 1), nice,
-                round(100 * (process_cpu(self.proc.pid) - self.console_cpu0) / seconds, 1))
+        return round(100 * (cpu - self.cpu0[0]) / seconds, 1), nice, console
 
     def states(self, seconds: float) -> set:
         """The banner's states seen while the daemon runs (polled from this thread: Playwright's is one)."""
@@ -153,13 +152,12 @@ def process_cpu(pid: int) -> float:
 
 def browser_cpu(with_nice: bool = False) -> tuple[float, int | None]:
     """CPU seconds of every running Chromium process, and the lowest nice among their threads."""
-    tick, total, nice = os.sysconf("SC_CLK_TCK"), 0.0, None
+    total, nice = 0.0, None
     for proc in Path("/proc").iterdir():
         try:
             if not proc.name.isdigit() or not (proc / "comm").read_text().startswith("chromium"):
                 continue
-            f = (proc / "stat").read_text().rsplit(")", 1)[1].split()
-            total += (int(f[11]) + int(f[12])) / tick
+            total += process_cpu(int(proc.name))
             if with_nice:
                 for task in (proc / "task").iterdir():
                     n = int((task / "stat").read_text().rsplit(")", 1)[1].split()[16])

@@ -129,8 +129,8 @@ def test_active_refuses_and_stops_it_and_a_still_channel_is_rejected(cfg_file):
 
 
 def test_an_idle_calibrations_snapshot_does_not_change_with_new_samples(cfg_file):
-    """Before a calibration starts, and after it is done, the snapshot carries no live counts: the page
-    redraws its calibration panel when the snapshot changes, and a new sample 10 times a second would
+    """Before a calibration starts the snapshot carries no live counts, and while a step runs it does: the
+    page redraws its calibration panel when the snapshot changes, and a new sample 10 times a second would
     redraw it 10 times a second (docs/console.md, "The page draws only what changed")."""
     clock = Clock()
     cfg = load_config(str(cfg_file))

@@ -178,7 +178,7 @@ class CalibrationFlow:
                 out["remaining_s"] = max(0.0, self.t_step + self.steps[cur]["duration_s"] - now)
             if self.phase == "waiting":
                 out["waited_s"] = now - self.t_wait
-            if self.phase in ("waiting", "ready", "recording"):
+            if self.phase in RUNNING:
                 # only while a step runs: the raw counts change with every sample, and a snapshot that
                 # changes makes the page redraw the panel (docs/console.md, "the page draws only what changed")
                 out["live"] = self._feedback(cur)
