@@ -1,8 +1,10 @@
 """The daemon end to end: `armbridge demo`/`run` and `armbridge sim` as real processes over a real PTY,
 recordings read back with the reference mcap reader.
 
-Timing-sensitive thresholds (staleness) are relaxed in these runs (tests/e2e.py: RELAXED_CONFIG) so a
-loaded CI machine does not fault them by accident; the fault tests then trigger each fault on purpose.
+Timing-sensitive thresholds (staleness, the firmware's watchdog) are relaxed in these runs (tests/e2e.py:
+RELAXED_CONFIG) so a loaded CI machine does not fault them by accident; the fault tests then trigger each
+fault on purpose. The `demo` fixture alone is the README's first command on the built-in defaults: the
+checks on it read the recording's contract, not a movement that a fault could cut short.
 """
 
 from __future__ import annotations
@@ -19,15 +21,11 @@ import pytest
 
 from armbridge import synergy as syn, topics
 from tests.e2e import (ARMBRIDGE, DaemonProcess, SimulatorProcess, angle_deg, encoder_tables, read_recording,
-                       recordings, run_demo, run_session, tmpfs, wait_for, write_config)
+                       recordings, run_session, tmpfs, wait_for, write_config)
 
 SIM_RELAXED = ["--param", "WD_TIMEOUT_MS=400"]
 DOCUMENTED_TOPICS = ["/arm/joint_state", "/arm/setpoint", "/patient/signals", "/synergy/status",
                      "/bridge/state", "/bridge/timing", "/link/stats", "/tf"]
-
-
-def _run_demo(tmp_path_factory, extra=()):
-    return run_demo(tmp_path_factory.mktemp("demo"), extra)
 
 
 @pytest.fixture(scope="module")
@@ -37,29 +35,50 @@ def demo(demo_run):
     return demo_run
 
 
+def _closed_loop_run(tmp_path_factory, config_extra: str = "", sim_extra=()):
+    """The demo scenario with the simulator and `armbridge run` as processes, the daemon's staleness and
+    the firmware's set-point watchdog relaxed (tests/e2e.py: run_session): (daemon log, recording).
+
+    The closed-loop checks need the whole scripted movement. With the built-in defaults (50 ms staleness
+    and watchdog) a stall of the shared CI machine faults the run partway, the safe outcome but not these
+    checks' subject: it happened once in CI, cutting the tangential reach short with no translatory move
+    at all. The fault triggers are tested on purpose below and in tests/adversarial."""
+    rec, d, rc = run_session(tmp_path_factory.mktemp("closed-loop"), scenario="demo", config_extra=config_extra,
+                             sim_extra=list(sim_extra))
+    assert rc == 0, d.log[-3000:]
+    faults = [s["reason"] for s in rec.states() if s["event"] == "fault"]
+    assert not faults, f"the run faulted, so its movement is incomplete: {faults}"
+    return d.log, rec
+
+
+@pytest.fixture(scope="module")
+def plain_demo(tmp_path_factory):
+    """The demo scenario on the plain rig with the default encoders, as a relaxed run (_closed_loop_run)."""
+    return _closed_loop_run(tmp_path_factory)
+
+
 @pytest.fixture(scope="module")
 def bench_demo(tmp_path_factory):
     """The demo on the simulated bench rig (S2 mirrored, E geared 160:1, W 16384 counts/rev, a zero
     offset on every joint) with the daemon configured for it: the encoders of
-    bridge/configs/bench-rig-sim.toml, staleness relaxed (a fault on a loaded machine is not this run's
-    subject; the thresholds do not change how the arm tracks)."""
-    cfg = write_config(tmp_path_factory.mktemp("bench-config"), encoder_tables("bench-rig-sim.toml"))
-    return _run_demo(tmp_path_factory, ["--rig-profile", "bench-rig", "--config", str(cfg)])
+    bridge/configs/bench-rig-sim.toml, as a relaxed run (_closed_loop_run; the thresholds do not change
+    how the arm tracks)."""
+    return _closed_loop_run(tmp_path_factory, encoder_tables("bench-rig-sim.toml"), ["--rig-profile", "bench-rig"])
 
 
 @pytest.fixture(scope="module")
 def mujoco_demo(tmp_path_factory):
-    """The demo with the simulator on the MuJoCo plant (armbridge demo --plant mujoco; issue 15): the same
-    daemon and config, an arm whose joints couple."""
+    """The demo with the simulator on the MuJoCo plant (armbridge sim --plant mujoco; issue 15): the same
+    daemon and config, an arm whose joints couple; a relaxed run (_closed_loop_run)."""
     pytest.importorskip("mujoco", reason="the mujoco extra is not installed (pip install 'armbridge[mujoco]')")
-    return _run_demo(tmp_path_factory, ["--plant", "mujoco"])
+    return _closed_loop_run(tmp_path_factory, sim_extra=["--plant", "mujoco"])
 
 
 # run by .ci/run's second step (pytest -m slow) on the MuJoCo plant
 @pytest.fixture(params=["plain", "bench-rig", pytest.param("mujoco", marks=pytest.mark.slow)])
 def profile_demo(request):
     """The closed-loop checks below run on both rig profiles (issue 11 item 7) and on the MuJoCo plant."""
-    return request.getfixturevalue({"plain": "demo", "bench-rig": "bench_demo", "mujoco": "mujoco_demo"}[
+    return request.getfixturevalue({"plain": "plain_demo", "bench-rig": "bench_demo", "mujoco": "mujoco_demo"}[
         request.param])
 
 
@@ -180,9 +199,7 @@ def test_one_setpoint_per_state_carrying_its_sequence(demo):
                for _, d in timing)
 
 
-def test_no_motion_before_arming(profile_demo):
-    """Until the ACTIVE transition every set-point is zero and the arm does not move."""
-    _, rec = profile_demo
+def _assert_no_motion_before_arming(rec):
     t_on, _ = _active_window(rec)
     assert t_on is not None, "the demo never armed"
     sp = rec.topics["/arm/setpoint"]
@@ -192,6 +209,16 @@ def test_no_motion_before_arming(profile_demo):
     lt, _, q = _kinematics(rec)
     qb = q[lt < t_on]
     assert np.max(np.abs(qb - qb[0])) < 1e-3  # rad: encoder quantisation only
+
+
+def test_no_motion_before_arming(profile_demo):
+    """Until the ACTIVE transition every set-point is zero and the arm does not move."""
+    _assert_no_motion_before_arming(profile_demo[1])
+
+
+def test_no_motion_before_arming_in_the_readme_demo(demo):
+    """The same in the README's first command, on the built-in defaults."""
+    _assert_no_motion_before_arming(demo[1])
 
 
 def _phase(rec, mode, min_speed=0.02):
@@ -242,26 +269,26 @@ def direction_error_deg(rec) -> np.ndarray:
     return np.concatenate(errs)
 
 
-def test_the_bench_rig_moves_the_wrist_the_commanded_way(demo, bench_demo):
+def test_the_bench_rig_moves_the_wrist_the_commanded_way(plain_demo, bench_demo):
     """Issue 11 item 7: on the bench rig (S2 mirrored, E 160:1, an offset on every joint), with the host
     configured for it, the demo arms (the controller's ENC_* agree) and the wrist moves the way it is
     commanded as closely as on the plain rig: median and 90th percentile of the direction error within
     1 and 2 degrees of the plain rig's, and below 8 degrees."""
-    plain, bench = direction_error_deg(demo[1]), direction_error_deg(bench_demo[1])
+    plain, bench = direction_error_deg(plain_demo[1]), direction_error_deg(bench_demo[1])
     assert len(bench) > 0.8 * len(plain) > 100, (len(bench), len(plain), bench_demo[1].states())
     pl, be = np.percentile(plain, [50, 90]), np.percentile(bench, [50, 90])  # degrees: median, p90
     assert be[0] < 8.0 and be[0] <= pl[0] + 1.0 and be[1] <= pl[1] + 2.0, (pl, be)
 
 
 @pytest.mark.slow  # run by .ci/run's second step (pytest -m slow), not the default run
-def test_the_mujoco_plant_moves_the_wrist_as_the_builtin_one(demo, mujoco_demo):
+def test_the_mujoco_plant_moves_the_wrist_as_the_builtin_one(plain_demo, mujoco_demo):
     """Issue 15: on the MuJoCo plant (coupled inertia, gravity on the bodies) the demo's wrist moves the
     commanded way and the hand stays colinear about as on the built-in plant: medians within 1 degree
     (direction) and 3 degrees (colinearity) of the built-in plant's, below 8 and 10 degrees."""
-    plain, mj = direction_error_deg(demo[1]), direction_error_deg(mujoco_demo[1])
+    plain, mj = direction_error_deg(plain_demo[1]), direction_error_deg(mujoco_demo[1])
     assert len(mj) > 0.8 * len(plain) > 100, (len(mj), len(plain), mujoco_demo[1].states())
     col = []
-    for rec in (demo[1], mujoco_demo[1]):
+    for rec in (plain_demo[1], mujoco_demo[1]):
         idx, v, h, _ = _phase(rec, "TANGENTIAL")
         col.append(np.median(angle_deg(h[idx], v[idx])))
     print(f"\nwrist direction error median: builtin {np.median(plain):.2f}, mujoco {np.median(mj):.2f} deg; "
