@@ -257,11 +257,12 @@ def check_url(url: str) -> None:
 # --- rate-limited logging ---------------------------------------------------------------------------
 
 class _RateLimitedLog:
-    """Log one line per key at most every `period_s`, saying how many were suppressed in between."""
+    """Log at most `burst` lines per key every `period_s`, saying how many were suppressed in between."""
 
-    def __init__(self, log: logging.Logger, period_s: float = 5.0) -> None:
-        self._log, self._period = log, period_s
+    def __init__(self, log: logging.Logger, period_s: float = 5.0, burst: int = 1) -> None:
+        self._log, self._period, self._burst = log, period_s, burst
         self._next: dict[str, float] = {}
+        self._in_window: dict[str, int] = {}
         self._suppressed: dict[str, int] = collections.Counter()
 
     def admit(self, key, now: float | None = None) -> int | None:
@@ -269,9 +270,14 @@ class _RateLimitedLog:
         through. `now` on any clock the caller keeps to (default: the monotonic clock)."""
         now = time.monotonic() if now is None else now
         if now < self._next.get(key, 0.0):
+            n = self._in_window.get(key, 0)   # .get: another thread may be opening this window
+            if n < self._burst:
+                self._in_window[key] = n + 1
+                return 0
             self._suppressed[key] += 1
             return None
         self._next[key] = now + self._period
+        self._in_window[key] = 1
         return self._suppressed.pop(key, 0)
 
     def __call__(self, level: int, key: str, fmt: str, *args) -> None:

@@ -76,23 +76,39 @@ class FakeDaemon:
         self.sock.close()
 
 
-@pytest.fixture
-def console(tmp_path):
-    daemon = FakeDaemon()
+def _start_console(tmp_path, daemon, nofile: int | None = None) -> tuple[subprocess.Popen, str]:
+    """The console process against `daemon`, with at most `nofile` descriptors if given."""
+    import resource
+
     logs = tmp_path / "logs"
-    logs.mkdir()
-    (logs / "a.mcap").write_bytes(b"\x89MCAP0\r\n")
-    (tmp_path / "secret.mcap").write_bytes(b"not yours")
+    logs.mkdir(exist_ok=True)
+    limit = None if nofile is None else (lambda: resource.setrlimit(resource.RLIMIT_NOFILE, (nofile, nofile)))
     proc = subprocess.Popen(ARMBRIDGE + ["console", "--operator", f"udp://127.0.0.1:{daemon.port}",
                                          "--live", f"ws://127.0.0.1:{free_port()}", "--listen", "127.0.0.1:0",
                                          "--logs", str(logs)],
-                            stdout=subprocess.PIPE, stderr=open(tmp_path / "console.log", "w"), text=True)
+                            stdout=subprocess.PIPE, stderr=open(tmp_path / "console.log", "w"), text=True,
+                            preexec_fn=limit)
     try:
-        url = read_console_url(proc)
+        return proc, read_console_url(proc)
+    except BaseException:
+        proc.kill()
+        raise
+
+
+@pytest.fixture
+def console(tmp_path):
+    daemon = FakeDaemon()
+    (tmp_path / "logs").mkdir()
+    (tmp_path / "logs" / "a.mcap").write_bytes(b"\x89MCAP0\r\n")
+    (tmp_path / "secret.mcap").write_bytes(b"not yours")
+    proc = None
+    try:
+        proc, url = _start_console(tmp_path, daemon)
         yield url, daemon, tmp_path / "console.log"
     finally:
-        proc.terminate()
-        proc.wait(10)
+        if proc is not None:
+            proc.terminate()
+            proc.wait(10)
         daemon.close()
 
 
@@ -327,3 +343,114 @@ def test_the_console_leaves_no_cache_folder_behind(tmp_path):
         proc.terminate()
         assert proc.wait(10) == 0
     assert [p.name for p in tmp.iterdir() if p.name.startswith("armbridge-console-")] == []
+
+
+def _fds(pid: int) -> int:
+    return len(os.listdir(f"/proc/{pid}/fd"))
+
+
+def test_a_flood_of_connections_without_the_key_cannot_take_the_stop_away(tmp_path):
+    """Any local process can connect to the console's port. Four threads open connections as fast as they
+    can and hold them, a third of them with half a request (a slowloris), against a console with 64
+    descriptors; meanwhile the operator's open event stream keeps its updates, and a STOP and a state
+    request on new connections are answered at once; the console closed the strangers' oldest connections
+    to make room and said so. (Base: a thread and a descriptor per idle connection until none was left,
+    and an accept queue of 5 that dropped the operator's connect: the STOP got no answer.)"""
+    import resource
+
+    nofile, most = 64, 1500
+    soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
+    if soft < most + 64:
+        if hard != resource.RLIM_INFINITY and hard < most + 64:
+            pytest.skip(f"this test holds {most} sockets; the descriptor limit is {hard}")
+        resource.setrlimit(resource.RLIMIT_NOFILE, (most + 64, hard))
+    daemon = FakeDaemon()
+    proc, url = _start_console(tmp_path, daemon, nofile=nofile)
+    u = urlsplit(url)
+    strangers: list[socket.socket] = []
+    stop = threading.Event()
+
+    def flood() -> None:
+        while not stop.is_set() and len(strangers) < most:
+            try:
+                s = socket.create_connection((u.hostname, u.port), timeout=2)
+            except OSError:
+                continue
+            strangers.append(s)
+            if len(strangers) % 3 == 0:
+                try:
+                    s.send(b"GET /api/state HTTP/1.1\r\nHost: " + u.netloc.encode() + b"\r\n")
+                except OSError:
+                    pass
+
+    threads = [threading.Thread(target=flood, daemon=True) for _ in range(4)]
+    try:
+        token = _token(url)
+        events = http.client.HTTPConnection(u.hostname, u.port, timeout=10)
+        events.request("GET", "/api/events", headers={"Cookie": f"armbridge-console={parse_qs(u.query)['key'][0]}"})
+        stream = events.getresponse()
+        assert stream.status == 200 and stream.fp.readline().startswith(b"data: ")
+        for t in threads:
+            t.start()
+        # the flood goes on while the operator acts, and has filled the console by then
+        wait_for(lambda: "closed the oldest one without the access key" in (tmp_path / "console.log").read_text()
+                 or _fds(proc.pid) >= nofile - 2, 10)
+        t0 = time.monotonic()
+        status, _, body = _request(url, "POST", "/api/stop", {"X-Console-Token": token})
+        took = time.monotonic() - t0
+        assert status == 200 and json.loads(body)["result"] == "ACCEPTED", (status, body)
+        assert took < 2.0, took
+        assert [p for _, _, p in daemon.commands] == [0.0]
+        assert _request(url, "GET", "/api/state")[0] == 200
+        for _ in range(3):   # the operator's own stream was not closed for a stranger's connection
+            line = stream.fp.readline()
+            while line in (b"\n", b"\r\n"):
+                line = stream.fp.readline()
+            assert line.startswith(b"data: "), line
+        assert _fds(proc.pid) < nofile - 8, "the console let strangers hold nearly all its descriptors"
+        assert "console full" in (tmp_path / "console.log").read_text()
+        events.close()
+    finally:
+        stop.set()
+        for t in threads:
+            t.join(5) if t.is_alive() else None
+        for s in strangers:
+            s.close()
+        proc.terminate()
+        proc.wait(10)
+        daemon.close()
+
+
+def test_when_every_connection_is_the_operators_a_new_one_is_refused_and_the_console_goes_on(tmp_path):
+    """The server in-process, room for 2: two connections that showed the access key are kept, a third
+    (a stranger's) is closed at once and counted; once one of the two ends, a new one is served."""
+    from armbridge.console.server import ACCESS_COOKIE, ConsoleServer
+
+    server = ConsoleServer(("127.0.0.1", 0), console=None, cache_dir=tmp_path, max_connections=2)
+    t = threading.Thread(target=server.serve_forever, kwargs={"poll_interval": 0.05}, daemon=True)
+    t.start()
+    host, port = server.server_address[:2]
+    cookie = {"Cookie": f"{ACCESS_COOKIE}={server.access_key}", "Host": f"{host}:{port}"}
+
+    def fetch(c: http.client.HTTPConnection) -> int:
+        c.request("GET", "/static/console.js", headers=cookie)
+        r = c.getresponse()
+        r.read()
+        return r.status
+
+    try:
+        operators = [http.client.HTTPConnection(host, port, timeout=5) for _ in range(2)]
+        assert [fetch(c) for c in operators] == [200, 200]   # kept alive, each has shown the key
+        stranger = socket.create_connection((host, port), timeout=5)
+        assert stranger.recv(1) == b""   # closed by the console, not left waiting
+        assert server.turned_away == 1 and server.evicted == 0
+        assert [fetch(c) for c in operators] == [200, 200]   # the operator's were not touched
+        operators[0].close()
+        assert wait_for(lambda: len(server._conns) == 1, 5)
+        late = http.client.HTTPConnection(host, port, timeout=5)
+        assert fetch(late) == 200
+        late.close()
+        operators[1].close()
+    finally:
+        server.shutdown()
+        server.server_close()

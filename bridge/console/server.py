@@ -28,8 +28,10 @@ import argparse
 import json
 import logging
 import math
+import resource
 import secrets
 import shutil
+import socket
 import sys
 import threading
 import time
@@ -41,6 +43,7 @@ from pathlib import Path
 from urllib.parse import parse_qs, unquote, urlsplit
 
 from armbridge import topics
+from armbridge.drivers.link import RateLimitedLog
 from armbridge.drivers.names import GROUND_STATION
 
 log = logging.getLogger("armbridge.console")
@@ -54,6 +57,8 @@ SAFETY_STATES = ("DISCONNECTED", "DISARMED", "ACTIVE", "FAULT")
 MISMATCH_GRACE_S = 2.0   # the feed and the link may disagree this long around a transition
 ACCESS_COOKIE = "armbridge-console"   # holds the access key once the printed URL was opened
 EVENT_PERIOD_S = 0.1       # the page's updates, 10 Hz
+MAX_CONNECTIONS = 256      # threads and descriptors the page's clients may hold (a page uses ~7)
+REQUEST_TIMEOUT_S = 10.0   # a connection silent this long (or not reading its event stream) is closed
 STATIC_TYPES = {".html": "text/html; charset=utf-8", ".js": "text/javascript; charset=utf-8",
                 ".css": "text/css; charset=utf-8", ".png": "image/png", ".svg": "image/svg+xml"}
 JOINT_NAMES = ("gamma_s", "beta_s", "alpha_s", "gamma_e", "gamma_w")
@@ -411,10 +416,29 @@ def _static(name: str) -> bytes:
     return resources.files("armbridge.console").joinpath("static", name).read_bytes()
 
 
-class ConsoleServer(ThreadingHTTPServer):
-    daemon_threads = True
+def connection_cap() -> int:
+    """MAX_CONNECTIONS, or half this process's descriptor limit if that is lower: the rest is the
+    console's own (the operator link, the live feed, the recordings it reads)."""
+    soft, _ = resource.getrlimit(resource.RLIMIT_NOFILE)
+    return MAX_CONNECTIONS if soft == resource.RLIM_INFINITY else max(8, min(MAX_CONNECTIONS, soft // 2))
 
-    def __init__(self, addr: tuple[str, int], console: Console, cache_dir: Path) -> None:
+
+class ConsoleServer(ThreadingHTTPServer):
+    """The console's HTTP server: a thread per connection, at most `max_connections` of them.
+
+    Any local process can connect to a loopback port, with or without the access key. Idle or half-sent
+    connections (a slowloris) would otherwise each hold a thread and a descriptor until the console could
+    accept no more, and the operator's STOP could not reach it. So a connection that has not yet shown the
+    access key is evictable: when the console is full, the oldest such one is closed to make room, and the
+    operator's own connections (the page's event stream among them) are never closed for a stranger's."""
+
+    daemon_threads = True
+    # the kernel's accept queue: a burst of strangers' connects must not overflow it, or the operator's
+    # SYN is dropped and retried a second later (measured: 1.0 s with 128, 0.3 s worst with 1024)
+    request_queue_size = 1024
+
+    def __init__(self, addr: tuple[str, int], console: Console, cache_dir: Path,
+                 max_connections: int | None = None) -> None:
         super().__init__(addr, Handler)
         self.console, self.cache_dir = console, cache_dir
         self.token = secrets.token_urlsafe(32)
@@ -422,11 +446,51 @@ class ConsoleServer(ThreadingHTTPServer):
         host, port = self.server_address[:2]
         self.hosts = {f"{h}:{port}" for h in (host, "127.0.0.1", "localhost", "[::1]")}
         self.origins = {f"http://{h}" for h in self.hosts}
+        self.max_connections = max_connections or connection_cap()
+        self._conns: dict = {}   # socket -> [accepted at (monotonic s), has shown the access key]
+        self._conns_lock = threading.RLock()   # shutdown_request takes it too, from process_request
+        self.evicted = 0         # connections without the key closed to make room
+        self.turned_away = 0     # connections refused: every slot held by the key's holders
+        self.ratelog = RateLimitedLog(log, burst=20)   # a flood of strangers must not flood the log too
+
+    def process_request(self, request, client_address) -> None:
+        with self._conns_lock:
+            if len(self._conns) >= self.max_connections:
+                strangers = [(t, sock) for sock, (t, trusted) in self._conns.items() if not trusted]
+                if not strangers:
+                    self.turned_away += 1
+                    self.ratelog(logging.WARNING, "full", "connection from %s refused: all %d connections are "
+                                 "the operator's", client_address[0], self.max_connections)
+                    self.shutdown_request(request)
+                    return
+                _, victim = min(strangers, key=lambda ts: ts[0])
+                del self._conns[victim]
+                self.evicted += 1
+                self.ratelog(logging.WARNING, "evict", "console full (%d connections): closed the oldest one "
+                             "without the access key", self.max_connections)
+                try:
+                    victim.shutdown(socket.SHUT_RDWR)   # its thread wakes, ends and closes it
+                except OSError:
+                    pass
+            self._conns[request] = [time.monotonic(), False]
+        super().process_request(request, client_address)
+
+    def shutdown_request(self, request) -> None:
+        with self._conns_lock:
+            self._conns.pop(request, None)
+        super().shutdown_request(request)
+
+    def trust(self, request) -> None:
+        """`request`'s connection has shown the access key: it is the operator's, never evicted."""
+        with self._conns_lock:
+            if request in self._conns:
+                self._conns[request][1] = True
 
 
 class Handler(BaseHTTPRequestHandler):
     server: ConsoleServer
     protocol_version = "HTTP/1.1"
+    timeout = REQUEST_TIMEOUT_S   # on every read and write: an idle or stalled peer lets its thread go
 
     def log_message(self, fmt, *args) -> None:
         log.debug("%s %s", self.address_string(), fmt % args)
@@ -461,12 +525,15 @@ class Handler(BaseHTTPRequestHandler):
         except CookieError:
             return False
         morsel = jar.get(ACCESS_COOKIE)
-        return morsel is not None and self._same(morsel.value, self.server.access_key)
+        if morsel is None or not self._same(morsel.value, self.server.access_key):
+            return False
+        self.server.trust(self.connection)
+        return True
 
     def _refuse_access(self) -> None:
         self.server.console.refused += 1
-        log.warning("request refused: no access key (%s %s from %s)", self.command, urlsplit(self.path).path,
-                    self.address_string())
+        self.server.ratelog(logging.WARNING, "no-key", "request refused: no access key (%s %s from %s)",
+                            self.command, urlsplit(self.path).path, self.address_string())
         self._json({"error": "open the URL `armbridge console` printed: it carries the access key"},
                    HTTPStatus.UNAUTHORIZED)
 
@@ -479,11 +546,12 @@ class Handler(BaseHTTPRequestHandler):
         if key:
             if not self._same(key, self.server.access_key):
                 return self._refuse_access()
+            self.server.trust(self.connection)
             # trade the key for a cookie and take it out of the address bar (and the browser's history)
             return self._send(HTTPStatus.SEE_OTHER, b"", "text/plain", {
                 "Location": path or "/",
                 "Set-Cookie": f"{ACCESS_COOKIE}={self.server.access_key}; Path=/; HttpOnly; SameSite=Strict"})
-        if not path.startswith("/static/") and not self._has_access():
+        if not self._has_access() and not path.startswith("/static/"):
             return self._refuse_access()
         c = self.server.console
         try:
@@ -532,8 +600,8 @@ class Handler(BaseHTTPRequestHandler):
                 not self._same(self.headers.get("X-Console-Token", ""), self.server.token):
             # another page (or a script without the page's token) may not command the rig
             self.server.console.refused += 1
-            log.warning("command refused: not from the console's own page (Host %r, Origin %r)",
-                        self.headers.get("Host"), origin)
+            self.server.ratelog(logging.WARNING, "foreign", "command refused: not from the console's own page "
+                                "(Host %r, Origin %r)", self.headers.get("Host"), origin)
             return self._json({"error": "forbidden: not the console's own page"}, HTTPStatus.FORBIDDEN)
         path = urlsplit(self.path).path
         what = path[len("/api/"):] if path.startswith("/api/") else ""
