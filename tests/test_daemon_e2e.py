@@ -4,7 +4,8 @@ recordings read back with the reference mcap reader.
 Timing-sensitive thresholds (staleness, the firmware's watchdog) are relaxed in these runs (tests/e2e.py:
 RELAXED_CONFIG) so a loaded CI machine does not fault them by accident; the fault tests then trigger each
 fault on purpose. The `demo` fixture alone is the README's first command on the built-in defaults: the
-checks on it read the recording's contract, not a movement that a fault could cut short.
+checks on it read the recording's contract; the closed-loop checks read it only when its movement ran
+whole (plain_demo).
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ import socket
 import subprocess
 import time
 import tomllib
+import warnings
 
 import numpy as np
 import pytest
@@ -52,8 +54,15 @@ def _closed_loop_run(tmp_path_factory, config_extra: str = "", sim_extra=()):
 
 
 @pytest.fixture(scope="module")
-def plain_demo(tmp_path_factory):
-    """The demo scenario on the plain rig with the default encoders, as a relaxed run (_closed_loop_run)."""
+def plain_demo(demo, tmp_path_factory):
+    """The demo scenario on the plain rig: the README's demo itself when its movement ran whole, else (a
+    stall faulted it on the built-in defaults) a relaxed run (_closed_loop_run), with a warning that says
+    so in the test summary."""
+    faults = [s["reason"] for s in demo[1].states() if s["event"] == "fault"]
+    if not faults:
+        return demo
+    warnings.warn(pytest.PytestWarning(f"the README demo faulted on its defaults ({faults}): the closed-loop "
+                                       "checks run on a relaxed run of the same scenario"))
     return _closed_loop_run(tmp_path_factory)
 
 
