@@ -425,6 +425,79 @@ def test_tcp_server_accepts_the_next_client():
         link.close()
 
 
+def _serve_until(link, pred, timeout_s: float) -> list[Received]:
+    got = []
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline and not pred(got):
+        rx = link.recv(timeout=0.05)
+        if rx is not None:
+            got.append(rx)
+    return got
+
+
+@pytest.fixture
+def tcp_server():
+    """A tcp://...?listen=1 link and connect(): a new client socket to it; all closed after the test."""
+    link = open_link("tcp://127.0.0.1:0?listen=1", heartbeat=False).open()
+    clients: list[socket.socket] = []
+
+    def connect() -> socket.socket:
+        clients.append(socket.create_connection(link.address))
+        return clients[-1]
+
+    yield link, connect
+    for c in clients:
+        c.close()
+    link.close()
+
+
+def test_tcp_server_a_silent_client_gives_way_to_one_waiting(tcp_server):
+    """A stranger connects to tcp://...?listen=1 first and says nothing; the real peer connects behind it
+    and sends heartbeats. After GIVE_WAY_S the stranger's connection is closed and the peer's frames
+    arrive (a link-down event, then a reconnect). (Base: the silent client held the one slot for good,
+    and the peer's frames were never read.)"""
+    from armbridge.drivers.transports.tcp import GIVE_WAY_S
+
+    link, connect = tcp_server
+    stranger = connect()
+    _serve_until(link, lambda got: False, 0.3)   # the link takes the stranger as its client
+    peer = connect()
+    beat = Packer(7, 190).pack(armlink.MAVLink_heartbeat_message(6, 8, 0, 0, 0, 3))
+    t0 = time.monotonic()
+    got: list[Received] = []
+    while time.monotonic() - t0 < GIVE_WAY_S + 2.0 and not got:
+        try:
+            peer.sendall(beat)
+        except OSError:
+            pass
+        got = _serve_until(link, bool, 0.2)
+    assert got and got[0].raw == beat, "the waiting peer was never served"
+    assert time.monotonic() - t0 >= GIVE_WAY_S - 0.5   # not before the stranger had its chance
+    stranger.settimeout(2)
+    assert stranger.recv(1) == b""   # closed by the link
+    assert (link.stats.link_down_events, link.stats.reconnects) == (1, 1)
+
+
+def test_tcp_server_a_client_that_speaks_keeps_its_place(tcp_server):
+    """A client that sends a frame every 0.2 s keeps the slot however long another waits to connect:
+    only the first client's frames arrive over 1.5 x GIVE_WAY_S, and nothing went down."""
+    from armbridge.drivers.transports.tcp import GIVE_WAY_S
+
+    link, connect = tcp_server
+    first = connect()
+    _serve_until(link, lambda got: False, 0.2)
+    second = connect()
+    beats = {n: Packer(n, 190).pack(armlink.MAVLink_heartbeat_message(6, 8, 0, 0, 0, 3)) for n in (1, 2)}
+    senders = set()
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < 1.5 * GIVE_WAY_S:
+        first.sendall(beats[1])
+        second.sendall(beats[2])
+        senders |= {rx.msg.get_srcSystem() for rx in _serve_until(link, lambda got: False, 0.2)}
+    assert senders == {1}
+    assert (link.stats.link_down_events, link.stats.reconnects) == (0, 0)
+
+
 @pytest.mark.parametrize("url, fragment", [
     ("bogus://x", "unknown scheme"),
     ("udp://127.0.0.1", "HOST:PORT"),

@@ -7,17 +7,27 @@ URL grammar:
     tcp://HOST:PORT?listen=1     listen on HOST:PORT (PORT 0 picks a free one: see `link.address`) and
                                  serve one client; when it leaves (link-down event) the next one is accepted
                                  (a reconnect). Until a client is there, frames are counted as tx_dropped.
+                                 A client that has sent no accepted frame for GIVE_WAY_S gives its place to
+                                 a client waiting to connect (a link-down event, then a reconnect).
 
     tcp://127.0.0.1:5760
     tcp://0.0.0.0:5760?listen=1
 
 TCP_NODELAY is set: a 60-byte set-point must not wait for Nagle's algorithm.
+
+Why a silent client gives way: anyone who can reach the port can connect first and say nothing, and the
+one client slot would be theirs until they leave; the real peer (a ground station sending STOP, a
+transducer) would wait in the accept queue with its frames unread. An accepted frame passes the CRC and,
+when the link requires signing, the signature: on a signed link only a keyed peer keeps the slot. On an
+unsigned one a stranger who speaks MAVLink still can, which is one more reason to sign.
 """
 
 from __future__ import annotations
 
 import logging
+import select
 import socket
+import time
 
 from armbridge.drivers.link import Link, LinkInitializationError, _TransportLost, host_port
 
@@ -26,6 +36,7 @@ logger = logging.getLogger(__name__)
 CONNECT_TIMEOUT_S = 2.0
 RECONNECT_TIMEOUT_S = 0.2   # a reconnect attempt happens inside recv(): keep it short
 WRITE_TIMEOUT_S = 1.0
+GIVE_WAY_S = 2.0            # server: a client silent this long gives its place to one waiting to connect
 
 
 class TcpLink(Link):
@@ -38,6 +49,7 @@ class TcpLink(Link):
         self._server: socket.socket | None = None
         self._sock: socket.socket | None = None
         self._ever_connected = False
+        self._client_heard = 0.0            # monotonic s: the client's last accepted frame, or its connect
         self.address: tuple | None = None   # server: the bound (host, port); client: the local end
 
     def _open_transport(self) -> None:
@@ -78,6 +90,31 @@ class TcpLink(Link):
         sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
         sock.settimeout(WRITE_TIMEOUT_S)  # reads only happen after select(); this bounds sendall()
         self._sock = sock
+        self._client_heard = time.monotonic()   # a new client has GIVE_WAY_S to speak
+
+    def _heard_from(self, mono: float) -> None:
+        self._client_heard = mono
+
+    def _health(self) -> str | None:
+        """Server: a client silent for GIVE_WAY_S while another waits to connect is replaced by it. Not a
+        failure of the link (None): the slot changes hands, counted as a link-down and a reconnect."""
+        if not self.listen or self._sock is None or self._server is None:
+            return None
+        silent_s = time.monotonic() - self._client_heard
+        if silent_s < GIVE_WAY_S or not select.select([self._server], [], [], 0)[0]:
+            return None
+        try:
+            sock, addr = self._server.accept()
+        except (BlockingIOError, ConnectionAbortedError):
+            return None
+        try:
+            old = self._sock.getpeername()
+        except OSError:
+            old = "?"
+        self._client_gone(f"client {old} sent no frame for {silent_s:.1f} s and a client is waiting")
+        self._adopt(sock)
+        self._note_reconnect(f"client {addr}, in place of the silent one")
+        return None
 
     def _close_client(self) -> None:
         sock, self._sock = self._sock, None
