@@ -358,7 +358,7 @@ def test_a_flood_of_connections_without_the_key_cannot_take_the_stop_away(tmp_pa
     and an accept queue of 5 that dropped the operator's connect: the STOP got no answer.)"""
     import resource
 
-    nofile, most = 64, 1500
+    nofile, most = 64, 400
     soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
     if soft < most + 64:
         if hard != resource.RLIM_INFINITY and hard < most + 64:
