@@ -447,32 +447,37 @@ class ConsoleServer(ThreadingHTTPServer):
         self.hosts = {f"{h}:{port}" for h in (host, "127.0.0.1", "localhost", "[::1]")}
         self.origins = {f"http://{h}" for h in self.hosts}
         self.max_connections = max_connections or connection_cap()
-        self._conns: dict = {}   # socket -> [accepted at (monotonic s), has shown the access key]
-        self._conns_lock = threading.RLock()   # shutdown_request takes it too, from process_request
+        self._conns: dict = {}   # socket -> has shown the access key; in accept order, so the first is the oldest
+        self._conns_lock = threading.Lock()
         self.evicted = 0         # connections without the key closed to make room
         self.turned_away = 0     # connections refused: every slot held by the key's holders
         self.ratelog = RateLimitedLog(log, burst=20)   # a flood of strangers must not flood the log too
 
     def process_request(self, request, client_address) -> None:
+        victim, full = None, False
         with self._conns_lock:
             if len(self._conns) >= self.max_connections:
-                strangers = [(t, sock) for sock, (t, trusted) in self._conns.items() if not trusted]
-                if not strangers:
-                    self.turned_away += 1
-                    self.ratelog(logging.WARNING, "full", "connection from %s refused: all %d connections are "
-                                 "the operator's", client_address[0], self.max_connections)
-                    self.shutdown_request(request)
-                    return
-                _, victim = min(strangers, key=lambda ts: ts[0])
-                del self._conns[victim]
-                self.evicted += 1
-                self.ratelog(logging.WARNING, "evict", "console full (%d connections): closed the oldest one "
-                             "without the access key", self.max_connections)
-                try:
-                    victim.shutdown(socket.SHUT_RDWR)   # its thread wakes, ends and closes it
-                except OSError:
-                    pass
-            self._conns[request] = [time.monotonic(), False]
+                victim = next((sock for sock, trusted in self._conns.items() if not trusted), None)
+                if victim is None:
+                    full = True
+                else:
+                    del self._conns[victim]
+            if not full:
+                self._conns[request] = False
+        if full:
+            self.turned_away += 1
+            self.ratelog(logging.WARNING, "full", "connection from %s refused: all %d connections are the "
+                         "operator's", client_address[0], self.max_connections)
+            self.shutdown_request(request)
+            return
+        if victim is not None:
+            self.evicted += 1
+            self.ratelog(logging.WARNING, "evict", "console full (%d connections): closed the oldest one "
+                         "without the access key", self.max_connections)
+            try:
+                victim.shutdown(socket.SHUT_RDWR)   # its thread wakes, ends and closes it
+            except OSError:
+                pass
         super().process_request(request, client_address)
 
     def shutdown_request(self, request) -> None:
@@ -484,7 +489,7 @@ class ConsoleServer(ThreadingHTTPServer):
         """`request`'s connection has shown the access key: it is the operator's, never evicted."""
         with self._conns_lock:
             if request in self._conns:
-                self._conns[request][1] = True
+                self._conns[request] = True
 
 
 class Handler(BaseHTTPRequestHandler):
