@@ -137,6 +137,10 @@ class Rec:
     def states(self) -> list:
         return [d for _, d in self.topics.get("/bridge/state", [])]
 
+    def faults(self) -> list[str]:
+        """The reason of each FAULT the recording holds, in order."""
+        return [d["reason"] for d in self.states() if d["event"] == "fault"]
+
 
 def read_recording(path: Path, seeking: bool = True) -> Rec:
     """Read every message with the reference reader (seeking: uses the summary/index)."""

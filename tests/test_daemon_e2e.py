@@ -48,8 +48,7 @@ def _closed_loop_run(tmp_path_factory, config_extra: str = "", sim_extra=()):
     rec, d, rc = run_session(tmp_path_factory.mktemp("closed-loop"), scenario="demo", config_extra=config_extra,
                              sim_extra=list(sim_extra))
     assert rc == 0, d.log[-3000:]
-    faults = [s["reason"] for s in rec.states() if s["event"] == "fault"]
-    assert not faults, f"the run faulted, so its movement is incomplete: {faults}"
+    assert not rec.faults(), f"the run faulted, so its movement is incomplete: {rec.faults()}"
     return d.log, rec
 
 
@@ -58,7 +57,7 @@ def plain_demo(demo, tmp_path_factory):
     """The demo scenario on the plain rig: the README's demo itself when its movement ran whole, else (a
     stall faulted it on the built-in defaults) a relaxed run (_closed_loop_run), with a warning that says
     so in the test summary."""
-    faults = [s["reason"] for s in demo[1].states() if s["event"] == "fault"]
+    faults = demo[1].faults()
     if not faults:
         return demo
     warnings.warn(pytest.PytestWarning(f"the README demo faulted on its defaults ({faults}): the closed-loop "
